@@ -1,0 +1,39 @@
+# The README's two commands: `make demo` (the main job) and `make test` (the suite).
+# Both create .venv on first use: torch 2.13.0 (CPU build, from local disk) goes in *before*
+# the project, so the project's torch range never pulls a multi-GB CUDA build.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.modhub-installed
+export OMP_NUM_THREADS ?= 1
+export MODHUB_THREADS ?= 1
+export MUJOCO_GL ?= egl
+
+.PHONY: demo test test-fast lint reference clean-venv
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e ".[gym,plot,postgres,dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/modhub quickstart
+
+# The full suite: SQLite always; PostgreSQL too (installed from Debian's packages if missing,
+# started on loopback for the run and stopped afterwards).
+test: $(STAMP)
+	bash .ci/with-postgres.sh $(PY) -m pytest -q
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -x
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check modhub tests examples bench
+
+reference: $(STAMP)
+	$(VENV)/bin/modhub reference --out cli/REFERENCE.md
+
+clean-venv:
+	rm -rf $(VENV)

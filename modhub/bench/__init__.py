@@ -1,0 +1,1 @@
+"""Sweeps (local pool or Ray), the paper's tables and speed benchmarks."""

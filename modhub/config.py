@@ -1,0 +1,93 @@
+"""Foundation for every typed configuration, plus run-level reproducibility helpers.
+
+d3rlpy's rule, taken here: config -> create -> object, and the config is saved with the
+weights, so a component is rebuilt from its own manifest, never from code defaults that may
+change. All configs derive from :class:`FrozenConfig` (immutable, unknown keys rejected).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import random
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+
+class FrozenConfig(BaseModel):
+    """Immutable, strict pydantic base for configs and manifests."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", protected_namespaces=())
+
+    def digest(self) -> str:
+        """sha256 of the canonical JSON form: equal configs give equal digests."""
+        return canonical_digest(self.model_dump(mode="json"))
+
+
+def canonical_json(obj: Any) -> str:
+    """JSON with sorted keys and no whitespace: the one canonical text form of a value."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+
+
+def canonical_digest(obj: Any) -> str:
+    return hashlib.sha256(canonical_json(obj).encode()).hexdigest()
+
+
+@functools.cache
+def code_version() -> str:
+    """Package version plus git commit (and ``+dirty``) when run from a checkout.
+
+    Recorded in every artifact so a result can be traced to the code that made it.
+    """
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        pkg = version("modhub")
+    except PackageNotFoundError:
+        pkg = "0+unknown"
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return pkg
+    try:
+        sha = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True, text=True, timeout=5, check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=5, check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return pkg
+    return f"{pkg}+g{sha}{'.dirty' if dirty else ''}"
+
+
+def set_threads(threads: int | None = None) -> int:
+    """Set torch's intra-op threads (default from ``MODHUB_THREADS``, itself default 1)."""
+    import torch
+
+    from modhub.settings import get_settings
+
+    n = threads if threads is not None else get_settings().threads
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return n
+
+
+def seed_everything(seed: int) -> np.random.Generator:
+    """Seed Python, NumPy and torch; return a NumPy generator for explicit use.
+
+    Prefer passing the returned generator (or a ``torch.Generator``) around over relying on
+    global state; the global seeding is there so third-party code is reproducible too.
+    """
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)

@@ -1,0 +1,1 @@
+"""Noise schedules and samplers, separate from the networks (the diffusers model/scheduler split)."""

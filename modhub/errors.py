@@ -1,0 +1,99 @@
+"""The one exception hierarchy of modhub.
+
+Every error a user can cause derives from :class:`ModhubError`. The CLI catches exactly this
+class and prints ``error: <message>`` on one line with a non-zero exit code, so a message must
+be complete on its own: say what was given, what was expected, and what to do next.
+Each subclass carries an ``exit_code`` so scripts can tell failure kinds apart.
+"""
+
+from __future__ import annotations
+
+
+class ModhubError(Exception):
+    """Base class: a clear, user-facing failure (never a bug)."""
+
+    exit_code: int = 1
+
+
+class ConfigError(ModhubError):
+    """A configuration value or combination of options is invalid."""
+
+    exit_code = 2
+
+
+class InvalidRef(ModhubError):
+    """A reference string does not follow the ref grammar (see registry/FORMAT.md)."""
+
+    exit_code = 2
+
+
+class NotFound(ModhubError):
+    """A ref, alias, artifact or report does not exist in the hub."""
+
+    exit_code = 3
+
+
+class AmbiguousRef(ModhubError):
+    """A ref (e.g. a sha256 prefix, or a name without kind) matches more than one artifact."""
+
+    exit_code = 3
+
+
+class ArtifactCorrupt(ModhubError):
+    """A stored file does not match its recorded hash or header: tampered, truncated or damaged."""
+
+    exit_code = 4
+
+
+class UnsafeFormat(ModhubError):
+    """A file is not a safetensors file (pickle, .pt, zip...): refused without running any of it."""
+
+    exit_code = 4
+
+
+class ManifestError(ModhubError):
+    """An artifact manifest is missing or fails validation."""
+
+    exit_code = 2
+
+
+class AliasConflict(ModhubError):
+    """An alias compare-and-swap failed: the alias does not point where ``--expect`` said."""
+
+    exit_code = 5
+
+
+class SchemaOutdated(ModhubError):
+    """The database schema is older (or newer) than this code; run ``modhub db upgrade``."""
+
+    exit_code = 6
+
+
+class DatasetFormatError(ModhubError):
+    """A dataset file has missing keys, mismatched lengths, NaNs or wrong dtypes."""
+
+    exit_code = 2
+
+
+class ShapeMismatch(ModhubError):
+    """Tensors, spaces or modules have incompatible shapes."""
+
+    exit_code = 2
+
+
+class IncompatibleComposition(ModhubError):
+    """The composer refused a guidance/diffusion pairing (FAIL verdict without ``--force``)."""
+
+    exit_code = 7
+
+
+class TrainingDiverged(ModhubError):
+    """A loss became NaN/inf or exploded; the last good checkpoint is kept."""
+
+    exit_code = 8
+
+
+class MissingDependency(ModhubError):
+    """An optional dependency (gymnasium, matplotlib, psycopg, ray...) is not installed."""
+
+    exit_code = 9

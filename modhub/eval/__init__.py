@@ -1,0 +1,1 @@
+"""Rollouts in gymnasium MuJoCo environments and D4RL-normalised scores."""

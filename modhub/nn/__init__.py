@@ -1,0 +1,1 @@
+"""Networks: denoisers (DQL, IDQL) and critics (twin Q, V), each rebuilt from its config alone."""
