@@ -97,3 +97,15 @@ class MissingDependency(ModhubError):
     """An optional dependency (gymnasium, matplotlib, psycopg, ray...) is not installed."""
 
     exit_code = 9
+
+
+class RolloutError(ModhubError):
+    """A policy misbehaved during a rollout (wrong action shape, NaN/inf actions)."""
+
+    exit_code = 10
+
+
+class RegistryUnavailable(ModhubError):
+    """The registry database cannot be reached or stayed locked/busy through every retry."""
+
+    exit_code = 10

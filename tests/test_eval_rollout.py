@@ -1,0 +1,153 @@
+"""The rollout engine on real MuJoCo Hopper-v5: seeding, vectorisation independence, transition layout."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gymnasium")
+pytest.importorskip("mujoco")
+
+import torch
+
+from modhub.errors import ConfigError, MissingDependency, RolloutError, ShapeMismatch
+from modhub.eval import (
+    RandomPolicy,
+    TorchPolicy,
+    collect_transitions,
+    env_spec,
+    make_env,
+    run_episodes,
+)
+from modhub.nn.mlp import mlp
+
+ENV = "Hopper-v5"
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return env_spec(ENV)
+
+
+def _random(spec) -> RandomPolicy:
+    return RandomPolicy(spec.action_low, spec.action_high)
+
+
+def _mlp_policy(obs_dim: int, act_dim: int) -> TorchPolicy:
+    torch.manual_seed(0)
+    return TorchPolicy(mlp(obs_dim, act_dim, [32, 32], "relu", output_act="tanh"))
+
+
+def test_env_spec_records_versions_and_spaces(spec) -> None:
+    assert (spec.obs_dim, spec.act_dim) == (11, 3)
+    assert spec.action_low == [-1.0, -1.0, -1.0] and spec.action_high == [1.0, 1.0, 1.0]
+    assert spec.max_episode_steps == 1000 and spec.version == "v5"
+    assert spec.gymnasium_version.startswith("1.") and spec.mujoco_version is not None
+    assert env_spec(ENV, max_episode_steps=50).kwargs == {"max_episode_steps": 50}
+
+
+def test_make_env_errors_are_clear() -> None:
+    with pytest.raises(ConfigError, match="unknown gymnasium environment"):
+        make_env("NoSuchEnv-v1")
+    with pytest.raises(ConfigError, match="bad keyword"):
+        make_env(ENV, not_a_kwarg=1)
+    with pytest.raises(MissingDependency, match="-v5"):
+        make_env("Hopper-v2")
+
+
+@pytest.mark.parametrize("policy_kind", ["random", "mlp"])
+def test_returns_do_not_depend_on_num_envs(spec, policy_kind: str) -> None:
+    def make():
+        return _random(spec) if policy_kind == "random" else _mlp_policy(spec.obs_dim, spec.act_dim)
+
+    one = run_episodes(make(), ENV, 7, seed=11, num_envs=1)
+    three = run_episodes(make(), ENV, 7, seed=11, num_envs=3)
+    again = run_episodes(make(), ENV, 7, seed=11, num_envs=3)
+    np.testing.assert_array_equal(one.lengths, three.lengths)
+    if policy_kind == "random":
+        np.testing.assert_array_equal(one.returns, three.returns)
+    else:
+        # a batched matmul rounds differently for batch 1 and 3 (float32 kernels), nothing more
+        np.testing.assert_allclose(one.returns, three.returns, rtol=1e-5)
+    np.testing.assert_array_equal(three.returns, again.returns)
+    assert one.seeds.tolist() == list(range(11, 18))
+    other = run_episodes(make(), ENV, 7, seed=12, num_envs=3)
+    # shifting the base seed by one shifts the episodes by one: episode i+1 of seed 11 is episode i of 12
+    np.testing.assert_allclose(other.returns[:-1], one.returns[1:], rtol=1e-5)
+    assert len(set(one.returns.tolist())) == 7, "different seeds must give different episodes"
+
+
+def test_episode_matches_a_plain_gymnasium_loop(spec) -> None:
+    """Engine episode == hand-written single-env loop with the same seed and actions (true final obs)."""
+    tr = collect_transitions(_random(spec), ENV, 60, seed=3, num_envs=4)
+    first_len = int(tr.episode_lengths[0])
+    env = make_env(ENV)
+    obs, _ = env.reset(seed=3)
+    for t in range(first_len):
+        np.testing.assert_array_equal(tr.observations[t], obs.astype(np.float32))
+        obs, rew, term, trunc, _ = env.step(tr.actions[t])
+        np.testing.assert_array_equal(tr.next_observations[t], obs.astype(np.float32))
+        assert tr.rewards[t] == np.float32(rew)
+        assert (tr.terminals[t], tr.timeouts[t]) == (term, trunc and not term)
+    assert term or trunc
+    env.close()
+    # the next episode starts from its own reset, not from the final observation
+    assert not np.array_equal(tr.observations[first_len], tr.next_observations[first_len - 1])
+
+
+def test_transition_structure_terminals_timeouts_and_cut(spec) -> None:
+    tr = collect_transitions(_random(spec), ENV, 400, seed=0, num_envs=5, env_kwargs={"max_episode_steps": 18},
+                             record_physics=True)
+    n = len(tr)
+    assert n == 400 and tr.env.kwargs == {"max_episode_steps": 18}
+    assert tr.observations.shape == (n, 11) and tr.next_observations.shape == (n, 11)
+    assert tr.actions.shape == (n, 3) and tr.observations.dtype == np.float32
+    assert tr.qpos is not None and tr.qpos.shape == (n, 6) and tr.qvel is not None and tr.qvel.shape == (n, 6)
+    assert not np.any(tr.terminals & tr.timeouts), "a timeout is never a terminal"
+    ends = tr.terminals | tr.timeouts
+    assert int(ends.sum()) == tr.episode_starts.size
+    assert tr.episode_lengths.sum() == n and np.all(tr.episode_lengths <= 18)
+    # shorter complete episodes end in a terminal; at the limit, a timeout unless it also fell then
+    last = (tr.episode_starts + tr.episode_lengths - 1)[:-1]
+    full = tr.episode_lengths[:-1] == 18
+    assert full.any() and (~full).any(), "this seed range should give both outcomes"
+    assert np.all(tr.terminals[last][~full]) and not np.any(tr.timeouts[last][~full])
+    assert np.all(tr.timeouts[last][full] ^ tr.terminals[last][full]) and tr.timeouts[last][full].any()
+    # continuity: inside an episode next_obs[t] == obs[t+1]; across a boundary, not
+    inside = ~ends[:-1]
+    np.testing.assert_array_equal(tr.next_observations[:-1][inside], tr.observations[1:][inside])
+    np.testing.assert_allclose(tr.episode_returns, np.add.reduceat(tr.rewards.astype(np.float64), tr.episode_starts),
+                               rtol=1e-5)
+    # the recorded physical state is the observation's state (Hopper obs = qpos[1:], clip(qvel))
+    np.testing.assert_allclose(tr.observations[:, :5], tr.qpos[:, 1:], atol=1e-6)
+    assert tr.episode_seeds.tolist() == list(range(tr.episode_starts.size))
+    # vectorisation-independent dataset
+    solo = collect_transitions(_random(spec), ENV, 400, seed=0, num_envs=1, env_kwargs={"max_episode_steps": 18})
+    np.testing.assert_array_equal(solo.actions, tr.actions)
+    np.testing.assert_array_equal(solo.next_observations, tr.next_observations)
+    np.testing.assert_array_equal(solo.timeouts, tr.timeouts)
+
+
+def test_cut_last_episode_is_a_timeout(spec) -> None:
+    full = collect_transitions(_random(spec), ENV, 100, seed=1, num_envs=2)
+    k = int(full.episode_starts[1]) + 3  # stop 3 steps into the second episode
+    cut = collect_transitions(_random(spec), ENV, k, seed=1, num_envs=2)
+    assert cut.last_episode_cut and cut.timeouts[-1] and not cut.terminals[-1]
+    assert cut.episode_lengths.tolist() == [int(full.episode_lengths[0]), 3]
+    np.testing.assert_array_equal(cut.observations, full.observations[:k])
+
+
+def test_bad_policies_get_clear_errors(spec) -> None:
+    with pytest.raises(ShapeMismatch, match=r"expected \(2, 3\)"):
+        run_episodes(lambda obs: np.zeros((obs.shape[0], 2)), ENV, 2, num_envs=2)
+    with pytest.raises(RolloutError, match="non-finite"):
+        run_episodes(lambda obs: np.full((obs.shape[0], 3), np.nan), ENV, 1, num_envs=1)
+    with pytest.raises(ConfigError):
+        run_episodes(_random(spec), ENV, 0)
+    with pytest.raises(ConfigError):
+        run_episodes(_random(spec), ENV, 1, seed=-1)
+
+
+def test_actions_are_clipped_to_bounds(spec) -> None:
+    tr = collect_transitions(lambda obs: np.full((obs.shape[0], 3), 5.0), ENV, 20, num_envs=2)
+    assert np.all(tr.actions == 1.0)
