@@ -4,10 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-pytest.importorskip("gymnasium")
-pytest.importorskip("mujoco")
-
 import torch
 
 from modhub.errors import ConfigError, MissingDependency, RolloutError, ShapeMismatch
@@ -20,6 +16,9 @@ from modhub.eval import (
     run_episodes,
 )
 from modhub.nn.mlp import mlp
+
+pytest.importorskip("gymnasium")
+pytest.importorskip("mujoco")
 
 ENV = "Hopper-v5"
 
