@@ -1,0 +1,637 @@
+"""Online SAC in gymnasium's MuJoCo v5 tasks: the behaviour policies every made dataset comes from.
+
+A D4RL-style suite costs several CPU-hours (about 10 ms per SAC update on one thread), longer
+than any one sitting, so a run is built to be stopped and resumed at any time without changing
+its result:
+
+- every random draw goes through state that is checkpointed: a NumPy ``Generator`` (random start
+  actions, replay sampling) and a ``torch.Generator`` (sampled actions, reparameterisation noise);
+  evaluation uses generators derived from ``(seed, step)`` so it never perturbs training;
+- each training episode is reset with a seed derived from ``(seed, episode index)``, and a
+  checkpoint is only taken at an episode boundary. The environment's state therefore never needs
+  to be serialised (MuJoCo's warm-start buffers make a qpos/qvel restore inexact): resuming resets
+  the next episode with the same seed an uninterrupted run would have used;
+- a checkpoint holds actor, critics, targets, α, optimiser states (safetensors), counters, RNG
+  states, episode log and return curve (JSON), and the replay buffer (``.npz`` read with
+  ``allow_pickle=False``). It is written to a temporary folder and renamed, the last two are kept,
+  so a kill mid-write loses nothing.
+
+``train(until)`` stops at the first episode boundary at or after ``until`` steps, so "train to N,
+resume, train to M" gives exactly the same run as "train to M".
+
+Command line (one core, one process)::
+
+    OMP_NUM_THREADS=1 python -m modhub.training.behaviour suite            # resume whatever is unfinished
+    OMP_NUM_THREADS=1 python -m modhub.training.behaviour train --env Hopper-v5 --seed 0 --steps 300000
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import Field
+from safetensors.torch import load_file, save_file
+
+from modhub.algos.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor
+from modhub.config import FrozenConfig, code_version, set_threads
+from modhub.errors import ArtifactCorrupt, ConfigError, MissingDependency, NotFound
+
+CHECKPOINT_FORMAT = "modhub.behaviour.checkpoint/1"
+DEFAULT_RUNS_ROOT = Path.home() / ".cache" / "modhub" / "behaviour-runs"
+
+
+class BehaviourConfig(FrozenConfig):
+    """One online SAC run. The step budget is not part of it: a run can always be extended."""
+
+    env_id: str
+    seed: int = Field(ge=0)
+    hidden: tuple[int, ...] = (256, 256)
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    alpha: float = 0.2
+    auto_alpha: bool = False
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 256
+    start_steps: int = Field(10_000, ge=1)
+    updates_per_step: int = Field(1, ge=1)
+    buffer_capacity: int = Field(1_000_000, ge=1)
+    eval_every: int = Field(5_000, ge=1)
+    eval_episodes: int = Field(5, ge=1)
+    snapshot_every: int = Field(5_000, ge=1)
+    log_every: int = Field(1_000, ge=1)
+    checkpoint_every: int = Field(50_000, ge=1)
+    checkpoint_seconds: float = Field(480.0, gt=0)
+    keep_checkpoints: int = Field(2, ge=1)
+
+    def sac_config(self, actor: ActorConfig) -> SACConfig:
+        return SACConfig(
+            actor=actor, critic_hidden=self.hidden, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
+            gamma=self.gamma, tau=self.tau, batch_size=self.batch_size, alpha=self.alpha, auto_alpha=self.auto_alpha,
+        )
+
+
+def derived_seed(*parts: int) -> int:
+    """A 32-bit seed from a tuple of integers (NumPy's SeedSequence: well mixed, stable across versions)."""
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
+
+
+# Streams: distinct first words keep the derived seeds of different uses apart.
+_TRAIN_RESET, _EVAL_RESET, _EVAL_TORCH, _NUMPY, _TORCH, _INIT = 1, 2, 3, 4, 5, 6
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """Reset seed of training episode ``episode`` of a run with ``seed`` (also used to replay a buffer)."""
+    return derived_seed(seed, _TRAIN_RESET, episode)
+
+
+def make_env(env_id: str, **kwargs: Any) -> Any:
+    """``gymnasium.make`` with a clear error when the optional ``gym`` extra is missing."""
+    try:
+        import gymnasium as gym
+    except ImportError as exc:
+        raise MissingDependency("behaviour training needs gymnasium with MuJoCo: pip install 'modhub[gym]'") from exc
+    try:
+        return gym.make(env_id, **kwargs)
+    except gym.error.Error as exc:
+        raise ConfigError(f"cannot make environment {env_id!r}: {exc}") from exc
+
+
+def actor_config_for(env: Any, hidden: Sequence[int]) -> ActorConfig:
+    space_o, space_a = env.observation_space, env.action_space
+    if len(space_o.shape) != 1 or len(space_a.shape) != 1:
+        raise ConfigError(f"SAC needs flat Box spaces, got observation {space_o} and action {space_a}")
+    return ActorConfig(
+        obs_dim=int(space_o.shape[0]), act_dim=int(space_a.shape[0]), hidden=tuple(hidden),
+        action_low=tuple(float(x) for x in space_a.low), action_high=tuple(float(x) for x in space_a.high),
+    )
+
+
+def library_versions() -> dict[str, str]:
+    """Versions that decide whether a run (or a rollout of its policies) reproduces bit-for-bit."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"torch": torch.__version__, "numpy": np.__version__, "modhub": code_version()}
+    for pkg in ("gymnasium", "mujoco"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "absent"
+    return out
+
+
+# ---- replay buffer -------------------------------------------------------------------------------
+
+
+class ReplayBuffer:
+    """Preallocated ring buffer of float32 transitions; ``terminated`` and ``truncated`` kept apart.
+
+    Only true terminations stop bootstrapping; ``truncated`` is kept so the buffer can be turned
+    into a dataset (medium-replay) with correct episode ends.
+    """
+
+    KEYS = ("obs", "act", "rew", "next_obs", "terminated", "truncated")
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
+        self.capacity, self.obs_dim, self.act_dim = capacity, obs_dim, act_dim
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.act = np.zeros((capacity, act_dim), np.float32)
+        self.rew = np.zeros((capacity,), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.terminated = np.zeros((capacity,), np.bool_)
+        self.truncated = np.zeros((capacity,), np.bool_)
+        self.ptr = 0
+        self.size = 0
+        self.total = 0  # transitions ever added (ring position = total % capacity)
+
+    def add(self, obs: np.ndarray, act: np.ndarray, rew: float, next_obs: np.ndarray, term: bool, trunc: bool) -> None:
+        i = self.ptr
+        self.obs[i], self.act[i], self.rew[i], self.next_obs[i] = obs, act, rew, next_obs
+        self.terminated[i], self.truncated[i] = term, trunc
+        self.ptr = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+        self.total += 1
+
+    def sample(self, rng: np.random.Generator, batch_size: int) -> dict[str, torch.Tensor]:
+        idx = rng.integers(0, self.size, size=batch_size)
+        return {
+            "obs": torch.from_numpy(self.obs[idx]),
+            "act": torch.from_numpy(self.act[idx]),
+            "rew": torch.from_numpy(self.rew[idx]),
+            "next_obs": torch.from_numpy(self.next_obs[idx]),
+            "done": torch.from_numpy(self.terminated[idx].astype(np.float32)),
+        }
+
+    def ordered(self) -> dict[str, np.ndarray]:
+        """Contents oldest first (views when the ring has not wrapped)."""
+        if self.size < self.capacity:
+            return {k: getattr(self, k)[: self.size] for k in self.KEYS}
+        order = np.concatenate([np.arange(self.ptr, self.capacity), np.arange(0, self.ptr)])
+        return {k: getattr(self, k)[order] for k in self.KEYS}
+
+    def save(self, path: Path) -> None:
+        meta = np.array([self.capacity, self.obs_dim, self.act_dim, self.ptr, self.size, self.total], np.int64)
+        arrays = {k: getattr(self, k)[: self.size] for k in self.KEYS}
+        with open(path, "wb") as f:
+            np.savez(f, meta=meta, **arrays)
+
+    @classmethod
+    def load(cls, path: Path, capacity: int) -> ReplayBuffer:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                cap, obs_dim, act_dim, ptr, size, total = (int(x) for x in z["meta"])
+                if cap != capacity:
+                    raise ArtifactCorrupt(f"{path}: replay capacity {cap} differs from the run config's {capacity}")
+                buf = cls(cap, obs_dim, act_dim)
+                for k in cls.KEYS:
+                    arr = z[k]
+                    if arr.shape[0] != size:
+                        raise ArtifactCorrupt(f"{path}: replay array {k!r} has {arr.shape[0]} rows, expected {size}")
+                    getattr(buf, k)[:size] = arr
+        except (OSError, ValueError, KeyError) as exc:
+            raise ArtifactCorrupt(f"{path}: unreadable replay buffer: {exc}") from exc
+        buf.ptr, buf.size, buf.total = ptr, size, total
+        return buf
+
+
+# ---- evaluation ----------------------------------------------------------------------------------
+
+
+def episode_returns(
+    actor: TanhGaussianActor, env: Any, seeds: Sequence[int], *, deterministic: bool,
+    generator: torch.Generator | None = None,
+) -> tuple[list[float], list[int]]:
+    """Returns and lengths of one episode per reset seed (the training loop's periodic evaluation)."""
+    returns, lengths = [], []
+    for s in seeds:
+        obs, _ = env.reset(seed=int(s))
+        total, n, done = 0.0, 0, False
+        while not done:
+            a = actor.act(obs, deterministic=deterministic, generator=generator)
+            obs, r, term, trunc, _ = env.step(a)
+            total += float(r)
+            n += 1
+            done = bool(term or trunc)
+        returns.append(total)
+        lengths.append(n)
+    return returns, lengths
+
+
+# ---- the run -------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Timing:
+    update_s: float = 0.0
+    env_s: float = 0.0
+    act_s: float = 0.0
+    eval_s: float = 0.0
+    checkpoint_s: float = 0.0
+    wall_s: float = 0.0
+    updates: int = 0
+
+
+@dataclass
+class _Progress:
+    step: int = 0
+    episode: int = 0
+    episodes: list[dict[str, float]] = field(default_factory=list)
+    evals: list[dict[str, float]] = field(default_factory=list)
+    last_stats: dict[str, float] = field(default_factory=dict)
+
+
+class BehaviourRun:
+    """One SAC run in its own directory: ``open`` creates or resumes, ``train(until)`` advances it."""
+
+    def __init__(self, run_dir: Path, config: BehaviourConfig, *, log: Callable[[str], None] | None = None) -> None:
+        set_threads()
+        self.run_dir = Path(run_dir)
+        self.config = config
+        self.env = make_env(config.env_id)
+        self.eval_env = make_env(config.env_id)
+        self.actor_config = actor_config_for(self.env, config.hidden)
+        self.sac_config = config.sac_config(self.actor_config)
+        self.sac = SAC(self.sac_config, init_seed=derived_seed(config.seed, _INIT))
+        self.buffer = ReplayBuffer(config.buffer_capacity, self.actor_config.obs_dim, self.actor_config.act_dim)
+        self.rng = np.random.default_rng(derived_seed(config.seed, _NUMPY))
+        self.gen = torch.Generator().manual_seed(derived_seed(config.seed, _TORCH))
+        self.progress = _Progress()
+        self.timing = _Timing()
+        self._log_sink = log
+        self._wall_mark = time.monotonic()
+        self._low = np.asarray(self.actor_config.action_low, np.float32)
+        self._high = np.asarray(self.actor_config.action_high, np.float32)
+
+    # -- construction
+
+    @classmethod
+    def open(cls, run_dir: str | Path, config: BehaviourConfig | None = None, **kw: Any) -> BehaviourRun:
+        """Resume the run in ``run_dir`` from its latest checkpoint, or start it with ``config``."""
+        run_dir = Path(run_dir)
+        cfg_path = run_dir / "config.json"
+        if cfg_path.exists():
+            stored = BehaviourConfig.model_validate_json(cfg_path.read_text())
+            if config is not None and config != stored:
+                raise ConfigError(
+                    f"{run_dir} holds a run with a different config; use another directory.\n"
+                    f"stored: {stored.model_dump()}\ngiven:  {config.model_dump()}"
+                )
+            run = cls(run_dir, stored, **kw)
+            ckpt = latest_checkpoint(run_dir)
+            if ckpt is not None:
+                run._restore(ckpt)
+            return run
+        if config is None:
+            raise NotFound(f"{run_dir} holds no behaviour run (no config.json) and no config was given")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        run = cls(run_dir, config, **kw)
+        payload = {"behaviour": config.model_dump(mode="json"), "sac": run.sac_config.model_dump(mode="json")}
+        (run_dir / "config.json").write_text(config.model_dump_json(indent=2))
+        (run_dir / "sac_config.json").write_text(json.dumps(payload["sac"], indent=2))
+        return run
+
+    # -- logging
+
+    def log(self, msg: str) -> None:
+        line = f"[{self.config.env_id} seed{self.config.seed}] {msg}"
+        if self._log_sink is not None:
+            self._log_sink(line)
+        else:
+            print(line, flush=True)
+        with open(self.run_dir / "train.log", "a") as f:
+            f.write(time.strftime("%Y-%m-%d %H:%M:%S ") + line + "\n")
+
+    # -- training
+
+    def _act(self, obs: np.ndarray) -> np.ndarray:
+        if self.progress.step < self.config.start_steps:
+            return self.rng.uniform(self._low, self._high).astype(np.float32)
+        return self.sac.actor.act(obs, deterministic=False, generator=self.gen)
+
+    def train(self, until: int) -> None:
+        """Advance to the first episode boundary at or after ``until`` environment steps."""
+        cfg, p, t = self.config, self.progress, self.timing
+        last_ckpt_step, last_ckpt_time = p.step, time.monotonic()
+        window_start, window_updates, window_update_s = time.monotonic(), 0, 0.0
+        if p.step >= until:
+            return
+        self._wall_mark = time.monotonic()
+        self.log(f"training from step {p.step} to {until} (episode {p.episode})")
+        while p.step < until:
+            t0 = time.monotonic()
+            obs, _ = self.env.reset(seed=episode_seed(cfg.seed, p.episode))
+            obs = obs.astype(np.float32)
+            ep_ret, ep_len, done = 0.0, 0, False
+            t.env_s += time.monotonic() - t0
+            while not done:
+                t0 = time.monotonic()
+                act = self._act(obs)
+                t1 = time.monotonic()
+                next_obs, rew, term, trunc, _ = self.env.step(act)
+                next_obs = next_obs.astype(np.float32)
+                t2 = time.monotonic()
+                t.act_s += t1 - t0
+                t.env_s += t2 - t1
+                self.buffer.add(obs, act, float(rew), next_obs, bool(term), bool(trunc))
+                obs = next_obs
+                ep_ret += float(rew)
+                ep_len += 1
+                done = bool(term or trunc)
+                p.step += 1
+                if p.step >= cfg.start_steps:
+                    for _ in range(cfg.updates_per_step):
+                        p.last_stats = self.sac.update(self.buffer.sample(self.rng, cfg.batch_size), self.gen)
+                    dt = time.monotonic() - t2
+                    t.update_s += dt
+                    t.updates += cfg.updates_per_step
+                    window_updates += cfg.updates_per_step
+                    window_update_s += dt
+                if p.step % cfg.snapshot_every == 0:
+                    self.save_snapshot()
+                if p.step % cfg.eval_every == 0:
+                    self.evaluate()
+                if p.step % cfg.log_every == 0:
+                    now = time.monotonic()
+                    rate = window_updates / max(now - window_start, 1e-9)
+                    inner = window_updates / max(window_update_s, 1e-9) if window_updates else 0.0
+                    recent = [e["return"] for e in p.episodes[-10:]]
+                    stats = " ".join(f"{k} {v:.3g}" for k, v in p.last_stats.items())
+                    self.log(
+                        f"step {p.step} ep {p.episode} train-return(last10) "
+                        f"{(np.mean(recent) if recent else float('nan')):.1f} | {rate:.1f} upd/s overall, "
+                        f"{inner:.1f} inside update | {stats}"
+                    )
+                    window_start, window_updates, window_update_s = now, 0, 0.0
+            p.episodes.append({"episode": p.episode, "end_step": p.step, "return": ep_ret, "length": ep_len,
+                               "terminated": float(bool(term))})
+            p.episode += 1
+            due = (p.step - last_ckpt_step >= cfg.checkpoint_every
+                   or time.monotonic() - last_ckpt_time >= cfg.checkpoint_seconds or p.step >= until)
+            if due:
+                self.checkpoint()
+                last_ckpt_step, last_ckpt_time = p.step, time.monotonic()
+
+    def evaluate(self) -> dict[str, float]:
+        """Deterministic and sampled-action returns of the current actor; appended to the curve."""
+        cfg, p = self.config, self.progress
+        t0 = time.monotonic()
+        seeds = [derived_seed(cfg.seed, _EVAL_RESET, p.step, i) for i in range(cfg.eval_episodes)]
+        det_r, det_l = episode_returns(self.sac.actor, self.eval_env, seeds, deterministic=True)
+        gen = torch.Generator().manual_seed(derived_seed(cfg.seed, _EVAL_TORCH, p.step))
+        smp_r, smp_l = episode_returns(self.sac.actor, self.eval_env, seeds, deterministic=False, generator=gen)
+        dt = time.monotonic() - t0
+        self.timing.eval_s += dt
+        recent = [e["return"] for e in p.episodes[-10:]]
+        row = {
+            "step": float(p.step), "episodes": float(p.episode),
+            "det_mean": float(np.mean(det_r)), "det_std": float(np.std(det_r)), "det_len": float(np.mean(det_l)),
+            "sampled_mean": float(np.mean(smp_r)), "sampled_std": float(np.std(smp_r)),
+            "sampled_len": float(np.mean(smp_l)),
+            "train_return_last10": float(np.mean(recent)) if recent else float("nan"),
+            "updates": float(self.timing.updates),
+        }
+        p.evals.append(row)
+        self._write_curve()
+        self.log(
+            f"eval step {p.step}: deterministic {row['det_mean']:.1f} ± {row['det_std']:.1f} (len {row['det_len']:.0f})"
+            f", sampled {row['sampled_mean']:.1f} ± {row['sampled_std']:.1f} (len {row['sampled_len']:.0f})"
+            f" [{dt:.1f}s]"
+        )
+        return row
+
+    def _write_curve(self) -> None:
+        rows = self.progress.evals
+        if not rows:
+            return
+        tmp = self.run_dir / "curve.csv.tmp"
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: (int(v) if k in ("step", "episodes", "updates") else round(v, 3)) for k, v in r.items()})
+        tmp.replace(self.run_dir / "curve.csv")
+        curve = {"env_id": self.config.env_id, "seed": self.config.seed, "evals": rows}
+        _write_json(self.run_dir / "curve.json", curve)
+
+    def snapshot_path(self, step: int) -> Path:
+        return self.run_dir / "snapshots" / f"actor-step{step:09d}.safetensors"
+
+    def save_snapshot(self) -> Path:
+        meta = {"env_id": self.config.env_id, "seed": str(self.config.seed), "step": str(self.progress.step),
+                "run_config": self.config.model_dump_json()}
+        return self.sac.actor.save(self.snapshot_path(self.progress.step), meta)
+
+    # -- checkpoints
+
+    def checkpoint(self) -> Path:
+        t0 = time.monotonic()
+        self.timing.wall_s += t0 - self._wall_mark
+        self._wall_mark = t0
+        p = self.progress
+        root = self.run_dir / "checkpoints"
+        final = root / f"step{p.step:09d}"
+        tmp = root / f".tmp-step{p.step:09d}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        tensors, sac_json = self.sac.state_tensors()
+        tensors["torch_generator"] = self.gen.get_state()
+        save_file(tensors, str(tmp / "learner.safetensors"), metadata={"format": CHECKPOINT_FORMAT})
+        self.buffer.save(tmp / "replay.npz")
+        self.timing.checkpoint_s += time.monotonic() - t0
+        state = {
+            "format": CHECKPOINT_FORMAT,
+            "config": self.config.model_dump(mode="json"),
+            "step": p.step, "episode": p.episode,
+            "episodes": p.episodes, "evals": p.evals, "last_stats": p.last_stats,
+            "numpy_rng": self.rng.bit_generator.state,
+            "sac": sac_json,
+            "timing": asdict(self.timing),
+            "versions": library_versions(),
+            "written_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
+        _write_json(tmp / "state.json", state)  # written last: its presence marks a complete checkpoint
+        if final.exists():
+            shutil.rmtree(final)
+        tmp.rename(final)
+        done = sorted(d for d in root.iterdir() if d.name.startswith("step") and (d / "state.json").exists())
+        for old in done[: -self.config.keep_checkpoints]:
+            shutil.rmtree(old)
+        self.log(f"checkpoint {final.name} ({_dir_mb(final):.1f} MB, {time.monotonic() - t0:.1f}s)")
+        return final
+
+    def _restore(self, ckpt: Path) -> None:
+        state = json.loads((ckpt / "state.json").read_text())
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ArtifactCorrupt(f"{ckpt}: unknown checkpoint format {state.get('format')!r}")
+        if BehaviourConfig.model_validate(state["config"]) != self.config:
+            raise ArtifactCorrupt(f"{ckpt}: checkpoint config differs from {self.run_dir / 'config.json'}")
+        tensors = load_file(str(ckpt / "learner.safetensors"))
+        self.gen.set_state(tensors.pop("torch_generator"))
+        self.sac.load_state_tensors(tensors, state["sac"])
+        self.buffer = ReplayBuffer.load(ckpt / "replay.npz", self.config.buffer_capacity)
+        self.rng.bit_generator.state = state["numpy_rng"]
+        p = self.progress
+        p.step, p.episode = int(state["step"]), int(state["episode"])
+        p.episodes, p.evals, p.last_stats = state["episodes"], state["evals"], state["last_stats"]
+        self.timing = _Timing(**state["timing"])
+        now = library_versions()
+        for pkg in ("torch", "numpy", "gymnasium", "mujoco"):
+            if state["versions"].get(pkg) != now[pkg]:
+                self.log(f"warning: checkpoint made with {pkg} {state['versions'].get(pkg)}, now {now[pkg]}: "
+                         "the resumed run will not match an uninterrupted one bit-for-bit")
+        self.log(f"resumed from {ckpt.name} (step {p.step}, episode {p.episode})")
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    root = Path(run_dir) / "checkpoints"
+    if not root.is_dir():
+        return None
+    done = sorted(d for d in root.iterdir() if d.name.startswith("step") and (d / "state.json").exists())
+    return done[-1] if done else None
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, allow_nan=True))
+    tmp.replace(path)
+
+
+def _dir_mb(path: Path) -> float:
+    return sum(f.stat().st_size for f in path.iterdir()) / 2**20
+
+
+def load_curve(run_dir: str | Path) -> list[dict[str, float]]:
+    path = Path(run_dir) / "curve.json"
+    if not path.exists():
+        raise NotFound(f"{run_dir} has no curve.json yet (no evaluation has run)")
+    return list(json.loads(path.read_text())["evals"])
+
+
+def plot_curve(runs: Mapping[str, str | Path], out_png: str | Path, title: str) -> Path:
+    """Deterministic and sampled eval returns by step, one line pair per run, into a PNG."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise MissingDependency("plotting return curves needs matplotlib: pip install 'modhub[plot]'") from exc
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, run_dir in runs.items():
+        rows = load_curve(run_dir)
+        steps = [r["step"] for r in rows]
+        line = ax.plot(steps, [r["det_mean"] for r in rows], label=f"{label} deterministic")[0]
+        ax.plot(steps, [r["sampled_mean"] for r in rows], "--", color=line.get_color(), label=f"{label} sampled")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("evaluation return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+# ---- the suite driver ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SuitePlan:
+    """One environment of the suite: its step budget, the seeds to try in order, and when a seed has stalled."""
+
+    env_id: str
+    steps: int
+    seeds: tuple[int, ...]
+    stall_step: int | None = None  # at this step, a run whose best deterministic eval is below
+    stall_return: float = 0.0  # stall_return is abandoned for the next seed (Hopper SAC is seed-sensitive)
+
+
+SUITE: tuple[SuitePlan, ...] = (
+    SuitePlan("Hopper-v5", 300_000, (0, 1, 2), stall_step=120_000, stall_return=1000.0),
+    SuitePlan("HalfCheetah-v5", 600_000, (0, 1)),
+    SuitePlan("Walker2d-v5", 600_000, (0, 1), stall_step=300_000, stall_return=2500.0),
+)
+
+
+def run_dir_for(root: Path, env_id: str, seed: int) -> Path:
+    return Path(root) / f"{env_id}-seed{seed}"
+
+
+def _stalled(run: BehaviourRun, plan: SuitePlan) -> bool:
+    if plan.stall_step is None or run.progress.step < plan.stall_step:
+        return False
+    best = max((e["det_mean"] for e in run.progress.evals if e["step"] <= plan.stall_step), default=-math.inf)
+    return best < plan.stall_return
+
+
+def run_suite(root: Path = DEFAULT_RUNS_ROOT, plans: Sequence[SuitePlan] = SUITE) -> None:
+    """Train each environment in turn, resuming whatever is unfinished; rerunning it is always safe."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    for plan in plans:
+        for seed in plan.seeds:
+            rd = run_dir_for(root, plan.env_id, seed)
+            if (rd / "STALLED").exists():
+                continue
+            run = BehaviourRun.open(rd, BehaviourConfig(env_id=plan.env_id, seed=seed))
+            if plan.stall_step is not None and run.progress.step < plan.stall_step:
+                run.train(plan.stall_step)
+            if _stalled(run, plan):
+                best = max(e["det_mean"] for e in run.progress.evals)
+                (rd / "STALLED").write_text(
+                    f"best deterministic eval {best:.1f} < {plan.stall_return} by step {plan.stall_step}\n")
+                run.log(f"seed {seed} stalled (best {best:.1f} < {plan.stall_return}); trying the next seed")
+                continue
+            run.train(plan.steps)
+            (rd / "DONE").write_text(f"{run.progress.step}\n")
+            break
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m modhub.training.behaviour", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p_suite = sub.add_parser("suite", help="train Hopper, HalfCheetah, Walker2d in turn, resuming what is unfinished")
+    p_suite.add_argument("--root", type=Path, default=DEFAULT_RUNS_ROOT)
+    p_train = sub.add_parser("train", help="train (or resume) one run")
+    p_train.add_argument("--env", required=True)
+    p_train.add_argument("--seed", type=int, default=0)
+    p_train.add_argument("--steps", type=int, required=True)
+    p_train.add_argument("--root", type=Path, default=DEFAULT_RUNS_ROOT)
+    p_plot = sub.add_parser("plot", help="write a return-curve PNG and CSV for runs")
+    p_plot.add_argument("run_dirs", nargs="+", type=Path)
+    p_plot.add_argument("--out", type=Path, required=True, help="PNG path; the CSVs are copied beside it")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if args.cmd == "suite":
+        run_suite(args.root)
+    elif args.cmd == "train":
+        run = BehaviourRun.open(run_dir_for(args.root, args.env, args.seed),
+                                BehaviourConfig(env_id=args.env, seed=args.seed))
+        run.train(args.steps)
+    else:
+        runs = {d.name: d for d in args.run_dirs}
+        plot_curve(runs, args.out, title=", ".join(runs))
+        for name, d in runs.items():
+            shutil.copyfile(d / "curve.csv", args.out.parent / f"{name}.csv")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,217 @@
+"""SAC (modhub.algos.sac) and its online loop with exact resume (modhub.training.behaviour)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from modhub.algos.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor, load_actor, read_actor_metadata
+from modhub.errors import ArtifactCorrupt, ConfigError, NotFound
+
+
+def _actor_cfg(obs_dim: int = 4, act_dim: int = 2, hidden: tuple[int, ...] = (32, 32)) -> ActorConfig:
+    return ActorConfig(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden,
+                       action_low=(-2.0,) * act_dim, action_high=(1.0,) * act_dim)
+
+
+def test_actor_config_rejects_bad_bounds() -> None:
+    with pytest.raises(ConfigError, match="act_dim"):
+        ActorConfig(obs_dim=3, act_dim=2, action_low=(-1.0,), action_high=(1.0,))
+    with pytest.raises(ConfigError, match="low < high"):
+        ActorConfig(obs_dim=3, act_dim=1, action_low=(1.0,), action_high=(1.0,))
+
+
+def test_log_prob_matches_torch_transformed_distribution() -> None:
+    """Our closed-form tanh-Gaussian log-density equals torch.distributions' on the same draw."""
+    from torch.distributions import AffineTransform, Independent, Normal, TanhTransform, TransformedDistribution
+
+    torch.manual_seed(0)
+    actor = TanhGaussianActor(_actor_cfg())
+    obs = torch.randn(64, 4)
+    gen = torch.Generator().manual_seed(3)
+    act, logp = actor.sample(obs, gen)
+    mean, log_std = actor._dist_params(obs)
+    dist = TransformedDistribution(
+        Independent(Normal(mean, log_std.exp()), 1),
+        [TanhTransform(), AffineTransform(actor.action_bias, actor.action_scale, event_dim=1)],
+    )
+    inner = act.clamp(-2 + 1e-5, 1 - 1e-5)
+    mask = (act > -2 + 1e-4) & (act < 1 - 1e-4)  # tanh inversion is ill-conditioned at the bounds
+    rows = mask.all(-1)
+    assert rows.sum() > 10
+    torch.testing.assert_close(logp[rows], dist.log_prob(inner)[rows], atol=2e-3, rtol=1e-4)
+    assert bool(((act >= -2) & (act <= 1)).all())
+
+
+def test_actor_roundtrip_and_refusals(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    actor = TanhGaussianActor(_actor_cfg())
+    path = actor.save(tmp_path / "actor.safetensors", {"note": "x"})
+    back = load_actor(path)
+    obs = np.random.default_rng(0).normal(size=(5, 4)).astype(np.float32)
+    np.testing.assert_array_equal(actor.act(obs, deterministic=True), back.act(obs, deterministic=True))
+    g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    np.testing.assert_array_equal(actor.act(obs, deterministic=False, generator=g1),
+                                  back.act(obs, deterministic=False, generator=g2))
+    assert back.config == actor.config
+
+    save_file({"w": torch.zeros(2)}, str(tmp_path / "other.safetensors"))
+    with pytest.raises(ArtifactCorrupt, match="not a modhub SAC actor"):
+        load_actor(tmp_path / "other.safetensors")
+    (tmp_path / "pickle.pt").write_bytes(b"\x80\x04garbage")
+    with pytest.raises(ArtifactCorrupt):
+        load_actor(tmp_path / "pickle.pt")
+    with pytest.raises(NotFound):
+        load_actor(tmp_path / "missing.safetensors")
+
+
+def test_sac_improves_on_a_contextual_bandit() -> None:
+    """γ = 0, reward -‖a - a*(s)‖²: the actor's mean must move towards a*(s) after a few hundred updates."""
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(4, 2)).astype(np.float32)
+
+    def target(obs: np.ndarray) -> np.ndarray:
+        return 0.8 * np.tanh(obs @ w)
+
+    cfg = SACConfig(actor=ActorConfig(obs_dim=4, act_dim=2, hidden=(64, 64), action_low=(-1.0,) * 2,
+                                      action_high=(1.0,) * 2),
+                    critic_hidden=(64, 64), gamma=0.0, alpha=0.01, batch_size=128)
+    sac = SAC(cfg, init_seed=0)
+    gen = torch.Generator().manual_seed(0)
+    test_obs = rng.normal(size=(512, 4)).astype(np.float32)
+
+    def error() -> float:
+        return float(np.mean(np.sum((sac.actor.act(test_obs, deterministic=True) - target(test_obs)) ** 2, -1)))
+
+    before = error()
+    n = 4096
+    obs = rng.normal(size=(n, 4)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(n, 2)).astype(np.float32)
+    rew = -np.sum((act - target(obs)) ** 2, -1).astype(np.float32)
+    for _ in range(600):
+        idx = rng.integers(0, n, 128)
+        stats = sac.update({"obs": torch.from_numpy(obs[idx]), "act": torch.from_numpy(act[idx]),
+                            "rew": torch.from_numpy(rew[idx]), "next_obs": torch.from_numpy(obs[idx]),
+                            "done": torch.ones(128)}, gen)
+    after = error()
+    assert math.isfinite(stats["critic_loss"])
+    assert after < 0.25 * before, (before, after)
+
+
+def test_state_tensors_roundtrip_continues_identically() -> None:
+    cfg = SACConfig(actor=_actor_cfg(), critic_hidden=(32, 32), auto_alpha=True, batch_size=16)
+    rng = np.random.default_rng(0)
+
+    def batch() -> dict[str, torch.Tensor]:
+        return {"obs": torch.from_numpy(rng.normal(size=(16, 4)).astype(np.float32)),
+                "act": torch.from_numpy(rng.uniform(-2, 1, (16, 2)).astype(np.float32)),
+                "rew": torch.from_numpy(rng.normal(size=16).astype(np.float32)),
+                "next_obs": torch.from_numpy(rng.normal(size=(16, 4)).astype(np.float32)),
+                "done": torch.zeros(16)}
+
+    a = SAC(cfg, init_seed=1)
+    ga = torch.Generator().manual_seed(5)
+    for _ in range(5):
+        a.update(batch(), ga)
+    tensors, js = a.state_tensors()
+    b = SAC(cfg, init_seed=99)
+    b.load_state_tensors(tensors, js)
+    gb = torch.Generator()
+    gb.set_state(ga.get_state())
+    x = batch()
+    sa, sb = a.update(x, ga), b.update(dict(x), gb)
+    assert sa == sb
+    for (ka, va), (kb, vb) in zip(a.state_tensors()[0].items(), b.state_tensors()[0].items(), strict=True):
+        assert ka == kb and torch.equal(va, vb), ka
+    with pytest.raises(ArtifactCorrupt):
+        SAC(SACConfig(actor=_actor_cfg(hidden=(16,)), critic_hidden=(32, 32))).load_state_tensors(tensors, js)
+
+
+# ---- the online loop on a real environment ---------------------------------------------------------
+
+gym = pytest.importorskip("gymnasium")
+
+
+def _small_run_config(**kw: object) -> object:
+    from modhub.training.behaviour import BehaviourConfig
+
+    base: dict[str, object] = dict(env_id="Hopper-v5", seed=3, hidden=(32, 32), start_steps=100, batch_size=32,
+                                   eval_every=200, eval_episodes=2, snapshot_every=200, log_every=100)
+    base.update(kw)
+    return BehaviourConfig(**base)  # type: ignore[arg-type]
+
+
+@pytest.mark.gym
+def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
+    from modhub.training.behaviour import BehaviourRun, latest_checkpoint
+
+    cfg = _small_run_config()
+    logs: list[str] = []
+    straight = BehaviourRun.open(tmp_path / "a", cfg, log=logs.append)
+    straight.train(600)
+    first = BehaviourRun.open(tmp_path / "b", cfg, log=logs.append)
+    first.train(300)
+    assert 300 <= first.progress.step < 600
+    resumed = BehaviourRun.open(tmp_path / "b", log=logs.append)  # config read back from the run dir
+    assert resumed.progress.step == first.progress.step
+    resumed.train(600)
+
+    assert resumed.progress.step == straight.progress.step >= 600
+    assert resumed.progress.episodes == straight.progress.episodes
+    assert resumed.progress.evals == straight.progress.evals and len(straight.progress.evals) == 3
+    ta, ja = straight.sac.state_tensors()
+    tb, jb = resumed.sac.state_tensors()
+    assert json.dumps(ja) == json.dumps(jb) and ta.keys() == tb.keys()  # tuples come back from JSON as lists
+    for k in ta:
+        assert torch.equal(ta[k], tb[k]), k
+    assert torch.equal(straight.gen.get_state(), resumed.gen.get_state())
+    assert straight.rng.bit_generator.state == resumed.rng.bit_generator.state
+    for k, v in straight.buffer.ordered().items():
+        np.testing.assert_array_equal(v, resumed.buffer.ordered()[k], err_msg=k)
+    # snapshots were written at the same steps with the same weights
+    snaps_a = sorted(p.name for p in (tmp_path / "a" / "snapshots").iterdir())
+    assert snaps_a == sorted(p.name for p in (tmp_path / "b" / "snapshots").iterdir()) and len(snaps_a) == 3
+    sa, sb = (load_actor(tmp_path / d / "snapshots" / snaps_a[-1]).state_dict() for d in ("a", "b"))
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert read_actor_metadata(tmp_path / "a" / "snapshots" / snaps_a[-1]) == \
+        read_actor_metadata(tmp_path / "b" / "snapshots" / snaps_a[-1])
+    # the curve is on disk, and timeouts are not terminals in the buffer
+    assert (tmp_path / "b" / "curve.csv").read_text().count("\n") == 4
+    assert not np.any(straight.buffer.terminated & straight.buffer.truncated)
+    assert latest_checkpoint(tmp_path / "b") is not None
+    assert any("eval step 600" in line for line in logs)
+
+
+@pytest.mark.gym
+def test_checkpoints_keep_last_two_and_ignore_incomplete(tmp_path: Path) -> None:
+    from modhub.training.behaviour import BehaviourRun, latest_checkpoint
+
+    run = BehaviourRun.open(tmp_path / "r", _small_run_config(checkpoint_every=100), log=lambda s: None)
+    run.train(450)
+    ckpts = sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir())
+    assert len(ckpts) == 2
+    # a checkpoint folder without state.json (killed mid-write) is never chosen
+    partial = tmp_path / "r" / "checkpoints" / "step999999999"
+    partial.mkdir()
+    (partial / "learner.safetensors").write_bytes(b"")
+    latest = latest_checkpoint(tmp_path / "r")
+    assert latest is not None and latest.name == ckpts[-1]
+    again = BehaviourRun.open(tmp_path / "r", log=lambda s: None)
+    assert again.progress.step == run.progress.step
+
+
+@pytest.mark.gym
+def test_open_refuses_a_different_config(tmp_path: Path) -> None:
+    from modhub.training.behaviour import BehaviourRun
+
+    BehaviourRun.open(tmp_path / "r", _small_run_config(), log=lambda s: None)
+    with pytest.raises(ConfigError, match="different config"):
+        BehaviourRun.open(tmp_path / "r", _small_run_config(seed=4), log=lambda s: None)
+    with pytest.raises(NotFound):
+        BehaviourRun.open(tmp_path / "nothing")
