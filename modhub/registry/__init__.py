@@ -1,3 +1,35 @@
 """Where artifacts live: refs, the content-addressed blob store and the SQL registry. Stores and
 resolves; never trains.
 """
+
+from modhub.registry.entities import (
+    RELATIONS,
+    AliasChange,
+    ArtifactDetails,
+    ArtifactVersion,
+    ExportReport,
+    GcReport,
+    LineageEntry,
+    VerifyProblem,
+    VerifyReport,
+)
+from modhub.registry.refs import Ref, format_ref, parse_ref, validate_alias
+from modhub.registry.store import LineageSpec, Registry
+
+__all__ = [
+    "RELATIONS",
+    "AliasChange",
+    "ArtifactDetails",
+    "ArtifactVersion",
+    "ExportReport",
+    "GcReport",
+    "LineageEntry",
+    "LineageSpec",
+    "Ref",
+    "Registry",
+    "VerifyProblem",
+    "VerifyReport",
+    "format_ref",
+    "parse_ref",
+    "validate_alias",
+]

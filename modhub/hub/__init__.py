@@ -1,0 +1,157 @@
+"""``modhub.Hub``: the one Python API; the CLI only calls it.
+
+The hub is the registry plus whatever later layers add on top (composition checks, training
+and evaluation records). Storage itself lives in :mod:`modhub.registry`; this facade resolves
+settings lazily (``home``/``db_url`` arguments, then ``MODHUB_HOME``/``MODHUB_DB_URL``) and
+accepts the convenient source forms (a path, ``(tensors, manifest)`` or an :class:`Artifact`).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from modhub.artifacts import Artifact, ArtifactHeader, Manifest
+from modhub.errors import ConfigError
+from modhub.registry import (
+    ArtifactDetails,
+    ArtifactVersion,
+    ExportReport,
+    GcReport,
+    LineageEntry,
+    LineageSpec,
+    Ref,
+    Registry,
+    VerifyReport,
+)
+from modhub.settings import Settings, get_settings
+
+Source = str | os.PathLike[str] | tuple[Mapping[str, Any], Manifest] | Artifact
+
+__all__ = ["Hub", "Source"]
+
+
+class Hub:
+    """A modhub hub: versioned, verified artifacts with aliases and lineage.
+
+    ``Hub(home=None, db_url=None)``; nothing is opened until the first call, and a brand-new
+    home gets its database created on first use. Use as a context manager, or call
+    :meth:`close`, to release database connections.
+    """
+
+    def __init__(self, home: str | os.PathLike[str] | None = None, db_url: str | None = None) -> None:
+        self.settings: Settings = get_settings(home=home, db_url=db_url)
+        self.registry = Registry(self.settings)
+
+    @property
+    def home(self) -> Path:
+        return self.settings.home
+
+    def close(self) -> None:
+        self.registry.close()
+
+    def __enter__(self) -> Hub:
+        return self
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Hub(home={str(self.settings.home)!r})"
+
+    # ------------------------------------------------------------------ artifacts
+
+    def push(self, kind: str, name: str, source: Source, *, manifest: Manifest | None = None,
+             lineage: Iterable[LineageSpec] = (), alias: str | None = None) -> ArtifactVersion:
+        """Store an artifact as the next version of ``kind/name`` (or return the identical one).
+
+        ``source`` is a safetensors path (its own modhub manifest is used unless ``manifest`` is
+        given), ``(tensors, manifest)``, or an :class:`Artifact`. ``lineage`` entries are
+        ``(relation, ref)`` or ``(relation, ref, attrs)``, relation one of trained_on, guided_by,
+        init_from, composed_of, normalized_with; they are written in the same transaction as the
+        version. ``alias`` is pointed at the result.
+        """
+        if isinstance(source, Artifact):
+            return self.registry.push(kind, name, tensors=source.tensors, manifest=manifest or source.manifest,
+                                      lineage=lineage, alias=alias)
+        if isinstance(source, tuple):
+            if len(source) != 2 or not isinstance(source[1], Manifest):
+                raise ConfigError("a tensor source is (tensors, manifest) with a modhub Manifest")
+            if manifest is not None:
+                raise ConfigError("give the manifest either inside the (tensors, manifest) source or as manifest=")
+            return self.registry.push(kind, name, tensors=source[0], manifest=source[1], lineage=lineage, alias=alias)
+        if isinstance(source, str | os.PathLike):
+            return self.registry.push(kind, name, file=source, manifest=manifest, lineage=lineage, alias=alias)
+        kind_of = type(source).__name__
+        raise ConfigError(f"push source must be a path, (tensors, manifest) or an Artifact, got {kind_of}")
+
+    def resolve(self, ref: str | Ref) -> ArtifactVersion:
+        """The live version a ref names (raises NotFound / AmbiguousRef / InvalidRef)."""
+        return self.registry.resolve(ref)
+
+    def load(self, ref: str | Ref, *, verify: bool = True, framework: str = "pt") -> Artifact:
+        """Tensors and manifest, sha256-verified and cross-checked against the registry row."""
+        return self.registry.load(ref, verify=verify, framework=framework)
+
+    def load_header(self, ref: str | Ref) -> ArtifactHeader:
+        """Manifest and tensor table without loading tensors (the file is still re-hashed)."""
+        return self.registry.header(ref)
+
+    def pull(self, ref: str | Ref, out: str | os.PathLike[str] | None = None) -> Path:
+        """Copy a version's file out (verified); returns the path written."""
+        return self.registry.pull(ref, out)
+
+    def ls(self, kind: str | None = None, **filters: Any) -> list[ArtifactVersion]:
+        """Versions, filtered by name, algo, env_id, obs_dim, act_dim, dataset_digest, normstats_digest;
+        ``include_deleted`` and ``latest_only`` widen or narrow the list."""
+        return self.registry.ls(kind, **filters)
+
+    def show(self, ref: str | Ref) -> ArtifactDetails:
+        """A version with its aliases, direct lineage both ways and alias history."""
+        return self.registry.show(ref)
+
+    def alias_set(self, ref: str | Ref, alias: str, *, expect: str | int | None = None) -> ArtifactVersion:
+        """Point ``alias`` at ``ref``; ``expect`` (``"v5"``, or ``"none"`` for unset) makes it a compare-and-swap."""
+        return self.registry.alias_set(ref, alias, expect=expect)
+
+    def alias_rm(self, ref: str | Ref, alias: str, *, expect: str | int | None = None) -> ArtifactVersion:
+        """Remove ``alias`` from artifact ``ref`` ([kind/]name); returns the version it pointed to."""
+        return self.registry.alias_rm(ref, alias, expect=expect)
+
+    def lineage(self, ref: str | Ref, *, direction: str = "up", max_depth: int | None = None) -> list[LineageEntry]:
+        """Ancestors (``up``), descendants (``down``) or both, breadth first, in resolved form."""
+        return self.registry.lineage(ref, direction=direction, max_depth=max_depth)
+
+    def rm(self, ref: str | Ref) -> ArtifactVersion:
+        """Soft-delete one explicit version; its number is never reused, its blob kept while pinned."""
+        return self.registry.rm(ref)
+
+    # ------------------------------------------------------------------ maintenance
+
+    def verify(self, ref: str | Ref | None = None) -> VerifyReport:
+        """Re-hash one version, or everything (plus orphans, dangling rows, stale temp files)."""
+        return self.registry.verify(ref)
+
+    def gc(self, *, dry_run: bool = False, grace_s: float = 3600.0) -> GcReport:
+        """Remove unreferenced blobs and stale temp files older than ``grace_s`` seconds."""
+        return self.registry.gc(dry_run=dry_run, grace_s=grace_s)
+
+    def export(self, refs: Sequence[str | Ref], out: str | os.PathLike[str], *,
+               with_ancestors: bool = False) -> ExportReport:
+        """Write a bundle of versions (blobs, rows, lineage) to ``out``."""
+        return self.registry.export(refs, out, with_ancestors=with_ancestors)
+
+    def import_bundle(self, path: str | os.PathLike[str]) -> list[ArtifactVersion]:
+        """Import a bundle, re-hashing every blob first; returns the local versions."""
+        return self.registry.import_bundle(path)
+
+    def db_upgrade(self) -> tuple[str | None, str | None]:
+        """Migrate the database schema to this code's version: (before, after) revisions."""
+        return self.registry.db_upgrade()
+
+    def db_revision(self) -> tuple[str | None, str]:
+        """(the database's schema revision, the revision this code needs)."""
+        return self.registry.db_revision()

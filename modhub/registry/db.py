@@ -1,0 +1,210 @@
+"""Engines, write transactions and schema versioning: one code path for SQLite and PostgreSQL.
+
+SQLite: WAL (persistent in the file), ``busy_timeout``, and ``BEGIN IMMEDIATE`` for every write
+transaction. A deferred transaction that reads then writes cannot be upgraded under
+contention (SQLITE_BUSY, which the busy handler does not retry), so writers take the lock
+before their first read. pysqlite's own transaction handling is switched off so that we emit
+the BEGIN ourselves (SQLAlchemy's documented recipe).
+
+PostgreSQL: the same SQL; version allocation takes a row lock on the component
+(``SELECT ... FOR UPDATE``, which SQLite ignores), migrations take an advisory lock.
+
+Both: short transactions, and any failed attempt is rolled back before it is retried.
+"""
+
+from __future__ import annotations
+
+import functools
+import random
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, TypeVar
+
+from sqlalchemy import create_engine, event, inspect, text
+from sqlalchemy.engine import Connection, Engine, make_url
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
+from sqlalchemy.orm import Session
+
+from modhub.errors import RegistryUnavailable, SchemaOutdated
+
+T = TypeVar("T")
+
+VERSION_TABLE = "modhub_alembic_version"
+MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
+_PG_MIGRATION_LOCK = 0x6D6F646875620001  # "modhub" + 1: advisory lock key for schema upgrades
+_RETRIES = 12
+
+
+def make_engine(url: str) -> Engine:
+    """An engine with modhub's connection policy (see the module docstring)."""
+    u = make_url(url)
+    if u.get_backend_name() == "sqlite":
+        if u.database and u.database != ":memory:":
+            Path(u.database).parent.mkdir(parents=True, exist_ok=True)
+        engine = create_engine(url, connect_args={"timeout": 30})
+
+        @event.listens_for(engine, "connect")
+        def _on_connect(dbapi_conn: Any, _rec: Any) -> None:
+            dbapi_conn.isolation_level = None  # we emit BEGIN ourselves
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA busy_timeout=30000")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.close()
+
+        @event.listens_for(engine, "begin")
+        def _on_begin(conn: Connection) -> None:
+            write = conn.get_execution_options().get("modhub_write", False)
+            conn.exec_driver_sql("BEGIN IMMEDIATE" if write else "BEGIN")
+
+        return engine
+    if u.get_backend_name() == "postgresql":
+        return create_engine(url, pool_pre_ping=True)
+    raise RegistryUnavailable(f"unsupported database URL {u.render_as_string(hide_password=True)!r}: "
+                              "modhub supports sqlite:/// and postgresql:// URLs")
+
+
+def _retryable(exc: BaseException) -> bool:
+    """Lock contention and the version-allocation UNIQUE backstop are retried; nothing else is."""
+    if isinstance(exc, IntegrityError):
+        msg = str(exc.orig).lower()
+        return "unique" in msg or "duplicate key" in msg
+    if isinstance(exc, OperationalError):
+        msg = str(exc.orig).lower()
+        if "locked" in msg or "busy" in msg:
+            return True
+    if isinstance(exc, DBAPIError):
+        code = getattr(exc.orig, "sqlstate", None)
+        return code in ("40001", "40P01")  # serialization failure, deadlock detected
+    return False
+
+
+def _unavailable(exc: DBAPIError, url: str) -> RegistryUnavailable:
+    shown = make_url(url).render_as_string(hide_password=True)
+    first = str(exc.orig).strip().splitlines()[0] if exc.orig is not None else str(exc)
+    return RegistryUnavailable(f"registry database {shown} is unavailable: {first}")
+
+
+class Database:
+    """An engine plus the two transaction kinds modhub uses: reads and retried writes."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.engine = make_engine(url)
+        self._writer = self.engine.execution_options(modhub_write=True)
+        self.is_sqlite = self.engine.dialect.name == "sqlite"
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        """A short read-only session (its transaction ends when the block does)."""
+        try:
+            with Session(self.engine, expire_on_commit=False) as s, s.begin():
+                yield s
+        except OperationalError as exc:
+            raise _unavailable(exc, self.url) from None
+
+    def write(self, fn: Callable[[Session], T]) -> T:
+        """Run ``fn`` in a write transaction, retried with jittered backoff on contention.
+
+        ``fn`` must be safe to re-run: each attempt gets a fresh session, and a failed attempt is
+        rolled back (by leaving the ``begin()`` block) before the next one starts.
+        """
+        delay = 0.02
+        for attempt in range(_RETRIES):
+            try:
+                with Session(self._writer, expire_on_commit=False) as s, s.begin():
+                    return fn(s)
+            except DBAPIError as exc:
+                if attempt == _RETRIES - 1 or not _retryable(exc):
+                    if isinstance(exc, OperationalError):
+                        raise _unavailable(exc, self.url) from None
+                    raise
+                time.sleep(delay * (1 + random.random()))
+                delay = min(delay * 2, 1.0)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    # ------------------------------------------------------------------ schema
+
+    def current_revision(self) -> str | None:
+        from alembic.runtime.migration import MigrationContext
+
+        try:
+            with self.engine.connect() as conn:
+                return MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE}).get_current_revision()
+        except OperationalError as exc:
+            raise _unavailable(exc, self.url) from None
+
+    def check_schema(self) -> None:
+        """Refuse an out-of-date or unknown schema; create the schema in a brand-new database."""
+        current = self.current_revision()
+        head = head_revision()
+        if current == head:
+            return
+        if current is None:
+            if self._has_foreign_tables():
+                raise SchemaOutdated(f"database {self._shown()} has registry tables but no modhub schema revision; "
+                                     "it was not made by modhub (or its version table was lost)")
+            self.upgrade()
+            return
+        if current in known_revisions():
+            raise SchemaOutdated(f"database {self._shown()} has schema revision {current}, this modhub needs {head}: "
+                                 "run `modhub db upgrade` (back the database up first)")
+        raise SchemaOutdated(f"database {self._shown()} has schema revision {current!r}, unknown to this modhub "
+                             f"(whose newest is {head}); it was probably upgraded by a newer modhub: upgrade modhub")
+
+    def _has_foreign_tables(self) -> bool:
+        with self.engine.connect() as conn:
+            names = set(inspect(conn).get_table_names())
+        return bool(names & {"components", "versions", "aliases", "lineage_edges"})
+
+    def _shown(self) -> str:
+        return make_url(self.url).render_as_string(hide_password=True)
+
+    def upgrade(self, target: str = "head") -> tuple[str | None, str | None]:
+        """Migrate to ``target`` in one transaction under the write lock: (from, to) revisions."""
+        from alembic import command
+        from alembic.config import Config
+        from alembic.runtime.migration import MigrationContext
+
+        try:
+            with self._writer.begin() as conn:
+                if not self.is_sqlite:
+                    conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_MIGRATION_LOCK})
+                ctx = MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE})
+                before = ctx.get_current_revision()
+                cfg = Config()
+                cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+                cfg.attributes["connection"] = conn
+                command.upgrade(cfg, target)
+                after = MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE}).get_current_revision()
+        except OperationalError as exc:
+            raise _unavailable(exc, self.url) from None
+        return before, after
+
+    def wal_checkpoint(self) -> None:
+        if self.is_sqlite:
+            with self.engine.connect() as conn:
+                conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
+
+
+@functools.cache
+def _script() -> Any:
+    from alembic.script import ScriptDirectory
+
+    return ScriptDirectory(str(MIGRATIONS_DIR))
+
+
+def head_revision() -> str:
+    head = _script().get_current_head()
+    assert head is not None
+    return str(head)
+
+
+def known_revisions() -> set[str]:
+    return {rev.revision for rev in _script().walk_revisions()}

@@ -1,0 +1,150 @@
+"""SQLAlchemy models of the registry. ORM rows never leave ``modhub.registry``: callers get the
+frozen entities of :mod:`modhub.registry.entities`.
+
+Extending: a later issue adds a table here (a compatibility report, an eval result) plus one
+alembic revision under ``migrations/versions``. A column that holds the sha256 of a blob the
+table needs is declared with ``info=PINS_BLOB``; garbage collection then never removes that
+blob, with no change to gc itself.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    CheckConstraint,
+    DateTime,
+    ForeignKey,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+#: Column ``info`` marking a sha256 column whose blobs gc must keep.
+PINS_BLOB: dict[str, Any] = {"pins_blob": True}
+
+STATUS_READY = "ready"
+STATUS_DELETED = "deleted"
+
+# Deterministic constraint names, so alembic batch migrations on SQLite can refer to them.
+_NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=_NAMING)
+
+
+class Component(Base):
+    """A (kind, name) pair: the thing versions are numbered within."""
+
+    __tablename__ = "components"
+    __table_args__ = (UniqueConstraint("kind", "name", name="uq_components_kind_name"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    name: Mapped[str] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Version(Base):
+    """One immutable version: blob hash plus the typed facts the composer queries."""
+
+    __tablename__ = "versions"
+    __table_args__ = (
+        UniqueConstraint("component_id", "version", name="uq_versions_component_version"),
+        CheckConstraint("status IN ('ready', 'deleted')", name="status"),
+        CheckConstraint("version >= 1", name="version_positive"),
+        Index("ix_versions_sha256", "sha256"),
+        Index("ix_versions_dataset_digest", "dataset_digest"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    component_id: Mapped[int] = mapped_column(ForeignKey("components.id"))
+    version: Mapped[int] = mapped_column(Integer)
+    sha256: Mapped[str] = mapped_column(String(64))
+    size: Mapped[int] = mapped_column(BigInteger)
+    status: Mapped[str] = mapped_column(String(16), default=STATUS_READY)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    deleted_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    algo: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    env_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    obs_dim: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    act_dim: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    action_low: Mapped[list[float] | None] = mapped_column(JSON, nullable=True)
+    action_high: Mapped[list[float] | None] = mapped_column(JSON, nullable=True)
+    dataset_digest: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    normstats_digest: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    manifest_json: Mapped[str] = mapped_column(Text)
+    manifest_digest: Mapped[str] = mapped_column(String(64))
+
+
+class Alias(Base):
+    """A mutable pointer (``best``, ``paper``) from a component to one of its versions."""
+
+    __tablename__ = "aliases"
+
+    component_id: Mapped[int] = mapped_column(ForeignKey("components.id"), primary_key=True)
+    alias: Mapped[str] = mapped_column(String(64), primary_key=True)
+    version_id: Mapped[int] = mapped_column(ForeignKey("versions.id"))
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class LineageEdge(Base):
+    """child --relation--> parent, in resolved form (kind, name, version, sha256).
+
+    The parent's resolved form is stored on the edge itself, so an edge survives export to a hub
+    that lacks the parent (``parent_id`` is then NULL) and always says exactly which bytes it meant.
+    """
+
+    __tablename__ = "lineage_edges"
+    __table_args__ = (
+        UniqueConstraint("child_id", "relation", "parent_kind", "parent_name", "parent_sha256",
+                         name="uq_lineage_edges_child_relation_parent"),
+        Index("ix_lineage_edges_parent_id", "parent_id"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    child_id: Mapped[int] = mapped_column(ForeignKey("versions.id"))
+    relation: Mapped[str] = mapped_column(String(32))
+    parent_id: Mapped[int | None] = mapped_column(ForeignKey("versions.id"), nullable=True)
+    parent_kind: Mapped[str] = mapped_column(String(16))
+    parent_name: Mapped[str] = mapped_column(String(100))
+    parent_version: Mapped[int] = mapped_column(Integer)
+    parent_sha256: Mapped[str] = mapped_column(String(64))
+    attrs: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+
+
+class AliasEvent(Base):
+    """History of alias moves (who pointed ``best`` where, and when): aliases are mutable, so
+    their past is kept here rather than lost on every compare-and-swap."""
+
+    __tablename__ = "alias_events"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    component_id: Mapped[int] = mapped_column(ForeignKey("components.id"))
+    alias: Mapped[str] = mapped_column(String(64))
+    old_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    new_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+def pinning_columns() -> list[Any]:
+    """Every column declared with ``info=PINS_BLOB`` in any table (the gc hook)."""
+    return [col for table in Base.metadata.sorted_tables for col in table.columns if col.info.get("pins_blob")]
