@@ -44,19 +44,21 @@ def _sqdist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.maximum(d, 0.0)
 
 
-def frechet_distance(x: np.ndarray, y: np.ndarray) -> float:
-    """``|mu_x - mu_y|^2 + Tr(S_x + S_y - 2 (S_x^1/2 S_y S_x^1/2)^1/2)`` of Gaussian fits."""
-    x, y = _check_pair(x, y)
-    mu_x, mu_y = x.mean(0), y.mean(0)
-    s_x = np.atleast_2d(np.cov(x, rowvar=False))
-    s_y = np.atleast_2d(np.cov(y, rowvar=False))
-    # Tr sqrt(S_x S_y) through the symmetric form, which eigvalsh handles stably.
-    w, v = np.linalg.eigh(s_x)
-    root_x = (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
-    inner = np.linalg.eigvalsh(root_x @ s_y @ root_x)
-    cross = np.sqrt(np.clip(inner, 0.0, None)).sum()
-    value = float(((mu_x - mu_y) ** 2).sum() + np.trace(s_x) + np.trace(s_y) - 2.0 * cross)
+def frechet_from_moments(mu1: np.ndarray, cov1: np.ndarray, mu2: np.ndarray, cov2: np.ndarray) -> float:
+    """``|mu1 - mu2|^2 + Tr(C1 + C2 - 2 (C1^1/2 C2 C1^1/2)^1/2)``: the Fréchet distance of two Gaussians."""
+    # Tr sqrt(C1 C2) through the symmetric form, which eigvalsh handles stably.
+    w, v = np.linalg.eigh(cov1)
+    root = (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
+    cross = np.sqrt(np.clip(np.linalg.eigvalsh(root @ cov2 @ root), 0.0, None)).sum()
+    value = float(((mu1 - mu2) ** 2).sum() + np.trace(cov1) + np.trace(cov2) - 2.0 * cross)
     return max(value, 0.0)
+
+
+def frechet_distance(x: np.ndarray, y: np.ndarray) -> float:
+    """Fréchet distance between Gaussian fits of two samples (as in FID)."""
+    x, y = _check_pair(x, y)
+    return frechet_from_moments(x.mean(0), np.atleast_2d(np.cov(x, rowvar=False)),
+                                y.mean(0), np.atleast_2d(np.cov(y, rowvar=False)))
 
 
 def median_bandwidth(x: np.ndarray, y: np.ndarray, max_points: int = 2000) -> float:
