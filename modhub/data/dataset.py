@@ -48,9 +48,8 @@ def _frozen_array(name: str, value: Any, dtype: type[np.generic]) -> np.ndarray:
     elif arr.dtype != np.float32:
         raise DatasetFormatError(f"{name}: expected dtype float32, got {arr.dtype} (importers convert; "
                                  "the dataset itself never casts silently)")
-    if arr.flags.writeable or not arr.flags.c_contiguous or arr.dtype.byteorder == ">":
-        arr = np.array(arr, dtype=arr.dtype.newbyteorder("=") if arr.dtype.byteorder == ">" else arr.dtype,
-                       order="C", copy=True)
+    if arr.flags.writeable or not arr.flags.c_contiguous:
+        arr = np.array(arr, order="C", copy=True)
     arr.setflags(write=False)
     return arr
 

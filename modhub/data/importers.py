@@ -87,7 +87,8 @@ def _float_array(key: str, value: np.ndarray, rank: int) -> np.ndarray:
         want = "(N,)" if rank == 1 else "(N, dim)"
         raise DatasetFormatError(f"{key}: expected rank {rank} {want}, got shape {arr.shape}")
     check_finite(key, arr)
-    out = arr.astype(np.float32)
+    with np.errstate(over="ignore"):
+        out = arr.astype(np.float32)
     check_finite(f"{key} (after conversion to float32)", out)
     return out
 
@@ -221,7 +222,7 @@ def _from_flat(flat: Mapping[str, np.ndarray], *, source: dict[str, Any], env_id
         raise DatasetFormatError("timeouts: every row is final, so qlearning reconstruction keeps no transition")
     out_term = term[keep]
     out_timeouts = ~out_term & final[keep + 1]
-    meta["source"]["dropped_final_rows"] = int(n - 1 - len(keep))
+    meta["source"]["dropped_rows"] = int(n - len(keep))
     return OfflineDataset(observations=obs[keep], actions=act[keep], rewards=rew[keep],
                           next_observations=obs[keep + 1], terminals=out_term, timeouts=out_timeouts,
                           env_id=env_id, metadata=meta)
