@@ -1,0 +1,147 @@
+"""IQL critic: in-sample Q and V by expectile regression, the guidance that needs no policy.
+
+Paper: Kostrikov, Nair, Levine, "Offline Reinforcement Learning with Implicit Q-Learning",
+ICLR 2022; used as IDQL's critic by Hansen-Estruch et al., "IDQL: Implicit Q-Learning as an
+Actor-Critic Method with Diffusion Policies", 2023.
+Reference implementation: philippe-eecs/IDQL @7582571, ``jaxrl5/agents/ddpm_iql_simple/
+ddpm_iql_learner.py`` (``update_v``, ``update_q``); CleanDiffuser @05f17fc for the
+``cleandiffuser`` conventions.
+
+One step, in IDQL's order:
+
+1. V: ``L_V = E[|τ − 1(u < 0)|·u²]``, ``u = min_i Q'_i(s, a) − V(s)`` (target critic Q', τ = 0.7
+   locomotion, 0.9 AntMaze).
+2. Q: ``L_Q = mean_{i,batch} (Q_i(s, a) − (r + γ·(1 − d)·V(s')))²`` with the V just updated.
+3. The loop then moves the target: Polyak τ = 0.005 every step (``EMAConfig.polyak``).
+
+No action is ever sampled: the critic only sees dataset actions, which is why it is the natural
+guidance to pretrain first (GFDT stage 1 without any policy).
+
+Deviations:
+- PyTorch default initialisation (IDQL: xavier-uniform); see ``modhub.nn.critics``.
+- ``cleandiffuser`` conventions: LayerNorm-Mish critics, AdamW wd 0.01, the swapped target rule,
+  and Q/V updated only every second step (CD's IDQL pipeline), as recorded in the config.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Literal
+
+import torch
+from pydantic import Field
+from torch import Tensor
+from torch.optim import Optimizer
+from torch.optim.lr_scheduler import LRScheduler
+
+from modhub.algos.common import Conventions, DataConventions, OptimConfig, check_dims, flat
+from modhub.config import FrozenConfig
+from modhub.nn.critics import TwinQ, TwinQConfig, VNetwork, VNetworkConfig
+from modhub.nn.ema import EMA, EMAConfig
+
+
+def expectile_loss(diff: Tensor, expectile: float) -> Tensor:
+    """``|τ − 1(diff < 0)|·diff²`` elementwise (IQL eq. 2; IDQL's ``expectile_loss``)."""
+    weight = torch.where(diff > 0, expectile, 1.0 - expectile)
+    return weight * diff.square()
+
+
+class IQLConfig(FrozenConfig):
+    """Everything an IQL critic run depends on; stored with the guidance artifact."""
+
+    algo: Literal["iql"] = "iql"
+    conventions: Conventions = "original"
+    obs_dim: int = Field(ge=1)
+    act_dim: int = Field(ge=1)
+    critic: TwinQConfig
+    value: VNetworkConfig
+    expectile: float = Field(0.7, gt=0.0, lt=1.0)
+    discount: float = Field(0.99, ge=0.0, le=1.0)
+    target: EMAConfig = Field(default_factory=lambda: EMAConfig.polyak(0.005))
+    update_every: int = Field(1, ge=1, description="Q and V are updated at steps divisible by this (CD: 2)")
+    critic_optim: OptimConfig = Field(default_factory=OptimConfig)
+    value_optim: OptimConfig = Field(default_factory=OptimConfig)
+    data: DataConventions = Field(default_factory=DataConventions)
+
+    @classmethod
+    def create(cls, obs_dim: int, act_dim: int, *, conventions: Conventions = "original", hidden: int | None = None,
+               **overrides: object) -> IQLConfig:
+        """Reference settings for ``conventions``; ``hidden`` rescales both networks' widths; overrides win."""
+        if conventions == "original":
+            critic, value = TwinQConfig.idql(obs_dim, act_dim), VNetworkConfig.idql(obs_dim)
+            base: dict[str, object] = {}
+        else:
+            critic, value = TwinQConfig.cleandiffuser_idql(obs_dim, act_dim), VNetworkConfig.cleandiffuser_idql(obs_dim)
+            base = {"target": EMAConfig.cleandiffuser_critic(every=2), "update_every": 2,
+                    "critic_optim": OptimConfig.cleandiffuser(), "value_optim": OptimConfig.cleandiffuser(),
+                    "data": DataConventions.cleandiffuser()}
+        if hidden is not None:
+            critic = critic.model_copy(update={"hidden": (hidden,) * len(critic.hidden)})
+            value = value.model_copy(update={"hidden": (hidden,) * len(value.hidden)})
+        fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "conventions": conventions,
+                                     "critic": critic, "value": value, **base, **overrides}
+        return cls.model_validate(fields)
+
+
+class IQL:
+    """An ``Algorithm`` for the shared loop: ``critic``, ``value``, their optimisers, the target critic.
+
+    ``critic``/``value`` may be given (pretrained weights to continue from, e.g. IDQL's
+    ``unfreeze`` mode); otherwise they are built from the config.
+    """
+
+    def __init__(self, config: IQLConfig, *, critic: TwinQ | None = None, value: VNetwork | None = None) -> None:
+        self.config = config
+        self.critic = critic if critic is not None else TwinQ(config.critic)
+        self.value = value if value is not None else VNetwork(config.value)
+        check_dims(self.critic, config.obs_dim, config.act_dim, "IQL critic")
+        check_dims(self.value, config.obs_dim, None, "IQL value")
+        self.critic_target = EMA(self.critic, config.target)
+        critic_opt = config.critic_optim.build(self.critic.parameters())
+        value_opt = config.value_optim.build(self.value.parameters())
+        self.modules = {"critic": self.critic, "value": self.value}
+        self.optimizers: dict[str, Optimizer] = {"critic": critic_opt, "value": value_opt}
+        self.schedulers: dict[str, LRScheduler] = {}
+        for name, cfg in (("critic", config.critic_optim), ("value", config.value_optim)):
+            sched = cfg.build_scheduler(self.optimizers[name])
+            if sched is not None:
+                self.schedulers[name] = sched
+        self.emas = {"critic_target": self.critic_target}
+        self.frozen: frozenset[str] = frozenset()
+
+    @property
+    def grad_clip(self) -> dict[str, float]:
+        """Per-optimiser clipping to hand to ``LoopConfig.grad_clip``."""
+        out = {"critic": self.config.critic_optim.grad_clip, "value": self.config.value_optim.grad_clip}
+        return {k: v for k, v in out.items() if v is not None}
+
+    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, float]:
+        """One V step then one Q step (skipped off the ``update_every`` grid)."""
+        if step % self.config.update_every:
+            return {}
+        cfg = self.config
+        obs, act = batch["obs"], batch["act"]
+        n = obs.shape[0]
+        rew, not_done = flat(batch["rew"], "rew", n), flat(batch["not_done"], "not_done", n)
+
+        with torch.no_grad():
+            q_target = self.critic_target.module.q_min(obs, act)
+        v = self.value(obs)
+        value_loss = expectile_loss(q_target - v, cfg.expectile).mean()
+        opt_v = self.optimizers["value"]
+        opt_v.zero_grad(set_to_none=True)
+        value_loss.backward()
+        opt_v.step()
+
+        with torch.no_grad():
+            td_target = rew + cfg.discount * not_done * self.value(batch["next_obs"])
+        qs = self.critic(obs, act)
+        critic_loss = (qs - td_target).square().mean()
+        opt_q = self.optimizers["critic"]
+        opt_q.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        opt_q.step()
+        for sched in self.schedulers.values():
+            sched.step()
+        return {"value_loss": value_loss.item(), "critic_loss": critic_loss.item(), "q": qs.mean().item(),
+                "v": v.mean().item()}
