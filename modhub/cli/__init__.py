@@ -1,0 +1,23 @@
+"""The ``modhub`` command line: thin typer commands over :class:`modhub.Hub`.
+
+One module per command group; each registers itself on the shared app when imported here.
+A later group (``data``, ``train-*``, ``compose``, ``compat``, ``eval``, ``bench``) adds one
+import line below.
+"""
+
+from __future__ import annotations
+
+from modhub.cli import aliases as aliases  # alias set / rm
+from modhub.cli import artifacts as artifacts  # push, pull, ls, show, rm, lineage
+from modhub.cli import db as db  # db upgrade / status
+from modhub.cli import maintenance as maintenance  # verify, gc, export, import
+from modhub.cli import quickstart as quickstart  # the guided walk-through (`make demo`)
+from modhub.cli import reference as reference  # cli/REFERENCE.md generator
+from modhub.cli.app import app
+
+__all__ = ["app", "main"]
+
+
+def main() -> None:
+    """Console entry point (``modhub``)."""
+    app(prog_name="modhub")
