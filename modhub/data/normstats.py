@@ -158,7 +158,7 @@ class NormStats:
             raise ShapeMismatch(f"normstats: {what} has last dimension {tuple(x.shape)[-1:]}, "
                                 f"stats expect {stat.shape}")
         if isinstance(x, torch.Tensor):
-            return torch.as_tensor(stat, dtype=x.dtype if x.is_floating_point() else torch.float32, device=x.device)
+            return torch.tensor(stat, dtype=x.dtype if x.is_floating_point() else torch.float32, device=x.device)
         return stat.astype(x.dtype if np.issubdtype(np.asarray(x).dtype, np.floating) else np.float32)
 
     # ------------------------------------------------------------------ identity and storage
