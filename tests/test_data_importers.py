@@ -11,8 +11,11 @@ from typing import Any
 import h5py
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from modhub.data import detect_format, load_d4rl_hdf5, load_dataset_file, load_minari, load_npz
+from modhub.data.importers import _final_steps_without_timeouts, _from_flat
 from modhub.data.synthetic import ToyEpisode, episodes_to_dataset, toy_episodes
 from modhub.errors import DatasetFormatError, NotFound
 
@@ -375,3 +378,28 @@ def test_detect_format(tmp_path: Path, episodes: list[ToyEpisode]) -> None:
     assert detect_format(tmp_path / "b.data.npz") == "npz"
     with pytest.raises(NotFound):
         detect_format(tmp_path / "missing")
+
+
+# ---------------------------------------------------------------------------------------------- property
+@settings(max_examples=80, deadline=None)
+@given(flags=st.lists(st.sampled_from(["-", "T", "O"]), min_size=2, max_size=40), use_timeouts=st.booleans(),
+       limit=st.integers(min_value=1, max_value=6))
+def test_qlearning_equals_oracle_on_any_flag_pattern(flags: list[str], use_timeouts: bool, limit: int) -> None:
+    """Vectorised reconstruction == D4RL's loop for arbitrary terminal/timeout patterns and time limits."""
+    n = len(flags)
+    flat = {"observations": np.arange(n, dtype=np.float32).reshape(n, 1), "actions": np.zeros((n, 1), np.float32),
+            "rewards": np.arange(n, dtype=np.float32) * 0.5, "terminals": np.array([f == "T" for f in flags])}
+    if use_timeouts:
+        flat["timeouts"] = np.array([f == "O" for f in flags])
+    ref = d4rl_qlearning_oracle(flat, max_episode_steps=limit)
+    if len(ref["observations"]) == 0:
+        with pytest.raises(DatasetFormatError):
+            _from_flat(flat, source={}, env_id="Toy-v0", mode="qlearning", max_episode_steps=limit)
+        return
+    ds = _from_flat(flat, source={}, env_id="Toy-v0", mode="qlearning", max_episode_steps=limit)
+    for key in ("observations", "actions", "next_observations", "rewards", "terminals"):
+        assert np.array_equal(getattr(ds, key), ref[key].reshape(getattr(ds, key).shape)), key
+    # A kept row is marked timeout exactly when its successor row was a dropped final row.
+    kept = ds.observations[:, 0].astype(int)
+    final = flat["timeouts"] if use_timeouts else _final_steps_without_timeouts(flat["terminals"], limit)
+    assert ds.timeouts.tolist() == [bool(final[i + 1]) and not flat["terminals"][i] for i in kept]
