@@ -1,0 +1,300 @@
+"""The registry on SQLite and PostgreSQL: versions, dedup, aliases, lineage, deletion, integrity, gc, bundles."""
+# ruff: noqa: F811  (pytest fixtures imported from hubfixtures are redefined as arguments)
+
+from __future__ import annotations
+
+import os
+import sqlite3
+import stat
+from pathlib import Path
+
+import pytest
+import torch
+from hubfixtures import db_url, hub, pg_db_url, toy  # noqa: F401  (fixtures)
+from safetensors.torch import save_file
+
+from modhub.artifacts import Manifest, write_artifact
+from modhub.errors import (
+    AliasConflict,
+    AmbiguousRef,
+    ArtifactCorrupt,
+    ConfigError,
+    InvalidRef,
+    ManifestError,
+    NotFound,
+    SchemaOutdated,
+    UnsafeFormat,
+)
+from modhub.hub import Hub
+
+
+def _writable(p: Path) -> None:
+    p.chmod(p.stat().st_mode | stat.S_IWUSR)
+
+
+def test_versions_count_up_and_identical_content_returns_existing(hub: Hub) -> None:
+    v1 = hub.push("guidance", "iql", toy(seed=1))
+    v2 = hub.push("guidance", "iql", toy(seed=2))
+    again = hub.push("guidance", "iql", toy(seed=1))
+    assert (v1.version, v2.version) == (1, 2) and not v1.existed
+    assert again.existed and again.version == 1 and again.sha256 == v1.sha256
+    assert v2.ref == "guidance/iql:v2"
+    assert [v.version for v in hub.ls("guidance")] == [1, 2]
+    blob = hub.registry.blobs.path_for(v1.sha256)
+    assert blob.is_file() and not blob.stat().st_mode & 0o222  # read-only
+
+
+def test_resolution_forms(hub: Hub) -> None:
+    v1 = hub.push("guidance", "iql", toy(seed=1))
+    v2 = hub.push("guidance", "iql", toy(seed=2), alias="best")
+    assert hub.resolve("iql").version == 2
+    assert hub.resolve("guidance/iql:latest").version == 2
+    assert hub.resolve("iql:v1").sha256 == v1.sha256
+    assert hub.resolve("iql@best") == hub.resolve("iql:best")
+    assert hub.resolve("iql@best").aliases == ("best",)
+    assert hub.resolve(f"iql@sha256:{v1.sha256[:8]}").version == 1
+    assert hub.resolve(v2.pinned_ref).version == 2
+    with pytest.raises(NotFound, match="does not start with"):
+        hub.resolve(f"iql:v1@sha256:{v2.sha256[:12]}")
+    with pytest.raises(NotFound, match="no v9"):
+        hub.resolve("iql:v9")
+    with pytest.raises(NotFound, match="no alias 'paper'"):
+        hub.resolve("iql@paper")
+    with pytest.raises(NotFound, match="no artifact named"):
+        hub.resolve("dql")
+    with pytest.raises(InvalidRef):
+        hub.resolve("IQL")
+    hub.push("diffusion", "iql", toy("diffusion"))
+    with pytest.raises(AmbiguousRef, match="diffusion/iql, guidance/iql"):
+        hub.resolve("iql")
+    assert hub.resolve("diffusion/iql").kind == "diffusion"
+
+
+def test_manifest_columns_and_filters(hub: Hub) -> None:
+    d = hub.push("dataset", "hopper-medium", toy("dataset", env_id="Hopper-v5", obs_dim=11, act_dim=3))
+    hub.push("guidance", "iql", toy(seed=1, dataset_digest=d.sha256))
+    hub.push("guidance", "iql-walker", toy(seed=2, env_id="Walker2d-v5", obs_dim=17, act_dim=6))
+    assert [v.name for v in hub.ls("guidance", obs_dim=11)] == ["iql"]
+    assert [v.name for v in hub.ls(dataset_digest=d.sha256[:10])] == ["iql"]
+    assert [v.name for v in hub.ls(env_id="Walker2d-v5")] == ["iql-walker"]
+    assert len(hub.ls()) == 3 and hub.ls("policy") == []
+    assert hub.resolve("iql").manifest.dataset_digest == d.sha256
+
+
+def test_alias_compare_and_swap(hub: Hub) -> None:
+    for s in (1, 2, 3):
+        hub.push("guidance", "iql", toy(seed=s))
+    hub.alias_set("iql:v1", "best", expect="none")
+    with pytest.raises(AliasConflict, match="points to v1, but --expect said v2"):
+        hub.alias_set("iql:v3", "best", expect="v2")
+    assert hub.resolve("iql@best").version == 1  # nothing changed
+    assert hub.alias_set("iql:v3", "best", expect="v1").version == 3
+    with pytest.raises(AliasConflict, match="is not set"):
+        hub.alias_set("iql:v2", "paper", expect="v1")
+    with pytest.raises(InvalidRef, match="reserved"):
+        hub.alias_set("iql:v2", "latest")
+    with pytest.raises(InvalidRef, match="looks like a version"):
+        hub.alias_set("iql:v2", "v2")
+    assert hub.alias_rm("iql", "best", expect="v3").version == 3
+    with pytest.raises(NotFound, match="no alias 'best'"):
+        hub.resolve("iql@best")
+    history = hub.show("iql:v1").alias_history
+    assert [(a.old_version, a.new_version) for a in history] == [(None, 1), (1, 3), (3, None)]
+
+
+def test_soft_delete_never_reuses_numbers(hub: Hub) -> None:
+    hub.push("guidance", "iql", toy(seed=1))
+    v2 = hub.push("guidance", "iql", toy(seed=2), alias="best")
+    with pytest.raises(ConfigError, match="explicit version"):
+        hub.rm("iql")
+    hub.rm("iql:v2")
+    with pytest.raises(NotFound, match="was deleted"):
+        hub.resolve("iql:v2")
+    assert hub.resolve("iql").version == 1  # latest skips deleted versions
+    assert hub.show("iql:v2").version.status == "deleted"
+    with pytest.raises(NotFound, match="no alias"):  # aliases of a deleted version go with it
+        hub.resolve("iql@best")
+    v3 = hub.push("guidance", "iql", toy(seed=2))  # the same bytes again: a new number
+    assert v3.version == 3 and not v3.existed and v3.sha256 == v2.sha256
+    assert [v.version for v in hub.ls(include_deleted=True)] == [1, 2, 3]
+
+
+def test_lineage_written_with_the_version(hub: Hub) -> None:
+    d = hub.push("dataset", "hopper", toy("dataset"))
+    g = hub.push("guidance", "iql", toy(seed=1), lineage=[("trained_on", "dataset/hopper")])
+    p = hub.push("diffusion", "dql", toy("diffusion"),
+                 lineage=[("trained_on", d), ("guided_by", "guidance/iql:v1", {"frozen": True})])
+    up = hub.lineage("dql")
+    assert {(e.depth, e.relation, e.parent_ref) for e in up} == {
+        (1, "trained_on", "dataset/hopper:v1"), (1, "guided_by", "guidance/iql:v1"),
+        (2, "trained_on", "dataset/hopper:v1")}
+    assert next(e for e in up if e.relation == "guided_by").attrs == {"frozen": True}
+    assert all(e.parent_sha256 in (d.sha256, g.sha256) for e in up)
+    down = hub.lineage("dataset/hopper", direction="down")
+    assert {e.child_ref for e in down} == {g.ref, p.ref}
+    details = hub.show("dataset/hopper")
+    assert {e.child_ref for e in details.children} == {g.ref, p.ref}
+    with pytest.raises(ConfigError, match="must point at a dataset"):
+        hub.push("guidance", "iql", toy(seed=5), lineage=[("trained_on", "guidance/iql:v1")])
+    with pytest.raises(ConfigError, match="unknown lineage relation"):
+        hub.push("guidance", "iql", toy(seed=5), lineage=[("made_by", "dataset/hopper")])
+    with pytest.raises(NotFound):
+        hub.push("guidance", "iql", toy(seed=5), lineage=[("trained_on", "dataset/nope")])
+    assert [v.version for v in hub.ls("guidance")] == [1]  # failed pushes left no versions
+
+
+def test_push_from_files(hub: Hub, tmp_path: Path) -> None:
+    tensors, manifest = toy(seed=3)
+    art = tmp_path / "a.safetensors"
+    sha = write_artifact(art, tensors, manifest)
+    v = hub.push("guidance", "iql", art)
+    assert v.sha256 == sha  # a modhub file is stored byte for byte
+    with pytest.raises(ManifestError, match="pushed as 'diffusion'"):
+        hub.push("diffusion", "x", art)
+    plain = tmp_path / "plain.safetensors"
+    save_file({"w": torch.zeros(3)}, plain)
+    with pytest.raises(ManifestError, match="--manifest"):
+        hub.push("guidance", "plain", plain)
+    w = hub.push("guidance", "plain", plain, manifest=Manifest(kind="guidance", algo="bc"))
+    assert hub.load(w.ref).manifest.algo == "bc"
+    assert torch.equal(hub.load(w.ref).tensors["w"], torch.zeros(3))
+    out = hub.pull("iql", tmp_path / "out")
+    assert out.name == "iql-v1.safetensors" or out.read_bytes() == art.read_bytes()
+
+
+def test_pickle_push_is_refused_without_running_it(hub: Hub, tmp_path: Path) -> None:
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "evil.safetensors"
+    evil.write_bytes(b"\x80\x04" + b"c__builtin__\nopen\n(V" + str(marker).encode() + b"\nVw\ntR.")
+    with pytest.raises(UnsafeFormat, match="pickle"):
+        hub.push("guidance", "evil", evil, manifest=Manifest(kind="guidance"))
+    assert not marker.exists() and hub.ls() == []
+
+
+def test_load_detects_tampering_truncation_and_header_mismatch(hub: Hub) -> None:
+    v = hub.push("guidance", "iql", toy(seed=1))
+    blob = hub.registry.blobs.path_for(v.sha256)
+    good = blob.read_bytes()
+    _writable(blob)
+    blob.write_bytes(good[:-4] + b"\x00\x00\x00\x01")
+    with pytest.raises(ArtifactCorrupt, match=str(blob)):
+        hub.load("iql")
+    with pytest.raises(ArtifactCorrupt, match="guidance/iql:v1"):
+        hub.load_header("iql")
+    assert not hub.verify("iql").ok
+    report = hub.verify()
+    assert [p.ref for p in report.problems] == ["guidance/iql:v1"]
+    blob.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ArtifactCorrupt):
+        hub.load("iql")
+    blob.write_bytes(good)
+    assert hub.load("iql").sha256 == v.sha256
+    # A registry row that disagrees with the file header is caught by the cross-check.
+    with hub.registry.db.engine.begin() as c:
+        c.exec_driver_sql("UPDATE versions SET manifest_json = REPLACE(manifest_json, '\"iql\"', '\"dql\"')")
+    with pytest.raises(ArtifactCorrupt, match="disagrees with the registry row on algo"):
+        hub.load("iql")
+
+
+def test_verify_and_gc(hub: Hub) -> None:
+    d = hub.push("dataset", "hopper", toy("dataset"))
+    hub.push("guidance", "iql", toy(seed=1), lineage=[("trained_on", d.ref)])
+    doomed = hub.push("guidance", "iql", toy(seed=2))
+    hub.rm("dataset/hopper:v1")  # deleted, but a live version's lineage still needs its blob
+    hub.rm(doomed.ref)
+    orphan = hub.registry.blobs.put(lambda f: write_artifact_stream_helper(f))
+    stale = hub.registry.blobs.tmp / "123-dead.partial"
+    stale.write_bytes(b"partial")
+    report = hub.verify()
+    assert report.ok and orphan.path.as_posix() in report.orphans and str(stale) in report.stale_tmp
+    young = hub.gc(dry_run=False)  # default grace: everything is too young to go
+    assert young.removed_blobs == () and set(young.kept_young) == {doomed.sha256, orphan.sha256}
+    dry = hub.gc(dry_run=True, grace_s=0)
+    assert set(dry.removed_blobs) == {doomed.sha256, orphan.sha256} and orphan.path.exists()
+    done = hub.gc(grace_s=0)
+    assert set(done.removed_blobs) == {doomed.sha256, orphan.sha256} and not stale.exists()
+    assert hub.registry.blobs.exists(d.sha256)  # pinned by lineage
+    assert hub.verify().ok and hub.verify().orphans == ()
+    assert hub.load("iql:v1").manifest.algo == "iql"
+
+
+def write_artifact_stream_helper(f: object) -> tuple[str, int]:
+    from modhub.artifacts import write_artifact_stream
+
+    t, m = toy(seed=99)
+    return write_artifact_stream(f, t, m)  # type: ignore[arg-type]
+
+
+def test_verify_reports_dangling_rows(hub: Hub) -> None:
+    v = hub.push("guidance", "iql", toy(seed=1))
+    hub.registry.blobs.path_for(v.sha256).unlink()
+    report = hub.verify()
+    assert report.dangling == (v.ref,) and not report.ok
+    with pytest.raises(ArtifactCorrupt, match="missing"):
+        hub.load("iql")
+
+
+def test_export_import_round_trip(hub: Hub, tmp_path: Path) -> None:
+    d = hub.push("dataset", "hopper", toy("dataset"))
+    g = hub.push("guidance", "iql", toy(seed=1), lineage=[("trained_on", d.ref)], alias="best")
+    bundle = tmp_path / "b.tar"
+    report = hub.export(["iql@best"], bundle, with_ancestors=True)
+    assert {v.ref for v in report.versions} == {d.ref, g.ref}
+    other = Hub(home=tmp_path / "other")
+    try:
+        other.push("guidance", "iql", toy(seed=7))  # the target already has an iql:v1
+        got = other.import_bundle(bundle)
+        assert [v.ref for v in got] == ["dataset/hopper:v1", "guidance/iql:v2"]
+        assert other.load("iql:v2").sha256 == g.sha256
+        assert [e.parent_ref for e in other.lineage("iql:v2")] == ["dataset/hopper:v1"]
+        assert all(v.existed for v in other.import_bundle(bundle))  # idempotent
+    finally:
+        other.close()
+    # A damaged bundle is refused and imports nothing.
+    raw = bytearray(bundle.read_bytes())
+    blob = hub.registry.blobs.path_for(g.sha256).read_bytes()
+    raw[raw.find(blob) + len(blob) - 2] ^= 0xFF  # one byte of iql's tensor data
+    broken = tmp_path / "broken.tar"
+    broken.write_bytes(bytes(raw))
+    third = Hub(home=tmp_path / "third")
+    try:
+        with pytest.raises((ArtifactCorrupt, UnsafeFormat)):
+            third.import_bundle(broken)
+        assert all(v.sha256 != g.sha256 for v in third.ls())  # the damaged one never got a row
+        with pytest.raises(UnsafeFormat, match="not a modhub bundle"):
+            third.import_bundle(hub.registry.blobs.path_for(g.sha256))
+    finally:
+        third.close()
+
+
+def test_old_schema_says_run_db_upgrade(tmp_path: Path) -> None:
+    home = tmp_path / "old"
+    h = Hub(home=home)
+    h.push("guidance", "iql", toy(seed=1))
+    h.close()
+    con = sqlite3.connect(home / "registry.db")
+    con.execute("DROP TABLE alias_events")
+    con.execute("UPDATE modhub_alembic_version SET version_num = '0001'")
+    con.commit()
+    con.close()
+    h = Hub(home=home)
+    with pytest.raises(SchemaOutdated, match="run `modhub db upgrade`"):
+        h.resolve("iql")
+    assert h.db_upgrade() == ("0001", "0002")
+    assert h.resolve("iql").version == 1
+    h.close()
+    con = sqlite3.connect(home / "registry.db")
+    con.execute("UPDATE modhub_alembic_version SET version_num = '9999'")
+    con.commit()
+    con.close()
+    with Hub(home=home) as h2, pytest.raises(SchemaOutdated, match="newer modhub"):
+        h2.ls()
+
+
+def test_hub_uses_modhub_home_lazily(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MODHUB_HOME", str(tmp_path / "lazy"))
+    h = Hub()
+    assert not (tmp_path / "lazy").exists()  # nothing opened yet
+    h.push("normstats", "hopper", toy("normstats"))
+    assert (tmp_path / "lazy" / "registry.db").exists() and os.listdir(tmp_path / "lazy" / "blobs")
+    h.close()
