@@ -144,11 +144,12 @@ class _Engine:
                 f"policy returned actions of shape {act.shape} for {self.n} observations; "
                 f"expected ({self.n}, {self.spec.act_dim}) for {self.spec.env_id}"
             )
-        if not np.all(np.isfinite(act)):
-            bad = np.flatnonzero(~np.all(np.isfinite(act), axis=1)).tolist()
+        finite = np.isfinite(act)
+        if not finite.all():
+            bad = np.flatnonzero(~finite.all(axis=1)).tolist()
             raise RolloutError(f"policy returned non-finite actions for batch rows {bad} in {self.spec.env_id}")
-        if self.clip:
-            act = np.clip(act, self.low, self.high)
+        if self.clip:  # minimum/maximum: np.clip's dispatch costs more than the clipping on (B, 3) arrays
+            act = np.minimum(np.maximum(act, self.low), self.high)
         return act
 
     def step(self, act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -300,18 +301,20 @@ def collect_transitions(
             rec["tout"].append(trunc & ~term)
             rec["ep"].append(ep)
             done = term | trunc
-            for s in np.flatnonzero(done).tolist():
-                fin_len[int(ep[s])] = int(eng.ep_len[s])
+            any_done = bool(done.any())
+            if any_done:
+                for s in np.flatnonzero(done).tolist():
+                    fin_len[int(ep[s])] = int(eng.ep_len[s])
             while prefix_ep in fin_len:
                 prefix_len += fin_len.pop(prefix_ep)
                 prefix_ep += 1
             running = np.flatnonzero(eng.slot_ep == prefix_ep)
             current = int(eng.ep_len[running[0]]) if running.size and not done[running[0]] else 0
-            if bar is not None:
+            if bar is not None and (any_done or len(rec["ep"]) % 256 == 0):
                 bar.update(bar.task_ids[0], completed=min(prefix_len + current, transitions))
             if prefix_len + current >= transitions or prefix_len >= transitions:
                 break
-            if done.any():
+            if any_done:
                 eng.restart(done)
     finally:
         eng.close()
