@@ -29,7 +29,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from modhub.config import FrozenConfig
-from modhub.errors import ArtifactCorrupt, ConfigError, NotFound, TrainingDiverged
+from modhub.errors import ArtifactCorrupt, ConfigError, NotFound, ShapeMismatch, TrainingDiverged
 from modhub.nn.mlp import mlp
 
 ACTOR_FORMAT = "modhub.sac.actor/1"
@@ -99,8 +99,13 @@ class TanhGaussianActor(nn.Module):
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised action and its log-probability (with the tanh and scale Jacobians)."""
         mean, log_std = self._dist_params(obs)
-        std = log_std.exp()
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        return self._squash(mean, log_std, noise)
+
+    def _squash(
+        self, mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        std = log_std.exp()
         u = mean + std * noise
         log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         # log(1 - tanh(u)^2) in a numerically stable form.
@@ -119,6 +124,20 @@ class TanhGaussianActor(nn.Module):
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
         a = self.deterministic(x) if deterministic else self.sample(x, generator)[0]
         return a.numpy()
+
+    @torch.no_grad()
+    def act_with_noise(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """A sampled action for given standard-normal ``noise`` (same shape as the action).
+
+        Lets a caller own the noise stream, e.g. one generator per episode, so that a rollout
+        with sampled actions does not depend on how episodes are batched.
+        """
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        mean, log_std = self._dist_params(x)
+        eps = torch.as_tensor(np.asarray(noise, dtype=np.float32))
+        if eps.shape != mean.shape:
+            raise ShapeMismatch(f"noise has shape {tuple(eps.shape)}, actions have {tuple(mean.shape)}")
+        return self._squash(mean, log_std, eps)[0].numpy()
 
     def save(self, path: str | Path, extra_metadata: Mapping[str, str] | None = None) -> Path:
         """Write weights + config as one safetensors file (atomic: tmp then rename)."""

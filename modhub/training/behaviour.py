@@ -48,6 +48,7 @@ from safetensors.torch import load_file, save_file
 from modhub.algos.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor
 from modhub.config import FrozenConfig, code_version, set_threads
 from modhub.errors import ArtifactCorrupt, ConfigError, MissingDependency, NotFound
+from modhub.eval.envs import make_env
 
 CHECKPOINT_FORMAT = "modhub.behaviour.checkpoint/1"
 DEFAULT_RUNS_ROOT = Path.home() / ".cache" / "modhub" / "behaviour-runs"
@@ -96,18 +97,6 @@ _TRAIN_RESET, _EVAL_RESET, _EVAL_TORCH, _NUMPY, _TORCH, _INIT = 1, 2, 3, 4, 5, 6
 def episode_seed(seed: int, episode: int) -> int:
     """Reset seed of training episode ``episode`` of a run with ``seed`` (also used to replay a buffer)."""
     return derived_seed(seed, _TRAIN_RESET, episode)
-
-
-def make_env(env_id: str, **kwargs: Any) -> Any:
-    """``gymnasium.make`` with a clear error when the optional ``gym`` extra is missing."""
-    try:
-        import gymnasium as gym
-    except ImportError as exc:
-        raise MissingDependency("behaviour training needs gymnasium with MuJoCo: pip install 'modhub[gym]'") from exc
-    try:
-        return gym.make(env_id, **kwargs)
-    except gym.error.Error as exc:
-        raise ConfigError(f"cannot make environment {env_id!r}: {exc}") from exc
 
 
 def actor_config_for(env: Any, hidden: Sequence[int]) -> ActorConfig:

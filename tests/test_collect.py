@@ -1,0 +1,154 @@
+"""D4RL-style dataset recipes (modhub.training.collect): structure, seeds, exact medium-replay, shipping."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gymnasium")
+
+from modhub.errors import ArtifactCorrupt, InvalidRef, NotFound
+from modhub.training import collect
+from modhub.training.behaviour import BehaviourConfig, BehaviourRun
+
+pytestmark = pytest.mark.gym
+
+
+@pytest.fixture(scope="module")
+def shipped(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A tiny real Hopper run, shipped (with wide-open bands) into a temporary assets folder."""
+    root = tmp_path_factory.mktemp("ship")
+    cfg = BehaviourConfig(env_id="Hopper-v5", seed=5, hidden=(32, 32), start_steps=100, batch_size=32,
+                          eval_every=200, eval_episodes=2, snapshot_every=200, log_every=10_000)
+    run = BehaviourRun.open(root / "run", cfg, log=lambda s: None)
+    run.train(700)
+    assets, bench = root / "assets", root / "bench"
+    collect.ship("hopper", root / "run", assets_dir=assets, bench_dir=bench, medium_band=(-math.inf, math.inf),
+                 expert_min=-math.inf, episodes=2, log=lambda s: None)
+    return {"run": root / "run", "assets": assets, "bench": bench}
+
+
+def test_names_and_parse() -> None:
+    assert len(collect.DATASET_NAMES) == 15
+    assert collect.parse_name("halfcheetah-medium-replay") == ("halfcheetah", "medium-replay")
+    assert collect.parse_name("walker2d-medium-expert") == ("walker2d", "medium-expert")
+    for bad in ("hopper", "hopper-med", "ant-medium", "hopper-medium-v2"):
+        with pytest.raises(InvalidRef, match="hopper-medium-replay"):
+            collect.parse_name(bad)
+
+
+def test_random_halfcheetah_has_timeouts_not_terminals() -> None:
+    ds = collect.make_dataset("halfcheetah-random", size=2500, num_envs=2)
+    assert len(ds) == 2500
+    assert not ds.terminals.any()
+    assert np.flatnonzero(ds.timeouts).tolist() == [999, 1999, 2499]  # two time limits, then the size cut
+    assert ds.num_episodes == 3 and ds.episode_lengths.tolist() == [1000, 1000, 500]
+    np.testing.assert_array_equal(ds.observations[1:1000], ds.next_observations[:999])
+    assert np.all(np.abs(ds.actions) <= 1.0)
+    meta = ds.metadata
+    assert meta["name"] == "halfcheetah-random" and meta["behaviour_policy"]["kind"] == "uniform-random"
+    assert meta["env"]["env_id"] == "HalfCheetah-v5" and meta["env"]["mujoco_version"]
+    assert meta["size"] == 2500 and meta["return_stats"]["episodes"] == 3
+    assert meta["episode_seed_base"] == collect.level_seed_base(0, "random")
+
+
+def test_random_hopper_terminals_apart_from_timeouts_and_seeded() -> None:
+    a = collect.make_dataset("hopper-random", size=600, seed=1, num_envs=4)
+    b = collect.make_dataset("hopper-random", size=600, seed=1, num_envs=1)
+    c = collect.make_dataset("hopper-random", size=600, seed=2, num_envs=4)
+    assert a.digest() == b.digest() != c.digest()
+    assert a.terminals.sum() >= 10  # a random hopper falls within ~20-70 steps
+    assert not np.any(a.terminals & a.timeouts)
+    assert np.flatnonzero(a.timeouts).tolist() in ([], [599])  # only the size cut can be a timeout
+
+
+def test_ship_writes_policies_recipe_curves(shipped: dict[str, Path]) -> None:
+    assets = shipped["assets"]
+    recipe = json.loads((assets / "hopper.json").read_text())
+    assert recipe["format"] == collect.RECIPE_FORMAT and recipe["env_id"] == "Hopper-v5"
+    assert recipe["train"]["seed"] == 5 and recipe["train"]["steps_trained"] >= 700
+    assert set(recipe["policies"]) == {"medium", "expert"}
+    for level in ("medium", "expert"):
+        entry = recipe["policies"][level]
+        assert (assets / entry["file"]).stat().st_size < 100_000
+        assert entry["returns"]["sampled"]["episodes"] == 2
+    # wide-open band: medium is the first snapshot with an eval
+    assert recipe["policies"]["medium"]["step"] == 200
+    assert "mujoco" in recipe["versions"] and "--seed 5" in recipe["command"]
+    assert (shipped["bench"] / "Hopper-v5.png").stat().st_size > 1000
+    assert (shipped["bench"] / "run.csv").read_text().startswith("step,")
+
+
+def test_medium_replay_is_exactly_the_training_buffer(shipped: dict[str, Path]) -> None:
+    ds = collect.make_dataset("hopper-medium-replay", assets_dir=shipped["assets"])
+    buf, _ = collect.buffer_dataset(shipped["run"], 200)
+    assert len(ds) == 200 and ds.digest() == buf.digest()
+    np.testing.assert_array_equal(ds.observations, buf.observations)
+    assert ds.timeouts[-1] and ds.tail_length == 0  # the cut at the medium step is a timeout, not a terminal
+    assert ds.metadata["behaviour_policy"]["kind"] == "sac-replay-buffer"
+    assert ds.metadata["behaviour_policy"]["up_to_step"] == 200
+    # a size keeps the most recent whole episodes only
+    small = collect.make_dataset("hopper-medium-replay", size=60, assets_dir=shipped["assets"])
+    assert len(small) <= 60 and small.num_episodes >= 1 and small.metadata["first_episode"] > 0
+    np.testing.assert_array_equal(small.observations, ds.observations[len(ds) - len(small):])
+
+
+def test_medium_and_medium_expert(shipped: dict[str, Path]) -> None:
+    assets = shipped["assets"]
+    med = collect.make_dataset("hopper-medium", size=400, assets_dir=assets, num_envs=4)
+    again = collect.make_dataset("hopper-medium", size=400, assets_dir=assets, num_envs=4)
+    assert med.digest() == again.digest() and med.metadata["num_envs"] == 4
+    assert len(med) == 400 and not np.any(med.terminals & med.timeouts)
+    bp = med.metadata["behaviour_policy"]
+    assert bp["kind"] == "sac-actor" and bp["actions"] == "sampled" and bp["train_step"] == 200
+    assert bp["sha256"] == collect.file_sha256(assets / "hopper-medium.safetensors")
+    me = collect.make_dataset("hopper-medium-expert", size=400, assets_dir=assets, num_envs=4)
+    med200 = collect.make_dataset("hopper-medium", size=200, assets_dir=assets).complete_episodes()
+    exp200 = collect.make_dataset("hopper-expert", size=200, assets_dir=assets)
+    assert len(me) == len(med200) + 200
+    assert [p["digest"] for p in me.metadata["concat_of"]] == [med200.digest(), exp200.digest()]
+    assert me.metadata["behaviour_policy"]["kind"] == "mixture"
+
+
+def test_tampered_assets_are_refused(shipped: dict[str, Path], tmp_path: Path) -> None:
+    import shutil
+
+    assets = tmp_path / "assets"
+    shutil.copytree(shipped["assets"], assets)
+    with np.load(assets / "hopper-medium-replay.npz", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["actions"] = arrays["actions"].copy()
+    arrays["actions"][5] *= -1
+    with open(assets / "hopper-medium-replay.npz", "wb") as f:
+        np.savez_compressed(f, **arrays)
+    with pytest.raises(ArtifactCorrupt, match="sha256"):
+        collect.make_dataset("hopper-medium-replay", assets_dir=assets)
+    with pytest.raises(NotFound, match="ship"):
+        collect.make_dataset("walker2d-expert", assets_dir=assets)
+    # physics that does not match the recorded episode ends is an error, not a different dataset
+    recipe = json.loads((assets / "hopper.json").read_text())
+    with pytest.raises(ArtifactCorrupt, match="physics differs"):
+        collect.replay_actions("Hopper-v5", recipe["train"]["seed"] + 1, arrays["actions"],
+                               arrays["episode_lengths"])
+
+
+SHIPPED = [f for f in collect.FAMILIES if (collect.ASSETS_DIR / f"{f}.json").exists()]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", SHIPPED or ["(none shipped)"])
+def test_shipped_policies_score_like_d4rl(family: str) -> None:
+    """Random data scores near 0 and expert data near 100 (D4RL-normalised) for the shipped policies."""
+    if family not in collect.FAMILIES:
+        pytest.skip("no behaviour policies shipped yet")
+    rnd = collect.make_dataset(f"{family}-random", size=20_000)
+    exp = collect.make_dataset(f"{family}-expert", size=20_000)
+    med = collect.make_dataset(f"{family}-medium", size=20_000)
+    assert abs(rnd.metadata["return_stats"]["normalized_mean"]) < 10
+    assert exp.metadata["return_stats"]["normalized_mean"] > 85
+    lo, hi = collect.MEDIUM_BANDS[family]
+    assert 0.85 * lo <= med.metadata["return_stats"]["return_mean"] <= 1.15 * hi
