@@ -150,3 +150,27 @@ def test_bad_policies_get_clear_errors(spec) -> None:
 def test_actions_are_clipped_to_bounds(spec) -> None:
     tr = collect_transitions(lambda obs: np.full((obs.shape[0], 3), 5.0), ENV, 20, num_envs=2)
     assert np.all(tr.actions == 1.0)
+
+
+def test_random_policy_stream_is_per_episode_and_chunk_independent() -> None:
+    obs = np.zeros((2, 11), np.float32)
+    small, big = RandomPolicy([-1.0, 0.0], [1.0, 2.0], chunk=3), RandomPolicy([-1.0, 0.0], [1.0, 2.0], chunk=256)
+    for p in (small, big):
+        p.on_episode_start(np.array([0, 1]), np.array([5, 6]))
+    a = np.stack([small(obs) for _ in range(10)])
+    b = np.stack([big(obs) for _ in range(10)])
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (10, 2, 2) and np.all(a[..., 0] >= -1) and np.all(a[..., 1] >= 0) and np.all(a[..., 1] <= 2)
+    # slot 1 restarted with slot 0's seed replays slot 0's actions
+    big.on_episode_start(np.array([1]), np.array([5]))
+    np.testing.assert_array_equal(np.stack([big(obs)[1] for _ in range(10)]), a[:, 0])
+    with pytest.raises(ConfigError):
+        RandomPolicy([0.0], [np.inf])
+
+
+def test_an_env_spec_can_stand_for_the_environment(spec) -> None:
+    limited = env_spec(ENV, max_episode_steps=5)
+    stats = run_episodes(lambda o: np.zeros((o.shape[0], 3), np.float32), limited, 2, num_envs=2)
+    assert stats.lengths.tolist() == [5, 5] and stats.env == limited
+    with pytest.raises(ConfigError, match="pass one"):
+        run_episodes(_random(spec), limited, 1, env_kwargs={"max_episode_steps": 3})

@@ -143,6 +143,20 @@ class EnvSpec(FrozenConfig):
         )
 
 
+def resolve_env(env_id: str | EnvSpec, env_kwargs: dict[str, Any] | None = None) -> tuple[str, dict[str, Any]]:
+    """``(id, kwargs)`` from an id plus kwargs, or from an :class:`EnvSpec` (e.g. read from a manifest).
+
+    Giving both a spec and kwargs is refused: which kwargs win would be a guess.
+    """
+    if isinstance(env_id, EnvSpec):
+        if env_kwargs:
+            raise ConfigError(f"got an EnvSpec for {env_id.env_id} and env_kwargs {sorted(env_kwargs)}; pass one")
+        return env_id.env_id, dict(env_id.kwargs)
+    if not isinstance(env_id, str) or not env_id:
+        raise ConfigError(f"an environment is a gymnasium id string or an EnvSpec, got {env_id!r}")
+    return env_id, dict(env_kwargs or {})
+
+
 def is_mujoco_env(env: Any) -> bool:
     """True when the environment simulates with MuJoCo (it has an ``MjModel``)."""
     model = getattr(env.unwrapped, "model", None)

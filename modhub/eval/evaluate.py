@@ -24,7 +24,7 @@ import numpy as np
 from modhub.config import FrozenConfig
 from modhub.data.scores import env_family, normalized_score
 from modhub.errors import ConfigError
-from modhub.eval.envs import EnvSpec
+from modhub.eval.envs import EnvSpec, resolve_env
 from modhub.eval.policy import Policy
 from modhub.eval.rollout import run_episodes
 
@@ -97,7 +97,7 @@ def _has_reference(env_id: str) -> bool:
 
 def evaluate(
     policy: Policy,
-    env_id: str,
+    env_id: str | EnvSpec,
     episodes: int = 10,
     seed: int = 0,
     num_envs: int = 8,
@@ -105,7 +105,11 @@ def evaluate(
     env_kwargs: dict[str, Any] | None = None,
     progress: bool = False,
 ) -> EvalResult:
-    """Roll ``policy`` out for ``episodes`` episodes (episode i from seed ``seed + i``) and score it."""
+    """Roll ``policy`` out for ``episodes`` episodes (episode i from seed ``seed + i``) and score it.
+
+    ``env_id`` is a gymnasium id (with ``env_kwargs``) or an :class:`EnvSpec` from a manifest.
+    """
+    env_id, env_kwargs = resolve_env(env_id, env_kwargs)
     stats = run_episodes(policy, env_id, episodes, seed=seed, num_envs=num_envs, env_kwargs=env_kwargs,
                          progress=progress)
     returns = stats.returns

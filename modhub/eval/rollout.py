@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from modhub.errors import ConfigError, RolloutError, ShapeMismatch
-from modhub.eval.envs import EnvSpec, import_gymnasium, make_env
+from modhub.eval.envs import EnvSpec, import_gymnasium, make_env, resolve_env
 from modhub.eval.policy import Policy
 
 
@@ -198,7 +198,7 @@ def _progress(enabled: bool, total: int, what: str) -> Any:
 
 def run_episodes(
     policy: Policy,
-    env_id: str,
+    env_id: str | EnvSpec,
     episodes: int,
     *,
     seed: int = 0,
@@ -210,14 +210,15 @@ def run_episodes(
     """Run episodes ``0..episodes-1`` (episode i from seed ``seed + i``) and return their outcomes.
 
     ``num_envs`` is capped at ``episodes``; it changes speed, never results (for a deterministic
-    or episode-seeded policy).
+    or episode-seeded policy). ``env_id`` may be an :class:`EnvSpec` (its kwargs are used).
     """
     if episodes < 1:
         raise ConfigError(f"episodes must be >= 1, got {episodes}")
     _check_args(num_envs, seed)
     n = min(num_envs, episodes)
     t0 = time.perf_counter()
-    eng = _Engine(policy, env_id, n, seed, dict(env_kwargs or {}), clip_actions, record_physics=False)
+    env_id, kwargs = resolve_env(env_id, env_kwargs)
+    eng = _Engine(policy, env_id, n, seed, kwargs, clip_actions, record_physics=False)
     returns = np.zeros(episodes, dtype=np.float64)
     lengths = np.zeros(episodes, dtype=np.int64)
     terminated = np.zeros(episodes, dtype=bool)
@@ -257,7 +258,7 @@ def run_episodes(
 
 def collect_transitions(
     policy: Policy,
-    env_id: str,
+    env_id: str | EnvSpec,
     transitions: int,
     *,
     seed: int = 0,
@@ -276,7 +277,8 @@ def collect_transitions(
         raise ConfigError(f"transitions must be >= 1, got {transitions}")
     _check_args(num_envs, seed)
     t0 = time.perf_counter()
-    eng = _Engine(policy, env_id, num_envs, seed, dict(env_kwargs or {}), clip_actions, record_physics)
+    env_id, kwargs = resolve_env(env_id, env_kwargs)
+    eng = _Engine(policy, env_id, num_envs, seed, kwargs, clip_actions, record_physics)
     rec: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "act", "rew", "nobs", "term", "tout", "ep")}
     if record_physics:
         rec["qpos"], rec["qvel"] = [], []

@@ -29,7 +29,7 @@ import numpy as np
 
 from modhub.config import FrozenConfig
 from modhub.errors import ConfigError, MissingDependency, ShapeMismatch
-from modhub.eval.envs import is_mujoco_env, make_env
+from modhub.eval.envs import EnvSpec, is_mujoco_env, make_env, resolve_env
 from modhub.eval.policy import Policy
 
 GL_BACKENDS = ("egl", "osmesa")
@@ -142,7 +142,7 @@ def _render_in_subprocess(backend: str, states: Path, out: Path, args: dict[str,
 
 def record_video(
     policy: Policy,
-    env_id: str,
+    env_id: str | EnvSpec,
     path: str | os.PathLike[str],
     seed: int = 0,
     *,
@@ -161,7 +161,7 @@ def record_video(
     if every < 1 or width < 16 or height < 16:
         raise ConfigError(f"need every >= 1 and a size of at least 16x16, got every={every}, {width}x{height}")
     out = Path(path)
-    kwargs = dict(env_kwargs or {})
+    env_id, kwargs = resolve_env(env_id, env_kwargs)
     env = make_env(env_id, **kwargs)
     try:
         if not is_mujoco_env(env):
