@@ -1,0 +1,155 @@
+"""Training-time guidance: the Q-losses DQL and EDP add to the diffusion model's BC loss.
+
+Both are scale-free: the critic's values are divided by their own detached mean magnitude, so
+the actor's objective does not depend on the reward scale or on which critic provides it (the
+paper's reason why a pretrained guidance can be swapped between policies).
+
+DQL (Wang et al. 2023; Zhendong-Wang/Diffusion-Policies-for-Offline-RL ``agents/ql_diffusion.py``
+L141-148): ``a_π`` is sampled with gradients through all T reverse steps; with ``i`` a random
+head and ``j`` the other, ``L_Q = −η · Q_i(s, a_π).mean() / |Q_j(s, a_π)|.mean().detach()``.
+Deviations: the head is drawn from the caller's ``torch.Generator`` (DQL uses ``np.random``); with
+more than two heads ``j = (i + 1) mod n``.
+
+EDP (Kang et al. 2023; sail-sg/edp ``diffusion/dql.py`` ``_train_step_td3``): ``a_π`` is the
+one-step estimate ``â_0`` from the BC loss's own ``a_t`` and ``ε̂`` (no chain), and
+``L_Q = −α · Q_k(s, â_0).mean() / |Q_k(s, â_0)|.mean().detach()`` with one random head ``k`` and
+``α = 2``.
+
+A strategy computes the policy action it needs (:meth:`DQLQLoss.policy_action` runs the
+differentiable chain, :meth:`EDPQLoss.policy_action` takes ``â_0`` from the BC terms) and the loss
+on it (:meth:`~DQLQLoss.loss_on`); the recipe adds the result to its BC loss. With a frozen
+critic (GFDT) nothing changes here: its parameters need no gradient, the action still gets one.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import torch
+from pydantic import Field, TypeAdapter, ValidationError
+from torch import Tensor
+
+from modhub.config import FrozenConfig
+from modhub.diffusion.losses import BCTerms, one_step_action
+from modhub.diffusion.samplers import DDPMConfig, sample
+from modhub.diffusion.schedules import NoiseSchedule
+from modhub.diffusion.types import Denoiser
+from modhub.errors import ConfigError
+from modhub.guidance.critic import Q_GRAD, CriticLike
+
+
+def _random_head(n: int, generator: torch.Generator | None) -> int:
+    return int(torch.randint(0, n, (), generator=generator)) if n > 1 else 0
+
+
+class DQLQLossConfig(FrozenConfig):
+    """DQL's normalised Q-loss through the reverse chain, weight ``eta`` (η)."""
+
+    name: Literal["dql_q_loss"] = "dql_q_loss"
+    eta: float = Field(1.0, ge=0)
+    normalise: bool = True
+    sampler: DDPMConfig = Field(default_factory=DDPMConfig.dql)
+
+
+class EDPQLossConfig(FrozenConfig):
+    """EDP's normalised Q-loss on the one-step action estimate, weight ``alpha`` (α)."""
+
+    name: Literal["edp_q_loss"] = "edp_q_loss"
+    alpha: float = Field(2.0, ge=0)
+    normalise: bool = True
+    clip: float | None = Field(1.0, gt=0)
+
+
+class DQLQLoss:
+    """``−η·Q_i/|Q_j|`` on a differentiable DDPM sample (see the module docstring)."""
+
+    requires: tuple[frozenset[str], ...] = (frozenset({Q_GRAD}),)
+
+    def __init__(self, config: DQLQLossConfig | None = None) -> None:
+        self.config = config or DQLQLossConfig()
+
+    @property
+    def needs_chain(self) -> bool:
+        """Whether :meth:`policy_action` runs the T-step chain (false at η = 0: stage-1 BC skips it)."""
+        return self.config.eta > 0
+
+    def policy_action(self, model: Denoiser, schedule: NoiseSchedule, state: Tensor, *,
+                      generator: torch.Generator | None, act_dim: int | None = None,
+                      bc_terms: BCTerms | None = None) -> Tensor:
+        """``a_π ~ π_θ(·|s)`` with the graph through every denoising step."""
+        return sample(model, state, schedule, act_dim=act_dim, generator=generator, grad=True,
+                      config=self.config.sampler)
+
+    def loss_on(self, critic: CriticLike, state: Tensor, action: Tensor, *, generator: torch.Generator | None,
+                weight: float | None = None) -> Tensor:
+        """The weighted Q-loss at a given (differentiable) action; ``weight`` overrides η (warm-up)."""
+        qs = critic.q(state, action)
+        n = qs.shape[0]
+        i = _random_head(n, generator)
+        j = (i + 1) % n
+        loss = -qs[i].mean()
+        if self.config.normalise:
+            loss = loss / qs[j].abs().mean().detach()
+        return (self.config.eta if weight is None else weight) * loss
+
+    def __call__(self, model: Denoiser, schedule: NoiseSchedule, critic: CriticLike, state: Tensor, *,
+                 generator: torch.Generator | None, act_dim: int | None = None, bc_terms: BCTerms | None = None,
+                 weight: float | None = None) -> Tensor:
+        w = self.config.eta if weight is None else weight
+        if w == 0:
+            return torch.zeros((), device=state.device)
+        action = self.policy_action(model, schedule, state, generator=generator, act_dim=act_dim)
+        return self.loss_on(critic, state, action, generator=generator, weight=w)
+
+
+class EDPQLoss:
+    """``−α·Q_k/|Q_k|`` on EDP's one-step ``â_0`` (see the module docstring)."""
+
+    requires: tuple[frozenset[str], ...] = (frozenset({Q_GRAD}),)
+
+    def __init__(self, config: EDPQLossConfig | None = None) -> None:
+        self.config = config or EDPQLossConfig()
+
+    @property
+    def needs_chain(self) -> bool:
+        return False
+
+    def policy_action(self, model: Denoiser, schedule: NoiseSchedule, state: Tensor, *,
+                      generator: torch.Generator | None, act_dim: int | None = None,
+                      bc_terms: BCTerms | None = None) -> Tensor:
+        """``â_0`` from the BC loss's terms (pass them: EDP reuses that denoiser call)."""
+        if bc_terms is None:
+            raise TypeError("EDPQLoss.policy_action needs bc_terms= from modhub.diffusion.losses.epsilon_loss_terms")
+        return one_step_action(schedule, bc_terms, clip=self.config.clip)
+
+    def loss_on(self, critic: CriticLike, state: Tensor, action: Tensor, *, generator: torch.Generator | None,
+                weight: float | None = None) -> Tensor:
+        qs = critic.q(state, action)
+        q = qs[_random_head(qs.shape[0], generator)]
+        loss = -q.mean()
+        if self.config.normalise:
+            loss = loss / q.abs().mean().detach()
+        return (self.config.alpha if weight is None else weight) * loss
+
+    def __call__(self, model: Denoiser, schedule: NoiseSchedule, critic: CriticLike, state: Tensor, *,
+                 generator: torch.Generator | None, act_dim: int | None = None, bc_terms: BCTerms | None = None,
+                 weight: float | None = None) -> Tensor:
+        w = self.config.alpha if weight is None else weight
+        if w == 0:
+            return torch.zeros((), device=state.device)
+        action = self.policy_action(model, schedule, state, generator=generator, bc_terms=bc_terms)
+        return self.loss_on(critic, state, action, generator=generator, weight=w)
+
+
+TrainingGuidanceConfig = Annotated[DQLQLossConfig | EDPQLossConfig, Field(discriminator="name")]
+_ADAPTER: TypeAdapter[Any] = TypeAdapter(TrainingGuidanceConfig)
+
+
+def build_q_loss(config: Any) -> DQLQLoss | EDPQLoss:
+    """The training-time strategy for a config or its dict (``name``: ``dql_q_loss``, ``edp_q_loss``)."""
+    if not isinstance(config, DQLQLossConfig | EDPQLossConfig):
+        try:
+            config = _ADAPTER.validate_python(config)
+        except ValidationError as exc:
+            raise ConfigError(f"invalid training guidance config {config!r}: {exc}") from None
+    return DQLQLoss(config) if isinstance(config, DQLQLossConfig) else EDPQLoss(config)
