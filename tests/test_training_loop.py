@@ -337,3 +337,42 @@ def test_loop_overhead_is_small(capsys: pytest.CaptureFixture[str]) -> None:
               f"{per_step_us:.1f} us/step in all for a trivial algorithm")
     # A DQL step at Hopper sizes is ~30-50 ms; 200 us would be well under 1%.
     assert per_step_us < 200
+
+
+_CHILD = """
+import sys, torch
+sys.path.insert(0, {tests!r})
+torch.set_num_threads(1)
+from safetensors.torch import save_file
+from test_training_loop import Interrupted, ToyActorCritic, _cfg, _eval_hook, _sampler, _state
+from modhub.training.loop import train
+algo = ToyActorCritic({init}, fail_at={fail})
+try:
+    train(algo, _sampler(), _cfg(), checkpoint_dir={ckpt!r}, hooks=[_eval_hook])
+except Interrupted:
+    sys.exit(3)
+save_file({{k: v.contiguous() for k, v in _state(algo).items()}}, {out!r})
+"""
+
+
+@pytest.mark.slow
+def test_resume_in_a_new_process_is_bit_identical(tmp_path: Path) -> None:
+    """The real case: the crashed process is gone; a fresh interpreter resumes from disk (two interpreter starts)."""
+    import subprocess
+    import sys
+
+    from safetensors.torch import load_file
+
+    ref = ToyActorCritic(0)
+    train(ref, _sampler(), _cfg(), checkpoint_dir=tmp_path / "ref", hooks=[_eval_hook])
+    tests = str(Path(__file__).resolve().parent)
+    out = tmp_path / "final.safetensors"
+    for init, fail, code in ((0, 12, 3), (4, None, 0)):
+        script = _CHILD.format(tests=tests, init=init, fail=fail, ckpt=str(tmp_path / "run"), out=str(out))
+        proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == code, proc.stderr[-2000:]
+    got = load_file(out)
+    want = _state(ref)
+    assert got.keys() == want.keys()
+    for k, v in want.items():
+        assert torch.equal(got[k], v.reshape(got[k].shape)), k
