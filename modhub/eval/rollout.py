@@ -27,7 +27,7 @@ Design (and why):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -82,7 +82,6 @@ class Transitions:
     wall_s: float
     qpos: np.ndarray | None = None
     qvel: np.ndarray | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.rewards.shape[0])
