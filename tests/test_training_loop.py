@@ -275,8 +275,11 @@ def test_resume_refusals(tmp_path: Path) -> None:
     train(ToyActorCritic(0), _sampler(), _cfg(steps=5), checkpoint_dir=tmp_path)
     with pytest.raises(ConfigError, match="resume=True"):
         train(ToyActorCritic(0), _sampler(), _cfg(steps=10), checkpoint_dir=tmp_path, resume=False)
+    fresh = ToyActorCritic(3)
+    digest = module_digest(fresh.actor)
     with pytest.raises(ConfigError, match="seed: 7 -> 8"):
-        train(ToyActorCritic(0), _sampler(), _cfg(steps=10, seed=8), checkpoint_dir=tmp_path)
+        train(fresh, _sampler(), _cfg(steps=10, seed=8), checkpoint_dir=tmp_path)
+    assert module_digest(fresh.actor) == digest  # a refused resume restores nothing
     with pytest.raises(ConfigError, match="batch_size"):
         train(ToyActorCritic(0), _sampler(), _cfg(steps=10, batch_size=16), checkpoint_dir=tmp_path)
     with pytest.raises(ConfigError, match="past steps=3"):

@@ -261,7 +261,7 @@ class _NonFiniteGrad(Exception):
         self.name, self.norm = name, norm
 
 
-def _validate(algorithm: Algorithm, config: LoopConfig) -> tuple[dict[str, nn.Module], dict[str, nn.Module]]:
+def _validate(algorithm: Algorithm) -> tuple[dict[str, nn.Module], dict[str, nn.Module]]:
     for attr in ("modules", "optimizers", "schedulers", "emas", "frozen", "update"):
         if not hasattr(algorithm, attr):
             raise ConfigError(f"{type(algorithm).__name__} is not an Algorithm: it has no {attr!r} "
@@ -321,7 +321,7 @@ def train(
     bar only on a terminal. Raises :class:`TrainingDiverged` on a NaN/inf/exploding loss.
     """
     set_threads(config.threads)
-    trainable, frozen = _validate(algorithm, config)
+    trainable, frozen = _validate(algorithm)
     sampler_bs = getattr(sampler, "batch_size", None)
     if sampler_bs is not None and sampler_bs != config.batch_size:
         raise ConfigError(f"the sampler draws batches of {sampler_bs}, the loop config says batch_size="
@@ -348,7 +348,8 @@ def train(
         if not resume:
             raise ConfigError(f"{ckpt_dir} already holds checkpoints (newest {last_ckpt.name}); pass resume=True "
                               "to continue that run or choose an empty directory")
-        ck = load_checkpoint(last_ckpt, modules=trainable, optimizers=optimizers, schedulers=schedulers, emas=emas)
+        # Read and check first, restore after: a refused resume leaves the algorithm untouched.
+        ck = load_checkpoint(last_ckpt)
         loop = ck.extra_state.get("loop")
         if not isinstance(loop, dict):
             raise ConfigError(f"{last_ckpt} was not written by the training loop (no loop state)")
@@ -363,14 +364,15 @@ def train(
                               f"with ({sorted(loop['frozen_digests'])} digests do not match)")
         if ck.step > config.steps:
             raise ConfigError(f"{last_ckpt} is at step {ck.step}, past steps={config.steps}")
+        if ck.rng_state is None:
+            raise ConfigError(f"{last_ckpt} has no RNG state; exact resume is impossible")
+        load_checkpoint(last_ckpt, modules=trainable, optimizers=optimizers, schedulers=schedulers, emas=emas)
         sampler.load_state_dict(loop["sampler"])
         if stateful and loop.get("algorithm") is not None:
             algorithm.load_extra_state(loop["algorithm"])  # type: ignore[attr-defined]
         history = list(loop["history"])
         evals = list(loop["evals"])
         window.load(loop["window"])
-        if ck.rng_state is None:
-            raise ConfigError(f"{last_ckpt} has no RNG state; exact resume is impossible")
         restore_rng_state(ck.rng_state)
         start = resumed_from = ck.step
     else:
@@ -466,14 +468,13 @@ def train(
                 bar.log(done, history[-1])
             else:
                 bar.advance(done)
-            if (eval_every is not None and done % eval_every == 0) or (last and hooks):
+            if hooks and ((eval_every is not None and done % eval_every == 0) or last):
                 ta = perf()
                 rec: dict[str, float] = {"step": done}
                 with _isolated(algorithm.modules):
                     for hook in hooks:
                         rec.update({k: float(v) for k, v in hook(done, algorithm).items()})
-                if hooks:
-                    evals.append(rec)
+                evals.append(rec)
                 aside_s += perf() - ta
             if ckpt_dir is not None and ((ckpt_every is not None and done % ckpt_every == 0) or last):
                 ta = perf()
