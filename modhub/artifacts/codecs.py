@@ -175,3 +175,32 @@ def component_tensors(modules: Mapping[str, nn.Module], *, normstats: NormStats 
         tensors.update(prefixed(SKETCH_PREFIX, s_arrays))
         details["sketch"] = s_meta
     return tensors, arch, details
+
+
+# ---------------------------------------------------------------------------------------------- components
+#: ``details`` keys of component artifacts, written by training and read by the composer.
+SCHEDULE_KEY = "schedule"  # diffusion: the noise-schedule config (a checkpoint means nothing without it)
+SAMPLER_KEY = "sampler"  # diffusion: the default sampler config (DDPM, DDIM, DPM-Solver)
+INFERENCE_KEY = "inference"  # diffusion: the algorithm's own inference-guidance config
+CAPABILITIES_KEY = "capabilities"  # guidance: what the critic offers (q, q_grad, v)
+Q_STATS_KEY = "q_stats"  # guidance: Q statistics on its own training data
+
+
+def diffusion_artifact_parts(denoiser: nn.Module, *, schedule: Mapping[str, Any], sampler: Mapping[str, Any],
+                             inference: Mapping[str, Any] | None, normstats: NormStats,
+                             sketch: DatasetSketch | None) -> tuple[dict[str, Any], Architecture, dict[str, Any]]:
+    """Tensors, architecture and details of a ``diffusion`` artifact (the denoiser under ``denoiser/``)."""
+    tensors, arch, details = component_tensors({"denoiser": denoiser}, normstats=normstats, sketch=sketch)
+    details.update({SCHEDULE_KEY: dict(schedule), SAMPLER_KEY: dict(sampler), INFERENCE_KEY: dict(inference or {})})
+    return tensors, arch, details
+
+
+def guidance_artifact_parts(q: nn.Module, v: nn.Module | None = None, *, normstats: NormStats,
+                            sketch: DatasetSketch | None, q_stats: Mapping[str, Any] | None,
+                            differentiable: bool = True) -> tuple[dict[str, Any], Architecture, dict[str, Any]]:
+    """Tensors, architecture and details of a ``guidance`` artifact (``q/`` and optionally ``v/``)."""
+    modules: dict[str, nn.Module] = {"q": q} if v is None else {"q": q, "v": v}
+    tensors, arch, details = component_tensors(modules, normstats=normstats, sketch=sketch)
+    caps = ["q", *(["q_grad"] if differentiable else []), *(["v"] if v is not None else [])]
+    details.update({CAPABILITIES_KEY: sorted(caps), Q_STATS_KEY: dict(q_stats) if q_stats is not None else None})
+    return tensors, arch, details
