@@ -23,6 +23,7 @@ from modhub.diffusion.samplers import (
     solver_indices,
 )
 from modhub.diffusion.schedules import (
+    CleanDiffuserCosineConfig,
     CosineScheduleConfig,
     LinearScheduleConfig,
     VPScheduleConfig,
@@ -55,6 +56,13 @@ def test_linear_and_cosine_schedules() -> None:
     # Nichol: abar_i = f((i+1)/T)/f(0) until the 0.999 clip bites
     f = [math.cos((u + 0.008) / 1.008 * math.pi / 2) ** 2 for u in (0.0, 10 / 50)]
     assert ab[9] == pytest.approx(f[1] / f[0], rel=1e-9)
+
+
+def test_cleandiffuser_cosine_matches_its_reference_numbers() -> None:
+    cd = make_schedule(CleanDiffuserCosineConfig(steps=5))
+    assert cd.alpha_bars_f[0] == pytest.approx(0.99996, abs=1e-5)
+    assert cd.alpha_bars_f[-1] == pytest.approx(7.1e-5, rel=0.02)
+    assert all(0 < b < 1 for b in cd.betas_f)
 
 
 def test_schedule_config_round_trip_and_errors() -> None:

@@ -154,6 +154,8 @@ def sample(
     step), so a seeded generator gives identical actions. ``x_init`` replaces the ``x_T`` draw
     (before ``init_scale``). With ``grad=True`` the result is differentiable in the denoiser's
     parameters through every step; the hook's shift is added as given (a guidance hook detaches).
+    The sampler never changes the model's train/eval mode: put a denoiser with dropout (IDQL's)
+    in ``eval()`` for inference, as IDQL samples with ``training=False``.
     """
     cfg = config or DDPMConfig()
     act_dim = _resolve_act_dim(model, act_dim, x_init)

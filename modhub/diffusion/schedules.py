@@ -23,8 +23,13 @@ itself (DQL, IDQL, EDP: ``"index"``), ``i + 1`` (``"index_plus_one"``, schedules
 ``i·1000/T`` (``"scaled_1000"``, improved-diffusion's ``rescale_timesteps``). A denoiser trained with
 one indexing is wrong under another, which is why the choice lives in the stored config.
 
-CleanDiffuser's continuous-time cosine SDE (the paper's runs) is not a discrete beta schedule and
-is not offered here.
+- ``cd_cosine``: the paper's compatibility setting, CleanDiffuser's ``DiscreteDiffusionSDE`` with
+  its ``cosine`` noise schedule (``utils`` ``cosine_noise_schedule``, ``uniform`` discretisation):
+  step ``i`` sits at continuous time ``t_i = linspace(ε, 1, T)[i]`` (ε = 1e-3, the last clipped
+  to 0.9946), ``√ᾱ_i = cos(π/2·(t_i + s)/(1 + s))/cos(π/2·s/(1 + s))``. T = 5 gives ᾱ from
+  0.99996 to 7.1e-5. The network still receives the integer index. CleanDiffuser's 5-call DDPM
+  ends at step 0 (ᾱ = 0.99996) rather than at a clean action; ours takes the last step to the
+  clean estimate, a difference of √(1 − 0.99996) ≈ 0.006 in noise scale.
 """
 
 from __future__ import annotations
@@ -99,11 +104,30 @@ class CosineScheduleConfig(_ScheduleBase):
         return [min(1 - abar((i + 1) / T) / abar(i / T), self.max_beta) for i in range(T)]
 
 
-ScheduleConfig = Annotated[VPScheduleConfig | LinearScheduleConfig | CosineScheduleConfig, Field(discriminator="name")]
+class CleanDiffuserCosineConfig(_ScheduleBase):
+    """CleanDiffuser's discrete cosine schedule (the paper's runs): ᾱ at uniformly spaced times."""
+
+    name: Literal["cd_cosine"] = "cd_cosine"
+    epsilon: float = Field(1e-3, gt=0, lt=1)
+    s: float = Field(0.008, ge=0)
+    t_max: float = Field(0.9946, gt=0, le=1)
+
+    def betas(self) -> list[float]:
+        T = self.steps
+        ts = [self.epsilon + (1 - self.epsilon) * i / (T - 1) for i in range(T)] if T > 1 else [1.0]
+        ts[-1] = min(ts[-1], self.t_max)
+        norm = math.cos(math.pi / 2 * self.s / (1 + self.s))
+        abar = [(math.cos(math.pi / 2 * (t + self.s) / (1 + self.s)) / norm) ** 2 for t in ts]
+        prev = [1.0, *abar[:-1]]
+        return [1 - a / p for a, p in zip(abar, prev, strict=True)]
+
+
+AnyScheduleConfig = VPScheduleConfig | LinearScheduleConfig | CosineScheduleConfig | CleanDiffuserCosineConfig
+ScheduleConfig = Annotated[AnyScheduleConfig, Field(discriminator="name")]
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(ScheduleConfig)
 
 
-def parse_schedule_config(config: Any) -> VPScheduleConfig | LinearScheduleConfig | CosineScheduleConfig:
+def parse_schedule_config(config: Any) -> AnyScheduleConfig:
     """A typed schedule config from a dict (checkpoint manifest) or an existing config."""
     if isinstance(config, _ScheduleBase):
         return config  # type: ignore[return-value]
