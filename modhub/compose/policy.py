@@ -1,0 +1,295 @@
+"""Compose a diffusion model with one or two guidance modules into a policy, and ask first if it can work.
+
+``compose(diffusion, guidance, settings)`` takes verified artifacts (never the database) and
+returns a :class:`ComposedPolicy`: a numpy callable for the rollout engine that
+
+1. maps raw observations into the diffusion model's normalisation frame,
+2. samples actions with the diffusion model's own schedule and sampler,
+3. steers them with the chosen strategy (``gradient``: the paper's a ← a + λ∇ₐQ/‖∇ₐQ‖ at every
+   denoising step; ``select``: best of N candidates by Q; ``both``; with a second guidance,
+   double guidance), where each critic sees the state in *its own* normalisation frame through
+   a :class:`FramedCritic`, so modules normalised differently still compose correctly.
+
+:func:`check_pair` builds the :class:`~modhub.compose.checks.CompatReport` for the same pairing
+from the two artifacts alone: manifests, the embedded normstats and sketches, and the critic's
+Q-values on the diffusion model's data sketch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+from torch import Tensor
+
+from modhub.artifacts.codecs import (
+    CAPABILITIES_KEY,
+    INFERENCE_KEY,
+    Q_STATS_KEY,
+    SAMPLER_KEY,
+    SCHEDULE_KEY,
+    decode_modules,
+    normstats_from_artifact,
+    sketch_from_artifact,
+)
+from modhub.artifacts.io import Artifact
+from modhub.compose.checks import CompatReport, ComponentFacts, QStats, Thresholds, check_alignment
+from modhub.config import FrozenConfig
+from modhub.data.normstats import NormStats
+from modhub.data.sketch import DatasetSketch
+from modhub.diffusion.samplers import DDPMConfig, parse_sampler_config
+from modhub.diffusion.schedules import NoiseSchedule, make_schedule
+from modhub.errors import ConfigError, ManifestError, ShapeMismatch
+from modhub.guidance.critic import Critic, CriticLike
+from modhub.guidance.inference import (
+    AnyInferenceConfig,
+    DoubleGuidanceConfig,
+    GradientShiftConfig,
+    InferenceStrategy,
+    NoGuidanceConfig,
+    SelectionConfig,
+    build_inference,
+    parse_inference_config,
+)
+
+Mode = Literal["gradient", "select", "both", "none"]
+
+
+class ComposeSettings(FrozenConfig):
+    """Inference settings of a composition (the CLI's ``--mode --lambda --candidates``)."""
+
+    mode: Mode = "gradient"
+    lam: float = Field(0.05, ge=0, description="λ of the gradient shift: the most one step moves an action")
+    candidates: int = Field(16, ge=1, description="candidates per state for selection")
+    selection: Literal["argmax", "softmax"] = "argmax"
+    temperature: float = Field(1.0, gt=0)
+    value: Literal["q", "advantage"] = "q"
+    sampler: dict[str, Any] | None = Field(None, description="override of the diffusion model's stored sampler")
+
+    def inference_config(self, n_guidance: int) -> AnyInferenceConfig:
+        """The :mod:`modhub.guidance.inference` config these settings mean for 0, 1 or 2 critics."""
+        select = SelectionConfig(n_candidates=self.candidates, mode=self.selection, temperature=self.temperature,
+                                 value=self.value)
+        shift = GradientShiftConfig(scale=self.lam)
+        if n_guidance == 0 or self.mode == "none":
+            return NoGuidanceConfig()
+        if n_guidance == 1:
+            return {"gradient": shift, "select": select,
+                    "both": shift.model_copy(update={"select": select})}[self.mode]
+        if n_guidance == 2:
+            if self.mode == "gradient":
+                return DoubleGuidanceConfig(mode="average_shift", shift=shift, select=None)
+            if self.mode == "both":
+                return DoubleGuidanceConfig(mode="shift_select", shift=shift, select=select)
+            raise ConfigError("double guidance needs --mode gradient (averaged shifts) or both (shift by the first "
+                              "guidance, select by the second); 'select' uses one critic")
+        raise ConfigError(f"a composition takes one or two guidance modules, got {n_guidance}")
+
+
+class FramedCritic(torch.nn.Module):
+    """A critic that receives states in the diffusion model's frame and evaluates them in its own.
+
+    ``s_critic = norm_g(denorm_d(s))``, an affine map folded into one scale and shift. Actions
+    are shared raw (the hard checks require equal action bounds).
+    """
+
+    def __init__(self, critic: Critic, own: NormStats, outer: NormStats) -> None:
+        super().__init__()
+        self.critic = critic
+        scale = outer.obs_std.astype(np.float64) / own.obs_std
+        shift = (outer.obs_mean.astype(np.float64) - own.obs_mean) / own.obs_std
+        self.identity = bool(np.allclose(scale, 1.0) and np.allclose(shift, 0.0))
+        self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32))
+        self.register_buffer("shift", torch.as_tensor(shift, dtype=torch.float32))
+
+    @property
+    def capabilities(self) -> frozenset[str]:
+        return self.critic.capabilities
+
+    def _s(self, state: Tensor) -> Tensor:
+        return state if self.identity else state * self.scale + self.shift
+
+    def q(self, state: Tensor, action: Tensor) -> Tensor:
+        return self.critic.q(self._s(state), action)
+
+    def q_min(self, state: Tensor, action: Tensor) -> Tensor:
+        return self.critic.q_min(self._s(state), action)
+
+    def v(self, state: Tensor) -> Tensor:
+        return self.critic.v(self._s(state))
+
+    def forward(self, state: Tensor, action: Tensor) -> Tensor:
+        return self.q(state, action)
+
+
+@dataclass
+class DiffusionParts:
+    denoiser: torch.nn.Module
+    schedule: NoiseSchedule
+    sampler: Any
+    inference: AnyInferenceConfig | None
+    normstats: NormStats
+    act_dim: int
+
+
+@dataclass
+class GuidanceParts:
+    critic: Critic
+    normstats: NormStats
+
+
+def _details(art: Artifact, key: str) -> Any:
+    if key not in art.manifest.details:
+        raise ManifestError(f"{art.manifest.kind} artifact {art.sha256[:12]} has no details.{key}; it was not written "
+                            "by modhub's training")
+    return art.manifest.details[key]
+
+
+def load_diffusion(art: Artifact) -> DiffusionParts:
+    """Denoiser, schedule, sampler, native inference rule and normalisation of a diffusion artifact."""
+    if art.manifest.kind != "diffusion":
+        raise ConfigError(f"expected a diffusion artifact, got a {art.manifest.kind} artifact ({art.sha256[:12]})")
+    denoiser = decode_modules(art, ("denoiser",))["denoiser"]
+    inference = art.manifest.details.get(INFERENCE_KEY) or None
+    act_dim = art.manifest.act_dim
+    if act_dim is None:
+        raise ManifestError(f"diffusion artifact {art.sha256[:12]} records no act_dim")
+    return DiffusionParts(denoiser=denoiser, schedule=make_schedule(_details(art, SCHEDULE_KEY)),
+                          sampler=parse_sampler_config(art.manifest.details.get(SAMPLER_KEY) or DDPMConfig()),
+                          inference=parse_inference_config(inference) if inference else None,
+                          normstats=normstats_from_artifact(art), act_dim=act_dim)
+
+
+def load_guidance(art: Artifact) -> GuidanceParts:
+    """The critic (twin Q, plus V when present) and normalisation of a guidance artifact."""
+    if art.manifest.kind != "guidance":
+        raise ConfigError(f"expected a guidance artifact, got a {art.manifest.kind} artifact ({art.sha256[:12]})")
+    arch = art.manifest.architecture
+    names = tuple((arch.config.get("modules") or {}) if arch else ())
+    modules = decode_modules(art, tuple(n for n in ("q", "v") if n in names))
+    if "q" not in modules:
+        raise ManifestError(f"guidance artifact {art.sha256[:12]} has no 'q' module")
+    caps = set(art.manifest.details.get(CAPABILITIES_KEY) or ["q", "q_grad"])
+    critic = Critic(modules["q"], modules.get("v"), differentiable="q_grad" in caps)
+    for p in critic.parameters():
+        p.requires_grad_(False)
+    return GuidanceParts(critic=critic.eval(), normstats=normstats_from_artifact(art))
+
+
+class ComposedPolicy:
+    """A diffusion model plus inference guidance as a numpy policy for :mod:`modhub.eval`.
+
+    Randomness comes from one ``torch.Generator`` seeded at construction (and re-seeded by
+    :meth:`reset`), so the same seed gives the same actions for the same observations.
+    """
+
+    def __init__(self, diffusion: DiffusionParts, strategy: InferenceStrategy, critics: Sequence[CriticLike], *,
+                 seed: int = 0, sampler: Any = None) -> None:
+        self.diffusion = diffusion
+        self.strategy = strategy
+        self.critics = list(critics)
+        self.sampler = parse_sampler_config(sampler) if sampler is not None else diffusion.sampler
+        self.generator = torch.Generator().manual_seed(seed)
+        strategy._check(self.critics)
+
+    def reset(self, seed: int) -> None:
+        self.generator.manual_seed(seed)
+
+    def act_tensor(self, obs: Tensor) -> Tensor:
+        """Raw observations ``(B, obs_dim)`` -> actions ``(B, act_dim)``."""
+        state = self.diffusion.normstats.normalize_obs(obs.to(torch.float32))
+        with torch.no_grad():
+            return self.strategy.act(self.diffusion.denoiser, state, self.diffusion.schedule, self.critics,
+                                     generator=self.generator, sampler=self.sampler, act_dim=self.diffusion.act_dim)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
+        if x.dim() != 2 or x.shape[1] != self.diffusion.normstats.obs_dim:
+            raise ShapeMismatch(f"composed policy: observations must be (B, {self.diffusion.normstats.obs_dim}); "
+                                f"got {tuple(x.shape)}")
+        return self.act_tensor(x).numpy()
+
+
+def compose(diffusion: Artifact, guidance: Sequence[Artifact] = (), settings: ComposeSettings | None = None, *,
+            seed: int = 0, native: bool = False) -> ComposedPolicy:
+    """Build the policy. ``native=True`` uses the diffusion model's own stored inference rule."""
+    settings = settings or ComposeSettings()
+    parts = load_diffusion(diffusion)
+    critics = [FramedCritic(g.critic, g.normstats, parts.normstats) for g in map(load_guidance, guidance)]
+    if native and parts.inference is not None:
+        config: AnyInferenceConfig = parts.inference
+    else:
+        config = settings.inference_config(len(critics))
+    return ComposedPolicy(parts, build_inference(config), critics, seed=seed, sampler=settings.sampler)
+
+
+def requirements(settings: ComposeSettings, n_guidance: int) -> list[frozenset[str]]:
+    """What each guidance slot must offer under these settings (for the composer's interface check)."""
+    return list(build_inference(settings.inference_config(n_guidance)).requires)
+
+
+# ---------------------------------------------------------------------------------------------- checks
+def facts_of(art: Artifact, ref: str) -> ComponentFacts:
+    """The composer's view of one artifact, from its manifest alone."""
+    m = art.manifest
+    missing = [f for f in ("env_id", "obs_dim", "act_dim", "action_low", "action_high") if getattr(m, f) is None]
+    if missing:
+        raise ManifestError(f"{ref}: manifest lacks {', '.join(missing)}; the composer cannot check it")
+    q_stats = m.details.get(Q_STATS_KEY)
+    return ComponentFacts(
+        ref=ref, sha256=art.sha256, kind=m.kind, env_id=m.env_id or "", obs_dim=m.obs_dim or 0, act_dim=m.act_dim or 0,
+        action_low=tuple(m.action_low or ()), action_high=tuple(m.action_high or ()),
+        dataset_digest=m.dataset_digest, normstats_digest=m.normstats_digest,
+        capabilities=frozenset(m.details.get(CAPABILITIES_KEY) or ()),
+        schedule=m.details.get(SCHEDULE_KEY), q_stats=QStats.model_validate(q_stats) if q_stats else None,
+    )
+
+
+def _sketch_or_none(art: Artifact) -> DatasetSketch | None:
+    try:
+        return sketch_from_artifact(art)
+    except ManifestError:
+        return None
+
+
+def q_on_sketch(critic: CriticLike, normstats: NormStats, sketch: DatasetSketch) -> np.ndarray:
+    """The critic's min-Q on a sketch's raw (s, a) pairs, states mapped into the critic's frame."""
+    s = normstats.normalize_obs(torch.from_numpy(np.array(sketch.obs, dtype=np.float32)))
+    a = torch.from_numpy(np.array(sketch.act, dtype=np.float32))
+    with torch.no_grad():
+        return critic.q_min(s, a).numpy().astype(np.float64)
+
+
+def check_pair(guidance: Artifact, diffusion: Artifact | Any, *, guidance_ref: str, diffusion_ref: str,
+               settings: ComposeSettings | None = None, slot: int = 0, n_guidance: int = 1,
+               diffusion_normstats: NormStats | None = None, thresholds: Thresholds | None = None) -> CompatReport:
+    """The compatibility report of one guidance with one diffusion artifact (or a dataset artifact).
+
+    A ``dataset`` artifact may stand in for the diffusion side: that is the check a frozen-guidance
+    training run makes against its training data before the first step.
+    """
+    settings = settings or ComposeSettings()
+    g_facts = facts_of(guidance, guidance_ref)
+    d_facts = facts_of(diffusion, diffusion_ref)
+    if diffusion.manifest.kind == "dataset":
+        # a dataset has no schedule; the check is about data, so treat the schedule as given
+        d_facts = d_facts.model_copy(update={"schedule": {"name": "n/a (dataset)", "num_steps": 1}})
+    g_norm = normstats_from_artifact(guidance)
+    d_norm = diffusion_normstats
+    if d_norm is None:
+        try:
+            d_norm = normstats_from_artifact(diffusion)
+        except ManifestError:
+            d_norm = None
+    g_sketch, d_sketch = _sketch_or_none(guidance), _sketch_or_none(diffusion)
+    q_other = None
+    if d_sketch is not None and g_facts.obs_dim == d_facts.obs_dim and g_facts.act_dim == d_facts.act_dim:
+        q_other = q_on_sketch(load_guidance(guidance).critic, g_norm, d_sketch)
+    req = requirements(settings, n_guidance)
+    return check_alignment(g_facts, d_facts, requires=req[slot] if slot < len(req) else frozenset(),
+                           guidance_normstats=g_norm, diffusion_normstats=d_norm, guidance_sketch=g_sketch,
+                           diffusion_sketch=d_sketch, q_on_diffusion_data=q_other, thresholds=thresholds)
