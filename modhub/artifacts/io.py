@@ -32,6 +32,7 @@ from modhub.artifacts.safefile import (
     parse_header,
     read_file_bytes,
     read_header_hashed,
+    read_stream_header_hashed,
     write_stream,
 )
 from modhub.errors import ArtifactCorrupt, ManifestError
@@ -126,6 +127,18 @@ def read_header(path: str | os.PathLike[str], expected_sha256: str | None = None
     src = source or str(p)
     header, sha, size = _hashed_header(p, expected_sha256, src)
     return ArtifactHeader(manifest=manifest_from_metadata(header.metadata, src), sha256=sha, size=size,
+                          tensors=header.tensors)
+
+
+def read_header_stream(f: IO[bytes], size: int, *, source: str) -> ArtifactHeader:
+    """:func:`read_header` for an open stream of ``size`` bytes, read once to the end.
+
+    For checking an artifact that is not a file yet (a bundle member) before anything is written.
+    The hash is only known at the end, so the caller compares it with the one it expects; the
+    header is parsed from the first bytes, which are never interpreted beyond JSON.
+    """
+    header, sha, n = read_stream_header_hashed(f, size, source)
+    return ArtifactHeader(manifest=manifest_from_metadata(header.metadata, source), sha256=sha, size=n,
                           tensors=header.tensors)
 
 

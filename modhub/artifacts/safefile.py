@@ -71,8 +71,14 @@ class Header:
 
 
 def sniff(prefix: bytes, source: str) -> None:
-    """Refuse well-known non-safetensors formats by their magic bytes, before any parsing."""
-    if prefix[:1] == b"\x80" and len(prefix) > 1 and prefix[1] <= 5:
+    """Refuse well-known non-safetensors formats by their magic bytes, before any parsing.
+
+    Give at least the first 9 bytes when the file has them. A pickle starts ``\x80 <protocol 0-5>``,
+    but so does a valid safetensors file whose header length is 128, 384, 640 ... 1408 bytes (the
+    length is little-endian: 128 = ``80 00 ...``, 384 = ``80 01 ...``); byte 8, the first header
+    byte, tells them apart: ``{`` is the JSON header, never a pickle opcode after a protocol byte.
+    """
+    if (prefix[:1] == b"\x80" and len(prefix) > 1 and prefix[1] <= 5) and prefix[8:9] != b"{":
         raise UnsafeFormat(f"{source} is a Python pickle stream, not safetensors; modhub never unpickles "
                            "(convert the weights to safetensors with code you trust)")
     if prefix[:4] == b"PK\x03\x04":
@@ -91,7 +97,7 @@ def parse_header(raw: bytes, file_size: int, source: str) -> Header:
     truncated. Every structural rule of the format is checked here, so a file that passes can
     be sliced into tensors without further checks.
     """
-    sniff(raw[:8], source)
+    sniff(raw[:9], source)
     if file_size < 8 or len(raw) < 8:
         raise ArtifactCorrupt(f"{source} is truncated or empty ({file_size} bytes): not a safetensors file")
     (n,) = struct.unpack("<Q", raw[:8])
@@ -178,25 +184,36 @@ def hash_file(path: Path) -> tuple[str, int]:
 def read_header_hashed(path: Path, source: str | None = None) -> tuple[Header, str, int]:
     """Parse the header and hash the whole file in one streaming pass (tensors never loaded)."""
     src = source or str(path)
-    h = hashlib.sha256()
     try:
         f = open(path, "rb")  # noqa: SIM115 - closed below, on every path
     except FileNotFoundError:
         raise ArtifactCorrupt(f"{src} does not exist") from None
     with f:
-        size = os.fstat(f.fileno()).st_size
-        head = f.read(8)
-        h.update(head)
-        sniff(head, src)
-        if len(head) == 8:
-            (n,) = struct.unpack("<Q", head)
-            if 2 <= n <= MAX_HEADER:
-                rest = f.read(n)
-                h.update(rest)
-                head += rest
-        header = parse_header(head, size, src)
-        while chunk := f.read(CHUNK):
-            h.update(chunk)
+        return read_stream_header_hashed(f, os.fstat(f.fileno()).st_size, src)
+
+
+def read_stream_header_hashed(f: IO[bytes], size: int, source: str) -> tuple[Header, str, int]:
+    """:func:`read_header_hashed` for an open stream of ``size`` bytes (e.g. a bundle's tar member).
+
+    Reads to the end: the sha256 covers every byte, and a stream longer or shorter than ``size``
+    is reported as truncated or trailing bytes.
+    """
+    h = hashlib.sha256()
+    head = f.read(8)
+    h.update(head)
+    if len(head) == 8:
+        (n,) = struct.unpack("<Q", head)
+        if 2 <= n <= MAX_HEADER:
+            rest = f.read(n)
+            h.update(rest)
+            head += rest
+    header = parse_header(head, size, source)  # sniffs the first 9 bytes before parsing anything
+    read = len(head)
+    while chunk := f.read(CHUNK):
+        h.update(chunk)
+        read += len(chunk)
+    if read != size:
+        raise ArtifactCorrupt(f"{source} is {read} bytes long, {size} were expected (truncated or changed while read)")
     return header, h.hexdigest(), size
 
 
@@ -253,13 +270,18 @@ def _as_numpy(name: str, value: Any) -> tuple[str, np.ndarray]:
             raise UnsafeFormat(f"tensor {name!r} is a {type(value).__name__}; expected a torch.Tensor or numpy array")
         t = value.detach().cpu().contiguous()
         if t.dtype == torch.bfloat16:
-            return "BF16", np.ascontiguousarray(t.view(torch.int16).numpy()).astype("<i2", copy=False)
+            return "BF16", _c_order(t.view(torch.int16).numpy()).astype("<i2", copy=False)
         arr = t.numpy()
         st = _NP_TO_ST.get(arr.dtype.name)
         if st is None:
             raise UnsafeFormat(f"tensor {name!r} has dtype {t.dtype}, which safetensors cannot store")
-    arr = np.ascontiguousarray(arr)
-    return st, arr.astype(_DTYPES[st], copy=False)
+    return st, _c_order(arr).astype(_DTYPES[st], copy=False)
+
+
+def _c_order(arr: np.ndarray) -> np.ndarray:
+    """C-contiguous, same shape. Not ``np.ascontiguousarray``: it returns ndim >= 1, so a scalar
+    (shape ``()``, e.g. a step counter or a temperature) would come back as shape ``[1]``."""
+    return arr if arr.flags.c_contiguous else np.array(arr, order="C", copy=True)
 
 
 def build_header(tensors: Mapping[str, Any], metadata: Mapping[str, str]) -> tuple[bytes, list[np.ndarray]]:

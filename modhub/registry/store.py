@@ -40,6 +40,7 @@ from modhub.artifacts import (
     Manifest,
     read_artifact,
     read_header,
+    read_header_stream,
     read_safetensors,
     write_artifact_stream,
 )
@@ -631,8 +632,10 @@ class Registry:
             if not self.blobs.exists(v.sha256):
                 return VerifyReport(checked=1, dangling=(v.ref,))
             problem = self._check_blob(v)
-            probs = (VerifyProblem(ref=v.ref, path=str(self.blobs.path_for(v.sha256)), problem=problem),)
-            return VerifyReport(checked=1, problems=probs if problem else ())
+            if problem is None:
+                return VerifyReport(checked=1)
+            return VerifyReport(checked=1, problems=(VerifyProblem(ref=v.ref, path=str(self.blobs.path_for(v.sha256)),
+                                                                   problem=problem),))
         versions = self.ls(include_deleted=True)
         known = {v.sha256 for v in versions}
         problems: list[VerifyProblem] = []
@@ -755,7 +758,12 @@ class Registry:
         return ExportReport(path=dest, versions=tuple(chosen.values()), size=dest.stat().st_size)
 
     def import_bundle(self, path: str | os.PathLike[str]) -> list[ArtifactVersion]:
-        """Import a bundle: every blob is re-hashed and its header checked before any row is written.
+        """Import a bundle all or nothing: every entry is checked before anything is written.
+
+        Phase 1 reads each blob from the tar (nothing written): its sha256 must match the index,
+        its header must parse and agree with the index entry, its lineage must be in resolved form.
+        Phase 2 stages the blobs (hash-checked again) and then writes every row in one transaction,
+        so a damaged later entry can no longer leave the earlier ones imported.
 
         Version numbers are hub-local: an imported version gets the next free number for its
         name unless identical content is already there (then ``existed`` is True). Lineage edges
@@ -769,37 +777,63 @@ class Registry:
         except tarfile.TarError:
             raise UnsafeFormat(f"{p} is not a modhub bundle (expected an uncompressed tar from `modhub export`)") \
                 from None
-        results: list[ArtifactVersion] = []
         with tar:
-            entries = _read_index(tar, p)
-            for entry in _parents_first(entries):
-                sha = entry["sha256"]
-                member = _member(tar, f"blobs/{sha}", p)
-                src = tar.extractfile(member)
+            checked = [_check_bundle_entry(tar, p, entry) for entry in _parents_first(_read_index(tar, p))]
+            for c in checked:
+                src = tar.extractfile(c.member)
                 assert src is not None
                 with src:
                     try:
-                        self.blobs.put_stream(src, expected_sha256=sha)
+                        self.blobs.put_stream(src, expected_sha256=c.sha256)
                     except ArtifactCorrupt as exc:
-                        raise ArtifactCorrupt(f"{p}: blob {sha} is corrupt ({exc}); nothing more was imported") \
-                            from None
-                head = read_header(self.blobs.path_for(sha), expected_sha256=sha, source=f"{p}:blobs/{sha}")
-                declared = Manifest.parse(entry["manifest"], source=f"{p} index entry for {sha}")
-                if head.manifest != declared or head.manifest.kind != entry["kind"]:
-                    raise ArtifactCorrupt(f"{p}: the index entry for {entry['kind']}/{entry['name']} disagrees with "
-                                          f"the header of blob {sha}; nothing more was imported")
-                parents = []
-                for e in entry["lineage"]:
-                    pref = parse_ref(e["parent_ref"])
-                    if pref.kind is None or pref.version is None:
-                        raise ManifestError(f"{p}: lineage parent {e['parent_ref']!r} is not in resolved form")
-                    parents.append(_Parent(relation=e["relation"], attrs=dict(e.get("attrs") or {}), kind=pref.kind,
-                                           name=pref.name, version=pref.version, sha256=e["parent_sha256"]))
-                kind, name, manifest, size = entry["kind"], entry["name"], head.manifest, head.size
-                results.append(self.db.write(
-                    lambda s, k=kind, n=name, m=manifest, z=size, sh=sha, ps=parents:
-                    self._insert(s, k, n, sh, z, m, ps, None)))
-        return results
+                        raise ArtifactCorrupt(f"{p}: blob {c.sha256} changed while importing ({exc}); nothing was "
+                                              "imported") from None
+        return self.db.write(lambda s: [self._insert(s, c.kind, c.name, c.sha256, c.size, c.manifest, c.parents, None)
+                                        for c in checked])
+
+
+@dataclass(frozen=True)
+class _BundleEntry:
+    """One bundle entry after every check, ready to write."""
+
+    kind: str
+    name: str
+    sha256: str
+    size: int
+    manifest: Manifest
+    parents: tuple[_Parent, ...]
+    member: tarfile.TarInfo
+
+
+def _check_bundle_entry(tar: tarfile.TarFile, p: Path, entry: dict[str, Any]) -> _BundleEntry:
+    """Check one entry without writing anything: blob hash, header vs index, lineage form."""
+    sha = entry["sha256"]
+    member = _member(tar, f"blobs/{sha}", p)
+    src = tar.extractfile(member)
+    assert src is not None
+    where = f"{p}:blobs/{sha}"
+    with src:
+        head = read_header_stream(src, member.size, source=where)
+    if head.sha256 != sha:
+        raise ArtifactCorrupt(f"{where} is corrupt: it hashes to {head.sha256}; nothing was imported")
+    declared = Manifest.parse(entry["manifest"], source=f"{p} index entry for {sha}")
+    if head.manifest != declared or head.manifest.kind != entry["kind"]:
+        raise ArtifactCorrupt(f"{p}: the index entry for {entry['kind']}/{entry['name']} disagrees with "
+                              f"the header of blob {sha}; nothing was imported")
+    parents = []
+    for e in entry["lineage"]:
+        if not isinstance(e, dict) or not isinstance(e.get("parent_ref"), str) or e.get("relation") not in RELATIONS \
+                or not _HEX64.fullmatch(str(e.get("parent_sha256", ""))):
+            raise ManifestError(f"{p}: malformed lineage of {entry['kind']}/{entry['name']}: {str(e)[:200]}; "
+                                "nothing was imported")
+        pref = parse_ref(e["parent_ref"])
+        if pref.kind is None or pref.version is None:
+            raise ManifestError(f"{p}: lineage parent {e['parent_ref']!r} is not in resolved form; "
+                                "nothing was imported")
+        parents.append(_Parent(relation=e["relation"], attrs=dict(e.get("attrs") or {}), kind=pref.kind,
+                               name=pref.name, version=pref.version, sha256=e["parent_sha256"]))
+    return _BundleEntry(kind=entry["kind"], name=entry["name"], sha256=sha, size=head.size, manifest=head.manifest,
+                        parents=tuple(parents), member=member)
 
 
 def _tarinfo(name: str, size: int) -> tarfile.TarInfo:
