@@ -36,6 +36,7 @@ from modhub.compose.distances import coverage, frechet_from_moments, mmd_rbf
 from modhub.config import FrozenConfig
 from modhub.data.normstats import NormStats
 from modhub.data.sketch import DatasetSketch
+from modhub.errors import ShapeMismatch
 
 #: Bumped whenever a check, a metric or a default threshold changes: stored reports are keyed
 #: by (guidance sha256, diffusion sha256, checker version), so a new version recomputes.
@@ -257,6 +258,26 @@ def _subsample(x: np.ndarray, n: int) -> np.ndarray:
     return x[idx]
 
 
+def distribution_metrics(g_sketch: DatasetSketch, d_sketch: DatasetSketch, *, max_points: int = 2000,
+                         coverage_quantile: float = 0.95) -> dict[str, float]:
+    """Fréchet per dimension, MMD² and coverage of ``d_sketch`` by ``g_sketch``, in the guidance frame.
+
+    The Fréchet distance uses the sketches' *full-data* moments (exact); MMD and coverage use the
+    subsamples (at most ``max_points`` each, taken evenly so the result is deterministic).
+    """
+    if (g_sketch.obs_dim, g_sketch.act_dim) != (d_sketch.obs_dim, d_sketch.act_dim):
+        raise ShapeMismatch(f"sketches have different dims: ({g_sketch.obs_dim}, {g_sketch.act_dim}) vs "
+                            f"({d_sketch.obs_dim}, {d_sketch.act_dim})")
+    shift, scale = guidance_frame(g_sketch)
+    gx = (_subsample(g_sketch.pairs(), max_points) - shift) / scale
+    dx = (_subsample(d_sketch.pairs(), max_points) - shift) / scale
+    g_mu, d_mu = (g_sketch.mean - shift) / scale, (d_sketch.mean - shift) / scale
+    g_cov, d_cov = g_sketch.cov / np.outer(scale, scale), d_sketch.cov / np.outer(scale, scale)
+    share, radius = coverage(dx, gx, quantile=coverage_quantile)
+    return {"frechet_per_dim": frechet_from_moments(g_mu, g_cov, d_mu, d_cov) / gx.shape[1], "mmd": mmd_rbf(gx, dx),
+            "coverage": share, "coverage_radius": radius}
+
+
 def _distribution_checks(g: ComponentFacts, d: ComponentFacts, gs: DatasetSketch | None, ds: DatasetSketch | None,
                          th: Thresholds) -> list[Check]:
     if g.dataset_digest is not None and g.dataset_digest == d.dataset_digest:
@@ -268,16 +289,8 @@ def _distribution_checks(g: ComponentFacts, d: ComponentFacts, gs: DatasetSketch
     if (gs.obs_dim, gs.act_dim) != (ds.obs_dim, ds.act_dim):
         return [Check(name="coverage", status=Status.SKIP, value=None, threshold="same dims",
                       reason="dimensions differ (see obs_dim/act_dim)")]
-    shift, scale = guidance_frame(gs)
-    gx = (_subsample(gs.pairs(), th.max_points) - shift) / scale
-    dx = (_subsample(ds.pairs(), th.max_points) - shift) / scale
-    dim = gx.shape[1]
-    # Fréchet distance from the *full-data* moments, exact, in the guidance frame
-    g_mu, d_mu = (gs.mean - shift) / scale, (ds.mean - shift) / scale
-    g_cov, d_cov = gs.cov / np.outer(scale, scale), ds.cov / np.outer(scale, scale)
-    fd = frechet_from_moments(g_mu, g_cov, d_mu, d_cov) / dim
-    mmd = mmd_rbf(gx, dx)
-    cov_share, radius = coverage(dx, gx, quantile=th.coverage_quantile)
+    m = distribution_metrics(gs, ds, max_points=th.max_points, coverage_quantile=th.coverage_quantile)
+    fd, mmd, cov_share, radius = m["frechet_per_dim"], m["mmd"], m["coverage"], m["coverage_radius"]
     out = [
         Check(name="frechet_per_dim", status=Status.WARN if fd > th.frechet_per_dim_warn else Status.PASS, value=fd,
               threshold=f"<= {th.frechet_per_dim_warn:g}",
