@@ -26,6 +26,7 @@ from modhub.errors import (
     UnsafeFormat,
 )
 from modhub.hub import Hub
+from modhub.registry.db import head_revision
 
 
 def _writable(p: Path) -> None:
@@ -273,14 +274,15 @@ def test_old_schema_says_run_db_upgrade(tmp_path: Path) -> None:
     h.push("guidance", "iql", toy(seed=1))
     h.close()
     con = sqlite3.connect(home / "registry.db")
-    con.execute("DROP TABLE alias_events")
+    for table in ("alias_events", "compat_reports", "eval_results"):  # the tables of revisions after 0001
+        con.execute(f"DROP TABLE {table}")
     con.execute("UPDATE modhub_alembic_version SET version_num = '0001'")
     con.commit()
     con.close()
     h = Hub(home=home)
     with pytest.raises(SchemaOutdated, match="run `modhub db upgrade`"):
         h.resolve("iql")
-    assert h.db_upgrade() == ("0001", "0002")
+    assert h.db_upgrade() == ("0001", head_revision())
     assert h.resolve("iql").version == 1
     h.close()
     con = sqlite3.connect(home / "registry.db")

@@ -16,6 +16,7 @@ from typing import Any
 
 from modhub.artifacts import Artifact, ArtifactHeader, Manifest
 from modhub.errors import ConfigError
+from modhub.hub.compose import ComposeHubMixin
 from modhub.registry import (
     ArtifactDetails,
     ArtifactVersion,
@@ -34,7 +35,7 @@ Source = str | os.PathLike[str] | tuple[Mapping[str, Any], Manifest] | Artifact
 __all__ = ["Hub", "Source"]
 
 
-class Hub:
+class Hub(ComposeHubMixin):
     """A modhub hub: versioned, verified artifacts with aliases and lineage.
 
     ``Hub(home=None, db_url=None)``; nothing is opened until the first call, and a brand-new

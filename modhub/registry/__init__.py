@@ -14,6 +14,7 @@ from modhub.registry.entities import (
     VerifyReport,
 )
 from modhub.registry.refs import Ref, format_ref, parse_ref, validate_alias
+from modhub.registry.results import CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
 from modhub.registry.store import LineageSpec, Registry
 
 __all__ = [
@@ -21,12 +22,17 @@ __all__ = [
     "AliasChange",
     "ArtifactDetails",
     "ArtifactVersion",
+    "CompatQuestion",
+    "EvalQuestion",
     "ExportReport",
     "GcReport",
     "LineageEntry",
     "LineageSpec",
     "Ref",
     "Registry",
+    "ResultStore",
+    "StoredCompat",
+    "StoredEval",
     "VerifyProblem",
     "VerifyReport",
     "format_ref",

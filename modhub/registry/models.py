@@ -17,6 +17,7 @@ from sqlalchemy import (
     BigInteger,
     CheckConstraint,
     DateTime,
+    Float,
     ForeignKey,
     Index,
     Integer,
@@ -143,6 +144,78 @@ class AliasEvent(Base):
     old_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
     new_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
     at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class CompatReportRow(Base):
+    """A stored compatibility report: the composer's answer for one (guidance bytes, diffusion
+    bytes, checker version, strategy requirements) question, so it is never computed twice.
+
+    ``requires`` is the only part of the inference settings a report depends on (which critic
+    capabilities the strategy needs from this guidance, e.g. ``q_grad``); λ or the candidate count
+    do not change the answer, so they are not part of the key.
+    """
+
+    __tablename__ = "compat_reports"
+    __table_args__ = (
+        UniqueConstraint("guidance_sha256", "diffusion_sha256", "checker_version", "requires",
+                         name="uq_compat_reports_question"),
+        Index("ix_compat_reports_verdict", "verdict"),
+        Index("ix_compat_reports_diffusion_sha256", "diffusion_sha256"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    guidance_sha256: Mapped[str] = mapped_column(String(64), info=PINS_BLOB)
+    diffusion_sha256: Mapped[str] = mapped_column(String(64), info=PINS_BLOB)
+    checker_version: Mapped[str] = mapped_column(String(64))
+    requires: Mapped[str] = mapped_column(String(200))
+    verdict: Mapped[str] = mapped_column(String(8))
+    guidance_ref: Mapped[str] = mapped_column(String(200))
+    diffusion_ref: Mapped[str] = mapped_column(String(200))
+    report_json: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class EvalResultRow(Base):
+    """A stored evaluation, keyed by ``eval_key``: the digest of the resolved composition (the
+    bytes of every part plus the inference config actually used), the environment record
+    (id, kwargs, gymnasium and MuJoCo versions), the seeds, the episode count and the number of
+    vector environments (a composed policy batches its noise, so that changes the episodes)."""
+
+    __tablename__ = "eval_results"
+    __table_args__ = (
+        UniqueConstraint("eval_key", name="uq_eval_results_eval_key"),
+        Index("ix_eval_results_composition_key", "composition_key"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    eval_key: Mapped[str] = mapped_column(String(64))
+    composition_key: Mapped[str] = mapped_column(String(64))
+    policy_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True, info=PINS_BLOB)
+    diffusion_sha256: Mapped[str] = mapped_column(String(64), info=PINS_BLOB)
+    guidance_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True, info=PINS_BLOB)
+    guidance2_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True, info=PINS_BLOB)
+    settings_digest: Mapped[str] = mapped_column(String(64))
+    policy_ref: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    diffusion_ref: Mapped[str] = mapped_column(String(200))
+    guidance_ref: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    guidance2_ref: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    composition_json: Mapped[str] = mapped_column(Text)
+    env_id: Mapped[str] = mapped_column(String(200))
+    env_version: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    env_digest: Mapped[str] = mapped_column(String(64))
+    seed: Mapped[int] = mapped_column(BigInteger)
+    seeds_json: Mapped[str] = mapped_column(Text)
+    episodes: Mapped[int] = mapped_column(Integer)
+    num_envs: Mapped[int] = mapped_column(Integer)
+    normalized_mean: Mapped[float | None] = mapped_column(Float, nullable=True)
+    normalized_std: Mapped[float | None] = mapped_column(Float, nullable=True)
+    normalized_ci_low: Mapped[float | None] = mapped_column(Float, nullable=True)
+    normalized_ci_high: Mapped[float | None] = mapped_column(Float, nullable=True)
+    return_mean: Mapped[float] = mapped_column(Float)
+    return_std: Mapped[float] = mapped_column(Float)
+    returns_json: Mapped[str] = mapped_column(Text)
+    result_json: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
 def pinning_columns() -> list[Any]:

@@ -1,0 +1,574 @@
+"""The hub's composer side: stored compatibility reports, ``policy`` artifacts, stored evaluations.
+
+The pure parts live below: :mod:`modhub.compose` answers "can this guidance steer this diffusion
+model?" and builds the policy, :mod:`modhub.eval` rolls it out, :mod:`modhub.registry.results`
+stores the answers. This mixin joins them with refs:
+
+* :meth:`compat` resolves both refs to their bytes and asks the store first; a report is computed
+  once per (guidance sha256, diffusion sha256, checker version, critic capabilities required).
+* :meth:`compose` refuses a FAIL unless ``force`` and registers a ``policy`` artifact: no tensors,
+  a manifest whose ``details.composition`` holds the resolved parts, the settings, the reports,
+  the verdict and ``forced``; ``composed_of`` lineage to each part. Identical compositions are
+  identical bytes, so composing twice returns the same version.
+* :meth:`evaluate` keys a stored result by what actually runs (each part's sha256 and the inference
+  config of the built policy), the environment record and the seeds; asking again returns it.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from modhub.artifacts import Artifact, Manifest
+from modhub.compose.checks import CHECKER_VERSION, CompatReport, Status, verdict_of
+from modhub.compose.policy import ComposedPolicy, ComposeSettings, check_pair, compose, requirements
+from modhub.config import FrozenConfig, canonical_digest
+from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, MissingDependency
+from modhub.eval.envs import EnvSpec, env_spec
+from modhub.eval.evaluate import EvalResult
+from modhub.eval.video import VideoResult
+from modhub.registry import ArtifactVersion, CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
+
+if TYPE_CHECKING:
+    from modhub.registry import Registry
+
+#: ``details`` key of a ``policy`` artifact's manifest holding its composition record.
+COMPOSITION_KEY = "composition"
+COMPOSITION_FORMAT = 1
+#: ``details`` key where training records its learning curve (``modhub.training.run``).
+CURVE_KEY = "curve"
+
+
+class PartRef(FrozenConfig):
+    """One part of a composition in resolved form."""
+
+    kind: str
+    name: str
+    version: int
+    sha256: str
+
+    @classmethod
+    def of(cls, v: ArtifactVersion) -> PartRef:
+        return cls(kind=v.kind, name=v.name, version=v.version, sha256=v.sha256)
+
+    @property
+    def ref(self) -> str:
+        return f"{self.kind}/{self.name}:v{self.version}"
+
+    @property
+    def pinned(self) -> str:
+        return f"{self.ref}@sha256:{self.sha256}"
+
+
+class CompatRecord(FrozenConfig):
+    """A stored report with its storage facts (``computed``: this call computed it)."""
+
+    report: CompatReport
+    requires: tuple[str, ...]
+    created_at: datetime
+    computed: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return {**self.report.model_dump(mode="json"), "requires": list(self.requires),
+                "created_at": self.created_at.isoformat(), "computed": self.computed}
+
+
+class CompatMatrix(FrozenConfig):
+    """Verdicts of every guidance (rows) against every diffusion model (columns)."""
+
+    guidance: tuple[str, ...]
+    diffusion: tuple[str, ...]
+    verdicts: dict[str, dict[str, str]]
+    computed: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+
+class EvalRecord(FrozenConfig):
+    """A stored evaluation of one composition (``reused``: answered from the store, not rolled out)."""
+
+    target: str
+    eval_key: str
+    composition_key: str
+    composition: dict[str, Any]
+    policy_ref: str | None
+    diffusion_ref: str
+    guidance_ref: str | None
+    guidance2_ref: str | None
+    env_id: str
+    env_version: str | None
+    seed: int
+    seeds: tuple[int, ...]
+    episodes: int
+    num_envs: int
+    normalized_score: float | None
+    normalized_std: float | None
+    normalized_ci95: tuple[float, float] | None
+    return_mean: float
+    return_std: float
+    returns: tuple[float, ...]
+    result: EvalResult
+    created_at: datetime
+    reused: bool
+    video: VideoResult | None = None
+
+    @classmethod
+    def of(cls, s: StoredEval, target: str, video: VideoResult | None = None) -> EvalRecord:
+        return cls(target=target, eval_key=s.eval_key, composition_key=s.composition_key,
+                   composition=s.composition, policy_ref=s.policy_ref, diffusion_ref=s.diffusion_ref,
+                   guidance_ref=s.guidance_ref, guidance2_ref=s.guidance2_ref, env_id=s.env_id,
+                   env_version=s.env_version, seed=s.seed, seeds=s.seeds, episodes=s.episodes, num_envs=s.num_envs,
+                   normalized_score=s.normalized_mean, normalized_std=s.normalized_std,
+                   normalized_ci95=s.normalized_ci95, return_mean=s.return_mean, return_std=s.return_std,
+                   returns=s.returns, result=s.result, created_at=s.created_at, reused=not s.computed, video=video)
+
+    @property
+    def parts(self) -> str:
+        """``guidance + diffusion`` (or the diffusion alone) for tables."""
+        gs = [g for g in (self.guidance_ref, self.guidance2_ref) if g]
+        return " + ".join([*gs, self.diffusion_ref])
+
+    def summary(self) -> str:
+        return f"{self.target}: {self.result.summary()}" + ("  (stored result)" if self.reused else "")
+
+    def to_json(self) -> dict[str, Any]:
+        out = self.model_dump(mode="json", exclude={"result"})
+        out["return_ci95"] = list(self.result.return_ci95)
+        out["lengths"] = self.result.lengths
+        out["env"] = self.result.env.model_dump(mode="json")
+        out["ci_method"] = self.result.ci_method
+        return out
+
+
+class ReportFiles(FrozenConfig):
+    """What :meth:`ComposeHubMixin.report` wrote."""
+
+    out: str
+    files: tuple[str, ...]
+    curves: int
+    scores: int
+
+    def to_json(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+
+@dataclass
+class _Plan:
+    """A resolved composition before it is built: which bytes, which settings."""
+
+    diffusion: ArtifactVersion
+    guidance: list[ArtifactVersion]
+    settings: ComposeSettings
+    native: bool
+    policy: ArtifactVersion | None
+    target: str
+
+
+def _progress(enabled: bool, total: int, what: str) -> Any:
+    """A rich progress bar on stderr (stdout stays clean for refs and JSON), or None."""
+    if not enabled:
+        return None
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                   console=Console(stderr=True), transient=True)
+    bar.start()
+    bar.add_task(what, total=total)
+    return bar
+
+
+def _match(pattern: str | None, v: ArtifactVersion) -> bool:
+    """A glob against the name, or against ``name:vN`` / ``kind/name:vN`` when it says so."""
+    if pattern is None:
+        return True
+    subject = v.ref if "/" in pattern else (f"{v.name}:v{v.version}" if ":" in pattern else v.name)
+    return fnmatch.fnmatchcase(subject, pattern)
+
+
+class ComposeHubMixin:
+    """Compatibility reports, compositions and evaluations on a :class:`modhub.Hub`."""
+
+    registry: Registry
+
+    # ------------------------------------------------------------------ plumbing
+
+    @property
+    def results(self) -> ResultStore:
+        store = self.__dict__.get("_results")
+        if store is None:
+            store = self.__dict__["_results"] = ResultStore(self.registry)
+        return store
+
+    def _version(self, ref: str, kinds: Sequence[str], role: str) -> ArtifactVersion:
+        v = self.registry.resolve(ref)
+        if v.kind not in kinds:
+            raise ConfigError(f"{role} must be a {' or '.join(kinds)} artifact; {ref!r} is {v.ref}")
+        return v
+
+    def _load(self, v: ArtifactVersion) -> Artifact:
+        return self.registry.load(v.pinned_ref)
+
+    # ------------------------------------------------------------------ compatibility
+
+    def _compat_stored(self, g: ArtifactVersion, d: ArtifactVersion, settings: ComposeSettings, slot: int,
+                       n_guidance: int, arts: dict[str, Artifact] | None = None) -> CompatRecord:
+        req = requirements(settings, n_guidance)
+        need = req[slot] if slot < len(req) else frozenset()
+        q = CompatQuestion(guidance_sha256=g.sha256, diffusion_sha256=d.sha256, checker_version=CHECKER_VERSION,
+                           requires=tuple(sorted(need)), guidance_ref=g.ref, diffusion_ref=d.ref)
+        cache = arts if arts is not None else {}
+
+        def compute() -> dict[str, Any]:
+            for v in (g, d):
+                if v.sha256 not in cache:
+                    cache[v.sha256] = self._load(v)
+            report = check_pair(cache[g.sha256], cache[d.sha256], guidance_ref=g.ref, diffusion_ref=d.ref,
+                                settings=settings, slot=slot, n_guidance=n_guidance)
+            return report.model_dump(mode="json")
+
+        return self._record(self.results.compat(q, compute), g, d)
+
+    @staticmethod
+    def _record(s: StoredCompat, g: ArtifactVersion, d: ArtifactVersion) -> CompatRecord:
+        report = CompatReport.model_validate(s.report)
+        if (report.guidance_ref, report.diffusion_ref) != (g.ref, d.ref):
+            # the same bytes asked about under other refs: show the refs asked about
+            report = report.model_copy(update={"guidance_ref": g.ref, "diffusion_ref": d.ref})
+        return CompatRecord(report=report, requires=s.requires, created_at=s.created_at, computed=s.computed)
+
+    def compat_record(self, guidance_ref: str, diffusion_ref: str, *, settings: ComposeSettings | None = None,
+                      slot: int = 0, n_guidance: int = 1) -> CompatRecord:
+        """:meth:`compat` plus when the report was stored and whether this call computed it."""
+        g = self._version(guidance_ref, ("guidance",), "the guidance")
+        d = self._version(diffusion_ref, ("diffusion", "dataset"), "the diffusion side")
+        return self._compat_stored(g, d, settings or ComposeSettings(), slot, n_guidance)
+
+    def compat(self, guidance_ref: str, diffusion_ref: str, *, settings: ComposeSettings | None = None,
+               slot: int = 0, n_guidance: int = 1) -> CompatReport:
+        """The compatibility report of a guidance with a diffusion model (or with a dataset, the check
+        frozen-guidance training makes), computed once and stored.
+
+        ``settings`` matter only through what the strategy needs from the critic (gradient guidance
+        needs a differentiable Q, advantage selection a V); ``slot``/``n_guidance`` say which critic
+        of a double guidance this is.
+        """
+        return self.compat_record(guidance_ref, diffusion_ref, settings=settings, slot=slot,
+                                  n_guidance=n_guidance).report
+
+    def compat_matrix(self, guidance_pattern: str | None = None, diffusion_pattern: str | None = None, *,
+                      all_versions: bool = False, progress: bool = False) -> CompatMatrix:
+        """Verdicts of every matching guidance against every matching diffusion model (gradient
+        guidance), computing and storing the missing reports. Patterns are globs on the name
+        (``hopper-*``), or on ``name:vN`` / ``kind/name:vN`` when they contain ``:`` / ``/``; only the
+        newest version of each name takes part unless ``all_versions``."""
+        latest = not all_versions
+        gs = [v for v in self.registry.ls("guidance", latest_only=latest) if _match(guidance_pattern, v)]
+        ds = [v for v in self.registry.ls("diffusion", latest_only=latest) if _match(diffusion_pattern, v)]
+        cells: dict[str, dict[str, str]] = {g.ref: {} for g in gs}
+        computed = 0
+        arts: dict[str, Artifact] = {}
+        settings = ComposeSettings()
+        bar = _progress(progress and bool(gs and ds), len(gs) * len(ds), "compatibility reports")
+        try:
+            for g in gs:
+                for d in ds:
+                    rec = self._compat_stored(g, d, settings, 0, 1, arts)
+                    cells[g.ref][d.ref] = rec.report.verdict.value
+                    computed += int(rec.computed)
+                    if bar is not None:
+                        bar.advance(bar.task_ids[0])
+        finally:
+            if bar is not None:
+                bar.stop()
+        return CompatMatrix(guidance=tuple(g.ref for g in gs), diffusion=tuple(d.ref for d in ds), verdicts=cells,
+                            computed=computed)
+
+    def compat_ls(self, verdict: str | None = None) -> list[CompatRecord]:
+        """Stored reports (of this checker version), optionally only PASS, WARN or FAIL."""
+        return [CompatRecord(report=CompatReport.model_validate(s.report), requires=s.requires,
+                             created_at=s.created_at)
+                for s in self.results.list_compat(verdict=verdict, checker_version=CHECKER_VERSION)]
+
+    # ------------------------------------------------------------------ composition
+
+    def _check_parts(self, d: ArtifactVersion, gs: Sequence[ArtifactVersion], settings: ComposeSettings,
+                     force: bool) -> tuple[list[CompatRecord], Status, bool]:
+        """Reports for each guidance slot; refuse a FAIL unless ``force``: (reports, verdict, forced)."""
+        arts: dict[str, Artifact] = {}
+        recs = [self._compat_stored(g, d, settings, slot, len(gs), arts) for slot, g in enumerate(gs)]
+        verdict = verdict_of(c for r in recs for c in r.report.checks) if recs else Status.PASS
+        if verdict is Status.FAIL and not force:
+            bad = "; ".join(r.report.summary() for r in recs if r.report.verdict is Status.FAIL)
+            raise IncompatibleComposition(f"refusing to compose: {bad} (pass --force to compose anyway; the policy "
+                                          "then records forced: true)")
+        return recs, verdict, verdict is Status.FAIL
+
+    def compose(self, guidance_ref: str, diffusion_ref: str, *, mode: str = "gradient", lam: float = 0.05,
+                candidates: int = 16, guidance2: str | None = None, force: bool = False, name: str | None = None,
+                settings: ComposeSettings | None = None, alias: str | None = None) -> ArtifactVersion:
+        """Check, then register a ``policy`` artifact composing the diffusion model with the guidance.
+
+        A FAIL verdict raises :class:`IncompatibleComposition` unless ``force``; ``forced`` in the
+        record is true exactly when a FAIL was overridden. ``settings`` (a full
+        :class:`ComposeSettings`) replaces ``mode``/``lam``/``candidates``. The default name is
+        ``<diffusion>-with-<guidance>``.
+        """
+        if settings is None:
+            settings = ComposeSettings(mode=mode, lam=lam, candidates=candidates)  # type: ignore[arg-type]
+        d = self._version(diffusion_ref, ("diffusion",), "the diffusion model")
+        gs = [self._version(r, ("guidance",), "a guidance") for r in (guidance_ref, guidance2) if r is not None]
+        recs, verdict, forced = self._check_parts(d, gs, settings, force)
+        # building it once proves it runs (capabilities, shapes) before anything is registered
+        compose(self._load(d), [self._load(g) for g in gs], settings)
+        record = {
+            "format": COMPOSITION_FORMAT,
+            "diffusion": PartRef.of(d).model_dump(),
+            "guidance": [PartRef.of(g).model_dump() for g in gs],
+            "settings": settings.model_dump(mode="json"),
+            "verdict": verdict.value,
+            "forced": forced,
+            "checker_version": CHECKER_VERSION,
+            "reports": [r.report.model_dump(mode="json") for r in recs],
+        }
+        m = d.manifest
+        # no code_version: the record is refs and settings, so identical compositions stay identical bytes
+        manifest = Manifest(kind="policy", algo="compose", env_id=m.env_id, obs_dim=m.obs_dim, act_dim=m.act_dim,
+                            action_low=m.action_low, action_high=m.action_high, dataset_digest=m.dataset_digest,
+                            normstats_digest=m.normstats_digest, details={COMPOSITION_KEY: record})
+        lineage: list[Any] = [("composed_of", d, {"role": "diffusion"})]
+        lineage += [("composed_of", g, {"role": "guidance", "slot": i}) for i, g in enumerate(gs)]
+        policy_name = name or "-and-".join([f"{d.name}-with-{gs[0].name}", *(g.name for g in gs[1:])])[:100]
+        return self.registry.push("policy", policy_name, tensors={}, manifest=manifest, lineage=lineage, alias=alias)
+
+    @staticmethod
+    def composition_of(v: ArtifactVersion) -> dict[str, Any]:
+        """The composition record of a ``policy`` version (parts, settings, verdict, forced, reports)."""
+        if v.kind != "policy":
+            raise ConfigError(f"{v.ref} is a {v.kind} artifact, not a policy")
+        rec = v.manifest.details.get(COMPOSITION_KEY)
+        if not isinstance(rec, dict) or rec.get("format") != COMPOSITION_FORMAT:
+            raise ManifestError(f"{v.ref} has no details.{COMPOSITION_KEY} record of format {COMPOSITION_FORMAT}; "
+                                "it was not made by `modhub compose`")
+        return rec
+
+    def _plan(self, target: str | tuple[str, str], *, guidance2: str | None = None,
+              settings: ComposeSettings | None = None, force: bool = False) -> _Plan:
+        if isinstance(target, tuple):
+            if len(target) != 2:
+                raise ConfigError("a composition to evaluate is (guidance_ref, diffusion_ref)")
+            d = self._version(target[1], ("diffusion",), "the diffusion model")
+            gs = [self._version(r, ("guidance",), "a guidance") for r in (target[0], guidance2) if r is not None]
+            s = settings or ComposeSettings()
+            self._check_parts(d, gs, s, force)
+            return _Plan(d, gs, s, False, None, " + ".join([*(g.ref for g in gs), d.ref]))
+        if guidance2 is not None or settings is not None:
+            raise ConfigError("guidance2 and settings apply to a (guidance, diffusion) pair, not to a stored ref")
+        v = self.registry.resolve(target)
+        if v.kind == "policy":
+            rec = self.composition_of(v)
+            d = self.registry.resolve(PartRef.model_validate(rec["diffusion"]).pinned)
+            gs = [self.registry.resolve(PartRef.model_validate(p).pinned) for p in rec["guidance"]]
+            return _Plan(d, gs, ComposeSettings.model_validate(rec["settings"]), False, v, v.ref)
+        if v.kind == "diffusion":
+            # its own guidance: the live guidance modules it was trained with, then its native inference rule
+            gs = []
+            for e in self.registry.lineage(v.ref, direction="up", max_depth=1):
+                if e.relation == "guided_by" and e.parent_in_hub and e.parent_status == "ready":
+                    gs.append(self.registry.resolve(f"{e.parent_ref}@sha256:{e.parent_sha256}"))
+            return _Plan(v, gs[:2], ComposeSettings() if gs else ComposeSettings(mode="none"), True, None, v.ref)
+        raise ConfigError(f"{v.ref} is a {v.kind} artifact: evaluate a policy or a diffusion model, or a pair "
+                          "(--guidance G --diffusion D)")
+
+    def _build(self, plan: _Plan, seed: int) -> ComposedPolicy:
+        d_art = self._load(plan.diffusion)
+        try:
+            return compose(d_art, [self._load(g) for g in plan.guidance], plan.settings, seed=seed,
+                           native=plan.native)
+        except IncompatibleComposition as exc:
+            if plan.native and not plan.guidance:
+                raise ConfigError(f"{plan.diffusion.ref} records an inference rule that needs a critic, and no "
+                                  f"guidance it was trained with (guided_by) is in this hub: evaluate it with one, "
+                                  f"e.g. --guidance G --diffusion {plan.diffusion.ref} ({exc})") from None
+            raise
+
+    def load_policy(self, ref: str, seed: int = 0) -> ComposedPolicy:
+        """A runnable policy: a ``policy`` artifact, or a diffusion model alone (guided by the guidance
+        its ``guided_by`` lineage names, with its own stored inference rule; without one, plain sampling)."""
+        return self._build(self._plan(ref), seed)
+
+    # ------------------------------------------------------------------ evaluation
+
+    @staticmethod
+    def _env_of(d: ArtifactVersion) -> EnvSpec:
+        m = d.manifest
+        recorded = m.details.get("env")
+        if isinstance(recorded, dict) and isinstance(recorded.get("env_id"), str):
+            return env_spec(recorded["env_id"], **dict(recorded.get("kwargs") or {}))
+        if not m.env_id:
+            raise ManifestError(f"{d.ref} records no env_id: there is no environment to evaluate it in")
+        return env_spec(m.env_id)
+
+    @staticmethod
+    def _identity(plan: _Plan, policy: ComposedPolicy) -> tuple[str, dict[str, Any], dict[str, Any]]:
+        """(composition key, composition record, inference config) of a built policy: what actually
+        runs (each part's bytes in slot order, the strategy and sampler configs), whatever ref or
+        settings form it was asked for in."""
+        inference = {"strategy": policy.strategy.config.model_dump(mode="json"),
+                     "sampler": policy.sampler.model_dump(mode="json")}
+        composition = {"diffusion": PartRef.of(plan.diffusion).model_dump(),
+                       "guidance": [PartRef.of(g).model_dump() for g in plan.guidance], "inference": inference}
+        key = canonical_digest({"diffusion": plan.diffusion.sha256, "guidance": [g.sha256 for g in plan.guidance],
+                                "inference": inference})
+        return key, composition, inference
+
+    def _question(self, plan: _Plan, policy: ComposedPolicy, env: EnvSpec, episodes: int, seed: int,
+                  num_envs: int) -> EvalQuestion:
+        key, composition, inference = self._identity(plan, policy)
+        g1 = plan.guidance[0] if plan.guidance else None
+        g2 = plan.guidance[1] if len(plan.guidance) > 1 else None
+        return EvalQuestion(
+            composition_key=key, composition=composition, settings_digest=canonical_digest(inference),
+            diffusion_sha256=plan.diffusion.sha256, diffusion_ref=plan.diffusion.ref,
+            guidance_sha256=g1.sha256 if g1 else None, guidance_ref=g1.ref if g1 else None,
+            guidance2_sha256=g2.sha256 if g2 else None, guidance2_ref=g2.ref if g2 else None,
+            policy_sha256=plan.policy.sha256 if plan.policy else None,
+            policy_ref=plan.policy.ref if plan.policy else None,
+            env_id=env.env_id, env_version=env.version, env_digest=env.digest(), seed=seed,
+            episodes=episodes, num_envs=min(num_envs, episodes))
+
+    def evaluate(self, target: str | tuple[str, str], *, episodes: int = 10, seed: int = 0, num_envs: int = 8,
+                 video: str | Path | None = None, rerun: bool = False, guidance2: str | None = None,
+                 settings: ComposeSettings | None = None, force: bool = False, progress: bool = False) -> EvalRecord:
+        """Roll a composition out in its real environment and store the scores.
+
+        ``target`` is a ref (a ``policy``, or a ``diffusion`` model with its own guidance) or a
+        ``(guidance_ref, diffusion_ref)`` pair composed on the fly (checked like :meth:`compose`).
+        Episode i starts from seed ``seed + i``; the policy's noise is seeded with ``seed``. The
+        identical evaluation (same bytes, inference config, environment record, seeds, episodes,
+        vector width) is answered from the store unless ``rerun``. ``video`` writes one episode
+        (from ``seed``) as a GIF.
+        """
+        from modhub.eval import evaluate as run_evaluation
+        from modhub.eval import record_video
+
+        if episodes < 1:
+            raise ConfigError(f"episodes must be >= 1, got {episodes}")
+        plan = self._plan(target, guidance2=guidance2, settings=settings, force=force)
+        policy = self._build(plan, seed)
+        env = self._env_of(plan.diffusion)
+        q = self._question(plan, policy, env, episodes, seed, num_envs)
+        stored = self.results.evaluation(
+            q, lambda: run_evaluation(policy, env, episodes, seed, num_envs, progress=progress), rerun=rerun)
+        clip = None
+        if video is not None:
+            clip = record_video(self._build(plan, seed), env, video, seed=seed)
+        return EvalRecord.of(stored, plan.target, clip)
+
+    def eval_ls(self, ref: str | None = None, *, guidance: str | None = None, diffusion: str | None = None,
+                env_id: str | None = None) -> list[EvalRecord]:
+        """Stored evaluations: of one composition (``ref``: a policy or diffusion model, resolved to
+        what it runs), or filtered by a guidance (either slot), a diffusion model, an environment."""
+        comp_key = None
+        target = "-"
+        if ref is not None:
+            plan = self._plan(ref)
+            comp_key = self._identity(plan, self._build(plan, 0))[0]
+            target = plan.target
+        g_sha = self.registry.resolve(guidance).sha256 if guidance else None
+        d_sha = self.registry.resolve(diffusion).sha256 if diffusion else None
+        rows = self.results.list_eval(composition_key=comp_key, guidance_sha256=g_sha, diffusion_sha256=d_sha,
+                                      env_id=env_id)
+        return [EvalRecord.of(s, target if ref else (s.policy_ref or _parts(s))) for s in rows]
+
+    # ------------------------------------------------------------------ report
+
+    def report(self, out: str | Path) -> ReportFiles:
+        """PNG figures under ``out``: learning curves of every live guidance and diffusion version
+        that recorded them (``details.curve``, written by training), and a
+        table of every stored evaluation (also written as ``scores.md``)."""
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        except ImportError as exc:
+            raise MissingDependency(f"modhub report draws with matplotlib ({exc}): pip install 'modhub[plot]'") \
+                from None
+        dest = Path(out)
+        dest.mkdir(parents=True, exist_ok=True)
+        files: list[str] = []
+        curves = 0
+        for v in [*self.registry.ls("guidance"), *self.registry.ls("diffusion")]:
+            series = _curves(v.manifest)
+            if not series:
+                continue
+            fig, ax = plt.subplots(figsize=(7, 4))
+            for label, (xs, ys) in sorted(series.items()):
+                ax.plot(xs, ys, label=label)
+            ax.set_xlabel("gradient step")
+            ax.set_title(v.ref)
+            ax.legend(fontsize=7)
+            ax.grid(alpha=0.3)
+            path = dest / f"curve-{v.kind}-{v.name}-v{v.version}.png"
+            fig.tight_layout()
+            fig.savefig(path, dpi=100)
+            plt.close(fig)
+            files.append(str(path))
+            curves += 1
+        records = self.eval_ls()
+        if records:
+            header = ["policy", "parts", "env", "seeds", "score", "± std", "95% CI", "return"]
+            rows = [_score_row(r) for r in records]
+            fig, ax = plt.subplots(figsize=(12, 0.6 + 0.35 * (len(rows) + 1)))
+            ax.axis("off")
+            table = ax.table(cellText=rows, colLabels=header, loc="center", cellLoc="left")
+            table.auto_set_font_size(False)
+            table.set_fontsize(8)
+            table.auto_set_column_width(list(range(len(header))))
+            path = dest / "scores.png"
+            fig.savefig(path, dpi=120, bbox_inches="tight")
+            plt.close(fig)
+            md = dest / "scores.md"
+            md.write_text("| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n"
+                          + "".join("| " + " | ".join(r) + " |\n" for r in rows), encoding="utf-8")
+            files += [str(path), str(md)]
+        return ReportFiles(out=str(dest), files=tuple(files), curves=curves, scores=len(records))
+
+
+def _parts(s: StoredEval) -> str:
+    return " + ".join([g for g in (s.guidance_ref, s.guidance2_ref) if g] + [s.diffusion_ref])
+
+
+def _score_row(r: EvalRecord) -> list[str]:
+    seeds = f"{r.seeds[0]}..{r.seeds[-1]}" if len(r.seeds) > 1 else str(r.seeds[0])
+    if r.normalized_score is not None and r.normalized_ci95 is not None:
+        score, std = f"{r.normalized_score:.1f}", f"{r.normalized_std:.1f}"
+        ci = f"[{r.normalized_ci95[0]:.1f}, {r.normalized_ci95[1]:.1f}]"
+    else:
+        score = std = ci = "-"
+    return [r.policy_ref or "-", r.parts, f"{r.env_id}", f"{seeds} ({r.episodes} ep)", score, std, ci,
+            f"{r.return_mean:.1f}"]
+
+
+def _curves(m: Manifest) -> dict[str, tuple[list[float], list[float]]]:
+    """Metric name -> (steps, values) from the curve training recorded (``details.curve.points``:
+    evenly spaced log windows, each ``{"step": N, "<metric>": value, ...}``), if any."""
+    out: dict[str, tuple[list[float], list[float]]] = {}
+    curve = m.details.get(CURVE_KEY)
+    rows = curve.get("points") if isinstance(curve, dict) else None
+    for row in rows if isinstance(rows, list) else []:
+        if not isinstance(row, dict) or not isinstance(row.get("step"), int | float):
+            continue
+        for name, val in row.items():
+            if name == "step" or name.startswith("time/") or isinstance(val, bool) or not isinstance(val, int | float):
+                continue
+            xs, ys = out.setdefault(name, ([], []))
+            xs.append(float(row["step"]))
+            ys.append(float(val))
+    return out
