@@ -17,6 +17,7 @@ from typing import Any
 from modhub.artifacts import Artifact, ArtifactHeader, Manifest
 from modhub.errors import ConfigError
 from modhub.hub.compose import ComposeHubMixin
+from modhub.hub.training import TrainingHubMixin
 from modhub.registry import (
     ArtifactDetails,
     ArtifactVersion,
@@ -35,7 +36,7 @@ Source = str | os.PathLike[str] | tuple[Mapping[str, Any], Manifest] | Artifact
 __all__ = ["Hub", "Source"]
 
 
-class Hub(ComposeHubMixin):
+class Hub(ComposeHubMixin, TrainingHubMixin):
     """A modhub hub: versioned, verified artifacts with aliases and lineage.
 
     ``Hub(home=None, db_url=None)``; nothing is opened until the first call, and a brand-new

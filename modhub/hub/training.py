@@ -1,0 +1,202 @@
+"""Training through the hub: resolve refs, load verified artifacts, train, push the results with lineage.
+
+Why in the hub: :mod:`modhub.training.run` writes artifact files and says what their lineage is,
+but knows no database; the registry knows refs and versions, but nothing of training. This mixin
+joins the two, and runs the one check that needs the composer before a run that starts from a
+given guidance (:func:`modhub.compose.policy.check_pair` of the guidance against the training
+dataset, the check GFDT makes before its first step): a FAIL is refused unless ``force=True``,
+and the verdict, forced or not, is stored in the trained artifact's manifest.
+
+Every run works in ``$MODHUB_HOME/runs/<kind>-<name>-<digest>``, the digest taken over
+everything that decides the result (input sha256s, algorithm, mode, steps, seed, settings):
+an interrupted run continues from its last checkpoint when the same call is made again, and a
+finished run's folder is removed once its artifacts are in the hub (``keep_run=True`` keeps it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+from modhub.artifacts import Artifact
+from modhub.config import canonical_digest
+from modhub.errors import ConfigError, InvalidRef
+from modhub.registry import ArtifactVersion, LineageSpec, Ref
+from modhub.registry.refs import parse_ref, validate_name
+
+if TYPE_CHECKING:
+    from modhub.compose.checks import CompatReport
+    from modhub.training.run import TrainedArtifact
+
+RUNS_DIR = "runs"
+
+
+class _HubCore(Protocol):
+    """The part of :class:`modhub.hub.Hub` this mixin builds on."""
+
+    @property
+    def home(self) -> Path: ...
+
+    def resolve(self, ref: str | Ref) -> ArtifactVersion: ...
+
+    def load(self, ref: str | Ref, *, verify: bool = True, framework: str = "pt") -> Artifact: ...
+
+    def push(self, kind: str, name: str, source: Any, *, manifest: Any = None,
+             lineage: Iterable[LineageSpec] = (), alias: str | None = None) -> ArtifactVersion: ...
+
+
+def _typed(ref: str | Ref, kind: str, what: str) -> Ref:
+    """``ref`` as a ref of ``kind``: a bare name means that kind; another kind is refused."""
+    r = parse_ref(ref) if isinstance(ref, str) else ref
+    if r.kind is None:
+        return dataclasses.replace(r, kind=kind)
+    if r.kind != kind:
+        raise InvalidRef(f"{what} must be a {kind} ref, got {r.kind}/{r.name}")
+    return r
+
+
+if TYPE_CHECKING:
+    _Base = _HubCore
+else:
+    _Base = object
+
+
+class TrainingHubMixin(_Base):
+    """``train_guidance``, ``train_diffusion`` and ``train`` (joint) on :class:`modhub.hub.Hub`."""
+
+    # ------------------------------------------------------------------ helpers
+    def _load_kind(self, ref: str | Ref, kind: str, what: str) -> tuple[ArtifactVersion, Artifact]:
+        version = self.resolve(_typed(ref, kind, what))
+        return version, self.load(version.pinned_ref)
+
+    def _run_dir(self, kind: str, name: str, run: Mapping[str, Any]) -> Path:
+        return self.home / RUNS_DIR / f"{kind}-{name}-{canonical_digest(dict(run))[:16]}"
+
+    def _publish(self, outputs: list[TrainedArtifact], names: Mapping[str, str],
+                 parents: Mapping[str, ArtifactVersion], alias: str | None) -> list[ArtifactVersion]:
+        """Push outputs parents-first (a joint critic before the diffusion model it guided); keep the given order."""
+        pushed: dict[str, ArtifactVersion] = {}
+        order = sorted(outputs, key=lambda o: any(p.source == "output" for p in o.lineage))
+        for out in order:
+            lineage: list[LineageSpec] = []
+            for p in out.lineage:
+                if p.source == "output":
+                    parent = pushed.get(p.sha256 or "")
+                    if parent is None:
+                        raise ConfigError(f"lineage of {out.role} names an output {p.sha256} that this run did not "
+                                          "produce; this is a modhub bug")
+                else:
+                    parent = parents[p.source]
+                    if p.sha256 is not None and p.sha256 != parent.sha256:
+                        raise ConfigError(f"{out.role} was trained with {p.source} {p.sha256[:12]}, but the hub "
+                                          f"resolved {parent.ref} ({parent.sha256[:12]}); this is a modhub bug")
+                lineage.append((p.relation, parent.pinned_ref, p.attrs))
+            pushed[out.sha256] = self.push(out.kind, names[out.role], out.path, lineage=lineage,
+                                           alias=alias if out.role != "critic" else None)
+        return [pushed[o.sha256] for o in outputs]
+
+    @staticmethod
+    def _finish(run_dir: Path, keep_run: bool) -> None:
+        if not keep_run:
+            shutil.rmtree(run_dir, ignore_errors=True)
+
+    # ------------------------------------------------------------------ guidance
+    def train_guidance(self, dataset_ref: str | Ref, *, algo: str, steps: int, seed: int = 0,
+                       name: str | None = None, policy_ref: str | Ref | None = None, alias: str | None = None,
+                       keep_run: bool = False, **options: Any) -> ArtifactVersion:
+        """Train a guidance module (``iql`` or ``td``) on a hub dataset and push it as ``guidance/NAME``.
+
+        ``name`` defaults to ``<dataset name>-<algo>``; ``policy_ref`` (a diffusion ref) makes a TD
+        critic of that policy instead of the behaviour policy. ``options`` go to
+        :func:`modhub.training.run.train_guidance` (``batch_size``, ``hidden``, ``conventions``,
+        ``overrides``, ``progress``, ...). Returns the pushed version.
+        """
+        from modhub.training.run import train_guidance
+
+        dv, dart = self._load_kind(dataset_ref, "dataset", "the dataset")
+        name = validate_name(name or f"{dv.name}-{algo}")
+        parents = {"dataset": dv}
+        policy = None
+        if policy_ref is not None:
+            pv, policy = self._load_kind(policy_ref, "diffusion", "the policy")
+            parents["policy"] = pv
+        run = {"entry": "guidance", "dataset": dv.sha256, "algo": algo, "steps": steps, "seed": seed,
+               "policy": parents["policy"].sha256 if policy is not None else None, "options": options}
+        run_dir = self._run_dir("guidance", name, run)
+        out = train_guidance(dart, algo=algo, steps=steps, seed=seed, policy=policy, out_dir=run_dir, **options)
+        (version,) = self._publish([out], {"guidance": name}, parents, alias)
+        self._finish(run_dir, keep_run)
+        return version
+
+    # ------------------------------------------------------------------ diffusion
+    def check_training_alignment(self, guidance_ref: str | Ref, dataset_ref: str | Ref) -> CompatReport:
+        """The compatibility report of a guidance against a dataset it would guide training on.
+
+        The dataset's side is put in the guidance's normalisation conventions (its statistics on
+        this dataset), so that the same data gives the same normstats digest and a PASS.
+        """
+        gv, gart = self._load_kind(guidance_ref, "guidance", "--guidance")
+        dv, dart = self._load_kind(dataset_ref, "dataset", "the dataset")
+        return self._alignment(gv, gart, dv, dart)
+
+    @staticmethod
+    def _alignment(gv: ArtifactVersion, gart: Artifact, dv: ArtifactVersion, dart: Artifact) -> CompatReport:
+        from modhub.algos.common import DataConventions
+        from modhub.artifacts.codecs import normstats_from_artifact
+        from modhub.compose.policy import check_pair
+        from modhub.training.run import TrainingData
+
+        frame = normstats_from_artifact(gart)
+        own = TrainingData.of(dart).normstats(DataConventions(obs=frame.obs_convention,
+                                                              reward=frame.reward_convention))
+        return check_pair(gart, dart, guidance_ref=gv.ref, diffusion_ref=dv.ref, diffusion_normstats=own)
+
+    def train_diffusion(self, dataset_ref: str | Ref, *, algo: str, mode: str, steps: int, seed: int = 0,
+                        guidance_ref: str | Ref | None = None, name: str | None = None, force: bool = False,
+                        alias: str | None = None, keep_run: bool = False, **options: Any) -> list[ArtifactVersion]:
+        """Train a diffusion policy on a hub dataset; push it (and a critic it trained) with lineage.
+
+        Returns the diffusion version first, then (``joint``, ``unfreeze``) the critic, pushed as
+        ``guidance/<name>-critic``. ``name`` defaults to ``<dataset name>-<algo>-<mode>``. With
+        ``guidance_ref`` (``gfdt``, ``unfreeze``, ``gai``) the pairing is checked first and a FAIL
+        raises :class:`~modhub.errors.IncompatibleComposition` unless ``force``; the diffusion
+        model's ``guided_by`` edge names that exact guidance version with ``frozen``.
+        ``options`` go to :func:`modhub.training.run.train_diffusion`.
+        """
+        from modhub.training.run import train_diffusion
+
+        dv, dart = self._load_kind(dataset_ref, "dataset", "the dataset")
+        name = validate_name(name or f"{dv.name}-{algo}-{mode}")
+        critic_name = validate_name(f"{name}-critic")
+        parents: dict[str, ArtifactVersion] = {"dataset": dv}
+        guidance: Artifact | None = None
+        report = None
+        if guidance_ref is not None:
+            gv, guidance = self._load_kind(guidance_ref, "guidance", "--guidance")
+            parents["guidance"] = gv
+            report = self._alignment(gv, guidance, dv, dart)
+        run = {"entry": "diffusion", "dataset": dv.sha256, "algo": algo, "mode": mode, "steps": steps, "seed": seed,
+               "guidance": parents["guidance"].sha256 if guidance is not None else None, "force": force,
+               "options": options}
+        run_dir = self._run_dir("diffusion", name, run)
+        outs = train_diffusion(dart, algo=algo, mode=mode, steps=steps, seed=seed, guidance=guidance,
+                               alignment=report, force=force, out_dir=run_dir, **options)
+        versions = self._publish(outs, {"diffusion": name, "critic": critic_name}, parents, alias)
+        self._finish(run_dir, keep_run)
+        return versions
+
+    def train(self, dataset_ref: str | Ref, *, algo: str, steps: int, seed: int = 0, name: str | None = None,
+              alias: str | None = None, keep_run: bool = False, **options: Any) -> list[ArtifactVersion]:
+        """The published baseline: critic and diffusion trained together (``mode="joint"``), both pushed.
+
+        Returns ``[diffusion, critic]``; the critic is ``guidance/<name>-critic`` so it can be
+        swapped into other policies later. ``name`` defaults to ``<dataset name>-<algo>``.
+        """
+        if "mode" in options or "guidance_ref" in options:
+            raise ConfigError("train() is the joint mode and takes no mode or guidance; use train_diffusion()")
+        dv = self.resolve(_typed(dataset_ref, "dataset", "the dataset"))
+        return self.train_diffusion(dv.pinned_ref, algo=algo, mode="joint", steps=steps, seed=seed,
+                                    name=name or f"{dv.name}-{algo}", alias=alias, keep_run=keep_run, **options)

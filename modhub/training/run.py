@@ -1,0 +1,658 @@
+"""Training entry points: a dataset in, versionable safetensors artifacts out (no database).
+
+``train_guidance`` trains a critic (IQL expectile critic, or a TD critic of a BC behaviour actor or
+of a given diffusion policy) and writes one ``guidance`` artifact. ``train_diffusion`` trains a
+DQL, EDP or IDQL diffusion policy in one of the modes of :mod:`modhub.algos.common` and writes the
+``diffusion`` artifact, plus, when the run trained a critic (``joint``, ``unfreeze``), that critic
+as its own ``guidance`` artifact, so the joint critic can be swapped or reused later.
+
+Why this layer exists: the recipes (:mod:`modhub.algos`) know the maths, the loop
+(:mod:`modhub.training.loop`) knows seeding, resume and divergence; someone must turn a dataset
+into batches in the right frame, pick the weights that leave the run, and write a manifest that
+rebuilds and explains them. Publishing is the caller's (the hub): every artifact comes back as a
+:class:`TrainedArtifact` with a description of its lineage (:class:`Parent`) that the hub turns
+into registry edges.
+
+Decisions (recorded in every manifest's ``training``/``details``):
+
+- **Frame.** Batches are normalised by a :class:`NormStats` computed on the training data under
+  the recipe's data conventions (``raw`` for the original algorithms, ``zscore`` +
+  ``return_range`` for ``conventions="cleandiffuser"``). Modes that start from a given guidance
+  (``gfdt``, ``unfreeze``, ``gai``) train in the *guidance's own* normalisation instead (its
+  stored numbers, and the recipe's ``data`` is set to its conventions), because the frozen
+  critic only understands states in its frame; on the guidance's own dataset the two are the
+  same statistics (same digest).
+- **Weights that leave.** A guidance artifact holds the *online* critic (``q/``, plus ``v/`` for
+  IQL), the network the gradient trained and the one GFDT freezes. A diffusion artifact holds
+  the denoiser the recipe's inference rule samples from (``InferenceConfig.actor_network``:
+  online for DQL/EDP, EMA for IDQL), its schedule and sampler, and its inference rule translated
+  to :mod:`modhub.guidance.inference` (the composer's vocabulary). Deviation: a recipe's own
+  ``act()`` ranks candidates by the *target* critic; rebuilt from artifacts, it is the online one.
+- **Q statistics** (``details.q_stats``) are the min-over-heads Q on the guidance's own data
+  sketch, mapped into its frame: the same estimator the composer applies to the other side's
+  sketch (``modhub.compose.policy.q_on_sketch``), so the two are comparable. Their format is
+  :class:`modhub.compose.checks.QStats` (tests check that the two agree; the compose layer
+  cannot be imported from here).
+- **Alignment before GFDT.** The check needs :mod:`modhub.compose` (the same layer as this one,
+  so not importable here); the caller runs it and passes the report as ``alignment=``. A FAIL
+  verdict raises :class:`IncompatibleComposition` unless ``force=True``; a missing report is
+  refused too unless forced. Either way the verdict and ``forced`` are recorded.
+- **Resume.** ``out_dir/checkpoints`` holds the loop's checkpoints; calling again with the same
+  ``out_dir`` and the same arguments resumes exactly (``out_dir/run.json`` pins the run's full
+  configuration, so a different run never continues another's checkpoints).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol, get_args
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from modhub.algos.common import MODES, PRETRAINED_CRITIC_MODES, Conventions, DataConventions, Mode, WarmupConfig
+from modhub.algos.dql import DQL, DQLConfig
+from modhub.algos.edp import EDP, EDPConfig
+from modhub.algos.idql import IDQL, IDQLConfig
+from modhub.algos.iql import IQL, IQLConfig
+from modhub.algos.policy import InferenceConfig
+from modhub.algos.td import TD, TDConfig
+from modhub.artifacts.codecs import (
+    SAMPLER_KEY,
+    SCHEDULE_KEY,
+    dataset_from_artifact,
+    decode_modules,
+    diffusion_artifact_parts,
+    guidance_artifact_parts,
+    normstats_from_artifact,
+    sketch_from_artifact,
+)
+from modhub.artifacts.io import Artifact, write_artifact
+from modhub.artifacts.manifest import Manifest
+from modhub.config import FrozenConfig, canonical_digest, code_version, seed_everything
+from modhub.data.dataset import OfflineDataset
+from modhub.data.normstats import NormStats
+from modhub.data.sampler import BatchSampler
+from modhub.data.sketch import DatasetSketch
+from modhub.diffusion.samplers import parse_sampler_config, run_sampler
+from modhub.diffusion.schedules import make_schedule
+from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, ShapeMismatch
+from modhub.nn.critics import TwinQ, VNetwork
+from modhub.training.loop import LoopConfig, TrainResult, module_digest, train
+
+GuidanceAlgo = Literal["iql", "td"]
+DiffusionAlgo = Literal["dql", "edp", "idql"]
+GUIDANCE_ALGOS: tuple[str, ...] = get_args(GuidanceAlgo)
+DIFFUSION_ALGOS: tuple[str, ...] = get_args(DiffusionAlgo)
+RUN_FILE = "run.json"
+CURVE_POINTS = 50  # training-curve records kept in an artifact's details (evenly spaced windows)
+_Q_LEVELS = (0.01, 0.05, 0.5, 0.95, 0.99)  # the levels of modhub.compose.checks.QStats.of
+
+
+class AlignmentReport(Protocol):
+    """What ``train_diffusion`` needs from a compatibility report (``modhub.compose.checks.CompatReport``)."""
+
+    verdict: Any
+
+    def summary(self) -> str: ...
+
+    def model_dump(self, *, mode: str = ...) -> dict[str, Any]: ...
+
+
+@dataclass(frozen=True)
+class Parent:
+    """One lineage edge the caller should record for an output.
+
+    ``source`` names which input the parent is: ``dataset`` (the training data), ``guidance``
+    (the given guidance artifact), ``policy`` (the diffusion policy a TD critic evaluated) or
+    ``output`` (another artifact of the same run, by ``sha256``: a joint diffusion's critic).
+    """
+
+    relation: Literal["trained_on", "guided_by", "init_from", "composed_of"]
+    source: Literal["dataset", "guidance", "policy", "output"]
+    sha256: str | None = None
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TrainedArtifact:
+    """One artifact a run wrote: where, its sha256 and manifest, and the lineage to record."""
+
+    kind: Literal["guidance", "diffusion"]
+    role: Literal["guidance", "diffusion", "critic"]
+    path: Path
+    sha256: str
+    manifest: Manifest
+    lineage: tuple[Parent, ...]
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """A dataset with the facts an artifact records about it: its sketch and the action box."""
+
+    dataset: OfflineDataset
+    sketch: DatasetSketch
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+
+    @classmethod
+    def of(cls, source: OfflineDataset | Artifact | TrainingData) -> TrainingData:
+        """From a verified dataset artifact (its stored sketch and bounds) or an in-memory dataset.
+
+        An in-memory dataset's action box is its metadata's ``action_low``/``action_high`` when
+        recorded, else the data's range: the rule ``dataset_to_artifact`` applies, so the same
+        data gets the same bounds whether it went through the hub or not.
+        """
+        if isinstance(source, TrainingData):
+            return source
+        if isinstance(source, Artifact):
+            m = source.manifest
+            if m.kind != "dataset":
+                raise ConfigError(f"expected a dataset artifact to train on, got a {m.kind} artifact "
+                                  f"({source.sha256[:12]})")
+            if m.action_low is None or m.action_high is None:
+                raise ManifestError(f"dataset artifact {source.sha256[:12]} records no action bounds")
+            return cls(dataset=dataset_from_artifact(source), sketch=sketch_from_artifact(source),
+                       action_low=tuple(m.action_low), action_high=tuple(m.action_high))
+        if not isinstance(source, OfflineDataset):
+            raise ConfigError(f"train on an OfflineDataset or a dataset Artifact, got {type(source).__name__}")
+        md, n = source.metadata, source.act_dim
+        low = np.broadcast_to(md.get("action_low", source.actions.min(axis=0)), (n,))
+        high = np.broadcast_to(md.get("action_high", source.actions.max(axis=0)), (n,))
+        return cls(dataset=source, sketch=DatasetSketch.from_dataset(source),
+                   action_low=tuple(float(x) for x in low), action_high=tuple(float(x) for x in high))
+
+    def normstats(self, conventions: DataConventions) -> NormStats:
+        return NormStats.compute(self.dataset, obs=conventions.obs, reward=conventions.reward,
+                                 action_low=self.action_low, action_high=self.action_high)
+
+
+class RunOptions(FrozenConfig):
+    """Loop-level settings shared by both entry points (the recipe's own settings are its config)."""
+
+    steps: int
+    seed: int = 0
+    batch_size: int = 256
+    ckpt_every: int | None = None
+    log_every: int = 100
+    threads: int | None = None
+
+    def loop(self) -> LoopConfig:
+        return LoopConfig(steps=self.steps, batch_size=self.batch_size, seed=self.seed, ckpt_every=self.ckpt_every,
+                          log_every=min(self.log_every, self.steps), threads=self.threads)
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def apply_overrides(config: FrozenConfig, overrides: Mapping[str, Any] | None) -> Any:
+    """``config`` with ``overrides`` merged in and re-validated; keys may be dotted paths (``actor.optim.lr``).
+
+    Unknown keys are rejected by the config itself (every config forbids extras), so a typo
+    fails loudly instead of training with the default.
+    """
+    if not overrides:
+        return config
+    data = config.model_dump(mode="json")
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node = data
+        for i, part in enumerate(parts[:-1]):
+            child = node.get(part)
+            if not isinstance(child, dict):
+                raise ConfigError(f"override {key!r}: {'.'.join(parts[:i + 1])} is not a section of the "
+                                  f"{type(config).__name__} config")
+            node = child
+        leaf = parts[-1]
+        node[leaf] = _merge(node.get(leaf), value)
+    try:
+        return type(config).model_validate(data)
+    except ValueError as exc:
+        raise ConfigError(f"invalid override(s) {dict(overrides)!r} for {type(config).__name__}: {exc}") from None
+
+
+def _merge(old: Any, new: Any) -> Any:
+    if isinstance(old, dict) and isinstance(new, Mapping):
+        out = dict(old)
+        for k, v in new.items():
+            out[k] = _merge(out.get(k), v)
+        return out
+    return new
+
+
+def q_statistics(q: np.ndarray) -> dict[str, Any]:
+    """Mean, std and quantiles of Q values, in :class:`modhub.compose.checks.QStats` form."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1)
+    return {"mean": float(q.mean()), "std": float(q.std()),
+            "quantiles": {f"{lv:g}": float(v) for lv, v in zip(_Q_LEVELS, np.quantile(q, _Q_LEVELS), strict=True)}}
+
+
+def _q_on_own_sketch(critic: TwinQ, normstats: NormStats, sketch: DatasetSketch) -> dict[str, Any]:
+    s = normstats.normalize_obs(torch.from_numpy(np.array(sketch.obs, dtype=np.float32)))
+    a = torch.from_numpy(np.array(sketch.act, dtype=np.float32))
+    was = critic.training
+    critic.eval()
+    with torch.no_grad():
+        q = critic.q_min(s, a).numpy()
+    critic.train(was)
+    return q_statistics(q)
+
+
+def _finite(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(float(x))
+
+
+def _metrics(result: TrainResult) -> dict[str, float]:
+    """Final losses (the last log window), throughput and memory, all finite floats."""
+    s = result.summary
+    out: dict[str, float] = {"steps": float(result.steps)}
+    for key in ("steps_per_s", "mean_step_ms", "peak_rss_mb", "wall_s"):
+        if _finite(s.get(key)):
+            out[key] = float(s[key])
+    if result.history:
+        last = result.history[-1]
+        for key, value in last.items():
+            if key != "step" and _finite(value) and ("loss" in key or key in ("q", "v", "td_target", "eta")):
+                out[f"final/{key}"] = float(value)
+        if _finite(last.get("time/step_ms")):
+            out["final/step_ms"] = float(last["time/step_ms"])
+    return out
+
+
+def _curve(history: Sequence[Mapping[str, float]]) -> dict[str, Any]:
+    """At most :data:`CURVE_POINTS` evenly spaced log windows (first and last always kept)."""
+    n = len(history)
+    idx = sorted({round(i * (n - 1) / (CURVE_POINTS - 1)) for i in range(CURVE_POINTS)}) if n > CURVE_POINTS \
+        else list(range(n))
+    points = [{k: float(v) for k, v in history[i].items() if _finite(v)} for i in idx]
+    return {"windows": n, "points": points}
+
+
+def _check_run_dir(out_dir: Path, run: Mapping[str, Any]) -> None:
+    """Pin ``out_dir`` to one run: resuming with other settings would mix two runs' checkpoints."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / RUN_FILE
+    digest = canonical_digest(run)
+    if path.exists():
+        try:
+            saved = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{path} is unreadable ({exc}); remove {out_dir} to start over") from None
+        if saved.get("digest") != digest:
+            raise ConfigError(f"{out_dir} holds another training run (its {RUN_FILE} differs from these settings); "
+                              "choose another out_dir, or remove it to start over")
+        return
+    tmp = path.with_suffix(".partial")
+    tmp.write_text(json.dumps({"digest": digest, "run": run}, indent=1, sort_keys=True, default=str), encoding="utf-8")
+    tmp.replace(path)
+
+
+def _frame_record(stats: NormStats) -> dict[str, Any]:
+    return {"obs": stats.obs_convention, "reward": stats.reward_convention, "reward_scale": stats.reward_scale,
+            "reward_shift": stats.reward_shift, "normstats_digest": stats.digest()}
+
+
+def _base_manifest(kind: str, algo: str, data: TrainingData, stats: NormStats, opts: RunOptions) -> dict[str, Any]:
+    ds = data.dataset
+    return {"kind": kind, "algo": algo, "env_id": ds.env_id, "obs_dim": ds.obs_dim, "act_dim": ds.act_dim,
+            "action_low": data.action_low, "action_high": data.action_high, "dataset_digest": ds.digest(),
+            "normstats_digest": stats.digest(), "code_version": code_version(), "seed": opts.seed}
+
+
+def _run_loop(algorithm: Any, data: TrainingData, stats: NormStats, opts: RunOptions, out_dir: Path,
+              run: Mapping[str, Any], *, progress: bool | None, resume: bool, description: str) -> TrainResult:
+    _check_run_dir(out_dir, run)
+    sampler = BatchSampler(data.dataset, opts.batch_size, seed=opts.seed, normstats=stats)
+    loop = opts.loop()
+    if getattr(algorithm, "grad_clip", None):
+        loop = loop.model_copy(update={"grad_clip": dict(algorithm.grad_clip)})
+    return train(algorithm, sampler, loop, checkpoint_dir=out_dir / "checkpoints", resume=resume, progress=progress,
+                 description=description)
+
+
+def _write(out_dir: Path, role: str, tensors: Mapping[str, Any], manifest: Manifest, kind: str,
+           lineage: Sequence[Parent]) -> TrainedArtifact:
+    path = out_dir / f"{role}.safetensors"
+    sha = write_artifact(path, tensors, manifest)
+    return TrainedArtifact(kind=kind, role=role, path=path, sha256=sha, manifest=manifest,  # type: ignore[arg-type]
+                           lineage=tuple(lineage))
+
+
+def _guidance_artifact(*, role: str, algo: str, critic: TwinQ, value: VNetwork | None, data: TrainingData,
+                       stats: NormStats, opts: RunOptions, result: TrainResult, training: dict[str, Any],
+                       details: dict[str, Any], out_dir: Path, lineage: Sequence[Parent]) -> TrainedArtifact:
+    q_stats = _q_on_own_sketch(critic, stats, data.sketch)
+    tensors, arch, parts = guidance_artifact_parts(critic, value, normstats=stats, sketch=data.sketch, q_stats=q_stats)
+    manifest = Manifest(**_base_manifest("guidance", algo, data, stats, opts), architecture=arch,
+                        training=training, metrics=_metrics(result),
+                        details={**parts, **details, "q_network": "online", "curve": _curve(result.history)})
+    return _write(out_dir, role, tensors, manifest, "guidance", lineage)
+
+
+# ---------------------------------------------------------------------------------------------- guidance
+def _policy_next_actions(policy: Artifact, critic_stats: NormStats, act_dim: int) -> Callable[[Tensor], Tensor]:
+    """``a' ~ π(·|s')`` from a diffusion artifact, states mapped from the critic's frame into the policy's."""
+    m = policy.manifest
+    if m.kind != "diffusion":
+        raise ConfigError(f"a TD critic's policy must be a diffusion artifact, got a {m.kind} artifact")
+    if m.act_dim != act_dim:
+        raise ShapeMismatch(f"policy artifact {policy.sha256[:12]} has act_dim {m.act_dim}, the data {act_dim}")
+    denoiser = decode_modules(policy, ("denoiser",))["denoiser"]
+    denoiser.requires_grad_(False)
+    details = m.details
+    if SCHEDULE_KEY not in details:
+        raise ManifestError(f"diffusion artifact {policy.sha256[:12]} records no noise schedule")
+    schedule = make_schedule(details[SCHEDULE_KEY])
+    sampler = parse_sampler_config(details.get(SAMPLER_KEY))
+    own = normstats_from_artifact(policy)
+    same = own.digest() == critic_stats.digest()
+
+    def next_actions(obs: Tensor) -> Tensor:
+        s = obs if same else own.normalize_obs(critic_stats.denormalize_obs(obs))
+        return run_sampler(sampler, denoiser, s, schedule, act_dim=act_dim, generator=None, grad=False)
+
+    return next_actions
+
+
+def train_guidance(
+    dataset: OfflineDataset | Artifact | TrainingData,
+    *,
+    algo: GuidanceAlgo,
+    steps: int,
+    out_dir: str | Path,
+    seed: int = 0,
+    batch_size: int = 256,
+    conventions: Conventions = "original",
+    hidden: int | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    policy: Artifact | None = None,
+    ckpt_every: int | None = None,
+    log_every: int = 100,
+    threads: int | None = None,
+    progress: bool | None = False,
+    resume: bool = True,
+) -> TrainedArtifact:
+    """Train an in-sample IQL critic or a TD critic; write ``out_dir/guidance.safetensors``.
+
+    ``td`` without ``policy`` is the paper's stage 1 (a BC diffusion actor trains alongside and
+    gives the next actions, with no pass through the chain); with ``policy`` (a diffusion
+    artifact) it is that policy's critic. ``overrides`` are config keys (dotted paths allowed)
+    applied to the recipe's reference settings.
+    """
+    if algo not in GUIDANCE_ALGOS:
+        raise ConfigError(f"unknown guidance algorithm {algo!r}; choose one of {', '.join(GUIDANCE_ALGOS)}")
+    if algo == "iql" and policy is not None:
+        raise ConfigError("IQL is an in-sample critic and needs no policy; a policy is for --algo td")
+    data = TrainingData.of(dataset)
+    opts = RunOptions(steps=steps, seed=seed, batch_size=batch_size, ckpt_every=ckpt_every, log_every=log_every,
+                      threads=threads)
+    obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
+    config: IQLConfig | TDConfig
+    if algo == "iql":
+        config = apply_overrides(IQLConfig.create(obs_dim, act_dim, conventions=conventions, hidden=hidden), overrides)
+    else:
+        config = apply_overrides(TDConfig.create(obs_dim, act_dim, conventions=conventions, stage1=policy is None,
+                                                 hidden=hidden), overrides)
+    stats = data.normstats(config.data)
+    seed_everything(seed)  # network initialisation is part of the seeded run
+    algorithm: IQL | TD
+    if isinstance(config, IQLConfig):
+        algorithm = IQL(config)
+    else:
+        next_actions = _policy_next_actions(policy, stats, act_dim) if policy is not None else None
+        algorithm = TD(config, policy=next_actions)
+    out = Path(out_dir)
+    run = {"entry": "train_guidance", "algo": algo, "recipe": config.model_dump(mode="json"),
+           "options": opts.model_dump(mode="json"), "dataset": data.dataset.digest(), "normstats": stats.digest(),
+           "policy": policy.sha256 if policy is not None else None}
+    result = _run_loop(algorithm, data, stats, opts, out, run, progress=progress, resume=resume,
+                       description=f"{algo} guidance")
+    source = "stage1_bc_actor" if algo == "td" and policy is None else ("policy" if policy is not None else None)
+    training = {"recipe": config.model_dump(mode="json"), "loop": opts.loop().model_dump(mode="json"),
+                "conventions": config.conventions, "normaliser": _frame_record(stats),
+                "critic_architecture": config.critic.model_dump(mode="json")}
+    if source is not None:
+        training["next_actions"] = source
+    lineage = [Parent("trained_on", "dataset")]
+    if policy is not None:
+        lineage.append(Parent("composed_of", "policy", policy.sha256, {"role": "td_next_actions"}))
+    value = algorithm.value if isinstance(algorithm, IQL) else None
+    return _guidance_artifact(role="guidance", algo=algo, critic=algorithm.critic, value=value, data=data,
+                              stats=stats, opts=opts, result=result, training=training,
+                              details={"role": "guidance"}, out_dir=out, lineage=lineage)
+
+
+# ---------------------------------------------------------------------------------------------- diffusion
+def guidance_inference(inf: InferenceConfig) -> dict[str, Any]:
+    """A recipe's inference rule in :mod:`modhub.guidance.inference` terms (what the composer reads).
+
+    The recipes' softmax is over ``w·min Q`` (``temperature`` = w); the strategies' is over
+    ``min Q / temperature``, so the temperature is inverted. The recipes' gradient shift is taken
+    at the unshifted next mean (``at="mean"``).
+    """
+    select = None
+    if inf.candidates > 1 and inf.selection != "none":
+        select = {"name": "select", "n_candidates": inf.candidates, "mode": inf.selection,
+                  "temperature": 1.0 / inf.temperature, "value": "q", "q_reduce": "min"}
+    if inf.grad_shift > 0.0:
+        return {"name": "gradient_shift", "scale": inf.grad_shift, "at": "mean", "q_reduce": "min", "select": select}
+    return select if select is not None else {"name": "none"}
+
+
+def _guidance_modules(guidance: Artifact) -> tuple[TwinQ, VNetwork | None]:
+    m = guidance.manifest
+    if m.kind != "guidance":
+        raise ConfigError(f"--guidance must name a guidance artifact, got a {m.kind} artifact "
+                          f"({guidance.sha256[:12]})")
+    arch = m.architecture
+    names = tuple((arch.config.get("modules") or {}) if arch is not None else ())
+    modules = decode_modules(guidance, tuple(n for n in ("q", "v") if n in names))
+    q, v = modules.get("q"), modules.get("v")
+    if not isinstance(q, TwinQ):
+        raise ManifestError(f"guidance artifact {guidance.sha256[:12]} holds no twin-Q critic under 'q/'")
+    return q, v if isinstance(v, VNetwork) else None
+
+
+def _diffusion_config(algo: str, obs_dim: int, act_dim: int, *, mode: Mode, conventions: Conventions,
+                      hidden: int | None, diffusion_steps: int | None, total_steps: int, critic: TwinQ | None,
+                      value: VNetwork | None, data: DataConventions | None, warmup_steps: int,
+                      overrides: Mapping[str, Any] | None) -> DQLConfig | EDPConfig | IDQLConfig:
+    kw: dict[str, Any] = {"mode": mode, "conventions": conventions, "hidden": hidden, "total_steps": total_steps}
+    if diffusion_steps is not None:
+        kw["steps"] = diffusion_steps
+    config: DQLConfig | EDPConfig | IDQLConfig
+    if algo == "dql":
+        config = DQLConfig.create(obs_dim, act_dim, **kw)
+    elif algo == "edp":
+        config = EDPConfig.create(obs_dim, act_dim, **kw)
+    else:
+        config = IDQLConfig.create(obs_dim, act_dim, **kw)
+    update: dict[str, Any] = {}
+    if critic is not None:  # the recipe records the architecture of the critic it is given
+        update["critic"] = critic.config.model_dump(mode="json")
+    if data is not None:
+        update["data"] = data.model_dump(mode="json")
+    if isinstance(config, IDQLConfig) and config.iql is not None and critic is not None:
+        if value is None:
+            raise ConfigError("IDQL unfreeze continues IQL training, which needs the guidance's value network; "
+                              "this guidance has no 'v/' module (train it with --algo iql)")
+        update["iql"] = {"critic": critic.config.model_dump(mode="json"), "value": value.config.model_dump(mode="json"),
+                         **({"data": data.model_dump(mode="json")} if data is not None else {})}
+    if warmup_steps:
+        if isinstance(config, IDQLConfig):
+            raise ConfigError("IDQL's critic never enters the actor loss (guidance is selection at inference), so "
+                              "there is no η to warm up")
+        if mode not in ("joint", "gfdt", "unfreeze"):
+            raise ConfigError(f"mode {mode!r} trains by BC alone; a guidance warm-up ramps η, which only "
+                              "joint, gfdt and unfreeze use")
+        update["warmup"] = WarmupConfig(steps=warmup_steps).model_dump(mode="json")
+    config = apply_overrides(config, update)
+    return apply_overrides(config, overrides)  # type: ignore[no-any-return]
+
+
+def _alignment_record(alignment: AlignmentReport | None, force: bool, guidance: Artifact) -> dict[str, Any]:
+    """Refuse a FAIL (or an unchecked pairing) unless forced; return what the manifest records."""
+    if alignment is None:
+        if not force:
+            raise IncompatibleComposition(
+                f"guidance {guidance.sha256[:12]} was given without an alignment report; the pairing must be "
+                "checked before training (Hub.train_diffusion does this), or pass force=True / --force")
+        return {"verdict": "UNCHECKED", "forced": True, "summary": "no alignment check was run"}
+    verdict = str(getattr(alignment.verdict, "value", alignment.verdict))
+    summary = alignment.summary()
+    if verdict == "FAIL" and not force:
+        raise IncompatibleComposition(f"refusing to train with this guidance: {summary}. It was trained on another "
+                                      "data distribution; pass --force (force=True) to train anyway")
+    return {"verdict": verdict, "forced": bool(force and verdict == "FAIL"), "summary": summary}
+
+
+def train_diffusion(
+    dataset: OfflineDataset | Artifact | TrainingData,
+    *,
+    algo: DiffusionAlgo,
+    mode: Mode,
+    steps: int,
+    out_dir: str | Path,
+    guidance: Artifact | None = None,
+    seed: int = 0,
+    batch_size: int = 256,
+    conventions: Conventions = "original",
+    hidden: int | None = None,
+    diffusion_steps: int | None = None,
+    warmup_steps: int = 0,
+    overrides: Mapping[str, Any] | None = None,
+    alignment: AlignmentReport | None = None,
+    force: bool = False,
+    ckpt_every: int | None = None,
+    log_every: int = 100,
+    threads: int | None = None,
+    progress: bool | None = False,
+    resume: bool = True,
+) -> list[TrainedArtifact]:
+    """Train a DQL/EDP/IDQL diffusion policy in ``mode``; returns the diffusion artifact first.
+
+    ``joint`` and ``unfreeze`` also return the critic they trained (role ``critic``), so it can be
+    swapped or reused; ``gfdt``/``unfreeze``/``gai`` need ``guidance`` (a verified guidance
+    artifact) and an ``alignment`` report of it against this dataset (see the module docstring).
+    ``diffusion_steps`` is T (each recipe's reference T when None); ``warmup_steps`` ramps η
+    linearly from 0 (DQL and EDP in the guided modes; off by default).
+    """
+    if algo not in DIFFUSION_ALGOS:
+        raise ConfigError(f"unknown diffusion algorithm {algo!r}; choose one of {', '.join(DIFFUSION_ALGOS)}")
+    if mode not in MODES:
+        raise ConfigError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    needs_guidance = mode in (*PRETRAINED_CRITIC_MODES, "gai")
+    if needs_guidance and guidance is None:
+        raise ConfigError(f"mode {mode!r} needs a pretrained guidance (--guidance REF)")
+    if not needs_guidance and guidance is not None:
+        raise ConfigError(f"mode {mode!r} takes no guidance ("
+                          f"{'it trains its own critic' if mode == 'joint' else 'it trains by BC alone'}); "
+                          "a given guidance belongs to gfdt, unfreeze or gai")
+    data = TrainingData.of(dataset)
+    opts = RunOptions(steps=steps, seed=seed, batch_size=batch_size, ckpt_every=ckpt_every, log_every=log_every,
+                      threads=threads)
+    obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
+    critic: TwinQ | None = None
+    value: VNetwork | None = None
+    frame: NormStats | None = None
+    checked: dict[str, Any] | None = None
+    if guidance is not None:
+        critic, value = _guidance_modules(guidance)
+        gm = guidance.manifest
+        if (gm.obs_dim, gm.act_dim) != (obs_dim, act_dim):
+            raise ShapeMismatch(f"guidance {guidance.sha256[:12]} has (obs_dim, act_dim) = ({gm.obs_dim}, "
+                                f"{gm.act_dim}), the dataset ({obs_dim}, {act_dim})")
+        checked = _alignment_record(alignment, force, guidance)
+        frame = normstats_from_artifact(guidance)
+    data_conv = DataConventions(obs=frame.obs_convention, reward=frame.reward_convention) if frame else None
+    config = _diffusion_config(algo, obs_dim, act_dim, mode=mode, conventions=conventions, hidden=hidden,
+                               diffusion_steps=diffusion_steps, total_steps=steps, critic=critic, value=value,
+                               data=data_conv, warmup_steps=warmup_steps, overrides=overrides)
+    stats = frame if frame is not None else data.normstats(config.data)
+    seed_everything(seed)  # network initialisation is part of the seeded run
+    if isinstance(config, IDQLConfig):
+        algorithm: DQL | EDP | IDQL = IDQL(config, critic=critic,
+                                           value=value if mode == "unfreeze" else None)
+    elif isinstance(config, EDPConfig):
+        algorithm = EDP(config, critic=critic)
+    else:
+        algorithm = DQL(config, critic=critic)
+    frozen_digest = module_digest(critic) if critic is not None and "critic" in algorithm.frozen else None
+    out = Path(out_dir)
+    run = {"entry": "train_diffusion", "algo": algo, "mode": mode, "recipe": config.model_dump(mode="json"),
+           "options": opts.model_dump(mode="json"), "dataset": data.dataset.digest(), "normstats": stats.digest(),
+           "guidance": guidance.sha256 if guidance is not None else None, "force": force}
+    result = _run_loop(algorithm, data, stats, opts, out, run, progress=progress, resume=resume,
+                       description=f"{algo} {mode}")
+    if frozen_digest is not None and module_digest(critic) != frozen_digest:  # the loop checks too; say it here
+        raise ConfigError(f"the frozen guidance changed during {algo} {mode} training; this is a modhub bug")
+
+    # the critic the run trained (joint, unfreeze): its own artifact, written first
+    outputs: list[TrainedArtifact] = []
+    trained_critic: TwinQ | None = None
+    trained_value: VNetwork | None = None
+    if isinstance(algorithm, IDQL) and algorithm.iql is not None:
+        trained_critic, trained_value = algorithm.iql.critic, algorithm.iql.value
+    elif not isinstance(algorithm, IDQL) and algorithm.trainer is not None:
+        trained_critic = algorithm.critic
+    base_training = {"recipe": config.model_dump(mode="json"), "loop": opts.loop().model_dump(mode="json"),
+                     "algo": algo, "mode": mode, "conventions": config.conventions, "normaliser": _frame_record(stats),
+                     "critic_architecture": config.critic.model_dump(mode="json") if config.critic else None}
+    if checked is not None:
+        base_training["alignment"] = checked
+    guidance_parent: dict[str, Any] = {}
+    if guidance is not None:
+        guidance_parent = {"frozen": mode != "unfreeze", **({"inference_only": True} if mode == "gai" else {})}
+    if trained_critic is not None:
+        lineage = [Parent("trained_on", "dataset")]
+        if guidance is not None:
+            lineage.append(Parent("init_from", "guidance", guidance.sha256, {"mode": mode}))
+        critic_art = _guidance_artifact(
+            role="critic", algo="iql" if algo == "idql" else "td", critic=trained_critic, value=trained_value,
+            data=data, stats=stats, opts=opts, result=result, training=base_training,
+            details={"role": "critic", "trained_with": f"{algo} {mode}"}, out_dir=out, lineage=lineage)
+        outputs.append(critic_art)
+
+    # the diffusion model
+    inf = config.inference
+    denoiser = algorithm.actor.ema.module if inf.actor_network == "ema" else algorithm.actor.model
+    sampler = inf.sampler if inf.sampler is not None else config.actor.sampler
+    tensors, arch, parts = diffusion_artifact_parts(
+        denoiser, schedule=config.actor.schedule.model_dump(mode="json"), sampler=sampler.model_dump(mode="json"),
+        inference=guidance_inference(inf), normstats=stats, sketch=data.sketch)
+    details: dict[str, Any] = {**parts, "role": "diffusion", "denoiser_weights": inf.actor_network,
+                               "curve": _curve(result.history)}
+    if guidance is not None:
+        details["guidance"] = {"sha256": guidance.sha256, **guidance_parent,
+                               **({"module_digest": frozen_digest} if frozen_digest else {})}
+    training = {**base_training, "schedule": config.actor.schedule.model_dump(mode="json"),
+                "warmup_steps": warmup_steps}
+    if not isinstance(config, IDQLConfig):
+        training["eta"] = config.eta
+    manifest = Manifest(**_base_manifest("diffusion", algo, data, stats, opts), architecture=arch, training=training,
+                        metrics=_metrics(result), details=details)
+    lineage = [Parent("trained_on", "dataset")]
+    if guidance is not None:
+        lineage.append(Parent("guided_by", "guidance", guidance.sha256, guidance_parent))
+    if outputs:
+        lineage.append(Parent("guided_by", "output", outputs[0].sha256, {"frozen": False, "trained_jointly": True}))
+    diffusion_art = _write(out, "diffusion", tensors, manifest, "diffusion", lineage)
+    return [diffusion_art, *outputs]
+
+
+__all__ = [
+    "DIFFUSION_ALGOS",
+    "GUIDANCE_ALGOS",
+    "AlignmentReport",
+    "Parent",
+    "TrainedArtifact",
+    "TrainingData",
+    "apply_overrides",
+    "guidance_inference",
+    "q_statistics",
+    "train_diffusion",
+    "train_guidance",
+]

@@ -1,0 +1,139 @@
+"""``modhub train-guidance`` / ``train-diffusion`` / ``train``: artifacts land in the hub with lineage.
+
+Each command is driven through the real CLI on a hub holding a toy dataset, with tiny networks
+and a few steps; lineage is read back from the registry, not from the command's output.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from modhub.artifacts.codecs import dataset_to_artifact, decode_modules
+from modhub.cli import app
+from modhub.data.synthetic import toy_dataset
+from modhub.hub import Hub
+from modhub.training.loop import module_digest
+
+runner = CliRunner()
+TINY = ("--hidden", "8", "--batch-size", "16", "--steps", "3")
+
+
+def _run(home: Path, *args: str) -> tuple[int, str, str]:
+    res = runner.invoke(app, [*args, "--home", str(home)], prog_name="modhub")
+    return res.exit_code, res.stdout, res.stderr
+
+
+@pytest.fixture(scope="module")
+def hub_home(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A hub with the toy dataset, a far-away one, and an IQL guidance trained on the toy data by the CLI."""
+    home = tmp_path_factory.mktemp("train-hub")
+    ds = toy_dataset(8, obs_dim=3, act_dim=2, max_len=20)
+    far = toy_dataset(8, obs_dim=3, act_dim=2, max_len=20, seed=7)
+    far = far.replace(observations=far.observations * 4 + 15, next_observations=far.next_observations * 4 + 15)
+    with Hub(home=home) as h:
+        h.push("dataset", "toy", dataset_to_artifact(ds))
+        h.push("dataset", "far", dataset_to_artifact(far))
+    code, out, err = _run(home, "train-guidance", "--dataset", "toy", "--algo", "iql", "--seed", "1",
+                          "--set", "expectile=0.8", *TINY)
+    assert code == 0, err
+    assert out.strip().splitlines()[-1] == "guidance/toy-iql:v1"
+    return home
+
+
+def _edges(home: Path, ref: str) -> dict[tuple[str, str], dict[str, object]]:
+    with Hub(home=home) as h:
+        return {(e.relation, e.parent_ref): dict(e.attrs) for e in h.lineage(ref, max_depth=1)}
+
+
+def test_train_guidance_records_dataset_lineage_and_overrides(hub_home: Path) -> None:
+    assert _edges(hub_home, "guidance/toy-iql:v1") == {("trained_on", "dataset/toy:v1"): {}}
+    with Hub(home=hub_home) as h:
+        m = h.load("guidance/toy-iql:v1").manifest
+    assert m.training["recipe"]["expectile"] == 0.8 and m.algo == "iql"
+    code, out, _ = _run(hub_home, "train-guidance", "--dataset", "dataset/toy", "--algo", "td", "--name", "toy-td",
+                        "--json", *TINY)
+    assert code == 0
+    doc = json.loads(out)
+    assert doc["ref"] == "guidance/toy-td:v1" and doc["refs"] == ["guidance/toy-td:v1"]
+    assert doc["versions"][0]["manifest"]["training"]["next_actions"] == "stage1_bc_actor"
+
+
+@pytest.mark.parametrize("algo", ["dql", "edp", "idql"])
+@pytest.mark.parametrize("mode", ["joint", "gfdt", "unfreeze", "bc", "gai"])
+def test_train_diffusion_every_algo_and_mode(algo: str, mode: str, hub_home: Path) -> None:
+    guided = mode in ("gfdt", "unfreeze", "gai")
+    args = ["train-diffusion", "--algo", algo, "--mode", mode, "--dataset", "toy", "--diffusion-steps", "3", *TINY]
+    if guided:
+        args += ["--guidance", "toy-iql@sha256:" + _sha(hub_home, "guidance/toy-iql:v1")[:12]]
+    code, out, err = _run(hub_home, *args)
+    assert code == 0, err
+    refs = out.strip().splitlines()[-1].split()
+    name = f"toy-{algo}-{mode}"
+    assert refs[0] == f"diffusion/{name}:v1"
+    edges = _edges(hub_home, refs[0])
+    assert edges[("trained_on", "dataset/toy:v1")] == {}
+    if guided:
+        want = {"frozen": mode != "unfreeze", **({"inference_only": True} if mode == "gai" else {})}
+        assert edges[("guided_by", "guidance/toy-iql:v1")] == want
+    if mode in ("joint", "unfreeze"):
+        assert refs[1] == f"guidance/{name}-critic:v1"
+        assert edges[("guided_by", refs[1])] == {"frozen": False, "trained_jointly": True}
+        critic_edges = _edges(hub_home, refs[1])
+        assert ("trained_on", "dataset/toy:v1") in critic_edges
+        assert (("init_from", "guidance/toy-iql:v1") in critic_edges) == (mode == "unfreeze")
+    else:
+        assert len(refs) == 1
+    with Hub(home=hub_home) as h:
+        art = h.load(refs[0])
+    assert art.manifest.training["mode"] == mode and "denoiser" in decode_modules(art)
+
+
+def _sha(home: Path, ref: str) -> str:
+    with Hub(home=home) as h:
+        return h.resolve(ref).sha256
+
+
+def test_gfdt_keeps_the_guidance_bit_identical(hub_home: Path) -> None:
+    with Hub(home=hub_home) as h:
+        before = module_digest(decode_modules(h.load("guidance/toy-iql:v1"))["q"])
+    code, out, err = _run(hub_home, "train-diffusion", "--algo", "edp", "--mode", "gfdt", "--dataset", "toy",
+                          "--guidance", "toy-iql", "--name", "frozen-check", "--diffusion-steps", "3", *TINY)
+    assert code == 0, err
+    with Hub(home=hub_home) as h:
+        assert h.verify("guidance/toy-iql:v1").ok
+        guidance = h.load("guidance/toy-iql:v1")
+        made = h.load(out.strip().splitlines()[-1])
+    assert module_digest(decode_modules(guidance)["q"]) == before
+    assert made.manifest.details["guidance"]["module_digest"] == before
+
+
+def test_misaligned_guidance_is_refused_then_forced(hub_home: Path) -> None:
+    args = ("train-diffusion", "--algo", "dql", "--mode", "gfdt", "--dataset", "far", "--guidance", "toy-iql",
+            "--diffusion-steps", "3", *TINY)
+    code, out, err = _run(hub_home, *args)
+    assert code == 7 and err.startswith("error: refusing to train with this guidance: FAIL") and "--force" in err
+    code, out, err = _run(hub_home, *args, "--force")
+    assert code == 0, err
+    ref = out.strip().splitlines()[-1]
+    with Hub(home=hub_home) as h:
+        m = h.load(ref).manifest
+    assert m.training["alignment"]["verdict"] == "FAIL" and m.training["alignment"]["forced"] is True
+    assert _edges(hub_home, ref)[("guided_by", "guidance/toy-iql:v1")] == {"frozen": True}
+
+
+def test_train_joint_prints_both_refs_and_errors_are_one_line(hub_home: Path) -> None:
+    code, out, err = _run(hub_home, "train", "--algo", "dql", "--dataset", "toy", "--warmup", "2",
+                          "--diffusion-steps", "3", *TINY)
+    assert code == 0, err
+    assert out.strip().splitlines()[-1] == "diffusion/toy-dql:v1 guidance/toy-dql-critic:v1"
+    code, _, err = _run(hub_home, "train-diffusion", "--algo", "dql", "--mode", "gfdt", "--dataset", "toy", *TINY)
+    assert code == 2 and err.strip() == "error: mode 'gfdt' needs a pretrained guidance (--guidance REF)"
+    code, _, err = _run(hub_home, "train-guidance", "--dataset", "toy-iql", "--algo", "iql", *TINY)
+    assert code == 3 and err.startswith("error:")  # not a dataset: no dataset/toy-iql
+    code, _, err = _run(hub_home, "train-guidance", "--dataset", "toy", "--algo", "iql", "--set", "nope", *TINY)
+    assert code == 2 and "KEY=VALUE" in err
+    assert list((hub_home / "runs").glob("*")) == []  # finished runs leave no folder behind
