@@ -215,3 +215,24 @@ def test_open_refuses_a_different_config(tmp_path: Path) -> None:
         BehaviourRun.open(tmp_path / "r", _small_run_config(seed=4), log=lambda s: None)
     with pytest.raises(NotFound):
         BehaviourRun.open(tmp_path / "nothing")
+
+
+@pytest.mark.gym
+def test_suite_moves_to_the_next_seed_when_one_stalls(tmp_path: Path) -> None:
+    from modhub.training.behaviour import SuitePlan, run_suite
+
+    small = tuple(dict(hidden=(16,), start_steps=50, batch_size=16, eval_every=100, eval_episodes=1,
+                       snapshot_every=100, log_every=10_000).items())
+    stalling = SuitePlan("Hopper-v5", 300, (0, 1), stall_step=200, stall_return=1e9, overrides=small)
+    run_suite(tmp_path, [stalling], log=lambda s: None)
+    for seed in (0, 1):
+        assert (tmp_path / f"Hopper-v5-seed{seed}" / "STALLED").exists()
+        assert not (tmp_path / f"Hopper-v5-seed{seed}" / "DONE").exists()
+    fine = SuitePlan("Hopper-v5", 150, (0, 1), stall_step=100, stall_return=-1e9, overrides=small)
+    run_suite(tmp_path / "ok", [fine], log=lambda s: None)
+    done = int((tmp_path / "ok" / "Hopper-v5-seed0" / "DONE").read_text())
+    assert done >= 150  # the first episode boundary at or after the budget
+    assert not (tmp_path / "ok" / "Hopper-v5-seed1").exists()
+    before = sorted(p.name for p in (tmp_path / "ok" / "Hopper-v5-seed0" / "checkpoints").iterdir())
+    run_suite(tmp_path / "ok", [fine], log=lambda s: None)  # rerunning a finished suite trains nothing
+    assert sorted(p.name for p in (tmp_path / "ok" / "Hopper-v5-seed0" / "checkpoints").iterdir()) == before

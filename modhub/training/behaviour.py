@@ -550,6 +550,10 @@ class SuitePlan:
     seeds: tuple[int, ...]
     stall_step: int | None = None  # at this step, a run whose best deterministic eval is below
     stall_return: float = 0.0  # stall_return is abandoned for the next seed (Hopper SAC is seed-sensitive)
+    overrides: tuple[tuple[str, Any], ...] = ()  # BehaviourConfig fields other than the defaults
+
+    def config(self, seed: int) -> BehaviourConfig:
+        return BehaviourConfig(env_id=self.env_id, seed=seed, **dict(self.overrides))
 
 
 SUITE: tuple[SuitePlan, ...] = (
@@ -570,7 +574,8 @@ def _stalled(run: BehaviourRun, plan: SuitePlan) -> bool:
     return best < plan.stall_return
 
 
-def run_suite(root: Path = DEFAULT_RUNS_ROOT, plans: Sequence[SuitePlan] = SUITE) -> None:
+def run_suite(root: Path = DEFAULT_RUNS_ROOT, plans: Sequence[SuitePlan] = SUITE,
+              log: Callable[[str], None] | None = None) -> None:
     """Train each environment in turn, resuming whatever is unfinished; rerunning it is always safe."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -579,7 +584,7 @@ def run_suite(root: Path = DEFAULT_RUNS_ROOT, plans: Sequence[SuitePlan] = SUITE
             rd = run_dir_for(root, plan.env_id, seed)
             if (rd / "STALLED").exists():
                 continue
-            run = BehaviourRun.open(rd, BehaviourConfig(env_id=plan.env_id, seed=seed))
+            run = BehaviourRun.open(rd, plan.config(seed), log=log)
             if plan.stall_step is not None and run.progress.step < plan.stall_step:
                 run.train(plan.stall_step)
             if _stalled(run, plan):
