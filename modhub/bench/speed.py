@@ -1,0 +1,726 @@
+"""``modhub bench speed``: how fast each piece runs on this machine, and how far from the hardware limit.
+
+Why a harness and not numbers in a note: CPU speed depends on the machine, its load and torch's
+build, so every figure here is produced by :func:`run_speed` (``modhub bench speed``), which
+anyone can rerun; nothing is hard-coded. Each measurement runs on its own (never two at once),
+after warm-up, several times; a record keeps the median and the min/max over the repeats.
+
+What is measured (issue 6, "Speed"; issue 4, "Speed"), at the published sizes (hidden 256,
+T = 5, batch 256, Hopper dimensions obs 11 / act 3, one torch thread unless told otherwise):
+
+- ``limit``: this CPU's matrix-multiply rate (fp32 and bf16) at the step's shape (256 rows by a
+  256×256 weight) and for a large square product: the physical ceiling a step can approach.
+- ``sampling``: :class:`modhub.data.BatchSampler` batches/s over a synthetic Hopper-shaped dataset.
+- ``train``: steps/s of every recipe in every mode (``dql``/``edp``/``idql`` × ``joint``/``gfdt``/
+  ``unfreeze``/``bc``, the ``iql`` critic, the ``td`` critic as stage 1 and for a given policy),
+  driven by :func:`modhub.training.loop.train` itself (sampling, update, EMA steps, clipping
+  hooks, divergence guard), so the figure is what a user's run gets. Each training record also
+  carries the step's matmul FLOPs (counted by ``torch.utils.flop_counter`` from the shapes of the
+  matrix products actually executed, forward and backward), the GFLOP/s it reaches, its share
+  of the measured fp32 rate at the step's shape, and (for the diffusion recipes) its cost
+  relative to the same recipe's joint step. Each repeat is a fresh ``train`` call from step 0, so
+  DQL/EDP's actor EMA (from step 1000, every 5 steps) is not active during the measured window.
+- ``memory`` per training case: ``state_mb`` (exact tensor bytes of parameters, gradients,
+  optimiser moments, EMA/target copies and frozen modules), ``activations_peak_mb`` (the peak of
+  tensor bytes autograd holds for backward during one step, tracked by saved-tensor hooks;
+  temporaries that are not saved for backward are not counted), and ``rss_peak_mb`` /
+  ``rss_delta_mb`` (``ru_maxrss``: the process's high-water mark, and how much the case raised
+  it above the process after imports and data). With ``isolate`` (the default outside
+  ``quick``) every training case runs in a fresh process, so the RSS figures are that case's
+  own; in-process, a delta is only how much the case raised the shared high-water mark.
+- ``latency``: one ``act`` call per recipe's inference rule at batch 1 and 256, the composer's
+  gradient shift (:class:`modhub.compose.policy.ComposedPolicy`), and IDQL's candidate selection
+  with N = 16/64/256 at batch 1.
+- ``eval``: environment steps/s of :func:`modhub.eval.run_episodes` on Hopper-v5 with a small MLP
+  policy at 1/8/32 environments (the figure ``run_episodes`` reports, env construction included).
+
+Weights are freshly initialised (a pretrained critic for ``gfdt``/``unfreeze`` is a random one of
+the recorded architecture): none of the measured costs depend on the values of the weights.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+from torch import Tensor, nn
+
+from modhub.config import FrozenConfig, code_version, set_threads
+from modhub.data import BatchSampler, OfflineDataset
+from modhub.errors import ConfigError, ModhubError
+
+Section = Literal["limit", "sampling", "train", "latency", "eval"]
+SECTIONS: tuple[str, ...] = ("limit", "sampling", "train", "latency", "eval")
+ALGOS: tuple[str, ...] = ("dql", "edp", "idql", "iql", "td")
+#: Every training case: (algo, mode). ``td``'s modes are the two sources of next actions.
+TRAIN_CASES: tuple[tuple[str, str | None], ...] = (
+    *((a, m) for a in ("dql", "edp", "idql") for m in ("joint", "gfdt", "unfreeze", "bc")),
+    ("iql", None), ("td", "stage1"), ("td", "policy"),
+)
+#: The matmul shape a training step is made of: (rows, in, out) = (batch, hidden, hidden).
+STEP_SHAPE = "step"
+
+
+class SpeedConfig(FrozenConfig):
+    """What to measure and how hard; the defaults are the published sizes (issue 4)."""
+
+    hidden: int = Field(256, ge=1)
+    diffusion_steps: int = Field(5, ge=1, description="T")
+    batch: int = Field(256, ge=1)
+    obs_dim: int = Field(11, ge=1)
+    act_dim: int = Field(3, ge=1)
+    dataset_size: int = Field(1_000_000, ge=2, description="synthetic Hopper-shaped transitions")
+    threads: int = Field(1, ge=1, description="torch intra-op threads")
+    repeats: int = Field(5, ge=1, description="timed repeats per measurement (median and min/max reported)")
+    warmup: int = Field(3, ge=1, description="untimed calls (training: steps) before timing")
+    target_s: float = Field(1.0, ge=0.0, description="aim for each timed repeat to last about this long")
+    min_calls: int = Field(3, ge=1, description="at least this many calls (training: steps) per repeat")
+    large_matmul: int = Field(2048, ge=1, description="side of the large square matmul")
+    eval_envs: tuple[int, ...] = (1, 8, 32)
+    eval_episodes_per_env: int = Field(3, ge=1)
+    env_id: str = "Hopper-v5"
+    latency_batches: tuple[int, ...] = (1, 256)
+    candidates: tuple[int, ...] = (16, 64, 256)
+    algos: tuple[str, ...] = ALGOS
+    modes: tuple[str, ...] | None = Field(None, description="restrict training cases to these modes")
+    sections: tuple[str, ...] = SECTIONS
+    isolate: bool = Field(True, description="each training case in a fresh process (per-case peak RSS)")
+
+    @classmethod
+    def quick_preset(cls, **overrides: Any) -> SpeedConfig:
+        """Tiny repeat counts and data, in-process: a smoke run for tests, not figures to report."""
+        base: dict[str, Any] = {"dataset_size": 4096, "repeats": 2, "warmup": 1, "target_s": 0.0, "min_calls": 2,
+                                "large_matmul": 256, "eval_envs": (1,), "eval_episodes_per_env": 1,
+                                "candidates": (16,), "isolate": False}
+        return cls.model_validate({**base, **overrides})
+
+    def model_post_init(self, _: Any) -> None:
+        for name, allowed, given in (("section", SECTIONS, self.sections), ("algo", ALGOS, self.algos)):
+            bad = sorted(set(given) - set(allowed))
+            if bad:
+                raise ConfigError(f"unknown {name} {', '.join(bad)}; expected some of {', '.join(allowed)}")
+
+
+@dataclass
+class Record:
+    """One measured figure. ``value`` is the median over ``repeats``; ``min``/``max`` bound the repeats."""
+
+    section: str
+    metric: str
+    value: float
+    unit: str
+    algo: str | None = None
+    mode: str | None = None
+    min: float | None = None
+    max: float | None = None
+    repeats: int | None = None
+    steps_per_s: float | None = None
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None and v != {}}
+
+
+@dataclass
+class SpeedReport:
+    """All records of one run plus the facts needed to judge them (machine, load, code version)."""
+
+    records: list[Record]
+    machine: dict[str, Any]
+    config: dict[str, Any]
+    notes: list[str]
+    wall_s: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {"records": [r.to_json() for r in self.records], "machine": self.machine, "config": self.config,
+                "notes": self.notes, "wall_s": self.wall_s}
+
+    def find(self, section: str, metric: str, **params: Any) -> list[Record]:
+        """Records of ``section``/``metric`` whose ``algo``/``mode``/``params`` match the given values."""
+        out = []
+        for r in self.records:
+            if r.section != section or r.metric != metric:
+                continue
+            flat = {"algo": r.algo, "mode": r.mode, **r.params}
+            if all(flat.get(k) == v for k, v in params.items()):
+                out.append(r)
+        return out
+
+
+# --------------------------------------------------------------------------- timing
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Seconds per call in each repeat."""
+
+    per_call: tuple[float, ...]
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.per_call)
+
+    def rate_record(self, section: str, metric: str, unit: str, *, scale: float = 1.0, **kw: Any) -> Record:
+        """As a rate (``scale`` units per call per second): median, and min/max from the slowest/fastest repeat."""
+        return Record(section, metric, scale / self.median, unit, min=scale / max(self.per_call),
+                      max=scale / min(self.per_call), repeats=len(self.per_call), **kw)
+
+    def ms_record(self, section: str, metric: str, **kw: Any) -> Record:
+        return Record(section, metric, 1e3 * self.median, "ms", min=1e3 * min(self.per_call),
+                      max=1e3 * max(self.per_call), repeats=len(self.per_call), **kw)
+
+
+def time_calls(fn: Callable[[], object], cfg: SpeedConfig, *, max_calls: int = 1_000_000) -> Timing:
+    """Warm up, pick a call count so a repeat lasts about ``target_s``, then time ``repeats`` repeats."""
+    perf = time.perf_counter
+    t0 = perf()
+    for _ in range(cfg.warmup):
+        fn()
+    one = (perf() - t0) / cfg.warmup
+    calls = max(cfg.min_calls, min(max_calls, math.ceil(cfg.target_s / one) if one > 0 else max_calls))
+    out = []
+    for _ in range(cfg.repeats):
+        t = perf()
+        for _ in range(calls):
+            fn()
+        out.append((perf() - t) / calls)
+    return Timing(tuple(out))
+
+
+# --------------------------------------------------------------------------- data and cases
+
+
+def hopper_shaped_dataset(size: int, obs_dim: int = 11, act_dim: int = 3, *, seed: int = 0) -> OfflineDataset:
+    """Random transitions with Hopper's dimensions and D4RL-like episode ends; sampling cost needs no physics.
+
+    ``next_observations`` are the next row's observations (episodes are contiguous), episodes are
+    cut by a time limit every 1000 steps and terminate at random with probability 1e-3 per step.
+    """
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((size + 1, obs_dim), dtype=np.float32)
+    terminals = rng.random(size) < 1e-3
+    timeouts = np.zeros(size, dtype=bool)
+    timeouts[999::1000] = True
+    timeouts &= ~terminals
+    return OfflineDataset(observations=obs[:-1], actions=rng.uniform(-1, 1, (size, act_dim)).astype(np.float32),
+                          rewards=rng.standard_normal(size, dtype=np.float32), next_observations=obs[1:],
+                          terminals=terminals, timeouts=timeouts, env_id="Hopper-v5",
+                          metadata={"generator": "modhub.bench.speed.hopper_shaped_dataset", "seed": seed})
+
+
+def build_algorithm(algo: str, mode: str | None, cfg: SpeedConfig) -> Any:
+    """The recipe of ``modhub.algos`` for one case, at the configured sizes, via its own ``create``."""
+    from modhub.algos.actor import DiffusionActor
+    from modhub.nn.critics import TwinQ, VNetwork
+
+    o, a, h, t = cfg.obs_dim, cfg.act_dim, cfg.hidden, cfg.diffusion_steps
+    if algo in ("dql", "edp"):
+        from modhub.algos.dql import DQL, DQLConfig
+        from modhub.algos.edp import EDP, EDPConfig
+
+        cls, config_cls = (DQL, DQLConfig) if algo == "dql" else (EDP, EDPConfig)
+        config = config_cls.create(o, a, mode=mode or "joint", hidden=h, steps=t)
+        given = TwinQ(config.critic) if mode in ("gfdt", "unfreeze") else None
+        return cls(config, critic=given)  # type: ignore[arg-type]
+    if algo == "idql":
+        from modhub.algos.idql import IDQL, IDQLConfig
+
+        iconfig = IDQLConfig.create(o, a, mode=mode or "joint", hidden=h, steps=t)
+        critic = TwinQ(iconfig.critic) if mode in ("gfdt", "unfreeze") and iconfig.critic else None
+        value = VNetwork(iconfig.iql.value) if mode == "unfreeze" and iconfig.iql else None
+        return IDQL(iconfig, critic=critic, value=value)
+    if algo == "iql":
+        from modhub.algos.iql import IQL, IQLConfig
+
+        return IQL(IQLConfig.create(o, a, hidden=h))
+    if algo == "td":
+        from modhub.algos.td import TD, TDConfig
+
+        if mode not in ("stage1", "policy"):
+            raise ConfigError(f"td modes are 'stage1' and 'policy', got {mode!r}")
+        tconfig = TDConfig.create(o, a, stage1=mode == "stage1", hidden=h)
+        if mode == "stage1":
+            return TD(tconfig)
+        # The critic of a given, frozen diffusion policy: the stage-1 actor's architecture, sampled under no_grad.
+        behaviour = TDConfig.create(o, a, stage1=True, hidden=h).behaviour
+        assert behaviour is not None
+        actor = DiffusionActor(behaviour)
+        actor.model.requires_grad_(False)
+        return TD(tconfig, policy=lambda s: actor.sample(s, ema=False))
+    raise ConfigError(f"unknown algo {algo!r}; expected one of {', '.join(ALGOS)}")
+
+
+def _import_recipes() -> None:
+    """Load the recipes' code and torch's lazily imported parts (the first optimiser imports ``torch._dynamo``)."""
+    torch.optim.Adam([nn.Parameter(torch.zeros(1))])
+    import modhub.algos.dql
+    import modhub.algos.edp
+    import modhub.algos.idql
+    import modhub.algos.iql
+    import modhub.algos.td
+    import modhub.training.loop  # noqa: F401
+
+
+def step_flops(algorithm: Any, batch: Mapping[str, Tensor], step: int) -> int:
+    """Matmul FLOPs of one ``algorithm.update`` (forward and backward), counted from the executed products' shapes.
+
+    ``torch.utils.flop_counter`` charges 2·m·k·n per (m×k)·(k×n) product, so a Linear layer costs
+    2·in·out per sample forward and, in backward, 2·in·out for the weight gradient plus 2·in·out
+    for the input gradient when the input needs one: the textbook "backward ≈ 2× forward".
+    Elementwise work (activations, Adam) is not counted; it is not what the matmul limit bounds.
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        algorithm.update(batch, step)
+    return int(counter.get_total_flops())
+
+
+def _train_cases(cfg: SpeedConfig) -> list[tuple[str, str | None]]:
+    return [(a, m) for a, m in TRAIN_CASES if a in cfg.algos and (cfg.modes is None or m is None or m in cfg.modes)]
+
+
+# --------------------------------------------------------------------------- memory
+
+
+def _storage_key(t: Tensor) -> int:
+    return t.untyped_storage().data_ptr()
+
+
+def state_bytes(algorithm: Any) -> int:
+    """Bytes of every distinct tensor storage an algorithm holds between steps.
+
+    Parameters, buffers and gradients of ``modules``, the EMA/target shadows of ``emas`` and the
+    optimiser state (Adam's moments); shared storages are counted once.
+    """
+    seen: dict[int, int] = {}
+
+    def add(t: Tensor | None) -> None:
+        if isinstance(t, Tensor) and t.numel():
+            seen.setdefault(_storage_key(t), t.untyped_storage().nbytes())
+
+    nets: list[nn.Module] = list(algorithm.modules.values()) + [e.module for e in algorithm.emas.values()]
+    for net in nets:
+        for p in net.parameters():
+            add(p)
+            add(p.grad)
+        for b in net.buffers():
+            add(b)
+    for opt in algorithm.optimizers.values():
+        for st in opt.state.values():
+            for v in st.values():
+                add(v)
+    return sum(seen.values())
+
+
+class _Saved:
+    """A tensor autograd saved for backward; releasing it (graph freed) lowers the live count."""
+
+    __slots__ = ("key", "owner", "tensor")
+
+    def __init__(self, owner: SavedTensorTracker, key: int, tensor: Tensor) -> None:
+        self.owner, self.key, self.tensor = owner, key, tensor
+
+    def __del__(self) -> None:
+        self.owner.release(self.key)
+
+
+class SavedTensorTracker:
+    """Peak bytes of tensors held for backward (activations), via ``torch.autograd.graph.saved_tensors_hooks``.
+
+    Why hooks: CPU torch keeps no allocator statistics, and ``ru_maxrss`` cannot be reset, so the
+    activation memory of one step is measured directly as the storages autograd keeps alive,
+    each counted once however many ops save it. Storages in ``exclude`` (parameters) are skipped.
+    """
+
+    def __init__(self, exclude: set[int]) -> None:
+        self.exclude = exclude
+        self.live: dict[int, list[int]] = {}  # storage -> [nbytes, references]
+        self.now = 0
+        self.peak = 0
+
+    def pack(self, t: Tensor) -> Any:
+        key = _storage_key(t)
+        if key in self.exclude or not t.numel():
+            return t
+        entry = self.live.get(key)
+        if entry is None:
+            nbytes = t.untyped_storage().nbytes()
+            self.live[key] = [nbytes, 1]
+            self.now += nbytes
+            self.peak = max(self.peak, self.now)
+        else:
+            entry[1] += 1
+        return _Saved(self, key, t)
+
+    @staticmethod
+    def unpack(packed: Any) -> Tensor:
+        return packed.tensor if isinstance(packed, _Saved) else packed
+
+    def release(self, key: int) -> None:
+        entry = self.live.get(key)
+        if entry is None:
+            return
+        entry[1] -= 1
+        if entry[1] == 0:
+            self.now -= entry[0]
+            del self.live[key]
+
+
+# --------------------------------------------------------------------------- sections
+
+
+def _matmul_timing(m: int, k: int, n: int, dtype: torch.dtype, cfg: SpeedConfig) -> Timing:
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(m, k, generator=gen).to(dtype)
+    b = torch.randn(k, n, generator=gen).to(dtype)
+    out = torch.empty(m, n, dtype=dtype)
+    return time_calls(lambda: torch.mm(a, b, out=out), cfg)
+
+
+def measure_limit(cfg: SpeedConfig) -> list[Record]:
+    """Matmul GFLOP/s (2·m·k·n per product) at the step's shape and for a large square, fp32 and bf16."""
+    shapes = {STEP_SHAPE: (cfg.batch, cfg.hidden, cfg.hidden), "large": (cfg.large_matmul,) * 3}
+    out = []
+    for name, (m, k, n) in shapes.items():
+        for dtype, label in ((torch.float32, "fp32"), (torch.bfloat16, "bf16")):
+            t = _matmul_timing(m, k, n, dtype, cfg)
+            out.append(t.rate_record("limit", "matmul_gflops", "GFLOP/s", scale=2e-9 * m * k * n,
+                                     params={"shape": name, "m": m, "k": k, "n": n, "dtype": label}))
+    return out
+
+
+def measure_sampling(cfg: SpeedConfig, dataset: OfflineDataset) -> list[Record]:
+    sampler = BatchSampler(dataset, cfg.batch, seed=0)
+    t = time_calls(sampler.sample, cfg)
+    p = {"batch": cfg.batch, "dataset_size": len(dataset)}
+    return [t.rate_record("sampling", "batches_per_s", "batches/s", params=p),
+            t.rate_record("sampling", "transitions_per_s", "transitions/s", scale=float(cfg.batch), params=p)]
+
+
+def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig,
+                       dataset: OfflineDataset | None = None) -> list[Record]:
+    """Steps/s through ``modhub.training.loop.train``, the step's FLOPs, and its memory."""
+    from modhub.training.loop import LoopConfig, peak_rss_mb, train
+
+    set_threads(cfg.threads)
+    if dataset is None:
+        dataset = hopper_shaped_dataset(cfg.dataset_size, cfg.obs_dim, cfg.act_dim)
+    sampler = BatchSampler(dataset, cfg.batch, seed=0)
+    _import_recipes()  # so the RSS baseline already holds the code, and the delta is the case's own
+    rss_before = peak_rss_mb()
+    algorithm = build_algorithm(algo, mode, cfg)
+    clip = getattr(algorithm, "grad_clip", None) or None
+
+    def run(steps: int) -> dict[str, Any]:
+        loop = LoopConfig(steps=steps, batch_size=cfg.batch, log_every=steps, threads=cfg.threads, grad_clip=clip)
+        return train(algorithm, sampler, loop, progress=False).summary
+
+    warm = run(cfg.warmup)
+    step_s = warm["wall_s"] / cfg.warmup
+    steps = max(cfg.min_calls, math.ceil(cfg.target_s / step_s) if step_s > 0 else cfg.min_calls)
+    rates = [float(run(steps)["steps_per_s"]) for _ in range(cfg.repeats)]
+    med = statistics.median(rates)
+
+    flops = step_flops(algorithm, sampler.sample(), cfg.warmup + steps * cfg.repeats)
+
+    params = {p.untyped_storage().data_ptr() for net in algorithm.modules.values() for p in net.parameters()}
+    params |= {p.untyped_storage().data_ptr() for e in algorithm.emas.values() for p in e.module.parameters()}
+    tracker = SavedTensorTracker(params)
+    with torch.autograd.graph.saved_tensors_hooks(tracker.pack, tracker.unpack):
+        algorithm.update(sampler.sample(), cfg.warmup + steps * cfg.repeats + 1)
+    rss_after = peak_rss_mb()
+
+    common: dict[str, Any] = {"algo": algo, "mode": mode}
+    size = {"hidden": cfg.hidden, "T": cfg.diffusion_steps, "batch": cfg.batch, "threads": cfg.threads}
+    train_rec = Record("train", "train_steps_per_s", med, "steps/s", min=min(rates), max=max(rates),
+                       repeats=len(rates), steps_per_s=med,
+                       params={**size, "steps_per_repeat": steps, "gflop_per_step": flops / 1e9,
+                               "achieved_gflops": flops * med / 1e9}, **common)
+    mem = {"isolated": cfg.isolate}
+    return [
+        train_rec,
+        Record("memory", "state_mb", state_bytes(algorithm) / 2**20, "MiB", params=mem, **common),
+        Record("memory", "activations_peak_mb", tracker.peak / 2**20, "MiB", params=mem, **common),
+        Record("memory", "rss_peak_mb", rss_after, "MiB", params=mem, **common),
+        Record("memory", "rss_delta_mb", max(rss_after - rss_before, 0.0), "MiB", params=mem, **common),
+    ]
+
+
+def _train_case_worker(algo: str, mode: str | None, config: dict[str, Any]) -> list[dict[str, Any]]:
+    """Entry point of an isolated case (a fresh spawned process): records as plain dicts."""
+    return [asdict(r) for r in measure_train_case(algo, mode, SpeedConfig.model_validate(config))]
+
+
+def measure_training(cfg: SpeedConfig, dataset: OfflineDataset, log: Callable[[str], None]) -> list[Record]:
+    """Every selected case, one after the other; then each diffusion recipe's cost relative to its joint step."""
+    records: list[Record] = []
+    for algo, mode in _train_cases(cfg):
+        log(f"train {algo}{'/' + mode if mode else ''}")
+        if cfg.isolate:
+            # One fresh process per case (never two at once): its own allocator and its own ru_maxrss.
+            with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+                raw = pool.submit(_train_case_worker, algo, mode, cfg.model_dump(mode="json")).result()
+            records.extend(Record(**r) for r in raw)
+        else:
+            records.extend(measure_train_case(algo, mode, cfg, dataset))
+    joint = {r.algo: r.value for r in records if r.metric == "train_steps_per_s" and r.mode == "joint"}
+    for r in records:
+        if r.metric == "train_steps_per_s" and r.algo in joint:
+            r.params["cost_vs_joint"] = joint[r.algo] / r.value
+    return records
+
+
+def _latency_policies(cfg: SpeedConfig) -> list[tuple[str, str, Callable[[Tensor], Tensor]]]:
+    """(algo, rule, act) for each recipe's own inference rule, plus BC and the composer's gradient shift."""
+    from modhub.compose.policy import ComposedPolicy, ComposeSettings, DiffusionParts
+    from modhub.data.normstats import NormStats
+    from modhub.guidance.critic import Critic
+    from modhub.guidance.inference import build_inference
+
+    out: list[tuple[str, str, Callable[[Tensor], Tensor]]] = []
+    gen = torch.Generator().manual_seed(0)
+    for algo in ("dql", "edp", "idql"):
+        if algo not in cfg.algos:
+            continue
+        rec = build_algorithm(algo, "joint", cfg)
+        inf = rec.config.inference
+        rule = f"{inf.candidates} candidates, {inf.selection}"
+        out.append((algo, rule, lambda s, r=rec: r.act(s, gen)))
+        if algo == "dql":
+            bc = rec.policy(inference=inf.without_critic())
+            out.append((algo, "bc: 1 sample", lambda s, p=bc: p.act(s, gen)))
+            settings = ComposeSettings(mode="gradient")
+            parts = DiffusionParts(denoiser=rec.actor.ema.module, schedule=rec.actor.schedule,
+                                   sampler=rec.config.actor.sampler, inference=None,
+                                   normstats=NormStats.identity(cfg.obs_dim, -np.ones(cfg.act_dim),
+                                                                np.ones(cfg.act_dim)),
+                                   act_dim=cfg.act_dim)
+            critic = Critic(rec.critic).eval()
+            composed = ComposedPolicy(parts, build_inference(settings.inference_config(1)), [critic])
+            out.append(("compose", f"gradient shift (lambda {settings.lam}, every step)", composed.act_tensor))
+    return out
+
+
+def measure_latency(cfg: SpeedConfig) -> list[Record]:
+    """Milliseconds per ``act`` call; candidate selection (IDQL's rule) at batch 1 for each N."""
+    set_threads(cfg.threads)
+    gen = torch.Generator().manual_seed(1)
+    records = []
+    for algo, rule, act in _latency_policies(cfg):
+        for b in cfg.latency_batches:
+            states = torch.randn(b, cfg.obs_dim, generator=gen)
+            with torch.no_grad():
+                t = time_calls(lambda a=act, s=states: a(s), cfg)
+            records.append(t.ms_record("latency", "act_ms", algo=algo, params={"batch": b, "rule": rule}))
+    if "idql" in cfg.algos:
+        from modhub.algos.policy import InferenceConfig
+
+        idql = build_algorithm("idql", "joint", cfg)
+        state = torch.randn(1, cfg.obs_dim, generator=gen)
+        for n in cfg.candidates:
+            pol = idql.policy(inference=InferenceConfig(candidates=n, selection="argmax", q_network="target",
+                                                        actor_network="ema"))
+            with torch.no_grad():
+                t = time_calls(lambda p=pol: p.act(state, gen), cfg)
+            records.append(t.ms_record("latency", "select_ms", algo="idql",
+                                       params={"batch": 1, "candidates": n, "rule": "argmax min Q"}))
+    return records
+
+
+def measure_eval(cfg: SpeedConfig) -> list[Record]:
+    """Env steps/s of ``run_episodes`` with a small tanh MLP (64, 64), as ``EpisodeStats.steps_per_s`` reports."""
+    from modhub.eval import TorchPolicy, run_episodes
+    from modhub.nn.mlp import mlp
+
+    set_threads(cfg.threads)
+    torch.manual_seed(0)
+    policy = TorchPolicy(mlp(cfg.obs_dim, cfg.act_dim, (64, 64), "tanh", output_act="tanh"))
+    records = []
+    for n in cfg.eval_envs:
+        episodes = n * cfg.eval_episodes_per_env
+        run_episodes(policy, cfg.env_id, min(episodes, n), num_envs=n, seed=0)  # warm-up: imports, first make
+        stats = [run_episodes(policy, cfg.env_id, episodes, num_envs=n, seed=1000 + i) for i in range(cfg.repeats)]
+        rates = [s.steps_per_s for s in stats]
+        records.append(Record("eval", "env_steps_per_s", statistics.median(rates), "steps/s", min=min(rates),
+                              max=max(rates), repeats=len(rates),
+                              params={"env": cfg.env_id, "envs": n, "episodes": episodes,
+                                      "env_steps": int(statistics.median(s.env_steps for s in stats))}))
+    return records
+
+
+def machine_info() -> dict[str, Any]:
+    """What the figures depend on: CPU, its matrix extensions, torch build, load when measured."""
+    flags: set[str] = set()
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name") and model in ("", platform.machine()):
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(),
+            "matrix_extensions": sorted(f for f in flags if f.startswith("amx") or f in ("avx512_bf16", "avx512f")),
+            "torch": torch.__version__, "python": platform.python_version(), "code": code_version(),
+            "loadavg_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+
+
+def run_speed(config: SpeedConfig | None = None, *, log: Callable[[str], None] | None = None) -> SpeedReport:
+    """Run the selected sections in turn (never two measurements at once) and return every record."""
+    cfg = config or SpeedConfig()
+    say = log or (lambda _msg: None)
+    t0 = time.perf_counter()
+    previous = torch.get_num_threads()
+    set_threads(cfg.threads)
+    machine = machine_info()
+    records: list[Record] = []
+    notes: list[str] = []
+    dataset = hopper_shaped_dataset(cfg.dataset_size, cfg.obs_dim, cfg.act_dim)
+    try:
+        if "limit" in cfg.sections:
+            say("limit: matmul rates")
+            records += measure_limit(cfg)
+        if "sampling" in cfg.sections:
+            say("sampling")
+            records += measure_sampling(cfg, dataset)
+        if "train" in cfg.sections:
+            records += measure_training(cfg, dataset, say)
+        if "latency" in cfg.sections:
+            say("latency")
+            records += measure_latency(cfg)
+        if "eval" in cfg.sections:
+            say("eval")
+            try:
+                records += measure_eval(cfg)
+            except (ImportError, ModhubError) as exc:
+                notes.append(f"eval not measured: {exc}")
+    finally:
+        torch.set_num_threads(previous)
+    _add_limit_shares(records)
+    machine["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    return SpeedReport(records, machine, cfg.model_dump(mode="json"), notes, time.perf_counter() - t0)
+
+
+def _add_limit_shares(records: Sequence[Record]) -> None:
+    """Each training step's achieved GFLOP/s as a share of the measured fp32 matmul rate at the step's shape."""
+    limit = [r.value for r in records if r.metric == "matmul_gflops" and r.params.get("shape") == STEP_SHAPE
+             and r.params.get("dtype") == "fp32"]
+    if not limit:
+        return
+    for r in records:
+        if r.metric == "train_steps_per_s":
+            r.params["share_of_fp32_limit"] = r.params["achieved_gflops"] / limit[0]
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+def _fmt(x: float | None) -> str:
+    if x is None:
+        return ""
+    if x == 0 or not math.isfinite(x):
+        return f"{x:g}"
+    mag = abs(x)
+    return f"{x:.3g}" if mag < 1000 else f"{x:,.0f}"
+
+
+def tables(report: SpeedReport) -> list[tuple[str, list[str], list[list[str]]]]:
+    """The report as (title, header, rows) tables: one renderer feeds both the terminal and Markdown."""
+    recs = report.records
+    out: list[tuple[str, list[str], list[list[str]]]] = []
+
+    def spread(r: Record) -> str:
+        return f"{_fmt(r.min)}–{_fmt(r.max)}" if r.min is not None else ""
+
+    lim = [r for r in recs if r.section == "limit"]
+    if lim:
+        out.append(("Matmul rate (the physical limit)", ["shape m×k×n", "dtype", "GFLOP/s", "min–max"],
+                    [[f"{r.params['shape']} {r.params['m']}×{r.params['k']}×{r.params['n']}", r.params["dtype"],
+                      _fmt(r.value), spread(r)] for r in lim]))
+    samp = [r for r in recs if r.section == "sampling"]
+    if samp:
+        out.append(("Dataset sampling (BatchSampler)", ["metric", "value", "unit", "min–max"],
+                    [[r.metric, _fmt(r.value), r.unit, spread(r)] for r in samp]))
+    tr = [r for r in recs if r.metric == "train_steps_per_s"]
+    if tr:
+        mem = {(r.algo, r.mode, r.metric): r.value for r in recs if r.section == "memory"}
+        rows = []
+        for r in tr:
+            p = r.params
+            share = p.get("share_of_fp32_limit")
+            rows.append([r.algo or "", r.mode or "", _fmt(r.value), spread(r), _fmt(p.get("cost_vs_joint")),
+                         _fmt(p["gflop_per_step"]), _fmt(p["achieved_gflops"]),
+                         f"{100 * share:.0f}%" if share is not None else "",
+                         _fmt(mem.get((r.algo, r.mode, "state_mb"))),
+                         _fmt(mem.get((r.algo, r.mode, "activations_peak_mb"))),
+                         _fmt(mem.get((r.algo, r.mode, "rss_peak_mb"))),
+                         _fmt(mem.get((r.algo, r.mode, "rss_delta_mb")))])
+        out.append(("Training steps (modhub.training.loop.train)",
+                    ["algo", "mode", "steps/s", "min–max", "cost vs joint", "GFLOP/step", "GFLOP/s",
+                     "share of fp32 limit", "state MiB", "activations MiB", "RSS peak MiB", "RSS Δ MiB"], rows))
+    lat = [r for r in recs if r.section == "latency"]
+    if lat:
+        out.append(("Action latency", ["algo", "rule", "batch", "ms", "min–max"],
+                    [[r.algo or "", str(r.params.get("rule", "")) if r.metric == "act_ms"
+                      else f"select N={r.params['candidates']} ({r.params['rule']})", str(r.params["batch"]),
+                      _fmt(r.value), spread(r)] for r in lat]))
+    ev = [r for r in recs if r.section == "eval"]
+    if ev:
+        out.append(("Evaluation (run_episodes)", ["env", "envs", "episodes", "env steps/s", "min–max"],
+                    [[r.params["env"], str(r.params["envs"]), str(r.params["episodes"]), _fmt(r.value), spread(r)]
+                     for r in ev]))
+    return out
+
+
+def render_markdown(report: SpeedReport, command: str) -> str:
+    """The results file: the command that made it, the machine and its load, every table."""
+    m = report.machine
+    lines = ["# modhub bench speed", "", f"Made by `{command}` ({report.wall_s:.0f} s).", "",
+             f"- machine: {m['cpu']}, {m['cores']} cores, extensions {', '.join(m['matrix_extensions']) or 'none'}",
+             f"- torch {m['torch']}, Python {m['python']}, modhub {m['code']}, threads {report.config['threads']}",
+             f"- load average (1/5/15 min) at start {m.get('loadavg_start')}, at end {m.get('loadavg_end')}",
+             f"- sizes: hidden {report.config['hidden']}, T {report.config['diffusion_steps']}, batch "
+             f"{report.config['batch']}, obs {report.config['obs_dim']}, act {report.config['act_dim']}; "
+             f"{report.config['repeats']} repeats, median and min–max over repeats",
+             ""]
+    lines += [f"- note: {n}" for n in report.notes]
+    for title, header, rows in tables(report):
+        lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(row) + " |" for row in rows]
+        lines.append("")
+    lines += ["Definitions: see the docstring of `modhub/bench/speed.py` (what each column measures).", ""]
+    return "\n".join(lines)
+
+
+def records_json(report: SpeedReport) -> list[dict[str, Any]]:
+    """``--json``: the list of records (each names algo/mode where relevant, metric, value, unit)."""
+    return [r.to_json() for r in report.records]
+
+
+def summary_line(records: Sequence[Record]) -> str | None:
+    """One line for the terminal: the GFDT step cost relative to joint, per diffusion recipe."""
+    parts = [f"{r.algo} gfdt step = {r.params['cost_vs_joint']:.2f}× joint" for r in records
+             if r.metric == "train_steps_per_s" and r.mode == "gfdt" and "cost_vs_joint" in r.params]
+    return "; ".join(parts) or None
+
+
+__all__ = [
+    "ALGOS", "SECTIONS", "TRAIN_CASES", "Record", "SavedTensorTracker", "SpeedConfig", "SpeedReport", "Timing",
+    "build_algorithm", "hopper_shaped_dataset", "machine_info", "measure_train_case", "records_json",
+    "render_markdown", "run_speed", "state_bytes", "step_flops", "summary_line", "tables", "time_calls",
+]

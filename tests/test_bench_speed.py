@@ -1,0 +1,141 @@
+"""modhub bench speed: the harness runs, its records are well formed, and its counters count what they claim."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from torch import nn
+from typer.testing import CliRunner
+
+from modhub.bench.speed import (
+    SavedTensorTracker,
+    SpeedConfig,
+    build_algorithm,
+    records_json,
+    render_markdown,
+    run_speed,
+    state_bytes,
+    step_flops,
+)
+from modhub.errors import ConfigError
+
+RATE_UNITS = {"steps/s", "batches/s", "transitions/s", "GFLOP/s"}
+
+
+def _check_records(records: list[dict]) -> None:
+    for r in records:
+        assert {"section", "metric", "value", "unit"} <= set(r), r
+        assert isinstance(r["value"], float) and math.isfinite(r["value"]), r
+        if r["unit"] in RATE_UNITS or r["unit"] == "ms":
+            assert r["value"] > 0, r
+            assert 0 < r["min"] <= r["value"] <= r["max"], r
+        else:
+            assert r["value"] >= 0, r
+        if r["section"] == "train":
+            assert r["algo"] and r["steps_per_s"] == r["value"] > 0
+            assert r["params"]["gflop_per_step"] > 0
+
+
+def test_quick_run_records_and_markdown() -> None:
+    cfg = SpeedConfig.quick_preset(hidden=32, algos=("dql",), modes=("joint", "gfdt"),
+                                   sections=("limit", "sampling", "train", "latency"), latency_batches=(1,))
+    report = run_speed(cfg)
+    recs = records_json(report)
+    json.dumps(recs, allow_nan=False)
+    _check_records(recs)
+    train = {r["mode"]: r for r in recs if r["metric"] == "train_steps_per_s"}
+    assert set(train) == {"joint", "gfdt"}
+    assert train["joint"]["params"]["cost_vs_joint"] == 1.0
+    assert train["gfdt"]["params"]["cost_vs_joint"] > 0
+    # GFDT has no critic step: fewer FLOPs than the joint step, counted not assumed.
+    assert train["gfdt"]["params"]["gflop_per_step"] < train["joint"]["params"]["gflop_per_step"]
+    assert all(r["params"]["share_of_fp32_limit"] > 0 for r in train.values())
+    metrics = {(r["section"], r["metric"]) for r in recs}
+    assert {("limit", "matmul_gflops"), ("sampling", "batches_per_s"), ("memory", "state_mb"),
+            ("memory", "activations_peak_mb"), ("memory", "rss_peak_mb"), ("latency", "act_ms")} <= metrics
+    assert {r["algo"] for r in recs if r["metric"] == "act_ms"} == {"dql", "compose"}
+    md = render_markdown(report, "modhub bench speed --quick")
+    assert "`modhub bench speed --quick`" in md and "| dql | gfdt |" in md and "load average" in md
+
+
+def test_flops_are_counted_from_layer_shapes() -> None:
+    """A 2-layer MLP step: forward 2·in·out per layer and sample; backward weight grads both, input grad layer 2."""
+    b, i, h, o = 8, 5, 7, 3
+    net = nn.Sequential(nn.Linear(i, h), nn.Tanh(), nn.Linear(h, o))
+
+    class Step:
+        def update(self, batch: dict, step: int) -> dict:
+            net(batch["obs"]).square().mean().backward()
+            return {}
+
+    flops = step_flops(Step(), {"obs": torch.randn(b, i)}, 0)
+    forward = 2 * b * (i * h + h * o)
+    assert flops == forward + forward + 2 * b * h * o
+
+
+def test_saved_tensor_tracker_counts_activations_once_and_releases() -> None:
+    w = nn.Parameter(torch.randn(16, 16))
+    x = torch.randn(64, 16)
+    tracker = SavedTensorTracker({w.untyped_storage().data_ptr()})
+    with torch.autograd.graph.saved_tensors_hooks(tracker.pack, tracker.unpack):
+        y = torch.tanh(x @ w)  # mm saves x (w excluded); tanh saves its output
+        loss = y.sum()
+        assert tracker.now == x.nbytes + y.nbytes
+        loss.backward()
+    del y, loss
+    assert tracker.peak == x.nbytes + 64 * 16 * 4
+    assert tracker.now == 0
+
+
+def test_state_bytes_is_params_grads_moments_and_targets() -> None:
+    cfg = SpeedConfig.quick_preset(hidden=8)
+    iql = build_algorithm("iql", None, cfg)
+    batch = {"obs": torch.randn(4, 11), "act": torch.rand(4, 3), "rew": torch.randn(4, 1),
+             "next_obs": torch.randn(4, 11), "not_done": torch.ones(4, 1)}
+    iql.update(batch, 0)
+    critic = sum(p.nbytes for p in iql.critic.parameters())
+    value = sum(p.nbytes for p in iql.value.parameters())
+    n_tensors = len(list(iql.critic.parameters())) + len(list(iql.value.parameters()))
+    # params + grads + Adam's two moments for both networks, the target critic, one 4-byte step per tensor
+    assert state_bytes(iql) == 4 * (critic + value) + critic + 4 * n_tensors
+
+
+def test_bad_section_or_algo_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="section"):
+        SpeedConfig(sections=("nope",))
+    with pytest.raises(ConfigError, match="algo"):
+        SpeedConfig(algos=("sac",))
+
+
+def test_cli_json_is_a_list_of_records(tmp_path) -> None:
+    from modhub.cli import app
+
+    out = tmp_path / "speed.md"
+    res = CliRunner().invoke(app, ["bench", "speed", "--quick", "--json", "--algo", "iql", "--section", "train",
+                                   "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    recs = json.loads(res.stdout)
+    assert isinstance(recs, list) and recs
+    _check_records(recs)
+    assert [r["algo"] for r in recs if r["section"] == "train"] == ["iql"]
+    assert "| iql |" in out.read_text()
+
+
+@pytest.mark.gym
+def test_eval_section_runs_hopper() -> None:
+    pytest.importorskip("mujoco")
+    cfg = SpeedConfig.quick_preset(sections=("eval",), eval_envs=(2,), repeats=1)
+    recs = records_json(run_speed(cfg))
+    _check_records(recs)
+    assert [(r["metric"], r["params"]["envs"]) for r in recs] == [("env_steps_per_s", 2)]
+
+
+@pytest.mark.slow
+def test_isolated_case_runs_in_a_fresh_process() -> None:
+    cfg = SpeedConfig.quick_preset(hidden=16, algos=("iql",), sections=("train",), isolate=True)
+    recs = records_json(run_speed(cfg))
+    _check_records(recs)
+    assert all(r["params"]["isolated"] for r in recs if r["section"] == "memory")
