@@ -1,0 +1,78 @@
+"""``modhub bench``: measurements of modhub itself (``speed``); one library call per command, then rendering."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from modhub.cli.app import Json, command, console, emit_json, group
+
+bench_app = group("bench", "Benchmarks: speed of every recipe, step, policy and rollout on this machine.")
+
+
+@command(bench_app, name="speed")
+def bench_speed(
+    as_json: Json = False,
+    quick: Annotated[bool, typer.Option("--quick", help="Tiny repeat counts and data, in-process: a smoke run, "
+                                                        "not figures to report.")] = False,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="Torch intra-op threads.")] = 1,
+    algo: Annotated[list[str] | None, typer.Option("--algo", help="Only these recipes (repeatable): dql, edp, idql, "
+                                                                   "iql, td.", show_default=False)] = None,
+    section: Annotated[list[str] | None, typer.Option("--section", help="Only these sections (repeatable): limit, "
+                                                      "sampling, train, latency, eval.", show_default=False)] = None,
+    isolate: Annotated[bool | None, typer.Option(
+        "--isolate/--no-isolate", help="Each training case in a fresh process (default: on, off with --quick).",
+        show_default=False)] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Also write the tables as Markdown here (e.g. "
+                                                          "bench/results/speed.md).", show_default=False)] = None,
+) -> None:
+    """Training steps/s per algorithm and mode, memory, action latency, rollout and sampling speed, matmul limit."""
+    from modhub.bench.speed import (
+        ALGOS,
+        SECTIONS,
+        SpeedConfig,
+        records_json,
+        render_markdown,
+        run_speed,
+        summary_line,
+        tables,
+    )
+
+    overrides: dict[str, object] = {"threads": threads, "algos": tuple(algo or ALGOS),
+                                    "sections": tuple(section or SECTIONS)}
+    if isolate is not None:
+        overrides["isolate"] = isolate
+    cfg = SpeedConfig.quick_preset(**overrides) if quick else SpeedConfig.model_validate(overrides)
+    err = Console(stderr=True, highlight=False)
+    report = run_speed(cfg, log=lambda msg: err.print(f"[dim]measuring {msg}[/dim]"))
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        cmd = "modhub " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        out.write_text(render_markdown(report, cmd), encoding="utf-8")
+    if as_json:
+        emit_json(records_json(report))
+        return
+    for title, header, rows in tables(report):
+        table = Table(title=title, title_justify="left")
+        for h in header:
+            table.add_column(h, justify="left" if h in ("algo", "mode", "rule", "env", "dtype", "metric", "unit",
+                                                        "shape m×k×n") else "right")
+        for row in rows:
+            table.add_row(*row)
+        console.print(table)
+    for note in report.notes:
+        console.print(f"note: {note}")
+    line = summary_line(report.records)
+    if line:
+        console.print(line)
+    m = report.machine
+    console.print(f"load average (1/5/15 min) {m.get('loadavg_start')} at start, {m.get('loadavg_end')} at end, "
+                  f"on {m['cores']} cores")
+    if out is not None:
+        console.print(f"wrote {out}")
