@@ -137,3 +137,21 @@ def test_train_joint_prints_both_refs_and_errors_are_one_line(hub_home: Path) ->
     code, _, err = _run(hub_home, "train-guidance", "--dataset", "toy", "--algo", "iql", "--set", "nope", *TINY)
     assert code == 2 and "KEY=VALUE" in err
     assert list((hub_home / "runs").glob("*")) == []  # finished runs leave no folder behind
+
+
+def test_hub_api_links_a_stored_normstats_and_keeps_runs_on_request(tmp_path: Path) -> None:
+    from modhub.algos.common import DataConventions
+    from modhub.artifacts.codecs import normstats_to_artifact
+    from modhub.training.run import TrainingData
+
+    ds = toy_dataset(6, obs_dim=3, act_dim=2, max_len=15)
+    with Hub(home=tmp_path) as h:
+        dv = h.push("dataset", "mini", dataset_to_artifact(ds))
+        stats = TrainingData.of(h.load(dv.ref)).normstats(DataConventions())  # IQL's original frame: raw
+        nv = h.push("normstats", "mini-raw", normstats_to_artifact(stats, env_id=ds.env_id,
+                                                                    dataset_digest=ds.digest()))
+        g = h.train_guidance("mini", algo="iql", steps=2, hidden=8, batch_size=8, keep_run=True)
+        edges = {(e.relation, e.parent_ref) for e in h.lineage(g.ref, max_depth=1)}
+        assert edges == {("trained_on", dv.ref), ("normalized_with", nv.ref)}
+        (run_dir,) = (tmp_path / "runs").iterdir()
+        assert (run_dir / "guidance.safetensors").exists() and (run_dir / "checkpoints").is_dir()

@@ -44,6 +44,8 @@ class _HubCore(Protocol):
 
     def load(self, ref: str | Ref, *, verify: bool = True, framework: str = "pt") -> Artifact: ...
 
+    def ls(self, kind: str | None = None, **filters: Any) -> list[ArtifactVersion]: ...
+
     def push(self, kind: str, name: str, source: Any, *, manifest: Any = None,
              lineage: Iterable[LineageSpec] = (), alias: str | None = None) -> ArtifactVersion: ...
 
@@ -94,9 +96,22 @@ class TrainingHubMixin(_Base):
                         raise ConfigError(f"{out.role} was trained with {p.source} {p.sha256[:12]}, but the hub "
                                           f"resolved {parent.ref} ({parent.sha256[:12]}); this is a modhub bug")
                 lineage.append((p.relation, parent.pinned_ref, p.attrs))
+            lineage += self._normalized_with(out.manifest.normstats_digest)
             pushed[out.sha256] = self.push(out.kind, names[out.role], out.path, lineage=lineage,
                                            alias=alias if out.role != "critic" else None)
         return [pushed[o.sha256] for o in outputs]
+
+    def _normalized_with(self, digest: str | None) -> list[LineageSpec]:
+        """A ``normalized_with`` edge when the hub holds a normstats artifact with exactly this digest.
+
+        Nothing is pushed here: a normstats artifact is the data layer's (one per dataset and
+        convention); when the run's conventions match one, "same normalisation" becomes an edge.
+        """
+        if digest is None:
+            return []
+        found = [v for v in self.ls("normstats", normstats_digest=digest, latest_only=True)
+                 if v.manifest.normstats_digest == digest]
+        return [("normalized_with", found[0].pinned_ref)] if found else []
 
     @staticmethod
     def _finish(run_dir: Path, keep_run: bool) -> None:

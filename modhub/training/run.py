@@ -90,6 +90,7 @@ DiffusionAlgo = Literal["dql", "edp", "idql"]
 GUIDANCE_ALGOS: tuple[str, ...] = get_args(GuidanceAlgo)
 DIFFUSION_ALGOS: tuple[str, ...] = get_args(DiffusionAlgo)
 RUN_FILE = "run.json"
+DEFAULT_CKPT_EVERY = 10_000  # an interrupted long run loses at most this many steps (a few MB per checkpoint)
 CURVE_POINTS = 50  # training-curve records kept in an artifact's details (evenly spaced windows)
 _Q_LEVELS = (0.01, 0.05, 0.5, 0.95, 0.99)  # the levels of modhub.compose.checks.QStats.of
 
@@ -369,7 +370,7 @@ def train_guidance(
     hidden: int | None = None,
     overrides: Mapping[str, Any] | None = None,
     policy: Artifact | None = None,
-    ckpt_every: int | None = None,
+    ckpt_every: int | None = DEFAULT_CKPT_EVERY,
     log_every: int = 100,
     threads: int | None = None,
     progress: bool | None = False,
@@ -526,7 +527,7 @@ def train_diffusion(
     overrides: Mapping[str, Any] | None = None,
     alignment: AlignmentReport | None = None,
     force: bool = False,
-    ckpt_every: int | None = None,
+    ckpt_every: int | None = DEFAULT_CKPT_EVERY,
     log_every: int = 100,
     threads: int | None = None,
     progress: bool | None = False,
