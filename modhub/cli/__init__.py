@@ -9,8 +9,9 @@ from __future__ import annotations
 
 from modhub.cli import aliases as aliases  # alias set / rm
 from modhub.cli import artifacts as artifacts  # push, pull, ls, show, rm, lineage
-from modhub.cli import compose as compose  # compose, compat show/matrix/ls, eval, report
 from modhub.cli import bench as bench  # bench speed
+from modhub.cli import compose as compose  # compose, compat show/matrix/ls, eval, report
+from modhub.cli import data as data  # data make / import / ls / show
 from modhub.cli import db as db  # db upgrade / status
 from modhub.cli import maintenance as maintenance  # verify, gc, export, import
 from modhub.cli import quickstart as quickstart  # the guided walk-through (`make demo`)

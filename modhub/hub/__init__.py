@@ -17,6 +17,7 @@ from typing import Any
 from modhub.artifacts import Artifact, ArtifactHeader, Manifest
 from modhub.errors import ConfigError
 from modhub.hub.compose import ComposeHubMixin
+from modhub.hub.data import DataHubMixin
 from modhub.hub.training import TrainingHubMixin
 from modhub.registry import (
     ArtifactDetails,
@@ -36,7 +37,7 @@ Source = str | os.PathLike[str] | tuple[Mapping[str, Any], Manifest] | Artifact
 __all__ = ["Hub", "Source"]
 
 
-class Hub(ComposeHubMixin, TrainingHubMixin):
+class Hub(ComposeHubMixin, TrainingHubMixin, DataHubMixin):
     """A modhub hub: versioned, verified artifacts with aliases and lineage.
 
     ``Hub(home=None, db_url=None)``; nothing is opened until the first call, and a brand-new
@@ -73,8 +74,8 @@ class Hub(ComposeHubMixin, TrainingHubMixin):
         ``source`` is a safetensors path (its own modhub manifest is used unless ``manifest`` is
         given), ``(tensors, manifest)``, or an :class:`Artifact`. ``lineage`` entries are
         ``(relation, ref)`` or ``(relation, ref, attrs)``, relation one of trained_on, guided_by,
-        init_from, composed_of, normalized_with; they are written in the same transaction as the
-        version. ``alias`` is pointed at the result.
+        init_from, composed_of, normalized_with, generated_by, computed_from; they are written in the
+        same transaction as the version. ``alias`` is pointed at the result.
         """
         if isinstance(source, Artifact):
             return self.registry.push(kind, name, tensors=source.tensors, manifest=manifest or source.manifest,

@@ -13,7 +13,8 @@ from pydantic import BaseModel, ConfigDict, computed_field
 from modhub.artifacts.manifest import Manifest
 from modhub.registry.refs import format_ref
 
-RELATIONS: tuple[str, ...] = ("trained_on", "guided_by", "init_from", "composed_of", "normalized_with")
+RELATIONS: tuple[str, ...] = ("trained_on", "guided_by", "init_from", "composed_of", "normalized_with",
+                             "generated_by", "computed_from")
 
 
 class _Frozen(BaseModel):

@@ -96,6 +96,8 @@ _PARENT_KINDS: dict[str, tuple[str, ...] | None] = {
     "normalized_with": ("normstats",),
     "init_from": None,
     "composed_of": None,
+    "generated_by": ("policy",),  # a dataset -> the behaviour policy whose rollouts (or replay buffer) it holds
+    "computed_from": ("dataset",),  # a normstats -> the dataset its statistics were computed on
 }
 
 LineageSpec = tuple[str, "str | ArtifactVersion"] | tuple[str, "str | ArtifactVersion", Mapping[str, Any]]
