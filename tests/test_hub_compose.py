@@ -14,7 +14,7 @@ from hubfixtures import db_url, hub, pg_db_url  # noqa: F401  (fixtures)
 import modhub.hub.compose as hub_compose
 from modhub.compose.checks import Status
 from modhub.compose.policy import ComposeSettings, compose
-from modhub.errors import ConfigError, IncompatibleComposition
+from modhub.errors import ConfigError, IncompatibleComposition, MissingDependency
 from modhub.hub import Hub
 
 
@@ -152,5 +152,12 @@ def test_eval_on_hopper_stored_by_composition(hub: Hub, tmp_path: Path) -> None:
     assert len(hub.eval_ls(diffusion="dql")) == 3
     rerun = hub.evaluate(pol.ref, episodes=2, seed=0, num_envs=2, rerun=True)
     assert not rerun.reused and rerun.eval_key == first.eval_key and len(hub.eval_ls()) == 3
+    assert rerun.returns == first.returns  # seeded environment and policy: the same episodes
     blobs = {pol.sha256, hub.resolve("idql:v1").sha256, hub.resolve("dql").sha256}
     assert blobs <= hub.registry.pinned_blobs()
+    try:
+        clip = hub.evaluate(pol.ref, episodes=2, seed=0, num_envs=2, video=tmp_path / "ep.gif")
+    except MissingDependency as exc:  # no EGL / OSMesa on this machine
+        pytest.skip(f"no OpenGL backend for MuJoCo here: {exc}")
+    assert clip.reused and clip.video is not None and clip.video.seed == 0 and clip.video.frames > 0
+    assert (tmp_path / "ep.gif").read_bytes()[:6] in (b"GIF87a", b"GIF89a")
