@@ -52,7 +52,7 @@ def test_quick_run_records_and_markdown() -> None:
     assert train["gfdt"]["params"]["cost_vs_joint"] > 0
     # GFDT has no critic step: fewer FLOPs than the joint step, counted not assumed.
     assert train["gfdt"]["params"]["gflop_per_step"] < train["joint"]["params"]["gflop_per_step"]
-    assert all(r["params"]["share_of_fp32_limit"] > 0 for r in train.values())
+    assert all(r["params"]["share_of_limit"] > 0 for r in train.values())
     metrics = {(r["section"], r["metric"]) for r in recs}
     assert {("limit", "matmul_gflops"), ("sampling", "batches_per_s"), ("memory", "state_mb"),
             ("memory", "activations_peak_mb"), ("memory", "rss_peak_mb"), ("latency", "act_ms")} <= metrics
@@ -122,6 +122,17 @@ def test_cli_json_is_a_list_of_records(tmp_path) -> None:
     _check_records(recs)
     assert [r["algo"] for r in recs if r["section"] == "train"] == ["iql"]
     assert "| iql |" in out.read_text()
+
+
+def test_bf16_autocast_is_measured_beside_fp32() -> None:
+    cfg = SpeedConfig.quick_preset(hidden=16, algos=("edp",), modes=("bc",), sections=("limit", "train"), bf16=True)
+    recs = records_json(run_speed(cfg))
+    _check_records(recs)
+    train = {r["params"]["precision"]: r for r in recs if r["section"] == "train"}
+    assert set(train) == {"fp32", "bf16"}
+    assert train["bf16"]["params"]["speedup_vs_fp32"] > 0 and train["bf16"]["params"]["share_of_limit"] > 0
+    mem = [r for r in recs if r["metric"] == "activations_peak_mb"]
+    assert {r["params"]["precision"] for r in mem} == {"fp32", "bf16"}
 
 
 @pytest.mark.gym

@@ -17,9 +17,11 @@ T = 5, batch 256, Hopper dimensions obs 11 / act 3, one torch thread unless told
   hooks, divergence guard), so the figure is what a user's run gets. Each training record also
   carries the step's matmul FLOPs (counted by ``torch.utils.flop_counter`` from the shapes of the
   matrix products actually executed, forward and backward), the GFLOP/s it reaches, its share
-  of the measured fp32 rate at the step's shape, and (for the diffusion recipes) its cost
-  relative to the same recipe's joint step. Each repeat is a fresh ``train`` call from step 0, so
-  DQL/EDP's actor EMA (from step 1000, every 5 steps) is not active during the measured window.
+  of the measured matmul rate at the step's shape in the same precision, and (for the
+  diffusion recipes) its cost relative to the same recipe's joint step. ``bf16`` adds every case
+  again under CPU bf16 autocast (fp32 master weights), with its speed-up over fp32. Each repeat
+  is a fresh ``train`` call from step 0, so DQL/EDP's actor EMA (from step 1000, every 5 steps)
+  is not active during the measured window.
 - ``memory`` per training case: ``state_mb`` (exact tensor bytes of parameters, gradients,
   optimiser moments, EMA/target copies and frozen modules), ``activations_peak_mb`` (the peak of
   tensor bytes autograd holds for backward during one step, tracked by saved-tensor hooks;
@@ -61,6 +63,7 @@ from modhub.data import BatchSampler, OfflineDataset
 from modhub.errors import ConfigError, ModhubError
 
 Section = Literal["limit", "sampling", "train", "latency", "eval"]
+Precision = Literal["fp32", "bf16"]
 SECTIONS: tuple[str, ...] = ("limit", "sampling", "train", "latency", "eval")
 ALGOS: tuple[str, ...] = ("dql", "edp", "idql", "iql", "td")
 #: Every training case: (algo, mode). ``td``'s modes are the two sources of next actions.
@@ -96,6 +99,7 @@ class SpeedConfig(FrozenConfig):
     modes: tuple[str, ...] | None = Field(None, description="restrict training cases to these modes")
     sections: tuple[str, ...] = SECTIONS
     isolate: bool = Field(True, description="each training case in a fresh process (per-case peak RSS)")
+    bf16: bool = Field(False, description="also measure every training case under bf16 autocast (fp32 master weights)")
 
     @classmethod
     def quick_preset(cls, **overrides: Any) -> SpeedConfig:
@@ -409,9 +413,13 @@ def measure_sampling(cfg: SpeedConfig, dataset: OfflineDataset) -> list[Record]:
             t.rate_record("sampling", "transitions_per_s", "transitions/s", scale=float(cfg.batch), params=p)]
 
 
-def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig,
-                       dataset: OfflineDataset | None = None) -> list[Record]:
-    """Steps/s through ``modhub.training.loop.train``, the step's FLOPs, and its memory."""
+def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: OfflineDataset | None = None,
+                       precision: Precision = "fp32") -> list[Record]:
+    """Steps/s through ``modhub.training.loop.train``, the step's FLOPs, and its memory.
+
+    ``precision="bf16"`` runs every step under ``torch.autocast("cpu", torch.bfloat16)``: matmuls
+    in bf16, weights, gradients and optimiser state stay fp32 (the recipes are unchanged).
+    """
     from modhub.training.loop import LoopConfig, peak_rss_mb, train
 
     set_threads(cfg.threads)
@@ -423,9 +431,13 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig,
     algorithm = build_algorithm(algo, mode, cfg)
     clip = getattr(algorithm, "grad_clip", None) or None
 
+    def autocast() -> Any:
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+
     def run(steps: int) -> dict[str, Any]:
         loop = LoopConfig(steps=steps, batch_size=cfg.batch, log_every=steps, threads=cfg.threads, grad_clip=clip)
-        return train(algorithm, sampler, loop, progress=False).summary
+        with autocast():
+            return train(algorithm, sampler, loop, progress=False).summary
 
     warm = run(cfg.warmup)
     step_s = warm["wall_s"] / cfg.warmup
@@ -433,22 +445,24 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig,
     rates = [float(run(steps)["steps_per_s"]) for _ in range(cfg.repeats)]
     med = statistics.median(rates)
 
-    flops = step_flops(algorithm, sampler.sample(), cfg.warmup + steps * cfg.repeats)
+    with autocast():
+        flops = step_flops(algorithm, sampler.sample(), cfg.warmup + steps * cfg.repeats)
 
     params = {p.untyped_storage().data_ptr() for net in algorithm.modules.values() for p in net.parameters()}
     params |= {p.untyped_storage().data_ptr() for e in algorithm.emas.values() for p in e.module.parameters()}
     tracker = SavedTensorTracker(params)
-    with torch.autograd.graph.saved_tensors_hooks(tracker.pack, tracker.unpack):
+    with autocast(), torch.autograd.graph.saved_tensors_hooks(tracker.pack, tracker.unpack):
         algorithm.update(sampler.sample(), cfg.warmup + steps * cfg.repeats + 1)
     rss_after = peak_rss_mb()
 
     common: dict[str, Any] = {"algo": algo, "mode": mode}
-    size = {"hidden": cfg.hidden, "T": cfg.diffusion_steps, "batch": cfg.batch, "threads": cfg.threads}
+    size = {"hidden": cfg.hidden, "T": cfg.diffusion_steps, "batch": cfg.batch, "threads": cfg.threads,
+            "precision": precision}
     train_rec = Record("train", "train_steps_per_s", med, "steps/s", min=min(rates), max=max(rates),
                        repeats=len(rates), steps_per_s=med,
                        params={**size, "steps_per_repeat": steps, "gflop_per_step": flops / 1e9,
                                "achieved_gflops": flops * med / 1e9}, **common)
-    mem = {"isolated": cfg.isolate}
+    mem = {"isolated": cfg.isolate, "precision": precision}
     return [
         train_rec,
         Record("memory", "state_mb", state_bytes(algorithm) / 2**20, "MiB", params=mem, **common),
@@ -458,27 +472,36 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig,
     ]
 
 
-def _train_case_worker(algo: str, mode: str | None, config: dict[str, Any]) -> list[dict[str, Any]]:
+def _train_case_worker(algo: str, mode: str | None, config: dict[str, Any],
+                       precision: Precision) -> list[dict[str, Any]]:
     """Entry point of an isolated case (a fresh spawned process): records as plain dicts."""
-    return [asdict(r) for r in measure_train_case(algo, mode, SpeedConfig.model_validate(config))]
+    cfg = SpeedConfig.model_validate(config)
+    return [asdict(r) for r in measure_train_case(algo, mode, cfg, precision=precision)]
 
 
 def measure_training(cfg: SpeedConfig, dataset: OfflineDataset, log: Callable[[str], None]) -> list[Record]:
     """Every selected case, one after the other; then each diffusion recipe's cost relative to its joint step."""
     records: list[Record] = []
+    precisions: tuple[Precision, ...] = ("fp32", "bf16") if cfg.bf16 else ("fp32",)
     for algo, mode in _train_cases(cfg):
-        log(f"train {algo}{'/' + mode if mode else ''}")
-        if cfg.isolate:
-            # One fresh process per case (never two at once): its own allocator and its own ru_maxrss.
-            with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
-                raw = pool.submit(_train_case_worker, algo, mode, cfg.model_dump(mode="json")).result()
-            records.extend(Record(**r) for r in raw)
-        else:
-            records.extend(measure_train_case(algo, mode, cfg, dataset))
-    joint = {r.algo: r.value for r in records if r.metric == "train_steps_per_s" and r.mode == "joint"}
-    for r in records:
-        if r.metric == "train_steps_per_s" and r.algo in joint:
-            r.params["cost_vs_joint"] = joint[r.algo] / r.value
+        for precision in precisions:
+            log(f"train {algo}{'/' + mode if mode else ''} {precision}")
+            if cfg.isolate:
+                # One fresh process per case (never two at once): its own allocator and its own ru_maxrss.
+                with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+                    job = pool.submit(_train_case_worker, algo, mode, cfg.model_dump(mode="json"), precision)
+                    records.extend(Record(**r) for r in job.result())
+            else:
+                records.extend(measure_train_case(algo, mode, cfg, dataset, precision))
+    train = [r for r in records if r.metric == "train_steps_per_s"]
+    joint = {(r.algo, r.params["precision"]): r.value for r in train if r.mode == "joint"}
+    fp32 = {(r.algo, r.mode): r.value for r in train if r.params["precision"] == "fp32"}
+    for r in train:
+        base = joint.get((r.algo, r.params["precision"]))
+        if base is not None:
+            r.params["cost_vs_joint"] = base / r.value
+        if r.params["precision"] != "fp32":
+            r.params["speedup_vs_fp32"] = r.value / fp32[(r.algo, r.mode)]
     return records
 
 
@@ -617,14 +640,12 @@ def run_speed(config: SpeedConfig | None = None, *, log: Callable[[str], None] |
 
 
 def _add_limit_shares(records: Sequence[Record]) -> None:
-    """Each training step's achieved GFLOP/s as a share of the measured fp32 matmul rate at the step's shape."""
-    limit = [r.value for r in records if r.metric == "matmul_gflops" and r.params.get("shape") == STEP_SHAPE
-             and r.params.get("dtype") == "fp32"]
-    if not limit:
-        return
+    """Each step's achieved GFLOP/s as a share of the measured matmul rate at the step's shape, in its precision."""
+    limit = {r.params["dtype"]: r.value for r in records
+             if r.metric == "matmul_gflops" and r.params.get("shape") == STEP_SHAPE}
     for r in records:
-        if r.metric == "train_steps_per_s":
-            r.params["share_of_fp32_limit"] = r.params["achieved_gflops"] / limit[0]
+        if r.metric == "train_steps_per_s" and r.params["precision"] in limit:
+            r.params["share_of_limit"] = r.params["achieved_gflops"] / limit[r.params["precision"]]
 
 
 # --------------------------------------------------------------------------- rendering
@@ -658,21 +679,20 @@ def tables(report: SpeedReport) -> list[tuple[str, list[str], list[list[str]]]]:
                     [[r.metric, _fmt(r.value), r.unit, spread(r)] for r in samp]))
     tr = [r for r in recs if r.metric == "train_steps_per_s"]
     if tr:
-        mem = {(r.algo, r.mode, r.metric): r.value for r in recs if r.section == "memory"}
+        mem = {(r.algo, r.mode, r.params.get("precision"), r.metric): r.value for r in recs if r.section == "memory"}
         rows = []
         for r in tr:
             p = r.params
-            share = p.get("share_of_fp32_limit")
-            rows.append([r.algo or "", r.mode or "", _fmt(r.value), spread(r), _fmt(p.get("cost_vs_joint")),
-                         _fmt(p["gflop_per_step"]), _fmt(p["achieved_gflops"]),
-                         f"{100 * share:.0f}%" if share is not None else "",
-                         _fmt(mem.get((r.algo, r.mode, "state_mb"))),
-                         _fmt(mem.get((r.algo, r.mode, "activations_peak_mb"))),
-                         _fmt(mem.get((r.algo, r.mode, "rss_peak_mb"))),
-                         _fmt(mem.get((r.algo, r.mode, "rss_delta_mb")))])
+            share = p.get("share_of_limit")
+            key = (r.algo, r.mode, p["precision"])
+            rows.append([r.algo or "", r.mode or "", p["precision"], _fmt(r.value), spread(r),
+                         _fmt(p.get("cost_vs_joint")), _fmt(p.get("speedup_vs_fp32")), _fmt(p["gflop_per_step"]),
+                         _fmt(p["achieved_gflops"]), f"{100 * share:.0f}%" if share is not None else "",
+                         *(_fmt(mem.get((*key, m))) for m in ("state_mb", "activations_peak_mb", "rss_peak_mb",
+                                                              "rss_delta_mb"))])
         out.append(("Training steps (modhub.training.loop.train)",
-                    ["algo", "mode", "steps/s", "min–max", "cost vs joint", "GFLOP/step", "GFLOP/s",
-                     "share of fp32 limit", "state MiB", "activations MiB", "RSS peak MiB", "RSS Δ MiB"], rows))
+                    ["algo", "mode", "precision", "steps/s", "min–max", "cost vs joint", "vs fp32", "GFLOP/step",
+                     "GFLOP/s", "share of limit", "state MiB", "activations MiB", "RSS peak MiB", "RSS Δ MiB"], rows))
     lat = [r for r in recs if r.section == "latency"]
     if lat:
         out.append(("Action latency", ["algo", "rule", "batch", "ms", "min–max"],
@@ -714,7 +734,7 @@ def records_json(report: SpeedReport) -> list[dict[str, Any]]:
 
 def summary_line(records: Sequence[Record]) -> str | None:
     """One line for the terminal: the GFDT step cost relative to joint, per diffusion recipe."""
-    parts = [f"{r.algo} gfdt step = {r.params['cost_vs_joint']:.2f}× joint" for r in records
+    parts = [f"{r.algo} gfdt step = {r.params['cost_vs_joint']:.2f}× joint ({r.params['precision']})" for r in records
              if r.metric == "train_steps_per_s" and r.mode == "gfdt" and "cost_vs_joint" in r.params]
     return "; ".join(parts) or None
 

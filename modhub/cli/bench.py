@@ -22,6 +22,8 @@ def bench_speed(
     quick: Annotated[bool, typer.Option("--quick", help="Tiny repeat counts and data, in-process: a smoke run, "
                                                         "not figures to report.")] = False,
     threads: Annotated[int, typer.Option("--threads", min=1, help="Torch intra-op threads.")] = 1,
+    bf16: Annotated[bool, typer.Option("--bf16", help="Also measure every training case under CPU bf16 autocast "
+                                                      "(fp32 master weights).")] = False,
     algo: Annotated[list[str] | None, typer.Option("--algo", help="Only these recipes (repeatable): dql, edp, idql, "
                                                                    "iql, td.", show_default=False)] = None,
     section: Annotated[list[str] | None, typer.Option("--section", help="Only these sections (repeatable): limit, "
@@ -44,7 +46,7 @@ def bench_speed(
         tables,
     )
 
-    overrides: dict[str, object] = {"threads": threads, "algos": tuple(algo or ALGOS),
+    overrides: dict[str, object] = {"threads": threads, "bf16": bf16, "algos": tuple(algo or ALGOS),
                                     "sections": tuple(section or SECTIONS)}
     if isolate is not None:
         overrides["isolate"] = isolate
