@@ -11,7 +11,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from modhub.cli.app import Json, command, console, emit_json, group
+from modhub.cli.app import Home, Json, command, console, emit_json, group
 
 bench_app = group("bench", "Benchmarks: speed of every recipe, step, policy and rollout on this machine.")
 
@@ -33,8 +33,13 @@ def bench_speed(
         show_default=False)] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Also write the tables as Markdown here (e.g. "
                                                           "bench/results/speed.md).", show_default=False)] = None,
+    home: Home = None,
 ) -> None:
-    """Training steps/s per algorithm and mode, memory, action latency, rollout and sampling speed, matmul limit."""
+    """Training steps/s per algorithm and mode, memory, action latency, rollout and sampling speed, matmul limit.
+
+    Reads and writes no hub; --home is accepted like on every command, so scripts can pass it uniformly.
+    """
+    del home
     from modhub.bench.speed import (
         ALGOS,
         SECTIONS,
