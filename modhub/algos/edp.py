@@ -1,0 +1,100 @@
+"""EDP: Efficient Diffusion Policy, the Q-loss on a one-step action estimate instead of the chain.
+
+Paper: Kang, Ma, Du, Pang, Yan, "Efficient Diffusion Policies for Offline Reinforcement
+Learning", NeurIPS 2023. Reference implementation: sail-sg/edp @b019648 (JAX; ``diffusion/dql.py``
+``get_diff_terms`` and the TD3-style policy loss, ``diffusion/diffusion.py`` schedules and
+DPM-Solver sampling); CleanDiffuser @05f17fc for ``conventions="cleandiffuser"``.
+
+Actor step: one BC evaluation gives ``a_t = q_sample(a, t, ε)`` and ``ε̂``; the Q-loss is taken on
+``â_0 = (a_t − √(1−ᾱ_t)·ε̂)/√ᾱ_t`` clipped to ±1 (``modhub.diffusion.losses.one_step_action``):
+``L = L_BC + α·(−Q_k(s, â_0).mean() / |Q_k(s, â_0)|.mean().detach())``, α = 2.0 (``eta``), so the
+actor never runs the chain. The critic's TD target (joint/unfreeze) still draws ``a'`` from the
+EMA policy through the full sampler: the approximation removes the chain only from the actor's
+gradient. Defaults: 1000-step linear schedule (improved-diffusion rescaling), DPM-Solver++(2M)
+with 15 steps for TD targets and inference, DQL-shaped 3×256 Mish networks, AdamW wd 0, per-task
+gradient clipping as ``grad_clip``; inference: 50 candidates, categorical over logits = min Q.
+
+Deviations:
+- ``create(steps=T)`` with a short chain (the benchmark's T = 5) switches to the VP schedule: the
+  rescaled linear schedule is undefined for T < 50 (its betas exceed 1), and DPM-Solver then
+  visits ``min(15, T)`` indices.
+- The actor EMA follows DQL's schedule (0.995 every 5 steps from step 1000), on which EDP builds.
+- ``k`` is the first head (TD3+BC's Q1), see :func:`modhub.algos.strategies.edp_q_loss`.
+- Rewards: EDP min-max scales them to [−1, 1] (``DataConventions(reward="minmax")``, the default here).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from torch import Tensor
+
+from modhub.algos.actor import ActorConfig
+from modhub.algos.base import GuidedConfig, GuidedDiffusion, _defaults_for_mode
+from modhub.algos.common import Conventions, DataConventions, Mode, OptimConfig
+from modhub.algos.policy import InferenceConfig
+from modhub.algos.strategies import dql_q_loss, edp_q_loss
+from modhub.algos.td import CriticTrainConfig
+from modhub.diffusion.losses import BCTerms, one_step_action
+from modhub.diffusion.samplers import DPMSolverConfig
+from modhub.diffusion.schedules import LinearScheduleConfig, VPScheduleConfig
+from modhub.nn.critics import TwinQ, TwinQConfig
+from modhub.nn.denoisers import DQLDenoiserConfig
+from modhub.nn.ema import EMAConfig
+
+
+class EDPConfig(GuidedConfig):
+    algo: Literal["edp"] = "edp"
+
+    @classmethod
+    def create(cls, obs_dim: int, act_dim: int, *, mode: Mode = "joint", conventions: Conventions = "original",
+               hidden: int | None = None, steps: int | None = None, solver_steps: int = 15,
+               total_steps: int | None = None, grad_clip: float | None = None, **overrides: object) -> EDPConfig:
+        """Reference settings; ``steps=None`` keeps EDP's 1000-step linear schedule, an int uses VP with T = steps."""
+        schedule = (LinearScheduleConfig(steps=1000, rescale=True) if steps is None else VPScheduleConfig(steps=steps))
+        solver = DPMSolverConfig(steps=min(solver_steps, schedule.steps))
+        sched = "cosine" if total_steps else "constant"
+        if conventions == "original":
+            denoiser = DQLDenoiserConfig.original(obs_dim, act_dim)
+            critic = TwinQConfig.dql(obs_dim, act_dim)
+            actor_optim = OptimConfig(kind="adamw", weight_decay=0.0, schedule=sched, decay_steps=total_steps,
+                                      grad_clip=grad_clip)
+            training = CriticTrainConfig(optim=OptimConfig(kind="adamw", weight_decay=0.0, schedule=sched,
+                                                           decay_steps=total_steps, grad_clip=grad_clip))
+            data = DataConventions(reward="minmax")
+            inference = InferenceConfig(candidates=50, selection="softmax", temperature=1.0, q_network="target",
+                                        actor_network="online")
+        else:
+            denoiser = DQLDenoiserConfig.cleandiffuser(obs_dim, act_dim)
+            critic = TwinQConfig.cleandiffuser_dql(obs_dim, act_dim)
+            actor_optim = OptimConfig.cleandiffuser(decay_steps=total_steps)
+            training = CriticTrainConfig.cleandiffuser(optim=OptimConfig(schedule=sched, decay_steps=total_steps))
+            data = DataConventions.cleandiffuser()
+            inference = InferenceConfig(candidates=50, selection="softmax", temperature=300.0, q_network="target",
+                                        actor_network="ema")
+        if hidden is not None:
+            denoiser = denoiser.model_copy(update={"hidden": (hidden,) * len(denoiser.hidden)})
+            critic = critic.model_copy(update={"hidden": (hidden,) * len(critic.hidden)})
+        actor = ActorConfig(denoiser=denoiser, schedule=schedule, sampler=solver, optim=actor_optim,
+                            ema=EMAConfig.dql_actor())
+        fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "mode": mode, "conventions": conventions,
+                                     "actor": actor, "eta": 2.0 if conventions == "original" else 1.0, "data": data,
+                                     **_defaults_for_mode(mode, critic, training, inference), **overrides}
+        return cls.model_validate(fields)
+
+
+class EDP(GuidedDiffusion):
+    """EDP in any mode; ``critic`` is the pretrained guidance for gfdt/unfreeze/gai."""
+
+    config: EDPConfig
+
+    def __init__(self, config: EDPConfig, *, critic: TwinQ | None = None) -> None:
+        super().__init__(config, critic=critic)
+
+    def q_loss(self, obs: Tensor, terms: BCTerms) -> Tensor:
+        """Normalised Q of the one-step estimate â_0 (one denoiser call, shared with the BC loss)."""
+        assert self.critic is not None
+        a0 = one_step_action(self.actor.schedule, terms, clip=1.0)
+        if self.config.conventions == "cleandiffuser":  # CD trains EDP with DQL's loss form, η = 1
+            return dql_q_loss(self.critic, obs, a0)
+        return edp_q_loss(self.critic, obs, a0)
