@@ -106,14 +106,15 @@ class ComponentFacts(FrozenConfig):
 class Thresholds(FrozenConfig):
     """Limits for the soft checks. ``pass`` bounds give PASS, ``warn`` bounds WARN, beyond: FAIL.
 
-    The defaults are the calibration recorded in ``calibration`` (see
-    ``modhub/compose/calibration.py``); pass your own to tighten or relax them.
+    The defaults are read off real cross-dataset pairs: ``modhub bench calibrate`` measures every
+    ordered pair of D4RL-style datasets and records the table and the rule in
+    ``bench/results/calibration.md``. Pass your own to tighten or relax them.
     """
 
     coverage_pass: float = 0.80
     coverage_warn: float = 0.50
     coverage_quantile: float = 0.95
-    frechet_per_dim_warn: float = 0.25
+    frechet_per_dim_warn: float = 0.10
     mmd_warn: float = 0.02
     norm_mean_shift_warn: float = 1.0
     norm_std_ratio_warn: float = 2.0
@@ -121,7 +122,7 @@ class Thresholds(FrozenConfig):
     q_outside_warn: float = 0.25
     action_bound_tol: float = 1e-4
     max_points: int = 2000
-    calibration: str = "uncalibrated defaults"
+    calibration: str = "bench/results/calibration.md (modhub bench calibrate: hopper D4RL-style pairs)"
 
 
 class CompatReport(FrozenConfig):
