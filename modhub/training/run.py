@@ -53,6 +53,7 @@ from typing import Any, Literal, Protocol, get_args
 
 import numpy as np
 import torch
+from pydantic import Field
 from torch import Tensor
 
 from modhub.algos.common import MODES, PRETRAINED_CRITIC_MODES, Conventions, DataConventions, Mode, WarmupConfig
@@ -83,7 +84,7 @@ from modhub.diffusion.samplers import parse_sampler_config, run_sampler
 from modhub.diffusion.schedules import make_schedule
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, ShapeMismatch
 from modhub.nn.critics import TwinQ, VNetwork
-from modhub.training.loop import LoopConfig, TrainResult, module_digest, train
+from modhub.training.loop import EvalHook, LoopConfig, TrainResult, module_digest, train
 
 GuidanceAlgo = Literal["iql", "td"]
 DiffusionAlgo = Literal["dql", "edp", "idql"]
@@ -182,10 +183,11 @@ class RunOptions(FrozenConfig):
     ckpt_every: int | None = None
     log_every: int = 100
     threads: int | None = None
+    eval_every: int | None = None
 
     def loop(self) -> LoopConfig:
         return LoopConfig(steps=self.steps, batch_size=self.batch_size, seed=self.seed, ckpt_every=self.ckpt_every,
-                          log_every=min(self.log_every, self.steps), threads=self.threads)
+                          log_every=min(self.log_every, self.steps), threads=self.threads, eval_every=self.eval_every)
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -304,14 +306,53 @@ def _base_manifest(kind: str, algo: str, data: TrainingData, stats: NormStats, o
 
 
 def _run_loop(algorithm: Any, data: TrainingData, stats: NormStats, opts: RunOptions, out_dir: Path,
-              run: Mapping[str, Any], *, progress: bool | None, resume: bool, description: str) -> TrainResult:
+              run: Mapping[str, Any], *, progress: bool | None, resume: bool, description: str,
+              hooks: Sequence[EvalHook] = ()) -> TrainResult:
     _check_run_dir(out_dir, run)
     sampler = BatchSampler(data.dataset, opts.batch_size, seed=opts.seed, normstats=stats)
     loop = opts.loop()
     if getattr(algorithm, "grad_clip", None):
         loop = loop.model_copy(update={"grad_clip": dict(algorithm.grad_clip)})
     return train(algorithm, sampler, loop, checkpoint_dir=out_dir / "checkpoints", resume=resume, progress=progress,
-                 description=description)
+                 description=description, hooks=hooks)
+
+
+class EvalOptions(FrozenConfig):
+    """Periodic evaluation during a diffusion run (the learning curve; the paper's Table 5 and Figure 2).
+
+    Every ``every`` steps (and at the end) the recipe's own inference rule (``algorithm.act``: the
+    target critic for selection, as the authors' code does) is rolled out for ``episodes`` episodes
+    in the dataset's environment, episode i from seed ``seed + i``, its noise seeded with ``seed``.
+    The loop runs hooks with the RNG states saved and restored, so evaluating never changes the
+    trained weights. Seeds default far from the final evaluation's (0, 1, ...), so a curve is never
+    the same rollouts as the reported score.
+    """
+
+    every: int = Field(ge=1)
+    episodes: int = Field(5, ge=1)
+    seed: int = Field(10_000, ge=0)
+    num_envs: int = Field(5, ge=1)
+
+
+def _eval_hook(env_id: str, stats: NormStats, ev: EvalOptions) -> EvalHook:
+    """``eval/score`` (D4RL-normalised, when the environment has reference returns) and ``eval/return``."""
+
+    def hook(step: int, algorithm: Any) -> dict[str, float]:
+        from modhub.eval import evaluate
+
+        generator = torch.Generator().manual_seed(ev.seed)
+
+        def policy(obs: np.ndarray) -> np.ndarray:
+            s = stats.normalize_obs(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)))
+            return algorithm.act(s, generator).detach().numpy()  # type: ignore[no-any-return]
+
+        result = evaluate(policy, env_id, ev.episodes, ev.seed, ev.num_envs)
+        out = {"eval/return": result.return_mean}
+        if result.normalized_score is not None:
+            out["eval/score"] = result.normalized_score
+        return out
+
+    return hook
 
 
 def _write(out_dir: Path, role: str, tensors: Mapping[str, Any], manifest: Manifest, kind: str,
@@ -532,6 +573,10 @@ def train_diffusion(
     threads: int | None = None,
     progress: bool | None = False,
     resume: bool = True,
+    eval_every: int | None = None,
+    eval_episodes: int = 5,
+    eval_seed: int = 10_000,
+    eval_envs: int = 5,
 ) -> list[TrainedArtifact]:
     """Train a DQL/EDP/IDQL diffusion policy in ``mode``; returns the diffusion artifact first.
 
@@ -539,7 +584,8 @@ def train_diffusion(
     swapped or reused; ``gfdt``/``unfreeze``/``gai`` need ``guidance`` (a verified guidance
     artifact) and an ``alignment`` report of it against this dataset (see the module docstring).
     ``diffusion_steps`` is T (each recipe's reference T when None); ``warmup_steps`` ramps η
-    linearly from 0 (DQL and EDP in the guided modes; off by default).
+    linearly from 0 (DQL and EDP in the guided modes; off by default). ``eval_every`` rolls the recipe's
+    policy out periodically (:class:`EvalOptions`); the points go to ``details.evals`` of the diffusion artifact.
     """
     if algo not in DIFFUSION_ALGOS:
         raise ConfigError(f"unknown diffusion algorithm {algo!r}; choose one of {', '.join(DIFFUSION_ALGOS)}")
@@ -553,8 +599,10 @@ def train_diffusion(
                           f"{'it trains its own critic' if mode == 'joint' else 'it trains by BC alone'}); "
                           "a given guidance belongs to gfdt, unfreeze or gai")
     data = TrainingData.of(dataset)
+    ev = EvalOptions(every=eval_every, episodes=eval_episodes, seed=eval_seed, num_envs=eval_envs) \
+        if eval_every is not None else None
     opts = RunOptions(steps=steps, seed=seed, batch_size=batch_size, ckpt_every=ckpt_every, log_every=log_every,
-                      threads=threads)
+                      threads=threads, eval_every=eval_every)
     obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
     critic: TwinQ | None = None
     value: VNetwork | None = None
@@ -585,9 +633,11 @@ def train_diffusion(
     out = Path(out_dir)
     run = {"entry": "train_diffusion", "algo": algo, "mode": mode, "recipe": config.model_dump(mode="json"),
            "options": opts.model_dump(mode="json"), "dataset": data.dataset.digest(), "normstats": stats.digest(),
-           "guidance": guidance.sha256 if guidance is not None else None, "force": force}
+           "guidance": guidance.sha256 if guidance is not None else None, "force": force,
+           **({"eval": ev.model_dump(mode="json")} if ev is not None else {})}
+    hooks = [_eval_hook(data.dataset.env_id, stats, ev)] if ev is not None else []
     result = _run_loop(algorithm, data, stats, opts, out, run, progress=progress, resume=resume,
-                       description=f"{algo} {mode}")
+                       description=f"{algo} {mode}", hooks=hooks)
     if frozen_digest is not None and module_digest(critic) != frozen_digest:  # the loop checks too; say it here
         raise ConfigError(f"the frozen guidance changed during {algo} {mode} training; this is a modhub bug")
 
@@ -626,6 +676,8 @@ def train_diffusion(
         inference=guidance_inference(inf), normstats=stats, sketch=data.sketch)
     details: dict[str, Any] = {**parts, "role": "diffusion", "denoiser_weights": inf.actor_network,
                                "curve": _curve(result.history)}
+    if ev is not None:
+        details["evals"] = {**ev.model_dump(mode="json"), "policy": "recipe act()", "points": result.evals}
     if guidance is not None:
         details["guidance"] = {"sha256": guidance.sha256, **guidance_parent,
                                **({"module_digest": frozen_digest} if frozen_digest else {})}
@@ -648,6 +700,7 @@ __all__ = [
     "DIFFUSION_ALGOS",
     "GUIDANCE_ALGOS",
     "AlignmentReport",
+    "EvalOptions",
     "Parent",
     "TrainedArtifact",
     "TrainingData",
