@@ -99,7 +99,22 @@ def test_export_import_and_db_commands(tmp_path: Path) -> None:
     assert code == 0 and "already at" in out
 
 
-def test_quickstart_walkthrough(tmp_path: Path) -> None:
-    code, out, err = _run("quickstart", "--home", str(tmp_path / "qs"))
+def test_quickstart_story_on_a_tiny_budget(tmp_path: Path) -> None:
+    """The main job end to end: same-data swap composes, foreign guidance is refused, scores stored."""
+    args = ("quickstart", "--home", str(tmp_path / "qs"), "--size", "600", "--guidance-steps", "20",
+            "--diffusion-steps", "10", "--episodes", "1", "--hidden", "32")
+    code, out, err = _run(*args, "--json")
     assert code == 0, err
-    assert out.strip().splitlines()[-1] == "guidance/quickstart-iql:v2" and "ok" in out
+    res = json.loads(out)
+    assert res["swap_verdict"] in ("PASS", "WARN") and res["foreign_verdict"] == "FAIL"
+    assert res["ref"].startswith("policy/") and len(res["scores"]) == 3
+    assert all(s["normalized_score"] is not None for s in res["scores"])
+    code, out, err = _run(*args, "--json")  # rerun on the same hub: identical datasets are reused, not copied
+    assert code == 0, err
+    again = json.loads(out)
+    assert (again["refs"]["medium"], again["refs"]["random"]) == (res["refs"]["medium"], res["refs"]["random"])
+    code, out, err = _run(*args[:3], "--size", "600", "--guidance-steps", "20", "--diffusion-steps", "10",
+                          "--episodes", "1", "--hidden", "32")
+    assert code == 0, err
+    assert out.strip().splitlines()[-1].startswith("policy/hopper-medium-n600-dql-with-hopper-medium-n600-iql:v")
+

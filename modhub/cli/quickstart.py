@@ -1,89 +1,63 @@
-"""``modhub quickstart``: a guided walk-through on a throw-away (or given) hub; ``make demo`` runs it.
+"""``modhub quickstart``: the main job (``make demo``), on a throw-away hub or ``--home``.
 
-For now it tours the registry: a dataset, two versions of a guidance module trained on it,
-an alias moved by compare-and-swap, lineage, show and verify. Later issues replace the body
-of :func:`walkthrough` with the ML story (train a critic once, compose it with diffusion
-models); the command stays the same.
+Parses the budgets, calls :func:`modhub.hub.quickstart.run_quickstart`, prints its steps and the
+score table. The last line is the ref of the swapped composition it registered.
 """
 
 from __future__ import annotations
 
+import json
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
+from rich.table import Table
 
-from modhub.cli.app import Home, command, console
-
-
-def walkthrough(home: Path) -> str:
-    """Run the tour on ``home``; returns the ref of the last artifact it made."""
-    from modhub.artifacts import Architecture, Manifest
-    from modhub.hub import Hub
-
-    rng = np.random.default_rng(0)
-    with Hub(home=home) as hub:
-        console.print(f"[bold]1. a hub at {home}[/bold]")
-        data = {"observations": rng.standard_normal((64, 11)).astype(np.float32),
-                "actions": rng.uniform(-1, 1, (64, 3)).astype(np.float32),
-                "rewards": rng.standard_normal(64).astype(np.float32)}
-        dm = Manifest(kind="dataset", env_id="Hopper-v5", obs_dim=11, act_dim=3, action_low=(-1.0,) * 3,
-                      action_high=(1.0,) * 3, details={"transitions": 64, "note": "quickstart toy data"})
-        ds = hub.push("dataset", "quickstart-hopper", (data, dm))
-        console.print(f"   pushed {ds.ref}  (sha256 {ds.sha256[:12]})")
-        again = hub.push("dataset", "quickstart-hopper", (data, dm))
-        console.print(f"   pushed the same bytes again -> {again.ref}, existed={again.existed}")
-
-        console.print("[bold]2. two versions of a guidance module, trained on that dataset[/bold]")
-        made = []
-        for step in (1, 2):
-            weights = {"q.0.weight": rng.standard_normal((32, 14)).astype(np.float32),
-                       "q.0.bias": np.zeros(32, np.float32)}
-            gm = Manifest(kind="guidance", algo="iql", env_id="Hopper-v5", obs_dim=11, act_dim=3,
-                          action_low=(-1.0,) * 3, action_high=(1.0,) * 3, dataset_digest=ds.sha256,
-                          architecture=Architecture(name="mlp", config={"hidden": [32]}), seed=step,
-                          metrics={"td_loss": 1.0 / step})
-            v = hub.push("guidance", "quickstart-iql", (weights, gm), lineage=[("trained_on", ds.ref)])
-            made.append(v)
-            console.print(f"   pushed {v.ref}  td_loss={gm.metrics['td_loss']:.2f}")
-
-        console.print("[bold]3. aliases: 'best' -> v1, then moved to v2 by compare-and-swap[/bold]")
-        hub.alias_set(made[0].ref, "best")
-        moved = hub.alias_set(made[1].ref, "best", expect="v1")
-        console.print(f"   quickstart-iql@best -> {moved.ref} (latest is {hub.resolve('quickstart-iql:latest').ref})")
-
-        console.print("[bold]4. lineage and show[/bold]")
-        for e in hub.lineage("quickstart-iql@best"):
-            console.print(f"   {e.child_ref} --{e.relation}--> {e.parent_ref}")
-        details = hub.show("quickstart-iql@best")
-        console.print(f"   {details.version.ref}: aliases {list(details.version.aliases)}, "
-                      f"{len(details.alias_history)} alias move(s) recorded")
-
-        console.print("[bold]5. verify: every blob re-hashed and cross-checked[/bold]")
-        report = hub.verify()
-        console.print(f"   checked {report.checked} blob(s): {'ok' if report.ok else 'PROBLEMS'}")
-        loaded = hub.load("quickstart-iql@best")
-        console.print(f"   loaded {sorted(loaded.tensors)} from {moved.ref}, sha256 verified")
-    return moved.ref
+from modhub.cli.app import Home, Json, command, console
 
 
 @command()
 def quickstart(
     home: Home = None,
     keep: Annotated[bool, typer.Option("--keep/--no-keep", help="Keep the temporary hub (when no --home).")] = True,
+    size: Annotated[int, typer.Option("--size", min=100, help="Transitions per dataset.")] = 20_000,
+    guidance_steps: Annotated[int, typer.Option("--guidance-steps", min=1, help="IQL training steps.")] = 2_000,
+    diffusion_steps: Annotated[int, typer.Option("--diffusion-steps", min=1, help="DQL training steps.")] = 1_500,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Evaluation episodes per policy.")] = 5,
+    hidden: Annotated[int | None, typer.Option("--hidden", min=1, help="Network width (default: published).",
+                                               show_default=False)] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of every step.")] = 0,
+    json_out: Json = False,
 ) -> None:
-    """A guided tour of the hub on a temporary home (or --home): push, alias, lineage, show, verify."""
-    if home is None:
-        root = Path(tempfile.mkdtemp(prefix="modhub-quickstart-"))
-        ref = walkthrough(root)
-        if keep:
-            console.print(f"the tour's hub is kept at {root} (try: modhub ls --home {root})")
-        else:
-            import shutil
+    """The GFDT story end to end: data, guidance once, GFDT vs joint DQL, a swap, a refused pair, scores."""
+    from modhub.hub import Hub
+    from modhub.hub.quickstart import QuickstartConfig, run_quickstart
 
+    cfg = QuickstartConfig(dataset_size=size, guidance_steps=guidance_steps, diffusion_steps=diffusion_steps,
+                           episodes=episodes, hidden=hidden, seed=seed)
+    root = home if home is not None else Path(tempfile.mkdtemp(prefix="modhub-quickstart-"))
+    say = (lambda _m: None) if json_out else console.print
+    try:
+        with Hub(home=root) as hub:
+            res = run_quickstart(hub, cfg, say=say)
+    finally:
+        if home is None and not keep:
             shutil.rmtree(root, ignore_errors=True)
-    else:
-        ref = walkthrough(home)
-    print(ref)
+    if json_out:
+        print(json.dumps({"ref": res.refs["swapped"], "refs": res.refs, "seconds": res.seconds,
+                          "swap_verdict": res.swap_report.verdict.value if res.swap_report else None,
+                          "foreign_verdict": res.foreign_report.verdict.value if res.foreign_report else None,
+                          "scores": [s.__dict__ for s in res.scores]}))
+        return
+    table = Table(title=f"Hopper-v5, {cfg.episodes} episodes each (D4RL-normalised)")
+    for col in ("policy", "guidance", "score", "95% CI", "return"):
+        table.add_column(col)
+    for s in res.scores:
+        ci = f"[{s.normalized_ci95[0]:.1f}, {s.normalized_ci95[1]:.1f}]" if s.normalized_ci95 else "-"
+        score = f"{s.normalized_score:.1f}" if s.normalized_score is not None else "-"
+        table.add_row(s.policy, s.how, score, ci, f"{s.return_mean:.1f}")
+    console.print(table)
+    console.print(f"done in {res.seconds:.0f} s; hub at {root} (try: modhub ls --home {root})")
+    print(res.refs["swapped"])

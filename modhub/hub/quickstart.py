@@ -1,0 +1,127 @@
+"""The main job (``make demo``, ``modhub quickstart``): the GFDT story end to end on a small default.
+
+1. make a small ``hopper-medium`` dataset (rollouts of the shipped behaviour policy) and a small
+   ``hopper-random`` one;
+2. train an IQL guidance module on hopper-medium, once;
+3. train a diffusion policy guidance-first: DQL with that guidance frozen (GFDT);
+4. train the published baseline: DQL joint (its critic comes out as its own artifact);
+5. compose the swapped pair: the IQL guidance with the joint model's diffusion part (PASS), and
+   show the compatibility report of a guidance trained on hopper-random (FAIL: refused);
+6. evaluate each policy in the real Hopper-v5 environment and return the score table.
+
+Sized to run in about ten minutes on two cores; every size is a parameter, so the same story
+scales to real budgets. The hub keeps everything: rerunning on the same home reuses identical
+datasets, and stored evaluations are answered from the store.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from modhub.compose.checks import CompatReport, Status
+from modhub.config import FrozenConfig
+from modhub.errors import IncompatibleComposition
+from modhub.hub import Hub
+
+
+class QuickstartConfig(FrozenConfig):
+    """Budgets of the story (defaults: about ten minutes on two cores)."""
+
+    dataset_size: int = 20_000
+    guidance_steps: int = 2_000
+    diffusion_steps: int = 1_500
+    episodes: int = 5
+    seed: int = 0
+    lam: float = 0.05
+    hidden: int | None = None
+
+
+@dataclass
+class ScoreRow:
+    policy: str
+    how: str
+    ref: str
+    normalized_score: float | None
+    normalized_ci95: tuple[float, float] | None
+    return_mean: float
+
+
+@dataclass
+class QuickstartResult:
+    refs: dict[str, str] = field(default_factory=dict)
+    swap_report: CompatReport | None = None
+    foreign_report: CompatReport | None = None
+    foreign_refusal: str | None = None
+    scores: list[ScoreRow] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def run_quickstart(hub: Hub, config: QuickstartConfig | None = None,
+                   say: Callable[[str], None] = lambda _msg: None) -> QuickstartResult:
+    """Run the story on ``hub``; ``say`` receives one line per step (the CLI prints them)."""
+    cfg = config or QuickstartConfig()
+    res = QuickstartResult()
+    t0 = time.perf_counter()
+    opts = {} if cfg.hidden is None else {"hidden": cfg.hidden}
+
+    say(f"1. datasets: hopper-medium and hopper-random, {cfg.dataset_size} transitions each")
+    medium = hub.make_dataset("hopper-medium", size=cfg.dataset_size, seed=cfg.seed)
+    random = hub.make_dataset("hopper-random", size=cfg.dataset_size, seed=cfg.seed)
+    res.refs.update(medium=medium.ref, random=random.ref)
+    say(f"   {medium.ref}, {random.ref}")
+
+    say(f"2. guidance: IQL critic on hopper-medium, {cfg.guidance_steps} steps (trained once, reused below)")
+    iql = hub.train_guidance(medium.ref, algo="iql", steps=cfg.guidance_steps, seed=cfg.seed, **opts)
+    res.refs["iql"] = iql.ref
+    say(f"   {iql.ref}")
+
+    say(f"3. GFDT: DQL diffusion trained with the frozen IQL guidance, {cfg.diffusion_steps} steps")
+    (gfdt, *_) = hub.train_diffusion(medium.ref, algo="dql", mode="gfdt", guidance_ref=iql.ref,
+                                     steps=cfg.diffusion_steps, seed=cfg.seed, **opts)
+    res.refs["gfdt"] = gfdt.ref
+    say(f"   {gfdt.ref}")
+
+    say(f"4. baseline: DQL joint (critic and diffusion together), {cfg.diffusion_steps} steps")
+    joint, joint_critic = hub.train(medium.ref, algo="dql", steps=cfg.diffusion_steps, seed=cfg.seed, **opts)
+    res.refs.update(joint=joint.ref, joint_critic=joint_critic.ref)
+    say(f"   {joint.ref} and its critic {joint_critic.ref}")
+
+    say("5. compose the swapped pair: IQL guidance x the joint model's diffusion part")
+    res.swap_report = hub.compat(iql.ref, joint.ref)
+    say(f"   {res.swap_report.summary()}")
+    swapped = hub.compose(iql.ref, joint.ref, mode="gradient", lam=cfg.lam)
+    res.refs["swapped"] = swapped.ref
+    say(f"   {swapped.ref}")
+
+    say("   and a guidance trained on another dataset (hopper-random):")
+    foreign = hub.train_guidance(random.ref, algo="iql", steps=max(cfg.guidance_steps // 4, 1), seed=cfg.seed,
+                                 **opts)
+    res.refs["foreign"] = foreign.ref
+    res.foreign_report = hub.compat(foreign.ref, joint.ref)
+    say(f"   {res.foreign_report.summary()}")
+    try:
+        hub.compose(foreign.ref, joint.ref, mode="gradient", lam=cfg.lam)
+    except IncompatibleComposition as exc:
+        res.foreign_refusal = str(exc)
+        say("   compose refused it (pass --force to override; the policy would record forced: true)")
+
+    say(f"6. evaluate in Hopper-v5, {cfg.episodes} episodes each from fixed seeds")
+    plans = [("DQL GFDT", "own frozen IQL guidance", gfdt.ref),
+             ("DQL joint", "own critic (baseline)", joint.ref),
+             ("IQL + DQL-joint diffusion", f"swapped guidance, gradient shift λ={cfg.lam}", swapped.ref)]
+    for label, how, ref in plans:
+        rec = hub.evaluate(ref, episodes=cfg.episodes, seed=cfg.seed, num_envs=cfg.episodes)
+        res.scores.append(ScoreRow(policy=label, how=how, ref=ref, normalized_score=rec.normalized_score,
+                                   normalized_ci95=rec.normalized_ci95, return_mean=rec.return_mean))
+        say(f"   {label}: normalised {rec.normalized_score:.1f}" if rec.normalized_score is not None
+            else f"   {label}: return {rec.return_mean:.1f}")
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def verdicts_as_expected(res: QuickstartResult) -> bool:
+    """The story's claim: the same-data swap is not refused, the foreign guidance is."""
+    return (res.swap_report is not None and res.swap_report.verdict is not Status.FAIL
+            and res.foreign_report is not None and res.foreign_report.verdict is Status.FAIL)
