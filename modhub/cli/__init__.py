@@ -10,6 +10,7 @@ from __future__ import annotations
 from modhub.cli import aliases as aliases  # alias set / rm
 from modhub.cli import artifacts as artifacts  # push, pull, ls, show, rm, lineage
 from modhub.cli import bench as bench  # bench speed
+from modhub.cli import calibrate as calibrate  # bench calibrate
 from modhub.cli import compose as compose  # compose, compat show/matrix/ls, eval, report
 from modhub.cli import data as data  # data make / import / ls / show
 from modhub.cli import db as db  # db upgrade / status
