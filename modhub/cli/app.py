@@ -75,6 +75,11 @@ def command(parent: typer.Typer = app, name: str | None = None, **kwargs: Any) -
                 raise typer.Exit(130) from None
             except (typer.Exit, typer.Abort):
                 raise
+            except BrokenPipeError:
+                # the reader went away (`modhub ls --json | head`): stop quietly, as Unix tools do
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, sys.stdout.fileno())
+                raise typer.Exit(141) from None
             except Exception as exc:
                 if os.environ.get("MODHUB_DEBUG"):
                     raise

@@ -25,7 +25,8 @@ class _BareShowGroup(TyperGroup):
     """``compat G D`` means ``compat show G D``."""
 
     def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
-        if args and not args[0].startswith("-") and args[0] not in self.commands:
+        # options may come first (`compat --home H G D`): route to show unless a sub-command is named
+        if args and not any(a in self.commands for a in args) and not {"-h", "--help"} & set(args):
             args = ["show", *args]
         return super().parse_args(ctx, args)
 
