@@ -17,6 +17,7 @@ from modhub.cli import db as db  # db upgrade / status
 from modhub.cli import maintenance as maintenance  # verify, gc, export, import
 from modhub.cli import quickstart as quickstart  # the guided walk-through (`make demo`)
 from modhub.cli import reference as reference  # cli/REFERENCE.md generator
+from modhub.cli import sweep as sweep  # sweep CONFIG (local pool or Ray)
 from modhub.cli import train as train  # train-guidance, train-diffusion, train
 from modhub.cli.app import app
 

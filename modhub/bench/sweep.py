@@ -1,0 +1,819 @@
+"""``modhub sweep``: a grid of training and evaluation cells, run as idempotent tasks on a local pool or Ray.
+
+Why a task graph and not a loop over cells: GFDT's point is that a guidance module is trained once
+and reused, so a grid is not a set of independent runs. Each cell resolves into tasks with
+dependencies, **dataset → guidance → diffusion → eval**, and each task is keyed by the sha256 of
+its resolved config (its own settings plus the keys of the tasks it depends on). Two cells that
+need the same guidance (DQL and EDP in GFDT mode on the same dataset and seed, or every
+cross-dataset cell that borrows it) name the same task, which runs once.
+
+Idempotence and resume. A finished task writes one record, ``$MODHUB_HOME/sweeps/tasks/<key>.json``
+(atomically, from the worker that ran it, so a crash of the scheduler loses nothing). A rerun
+skips every task whose record exists and whose artifacts still resolve in the hub (pinned by
+sha256); an interrupted sweep therefore resumes where it stopped, and a training task that was
+cut off mid-run continues from its last checkpoint (the hub pins run folders by their settings,
+:mod:`modhub.hub.training`). Evaluations are also stored answers in the hub (``eval_results``), so
+even a lost record never rolls the same policy out twice. The records live beside the blob store
+because they name its artifacts: with PostgreSQL every worker must share ``MODHUB_HOME`` anyway.
+
+Backends: ``local`` (default) runs ``--workers N`` processes (spawned, one torch thread each), or
+in-process when N = 1; ``ray`` submits the same task function as Ray tasks (one CPU each) and
+only lets Ray schedule them. On a cluster (``--address``) the registry must be PostgreSQL and
+``MODHUB_HOME`` a filesystem every node mounts: SQLite is refused there with a clear error.
+
+Config (TOML or JSON, validated by :class:`SweepConfig`, unknown keys rejected)::
+
+    name = "hopper-gfdt"
+    envs = ["hopper"]
+    datasets = ["medium", "medium-replay"]
+    dataset_size = 50000
+    seeds = [0, 1, 2]
+    algos = {dql = ["joint", "gfdt", "gai", "bc", "unfreeze"], idql = ["joint"]}
+    [guidance]              # the pretrained critics (td for DQL/EDP, iql for IDQL)
+    steps = 5000
+    [train]
+    steps = 5000
+    eval_every = 1000       # learning curve (details.evals of each diffusion model)
+    [eval]
+    episodes = 10
+    [[swaps]]               # plug-and-play: a trained critic with another cell's diffusion model
+    name = "dgid"
+    guidance = {algo = "dql", mode = "joint"}
+    diffusion = {algo = "idql", mode = "joint"}
+    [cross]                 # section 5: guidance from one dataset guiding training on another
+    algo = "dql"
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import tomllib
+import traceback
+import uuid
+import warnings
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal, get_args
+
+from pydantic import Field, ValidationError, model_validator
+
+from modhub.config import FrozenConfig, canonical_digest, code_version
+from modhub.errors import ConfigError, MissingDependency, ModhubError
+
+Family = Literal["hopper", "halfcheetah", "walker2d"]
+Level = Literal["random", "medium", "medium-replay", "expert", "medium-expert"]
+DiffAlgo = Literal["dql", "edp", "idql"]
+TrainMode = Literal["joint", "gfdt", "unfreeze", "bc", "gai"]
+Backend = Literal["local", "ray"]
+TASK_KINDS: tuple[str, ...] = ("dataset", "guidance", "diffusion", "eval")
+SWEEPS_DIR = "sweeps"
+#: modes whose diffusion training starts from (or attaches) a pretrained guidance
+_NEEDS_GUIDANCE = frozenset({"gfdt", "unfreeze", "gai"})
+#: the guidance each diffusion recipe is paired with by default (the paper's stage 1 for DQL/EDP, IQL for IDQL)
+DEFAULT_GUIDANCE_ALGO: dict[str, str] = {"dql": "td", "edp": "td", "idql": "iql"}
+
+
+# ---------------------------------------------------------------------------------------------- config
+class GuidanceSpec(FrozenConfig):
+    """How every pretrained guidance of the sweep is trained (``Hub.train_guidance``)."""
+
+    steps: int = Field(ge=1)
+    batch_size: int = Field(256, ge=1)
+    hidden: int | None = Field(None, ge=1)
+    conventions: Literal["original", "cleandiffuser"] = "original"
+    algo: dict[str, Literal["td", "iql"]] = Field(default_factory=lambda: dict(DEFAULT_GUIDANCE_ALGO),
+                                                  description="guidance recipe per diffusion algorithm")
+
+
+class TrainSpec(FrozenConfig):
+    """How every diffusion model of the sweep is trained (``Hub.train_diffusion``)."""
+
+    steps: int = Field(ge=1)
+    batch_size: int = Field(256, ge=1)
+    hidden: int | None = Field(None, ge=1)
+    diffusion_steps: int | None = Field(None, ge=1)
+    conventions: Literal["original", "cleandiffuser"] = "original"
+    warmup: int = Field(0, ge=0, description="η warm-up steps (DQL/EDP guided modes only)")
+    eval_every: int | None = Field(None, ge=1, description="learning-curve period (None: no curve)")
+    eval_episodes: int = Field(5, ge=1)
+    eval_envs: int = Field(5, ge=1)
+    ckpt_every: int | None = Field(None, ge=1, description="checkpoint period (None: the training default)")
+
+
+class EvalSpec(FrozenConfig):
+    """The final evaluation of every cell (``Hub.evaluate``: stored, never rolled out twice)."""
+
+    episodes: int = Field(10, ge=1)
+    num_envs: int = Field(5, ge=1)
+    seed: int = Field(0, ge=0)
+
+
+class CellRef(FrozenConfig):
+    """Which trained part a swap takes: a grid cell's diffusion model or critic, or a pretrained guidance."""
+
+    algo: str
+    mode: TrainMode | None = Field(None, description="the grid cell (algo, mode); None: the pretrained guidance")
+
+    @model_validator(mode="after")
+    def _known(self) -> CellRef:
+        if self.mode is None and self.algo not in ("td", "iql"):
+            raise ValueError(f"a pretrained guidance is named by its recipe, td or iql; got {self.algo!r}")
+        if self.mode is not None and self.algo not in get_args(DiffAlgo):
+            raise ValueError(f"a grid cell's algo is one of {', '.join(get_args(DiffAlgo))}; got {self.algo!r}")
+        return self
+
+
+class SwapSpec(FrozenConfig):
+    """A plug-and-play pair evaluated without training: one cell's critic guiding another cell's diffusion model.
+
+    ``settings`` are :class:`modhub.compose.ComposeSettings`; when omitted the diffusion model's own
+    stored inference rule is used with the swapped-in critic (candidates, selection, temperature).
+    """
+
+    name: str = Field(pattern=r"^[a-z][a-z0-9_-]{0,31}$")
+    guidance: CellRef
+    diffusion: CellRef
+    settings: dict[str, Any] | None = None
+
+    @model_validator(mode="after")
+    def _diffusion_is_cell(self) -> SwapSpec:
+        if self.diffusion.mode is None:
+            raise ValueError(f"swap {self.name}: the diffusion side must be a grid cell (algo and mode)")
+        if self.guidance.mode is not None and self.guidance.mode in ("bc",):
+            raise ValueError(f"swap {self.name}: a bc cell trains no critic to take")
+        return self
+
+
+class CrossSpec(FrozenConfig):
+    """Section 5: a guidance pretrained on one dataset guiding training on another of the same environment.
+
+    Every ordered pair of the sweep's datasets (or ``pairs``, ``[guidance_level, diffusion_level]``)
+    becomes a cell; the training is forced past a FAIL alignment verdict, which is recorded.
+    """
+
+    algo: DiffAlgo = "dql"
+    mode: Literal["gfdt", "unfreeze"] = "gfdt"
+    pairs: list[tuple[str, str]] | None = None
+
+
+class SweepConfig(FrozenConfig):
+    """A sweep: envs × datasets × algos × modes × seeds, plus swaps and cross-dataset cells."""
+
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9._-]{0,63}$")
+    envs: list[Family] = Field(min_length=1)
+    datasets: list[Level] = Field(min_length=1)
+    dataset_size: int | None = Field(None, ge=1, description="transitions (None: D4RL's size)")
+    dataset_seed: int = Field(0, ge=0)
+    seeds: list[int] = Field(min_length=1)
+    algos: dict[DiffAlgo, list[TrainMode]] = Field(min_length=1,
+                                                   description="diffusion algorithm -> modes to train")
+    guidance: GuidanceSpec
+    train: TrainSpec
+    eval: EvalSpec = Field(default_factory=EvalSpec)
+    swaps: list[SwapSpec] = Field(default_factory=list)
+    cross: CrossSpec | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _modes_key(cls, data: Any) -> Any:
+        """``algos = ["dql", "edp"]`` with ``modes = [...]`` is the plain product form (modes default: joint)."""
+        if isinstance(data, dict) and isinstance(data.get("algos"), list | tuple) and "modes" not in data:
+            data = {**data, "modes": ["joint"]}
+        if isinstance(data, dict) and "modes" in data:
+            data = dict(data)
+            modes = data.pop("modes")
+            algos = data.get("algos")
+            if isinstance(algos, list | tuple):
+                data["algos"] = {a: list(modes) for a in algos}
+            else:
+                raise ValueError("'modes' goes with a list of algos (algos = [\"dql\"]); with an algos table give "
+                                 "each algorithm its own modes")
+        return data
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SweepConfig:
+        for name, values in (("envs", self.envs), ("datasets", self.datasets), ("seeds", self.seeds)):
+            if len(set(values)) != len(values):
+                raise ValueError(f"{name} lists a value twice: {values}")
+        for algo, modes in self.algos.items():
+            if not modes:
+                raise ValueError(f"algos.{algo} lists no modes")
+            if len(set(modes)) != len(modes):
+                raise ValueError(f"algos.{algo} lists a mode twice: {modes}")
+            if algo not in self.guidance.algo and _NEEDS_GUIDANCE & set(modes):
+                raise ValueError(f"guidance.algo has no recipe for {algo}, which modes {modes} need")
+        names = [s.name for s in self.swaps]
+        if len(set(names)) != len(names):
+            raise ValueError(f"two swaps share a name: {names}")
+        for s in self.swaps:
+            for side in (s.guidance, s.diffusion):
+                if side.mode is not None and side.mode not in self.algos.get(side.algo, []):  # type: ignore[call-overload]
+                    raise ValueError(f"swap {s.name} takes the cell {side.algo}/{side.mode}, which the grid does not "
+                                     f"train (algos.{side.algo} = {self.algos.get(side.algo)})")  # type: ignore[call-overload]
+            if s.guidance.mode is not None and s.guidance.mode not in ("joint", "unfreeze"):
+                raise ValueError(f"swap {s.name}: cell {s.guidance.algo}/{s.guidance.mode} trains no critic of its "
+                                 "own (joint and unfreeze do); name a pretrained guidance with {algo = \"td\"}")
+        if self.cross is not None:
+            if len(self.datasets) < 2 and not self.cross.pairs:
+                raise ValueError("cross-dataset cells need at least two datasets")
+            for g, d in self.cross.pairs or []:
+                if g not in self.datasets or d not in self.datasets:
+                    raise ValueError(f"cross pair ({g}, {d}) names a dataset the sweep does not make "
+                                     f"({self.datasets})")
+                if g == d:
+                    raise ValueError(f"cross pair ({g}, {d}) is in-distribution; name two different datasets")
+            if self.cross.algo not in self.guidance.algo:
+                raise ValueError(f"guidance.algo has no recipe for cross.algo {self.cross.algo}")
+        return self
+
+
+def load_config(path: str | os.PathLike[str]) -> SweepConfig:
+    """Read a TOML (``.toml``) or JSON file into a validated :class:`SweepConfig`; errors name the field."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"cannot read sweep config {p}: {exc.strerror or exc}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8")) if p.suffix.lower() != ".json" else json.loads(raw)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p} is not valid {'JSON' if p.suffix.lower() == '.json' else 'TOML'}: {exc}") from None
+    return parse_config(data, source=str(p))
+
+
+def parse_config(data: Any, *, source: str = "sweep config") -> SweepConfig:
+    """Validate a mapping; every problem is listed as ``field.path: message``."""
+    try:
+        return SweepConfig.model_validate(data)
+    except ValidationError as exc:
+        lines = [f"{'.'.join(str(x) for x in e['loc']) or '(top)'}: {e['msg']}" for e in exc.errors()]
+        raise ConfigError(f"invalid {source}: " + "; ".join(lines)) from None
+
+
+# ---------------------------------------------------------------------------------------------- tasks
+@dataclass(frozen=True)
+class Task:
+    """One idempotent unit of work. ``key`` = sha256 of ``{kind, spec, deps}`` (deps by role -> task key)."""
+
+    kind: str
+    spec: Mapping[str, Any]
+    deps: Mapping[str, str]
+    label: str
+    key: str = field(default="")
+
+    @staticmethod
+    def make(kind: str, spec: Mapping[str, Any], deps: Mapping[str, str], label: str) -> Task:
+        key = canonical_digest({"kind": kind, "spec": dict(spec), "deps": dict(deps)})
+        return Task(kind=kind, spec=dict(spec), deps=dict(deps), label=label, key=key)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"key": self.key, "kind": self.kind, "spec": dict(self.spec), "deps": dict(self.deps),
+                "label": self.label}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One row of a result table: which grid point it is and the eval task that scores it."""
+
+    kind: Literal["grid", "swap", "cross"]
+    env: str
+    dataset: str
+    seed: int
+    algo: str
+    mode: str
+    eval_key: str
+    diffusion_key: str
+    guidance_dataset: str | None = None
+    swap: str | None = None
+
+
+@dataclass
+class Plan:
+    """Every task (dependencies first) and every cell of a sweep."""
+
+    config: SweepConfig
+    tasks: dict[str, Task]
+    cells: list[Cell]
+
+    def count(self, kind: str) -> int:
+        return sum(1 for t in self.tasks.values() if t.kind == kind)
+
+
+def _dataset_name(env: str, level: str) -> str:
+    return f"{env}-{level}"
+
+
+def plan(config: SweepConfig) -> Plan:
+    """Resolve a config into tasks and cells. Deterministic: the same config gives the same keys."""
+    tasks: dict[str, Task] = {}
+
+    def add(t: Task) -> str:
+        tasks.setdefault(t.key, t)
+        return t.key
+
+    g_spec, t_spec, e_spec = config.guidance, config.train, config.eval
+    cells: list[Cell] = []
+    for env in config.envs:
+        ds_keys = {lvl: add(Task.make("dataset", {"name": _dataset_name(env, lvl), "size": config.dataset_size,
+                                                  "seed": config.dataset_seed}, {}, _dataset_name(env, lvl)))
+                   for lvl in config.datasets}
+
+        def guidance_key(level: str, recipe: str, seed: int, _env: str = env,
+                         _ds: Mapping[str, str] = ds_keys) -> str:
+            spec = {"algo": recipe, "steps": g_spec.steps, "seed": seed, "batch_size": g_spec.batch_size,
+                    "hidden": g_spec.hidden, "conventions": g_spec.conventions}
+            return add(Task.make("guidance", spec, {"dataset": _ds[level]},
+                                 f"{_dataset_name(_env, level)} {recipe} s{seed}"))
+
+        def diffusion_key(level: str, algo: str, mode: str, seed: int, guidance_level: str | None = None,
+                          _env: str = env, _ds: Mapping[str, str] = ds_keys) -> str:
+            spec = {"algo": algo, "mode": mode, "seed": seed, **t_spec.model_dump(mode="json"),
+                    "force": guidance_level is not None and guidance_level != level}
+            deps = {"dataset": _ds[level]}
+            if mode in _NEEDS_GUIDANCE:
+                deps["guidance"] = guidance_key(guidance_level or level, config.guidance.algo[algo], seed)
+            label = f"{_dataset_name(_env, level)} {algo} {mode} s{seed}"
+            if guidance_level is not None and guidance_level != level:
+                label += f" (guidance from {guidance_level})"
+            return add(Task.make("diffusion", spec, deps, label))
+
+        def eval_key(diff: str, label: str, guidance: tuple[str, str] | None = None,
+                     settings: Mapping[str, Any] | None = None) -> str:
+            spec: dict[str, Any] = {**e_spec.model_dump(mode="json"), "settings": dict(settings or {}) or None}
+            deps = {"diffusion": diff}
+            if guidance is not None:
+                deps["guidance"] = guidance[0]
+                spec["guidance_output"] = guidance[1]
+            return add(Task.make("eval", spec, deps, label))
+
+        for level in config.datasets:
+            for seed in config.seeds:
+                for algo, modes in config.algos.items():
+                    for mode in modes:
+                        d = diffusion_key(level, algo, mode, seed)
+                        e = eval_key(d, f"{_dataset_name(env, level)} {algo} {mode} s{seed}")
+                        cells.append(Cell("grid", env, _dataset_name(env, level), seed, algo, mode, e, d))
+                for s in config.swaps:
+                    assert s.diffusion.mode is not None
+                    d = diffusion_key(level, s.diffusion.algo, s.diffusion.mode, seed)
+                    if s.guidance.mode is None:
+                        src = (guidance_key(level, s.guidance.algo, seed), "ref")
+                    else:
+                        src = (diffusion_key(level, s.guidance.algo, s.guidance.mode, seed), "critic")
+                    e = eval_key(d, f"{_dataset_name(env, level)} swap {s.name} s{seed}", src, s.settings)
+                    cells.append(Cell("swap", env, _dataset_name(env, level), seed, s.diffusion.algo,
+                                      s.diffusion.mode, e, d, swap=s.name))
+        if config.cross is not None:
+            c = config.cross
+            pairs = c.pairs or [(g, d) for g in config.datasets for d in config.datasets if g != d]
+            for g_level, d_level in pairs:
+                for seed in config.seeds:
+                    d = diffusion_key(d_level, c.algo, c.mode, seed, guidance_level=g_level)
+                    e = eval_key(d, f"{_dataset_name(env, d_level)} {c.algo} {c.mode} s{seed} "
+                                    f"(guidance from {g_level})")
+                    cells.append(Cell("cross", env, _dataset_name(env, d_level), seed, c.algo, c.mode, e, d,
+                                      guidance_dataset=_dataset_name(env, g_level)))
+    order = {k: i for i, k in enumerate(TASK_KINDS)}
+    ordered = dict(sorted(tasks.items(), key=lambda kv: order[kv[1].kind]))  # stable: dependencies first
+    return Plan(config=config, tasks=ordered, cells=cells)
+
+
+# ---------------------------------------------------------------------------------------------- records
+def sweeps_dir(home: str | os.PathLike[str]) -> Path:
+    return Path(home) / SWEEPS_DIR
+
+
+def _record_path(home: str | os.PathLike[str], key: str) -> Path:
+    return sweeps_dir(home) / "tasks" / f"{key}.json"
+
+
+def read_record(home: str | os.PathLike[str], key: str) -> dict[str, Any] | None:
+    """A finished task's record, or None (a damaged record counts as unfinished)."""
+    path = _record_path(home, key)
+    try:
+        rec = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) and rec.get("key") == key and "result" in rec else None
+
+
+def _write_record(home: str | os.PathLike[str], task: Task, result: Mapping[str, Any], started: float) -> None:
+    path = _record_path(home, task.key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = {**task.to_json(), "result": dict(result), "wall_s": time.time() - started,
+           "finished_at": datetime.now(UTC).isoformat(), "code_version": code_version(), "pid": os.getpid()}
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.partial")
+    tmp.write_text(json.dumps(rec, indent=1, sort_keys=True, default=str), encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _refs_of(result: Mapping[str, Any]) -> list[str]:
+    return [v for k, v in result.items() if k in ("ref", "critic") and isinstance(v, str)]
+
+
+def finished(hub: Any, key: str) -> dict[str, Any] | None:
+    """The record of ``key`` when the task is done *and* every artifact it names still resolves (same sha256)."""
+    rec = read_record(hub.home, key)
+    if rec is None:
+        return None
+    for ref in _refs_of(rec["result"]):
+        try:
+            hub.resolve(ref)
+        except ModhubError:
+            return None
+    return rec
+
+
+# ---------------------------------------------------------------------------------------------- running one task
+def _alignment(report: Any) -> dict[str, Any]:
+    """A compatibility report in the form tables need: verdict and every check's value."""
+    return {"verdict": report.verdict.value, "summary": report.summary(),
+            "checks": {c.name: {"status": c.status.value, "value": c.value} for c in report.checks}}
+
+
+def native_settings(inference: Mapping[str, Any] | None) -> dict[str, Any]:
+    """A diffusion model's stored inference rule as :class:`~modhub.compose.ComposeSettings` fields.
+
+    So a swapped-in critic is used the way the diffusion model's own critic was (its candidates,
+    selection rule and temperature, or its gradient shift), not with the composer's defaults.
+    """
+    inf = dict(inference or {})
+    sel = inf.get("select") if inf.get("name") == "gradient_shift" else inf
+    out: dict[str, Any] = {}
+    if isinstance(sel, Mapping) and sel.get("name") == "select":
+        out.update(candidates=int(sel.get("n_candidates", 16)), selection=sel.get("mode", "argmax"),
+                   temperature=float(sel.get("temperature", 1.0)))
+    if inf.get("name") == "gradient_shift":
+        out.update(mode="both" if "candidates" in out else "gradient", lam=float(inf.get("scale", 0.05)))
+    elif "candidates" in out:
+        out["mode"] = "select"
+    else:
+        out["mode"] = "gradient"
+    return out
+
+
+def _run_dataset(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    s = task.spec
+    v = hub.make_dataset(s["name"], size=s["size"], seed=s["seed"])
+    return {"ref": v.pinned_ref, "name": v.name}
+
+
+def _run_guidance(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    s = task.spec
+    ds = deps["dataset"]
+    v = hub.train_guidance(ds["ref"], algo=s["algo"], steps=s["steps"], seed=s["seed"],
+                           name=f"{ds['name']}-{s['algo']}-s{s['seed']}-{task.key[:8]}", batch_size=s["batch_size"],
+                           hidden=s["hidden"], conventions=s["conventions"])
+    return {"ref": v.pinned_ref, "dataset": ds["ref"], "metrics": dict(v.manifest.metrics)}
+
+
+def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    s = task.spec
+    ds = deps["dataset"]
+    guidance = deps.get("guidance")
+    options: dict[str, Any] = {"batch_size": s["batch_size"], "hidden": s["hidden"],
+                               "diffusion_steps": s["diffusion_steps"], "conventions": s["conventions"],
+                               "warmup_steps": s["warmup"]}
+    if s["eval_every"] is not None:
+        options.update(eval_every=s["eval_every"], eval_episodes=s["eval_episodes"], eval_envs=s["eval_envs"])
+    if s["ckpt_every"] is not None:
+        options["ckpt_every"] = s["ckpt_every"]
+    alignment = None
+    if guidance is not None:
+        alignment = _alignment(hub.check_training_alignment(guidance["ref"], ds["ref"]))
+    out = hub.train_diffusion(ds["ref"], algo=s["algo"], mode=s["mode"], steps=s["steps"], seed=s["seed"],
+                              guidance_ref=guidance["ref"] if guidance else None, force=s["force"],
+                              name=f"{ds['name']}-{s['algo']}-{s['mode']}-s{s['seed']}-{task.key[:8]}", **options)
+    diffusion = out[0]
+    details = diffusion.manifest.details
+    evals = details.get("evals") or {}
+    return {"ref": diffusion.pinned_ref, "critic": out[1].pinned_ref if len(out) > 1 else None,
+            "dataset": ds["ref"], "guidance": guidance["ref"] if guidance else None, "alignment": alignment,
+            "evals": list(evals.get("points") or []), "metrics": dict(diffusion.manifest.metrics),
+            "inference": details.get("inference")}
+
+
+def _run_eval(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    from modhub.compose.policy import ComposeSettings
+
+    s = task.spec
+    diff = deps["diffusion"]
+    target: str | tuple[str, str] = diff["ref"]
+    settings = None
+    alignment = None
+    g_ref: str | None = None
+    if "guidance" in deps:
+        g_ref = deps["guidance"][s["guidance_output"]]
+        if not g_ref:
+            raise ConfigError(f"{task.label}: the guidance task produced no {s['guidance_output']!r}")
+    elif diff.get("critic") and diff.get("guidance"):
+        # unfreeze: the model is guided_by both the pretrained guidance and the critic it kept training;
+        # its own rule uses the critic as trained, so name that one explicitly
+        g_ref = diff["critic"]
+    if g_ref is not None:
+        settings = ComposeSettings.model_validate(s["settings"] or native_settings(diff.get("inference")))
+        target = (g_ref, diff["ref"])
+        alignment = _alignment(hub.compat(g_ref, diff["ref"], settings=settings))
+    rec = hub.evaluate(target, episodes=s["episodes"], seed=s["seed"], num_envs=s["num_envs"], settings=settings,
+                       force=True)
+    return {"score": rec.normalized_score, "std": rec.normalized_std,
+            "ci95": list(rec.normalized_ci95) if rec.normalized_ci95 else None, "return_mean": rec.return_mean,
+            "return_std": rec.return_std, "episodes": rec.episodes, "eval_key": rec.eval_key, "target": rec.target,
+            "diffusion": diff["ref"], "guidance": rec.guidance_ref, "alignment": alignment,
+            "settings": settings.model_dump(mode="json") if settings is not None else None}
+
+
+RUNNERS: dict[str, Callable[[Any, Task, Mapping[str, Mapping[str, Any]]], dict[str, Any]]] = {
+    "dataset": _run_dataset, "guidance": _run_guidance, "diffusion": _run_diffusion, "eval": _run_eval}
+
+
+def execute_task(home: str, db_url: str | None, task_json: Mapping[str, Any],
+                 dep_results: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Run one task in this process and write its record; the function every backend calls.
+
+    Opens its own hub (a worker shares nothing with the scheduler but the home and the database),
+    and answers from the record when another worker finished the same task meanwhile.
+    """
+    from modhub.config import set_threads
+    from modhub.hub import Hub
+
+    set_threads(None)  # MODHUB_THREADS (default 1): small networks on a shared CPU
+    task = Task(**task_json)
+    with Hub(home=home, db_url=db_url) as hub:
+        done = finished(hub, task.key)
+        if done is not None:
+            return dict(done["result"])
+        started = time.time()
+        result = RUNNERS[task.kind](hub, task, dep_results)
+        _write_record(home, task, result, started)
+    return result
+
+
+# ---------------------------------------------------------------------------------------------- backends
+class _Inline:
+    """``--workers 1``: run tasks one by one in this process (no pool to start; what tests use)."""
+
+    def __init__(self) -> None:
+        self._done: dict[int, tuple[str, Any]] = {}
+        self._next = 0
+
+    def submit(self, task: Task, deps: Mapping[str, Mapping[str, Any]], home: str, db_url: str | None) -> Any:
+        self._next += 1
+        self._done[self._next] = _pool_call(home, db_url, task.to_json(), deps)
+        return self._next
+
+    def wait(self, handles: Sequence[Any]) -> list[tuple[Any, tuple[str, Any]]]:
+        return [(h, self._done.pop(h)) for h in handles]
+
+    def close(self) -> None:
+        pass
+
+
+def _worker_init() -> None:
+    os.environ.setdefault("MODHUB_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _describe(exc: BaseException) -> str:
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" ({tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno})" if tb else ""
+    return f"{type(exc).__name__}: {exc}{where}"
+
+
+def _pool_call(home: str, db_url: str | None, task_json: Mapping[str, Any],
+               deps: Mapping[str, Mapping[str, Any]]) -> tuple[str, Any]:
+    try:
+        return "ok", execute_task(home, db_url, task_json, deps)
+    except Exception as exc:  # crosses a process boundary as text
+        return "error", _describe(exc)
+
+
+class _Pool:
+    """``--workers N``: spawned processes (fork would copy torch's thread pools and open connections)."""
+
+    def __init__(self, workers: int) -> None:
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init)
+
+    def submit(self, task: Task, deps: Mapping[str, Mapping[str, Any]], home: str, db_url: str | None) -> Any:
+        return self.pool.submit(_pool_call, home, db_url, task.to_json(), deps)
+
+    def wait(self, handles: Sequence[Any]) -> list[tuple[Any, tuple[str, Any]]]:
+        from concurrent.futures import FIRST_COMPLETED
+        from concurrent.futures import wait as cf_wait
+
+        done, _ = cf_wait(handles, return_when=FIRST_COMPLETED)
+        out = []
+        for h in done:
+            try:
+                out.append((h, h.result()))
+            except Exception as exc:  # a worker died (killed, out of memory)
+                out.append((h, ("error", _describe(exc))))
+        return out
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class _Ray:
+    """``--backend ray``: the same task function as Ray tasks of one CPU each; Ray only schedules."""
+
+    def __init__(self, workers: int, address: str | None) -> None:
+        try:
+            import ray
+        except ImportError as exc:
+            raise MissingDependency(f"--backend ray needs Ray ({exc}): pip install 'modhub[ray]'") from None
+        self.ray = ray
+        env = {"env_vars": {"MODHUB_THREADS": os.environ.get("MODHUB_THREADS", "1"), "OMP_NUM_THREADS": "1"}}
+        if not ray.is_initialized():
+            if address:
+                ray.init(address=address, runtime_env=env, log_to_driver=False)
+            else:
+                ray.init(num_cpus=workers, runtime_env=env, include_dashboard=False, log_to_driver=False)
+            self._owns = True
+        else:
+            self._owns = False
+        self.remote = ray.remote(num_cpus=1, max_retries=0)(_pool_call)
+
+    def submit(self, task: Task, deps: Mapping[str, Mapping[str, Any]], home: str, db_url: str | None) -> Any:
+        return self.remote.remote(home, db_url, task.to_json(), dict(deps))
+
+    def wait(self, handles: Sequence[Any]) -> list[tuple[Any, tuple[str, Any]]]:
+        done, _ = self.ray.wait(list(handles), num_returns=1)
+        out = []
+        for h in done:
+            try:
+                out.append((h, self.ray.get(h)))
+            except Exception as exc:  # a worker died or the node was lost
+                out.append((h, ("error", _describe(exc))))
+        return out
+
+    def close(self) -> None:
+        if self._owns:
+            self.ray.shutdown()
+
+
+def check_cluster_storage(backend: str, address: str | None, db_url: str, home: Path) -> list[str]:
+    """Refuse SQLite on a Ray cluster; return warnings for what cannot be checked from here.
+
+    SQLite (WAL) must be on one machine's local disk, so workers on other nodes would each see a
+    different (or a corrupted) registry; PostgreSQL is one database for all, and the blob store
+    under ``MODHUB_HOME`` must then be one filesystem that every node mounts at the same path.
+    """
+    if backend != "ray" or not address or address == "local":
+        return []
+    if db_url.startswith("sqlite"):
+        raise ConfigError(f"--backend ray --address {address}: the registry is SQLite ({db_url}), which only works "
+                          "on one machine's local disk; set MODHUB_DB_URL=postgresql://... (one database for every "
+                          "node) and put MODHUB_HOME on a filesystem every node mounts (the blob store), or run "
+                          "without --address (a local Ray instance)")
+    return [f"Ray cluster: every node must see the blob store at the same path, {home} (MODHUB_HOME); "
+            "modhub cannot check that from the driver"]
+
+
+# ---------------------------------------------------------------------------------------------- the scheduler
+@dataclass
+class SweepReport:
+    """What a run did: tasks skipped (already finished), run, failed, and blocked behind a failure."""
+
+    name: str
+    planned: int
+    skipped: int = 0
+    ran: dict[str, int] = field(default_factory=lambda: dict.fromkeys(TASK_KINDS, 0))
+    failed: dict[str, str] = field(default_factory=dict)
+    blocked: list[str] = field(default_factory=list)
+    results: dict[str, dict[str, Any]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and not self.blocked
+
+    def to_json(self) -> dict[str, Any]:
+        return {"name": self.name, "planned": self.planned, "skipped": self.skipped, "ran": self.ran,
+                "failed": self.failed, "blocked": self.blocked, "warnings": self.warnings, "wall_s": self.wall_s,
+                "ok": self.ok}
+
+    def summary(self) -> str:
+        ran = ", ".join(f"{k} {v}" for k, v in self.ran.items() if v) or "nothing"
+        out = f"sweep {self.name}: {self.planned} tasks, {self.skipped} already done, ran {ran} in {self.wall_s:.0f} s"
+        if self.failed:
+            out += f"; {len(self.failed)} failed, {len(self.blocked)} blocked behind them (rerun to resume)"
+        return out
+
+
+def run_sweep(config: SweepConfig | Plan, *, home: str | os.PathLike[str] | None = None, db_url: str | None = None,
+              workers: int = 1, backend: Backend = "local", address: str | None = None,
+              log: Callable[[str], None] | None = None) -> SweepReport:
+    """Run every unfinished task of a sweep, dependencies first, ``workers`` at a time.
+
+    Finished tasks (record present, artifacts resolving) are skipped; a failing task is reported
+    and the tasks that need it are not started, the others go on. Rerunning the same call resumes.
+    """
+    from modhub.settings import get_settings
+
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if backend not in get_args(Backend):
+        raise ConfigError(f"unknown backend {backend!r}; choose local or ray")
+    p = config if isinstance(config, Plan) else plan(config)
+    settings = get_settings(home=home, db_url=db_url)
+    report = SweepReport(name=p.config.name, planned=len(p.tasks))
+    report.warnings = check_cluster_storage(backend, address, settings.db_url, settings.home)
+    say = log or (lambda _msg: None)
+    for w in report.warnings:
+        warnings.warn(w, stacklevel=2)
+        say(f"warning: {w}")
+    t0 = time.time()
+    home_s, url = str(settings.home), settings.db_url
+    from modhub.hub import Hub
+
+    results: dict[str, dict[str, Any]] = {}
+    with Hub(home=home_s, db_url=url) as hub:
+        for key in p.tasks:
+            rec = finished(hub, key)
+            if rec is not None:
+                results[key] = dict(rec["result"])
+    report.skipped = len(results)
+    pending = [k for k in p.tasks if k not in results]
+    if pending:
+        say(f"{len(results)} of {len(p.tasks)} tasks already done; running {len(pending)} "
+            f"({backend}, {workers} worker{'s' if workers > 1 else ''})")
+    executor: Any
+    executor = _Ray(workers, address) if backend == "ray" else _Inline() if workers == 1 else _Pool(workers)
+    running: dict[Any, str] = {}
+    bad: set[str] = set()
+    try:
+        while pending or running:
+            for key in list(pending):
+                task = p.tasks[key]
+                if any(d in bad for d in task.deps.values()):
+                    pending.remove(key)
+                    bad.add(key)
+                    report.blocked.append(task.label)
+                    continue
+                if len(running) >= workers or not all(d in results for d in task.deps.values()):
+                    continue
+                pending.remove(key)
+                say(f"start {task.kind}: {task.label}")
+                running[executor.submit(task, {r: results[d] for r, d in task.deps.items()}, home_s, url)] = key
+            if not running:
+                if pending:  # cannot happen with a valid plan: every dep is a planned task
+                    raise ConfigError(f"sweep {p.config.name}: {len(pending)} tasks wait on tasks outside the plan")
+                break
+            for handle, (status, value) in executor.wait(list(running)):
+                key = running.pop(handle)
+                task = p.tasks[key]
+                if status == "ok":
+                    results[key] = value
+                    report.ran[task.kind] += 1
+                    say(f"done  {task.kind}: {task.label}")
+                else:
+                    bad.add(key)
+                    report.failed[task.label] = str(value)
+                    say(f"FAILED {task.kind}: {task.label}: {value}")
+    finally:
+        executor.close()
+    report.results = results
+    report.wall_s = time.time() - t0
+    return report
+
+
+def cell_results(plan_: Plan, home: str | os.PathLike[str]) -> Iterator[tuple[Cell, dict[str, Any] | None,
+                                                                            dict[str, Any] | None]]:
+    """Each cell with its eval record's result and its diffusion task's result (None where unfinished)."""
+    for cell in plan_.cells:
+        ev = read_record(home, cell.eval_key)
+        diff = read_record(home, cell.diffusion_key)
+        yield cell, ev["result"] if ev else None, diff["result"] if diff else None
+
+
+__all__ = [
+    "Cell",
+    "CrossSpec",
+    "EvalSpec",
+    "GuidanceSpec",
+    "Plan",
+    "SwapSpec",
+    "SweepConfig",
+    "SweepReport",
+    "Task",
+    "TrainSpec",
+    "cell_results",
+    "check_cluster_storage",
+    "execute_task",
+    "finished",
+    "load_config",
+    "native_settings",
+    "parse_config",
+    "plan",
+    "read_record",
+    "run_sweep",
+]

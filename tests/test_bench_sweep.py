@@ -1,0 +1,221 @@
+"""modhub.bench.sweep: config validation, stable task keys, skip on rerun, resume, guidance reuse, backends.
+
+Every grid is tiny (hopper datasets of 400 transitions, width-8 networks, a few steps, one
+evaluation episode): these tests check the runner's bookkeeping, not learning.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from typer.testing import CliRunner
+
+from modhub.bench import sweep as sw
+from modhub.errors import ConfigError
+from modhub.hub import Hub
+
+TINY_TRAIN: dict[str, Any] = {"steps": 4, "hidden": 8, "batch_size": 16, "eval_every": 2, "eval_episodes": 1,
+                              "eval_envs": 1}
+
+
+def _config(**over: Any) -> dict[str, Any]:
+    base: dict[str, Any] = {
+        "name": "tiny", "envs": ["hopper"], "datasets": ["medium"], "dataset_size": 400, "seeds": [0],
+        "algos": {"dql": ["gfdt"], "edp": ["gfdt"]},
+        "guidance": {"steps": 4, "hidden": 8, "batch_size": 16},
+        "train": dict(TINY_TRAIN), "eval": {"episodes": 1, "num_envs": 1},
+    }
+    base.update(over)
+    return base
+
+
+def _gym() -> None:
+    pytest.importorskip("gymnasium", reason="sweeps make datasets and evaluate in MuJoCo: pip install 'modhub[gym]'")
+    pytest.importorskip("mujoco")
+
+
+# ---------------------------------------------------------------------------------------------- config
+@pytest.mark.parametrize(("over", "needle"), [
+    ({"extra_key": 1}, "extra_key"),
+    ({"algos": {"dql": ["fancy"]}}, "algos.dql"),
+    ({"algos": {"sac": ["joint"]}}, "algos"),
+    ({"seeds": []}, "seeds"),
+    ({"seeds": [0, 0]}, "seeds lists a value twice"),
+    ({"datasets": ["medium"], "cross": {"algo": "dql"}}, "at least two datasets"),
+    ({"swaps": [{"name": "x", "guidance": {"algo": "dql", "mode": "joint"},
+                 "diffusion": {"algo": "dql", "mode": "gfdt"}}]}, "does not train"),
+    ({"swaps": [{"name": "x", "guidance": {"algo": "dql", "mode": "gfdt"},
+                 "diffusion": {"algo": "edp", "mode": "gfdt"}}]}, "trains no critic"),
+    ({"train": {"steps": 0}}, "train.steps"),
+])
+def test_config_errors_name_the_field(over: dict[str, Any], needle: str) -> None:
+    with pytest.raises(ConfigError, match="invalid sweep config") as info:
+        sw.parse_config(_config(**over))
+    assert needle in str(info.value)
+
+
+def test_toml_and_json_files(tmp_path: Path) -> None:
+    toml = tmp_path / "s.toml"
+    toml.write_text('name = "t"\nenvs = ["hopper"]\ndatasets = ["medium"]\nseeds = [0, 1]\nalgos = ["dql", "edp"]\n'
+                    'modes = ["joint", "bc"]\n[guidance]\nsteps = 3\n[train]\nsteps = 3\n', encoding="utf-8")
+    cfg = sw.load_config(toml)
+    assert cfg.algos == {"dql": ["joint", "bc"], "edp": ["joint", "bc"]}
+    js = tmp_path / "s.json"
+    js.write_text(json.dumps(cfg.model_dump(mode="json")), encoding="utf-8")
+    assert sw.load_config(js) == cfg
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = \n", encoding="utf-8")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        sw.load_config(bad)
+    with pytest.raises(ConfigError, match="cannot read"):
+        sw.load_config(tmp_path / "missing.toml")
+
+
+# ---------------------------------------------------------------------------------------------- keys
+def test_task_keys_stable_distinct_and_shared() -> None:
+    cfg = sw.parse_config(_config(seeds=[0, 1], algos={"dql": ["joint", "gfdt"], "edp": ["gfdt"]}))
+    a, b = sw.plan(cfg), sw.plan(sw.parse_config(_config(seeds=[0, 1], algos={"dql": ["joint", "gfdt"],
+                                                                               "edp": ["gfdt"]})))
+    assert list(a.tasks) == list(b.tasks)  # stable across processes: a digest of the resolved config
+    assert len(set(a.tasks)) == len(a.tasks)
+    # one dataset, one guidance per seed shared by DQL and EDP gfdt, 3 diffusion + 3 evals per seed
+    assert (a.count("dataset"), a.count("guidance"), a.count("diffusion"), a.count("eval")) == (1, 2, 6, 6)
+    gfdt = [t for t in a.tasks.values() if t.kind == "diffusion" and t.spec["mode"] == "gfdt" and t.spec["seed"] == 0]
+    assert len(gfdt) == 2 and gfdt[0].deps["guidance"] == gfdt[1].deps["guidance"]
+    # more diffusion steps: new diffusion/eval keys, same dataset and guidance keys
+    longer = sw.plan(sw.parse_config(_config(seeds=[0, 1], algos={"dql": ["joint", "gfdt"], "edp": ["gfdt"]},
+                                             train={**TINY_TRAIN, "steps": 5})))
+    for kind, same in (("dataset", True), ("guidance", True), ("diffusion", False), ("eval", False)):
+        ka = {k for k, t in a.tasks.items() if t.kind == kind}
+        kb = {k for k, t in longer.tasks.items() if t.kind == kind}
+        assert (ka == kb) is same, kind
+    # dependencies come first
+    seen: set[str] = set()
+    for key, task in a.tasks.items():
+        assert set(task.deps.values()) <= seen
+        seen.add(key)
+
+
+def test_cross_and_swap_cells() -> None:
+    cfg = sw.parse_config(_config(datasets=["medium", "medium-replay", "random"], algos={"dql": ["joint", "gfdt"],
+                                  "idql": ["joint"]}, cross={"algo": "dql"},
+                                  swaps=[{"name": "dgid", "guidance": {"algo": "dql", "mode": "joint"},
+                                          "diffusion": {"algo": "idql", "mode": "joint"}}]))
+    p = sw.plan(cfg)
+    cross = [c for c in p.cells if c.kind == "cross"]
+    assert len(cross) == 6 and all(c.guidance_dataset != c.dataset for c in cross)
+    forced = [t for t in p.tasks.values() if t.kind == "diffusion" and t.spec["force"]]
+    assert len(forced) == 6
+    # cross cells borrow the in-distribution cells' guidance tasks: no extra guidance training
+    assert p.count("guidance") == 3
+    swaps = [c for c in p.cells if c.kind == "swap"]
+    assert len(swaps) == 3 and {c.swap for c in swaps} == {"dgid"}
+
+
+def test_native_settings() -> None:
+    assert sw.native_settings({"name": "select", "n_candidates": 50, "mode": "softmax", "temperature": 1.0}) == {
+        "candidates": 50, "selection": "softmax", "temperature": 1.0, "mode": "select"}
+    assert sw.native_settings({"name": "gradient_shift", "scale": 0.1, "select": None}) == {"mode": "gradient",
+                                                                                           "lam": 0.1}
+    both = sw.native_settings({"name": "gradient_shift", "scale": 0.1,
+                               "select": {"name": "select", "n_candidates": 8, "mode": "argmax", "temperature": 1}})
+    assert both["mode"] == "both" and both["candidates"] == 8
+
+
+def test_sqlite_refused_on_a_cluster(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="MODHUB_DB_URL=postgresql"):
+        sw.check_cluster_storage("ray", "ray://head:10001", f"sqlite:///{tmp_path}/registry.db", tmp_path)
+    assert sw.check_cluster_storage("ray", None, f"sqlite:///{tmp_path}/r.db", tmp_path) == []
+    assert sw.check_cluster_storage("local", "x", f"sqlite:///{tmp_path}/r.db", tmp_path) == []
+    (warn,) = sw.check_cluster_storage("ray", "ray://head:10001", "postgresql://u@db/modhub", tmp_path)
+    assert str(tmp_path) in warn
+
+
+# ---------------------------------------------------------------------------------------------- running
+def test_rerun_skips_and_guidance_is_trained_once(_isolated_home: Path) -> None:
+    _gym()
+    p = sw.plan(sw.parse_config(_config()))
+    first = sw.run_sweep(p, home=_isolated_home)
+    assert first.ok, first.failed
+    assert first.ran == {"dataset": 1, "guidance": 1, "diffusion": 2, "eval": 2}
+    with Hub(home=_isolated_home) as hub:
+        guidance = [v for v in hub.ls("guidance") if "-td-" in v.name]
+        assert len(guidance) == 1  # one TD critic for both DQL and EDP gfdt
+        for cell, ev, diff in sw.cell_results(p, _isolated_home):
+            assert ev is not None and diff is not None
+            assert diff["guidance"] == guidance[0].pinned_ref
+            assert [pt["step"] for pt in diff["evals"]] == [2, 4]  # the learning curve, every 2 steps
+            assert diff["alignment"]["verdict"] == "PASS"
+            assert ev["episodes"] == 1 and ev["score"] is not None, cell
+    again = sw.run_sweep(p, home=_isolated_home)
+    assert again.skipped == again.planned and sum(again.ran.values()) == 0
+    # a record whose artifact was deleted is not finished: that task (and only it) runs again
+    e_key = p.cells[0].eval_key
+    d_rec = sw.read_record(_isolated_home, p.cells[0].diffusion_key)
+    assert d_rec is not None
+    with Hub(home=_isolated_home) as hub:
+        hub.rm(d_rec["result"]["ref"])
+    third = sw.run_sweep(p, home=_isolated_home)
+    assert third.ran["diffusion"] == 1 and third.ran["guidance"] == 0
+    assert sw.read_record(_isolated_home, e_key) is not None
+
+
+def test_interrupted_sweep_resumes(_isolated_home: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    _gym()
+    p = sw.plan(sw.parse_config(_config(algos={"dql": ["bc", "gfdt"]})))
+    real = sw.RUNNERS["diffusion"]
+
+    def crash_on_gfdt(hub: Any, task: sw.Task, deps: Any) -> dict[str, Any]:
+        if task.spec["mode"] == "gfdt":
+            raise RuntimeError("killed")
+        return real(hub, task, deps)
+
+    monkeypatch.setitem(sw.RUNNERS, "diffusion", crash_on_gfdt)
+    cut = sw.run_sweep(p, home=_isolated_home)
+    assert not cut.ok
+    assert list(cut.failed) == ["hopper-medium dql gfdt s0"] and "killed" in cut.failed["hopper-medium dql gfdt s0"]
+    assert cut.blocked == ["hopper-medium dql gfdt s0"]  # its eval never started
+    assert cut.ran == {"dataset": 1, "guidance": 1, "diffusion": 1, "eval": 1}
+    monkeypatch.setitem(sw.RUNNERS, "diffusion", real)
+    resumed = sw.run_sweep(p, home=_isolated_home)
+    assert resumed.ok and resumed.skipped == 4
+    assert resumed.ran == {"dataset": 0, "guidance": 0, "diffusion": 1, "eval": 1}
+
+
+def test_process_pool_two_workers(_isolated_home: Path) -> None:
+    _gym()
+    p = sw.plan(sw.parse_config(_config(algos={"dql": ["bc", "gfdt"]})))
+    rep = sw.run_sweep(p, home=_isolated_home, workers=2)
+    assert rep.ok, rep.failed
+    assert rep.ran == {"dataset": 1, "guidance": 1, "diffusion": 2, "eval": 2}
+
+
+def test_ray_backend_local_instance(_isolated_home: Path) -> None:
+    _gym()
+    pytest.importorskip("ray", reason="the Ray backend needs Ray: pip install 'modhub[ray]' (make test installs it)")
+    p = sw.plan(sw.parse_config(_config(algos={"dql": ["bc", "gfdt"]})))
+    rep = sw.run_sweep(p, home=_isolated_home, workers=2, backend="ray")
+    assert rep.ok, rep.failed
+    assert rep.ran == {"dataset": 1, "guidance": 1, "diffusion": 2, "eval": 2}
+    again = sw.run_sweep(p, home=_isolated_home, workers=2, backend="ray")
+    assert again.skipped == again.planned
+
+
+def test_cli_sweep(_isolated_home: Path, tmp_path: Path) -> None:
+    _gym()
+    from modhub.cli import app
+
+    cfg = tmp_path / "s.json"
+    cfg.write_text(json.dumps(_config(algos={"dql": ["bc"]})), encoding="utf-8")
+    runner = CliRunner()
+    res = runner.invoke(app, ["sweep", str(cfg), "--home", str(_isolated_home), "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["ok"] and out["ran"]["eval"] == 1
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(_config(algos={"dql": ["nope"]})), encoding="utf-8")
+    res = runner.invoke(app, ["sweep", str(bad), "--home", str(_isolated_home)])
+    assert res.exit_code != 0 and "error: invalid" in res.output
