@@ -1,0 +1,54 @@
+"""``modhub bench paper``: the GFDT paper's tables 3-7, section 5 and figure 2 on datasets this hub makes."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from modhub.cli.app import Home, Json, command, console, emit_json
+from modhub.cli.bench import bench_app
+
+
+@command(bench_app, name="paper")
+def bench_paper(
+    preset: Annotated[str, typer.Option("--preset", metavar="<small|full>", help="small: Hopper, two datasets, "
+                                        "fewer steps (about an hour on 2 cores); full: three environments at D4RL "
+                                        "size, for big machines.")] = "small",
+    out: Annotated[Path, typer.Option("--out", help="Results folder (files go to OUT/paper-PRESET/).")]
+    = Path("bench/results"),
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Sweep tasks at a time (one torch thread "
+                                         "each).")] = 2,
+    backend: Annotated[str, typer.Option("--backend", metavar="<local|ray>", help="Sweep backend.")] = "local",
+    address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (needs PostgreSQL and a "
+                                                "shared MODHUB_HOME).", show_default=False)] = None,
+    as_json: Json = False,
+    home: Home = None,
+) -> None:
+    """Train, evaluate (or resume) every cell the paper's tables need, then write them as Markdown and PNG.
+
+    Artifacts and stored evaluations go to the hub (--home); a rerun skips every finished task.
+    Each file starts with the exact command that made it.
+    """
+    from modhub.bench.paper import run_paper
+
+    if preset not in ("small", "full", "micro"):  # micro: hidden, the test preset
+        raise typer.BadParameter(f"unknown preset {preset!r}; choose small or full", param_hint="--preset")
+    cmd = "modhub " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"] else \
+        f"modhub bench paper --preset {preset} --out {out}"
+    err = Console(stderr=True, highlight=False)
+    report = run_paper(preset, out=out, home=home, workers=workers, backend=backend, address=address, command=cmd,
+                       log=None if as_json else (lambda msg: err.print(f"[dim]{msg}[/dim]")))
+    if as_json:
+        emit_json(report.to_json())
+    else:
+        for f in report.files:
+            console.print(f"wrote {f}")
+        if report.missing:
+            console.print(f"incomplete: {len(report.missing)} cells have no result (rerun to resume)")
+    if report.missing:
+        raise typer.Exit(1)

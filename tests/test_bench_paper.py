@@ -1,0 +1,106 @@
+"""modhub.bench.paper: the statistics on hand-made inputs, and a micro preset end to end (files and their commands)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from typer.testing import CliRunner
+
+from modhub.bench import paper as pp
+from modhub.bench.sweep import Cell
+from modhub.errors import ConfigError
+
+
+def test_auc_hand_made() -> None:
+    assert pp.auc([0.9, 0.8, 0.1, 0.2], [True, True, False, False]) == 1.0
+    assert pp.auc([0.1, 0.2, 0.9, 0.8], [True, True, False, False]) == 0.0
+    assert pp.auc([0.5, 0.5], [True, False]) == 0.5  # a tie counts half
+    assert pp.auc([0.3, 0.1, 0.2], [True, False, True]) == 1.0
+    assert pp.auc([0.3, 0.1, 0.2, 0.15], [True, False, False, True]) == pytest.approx(0.75)
+    assert pp.auc([0.1, 0.2], [False, False]) is None  # one class: nothing to rank
+    with pytest.raises(ConfigError):
+        pp.auc([0.1], [True, False])
+
+
+def test_t_quantile_and_seed_interval() -> None:
+    assert pp.t_quantile(0.975, 1) == pytest.approx(12.7062, abs=1e-3)
+    assert pp.t_quantile(0.975, 2) == pytest.approx(4.3027, abs=1e-3)
+    assert pp.t_quantile(0.975, 30) == pytest.approx(2.0423, abs=1e-3)
+    s = pp.SeedStat.of([1.0, 2.0, 3.0])
+    assert s is not None and s.mean == 2.0 and s.half == pytest.approx(4.3027 * 1.0 / 3 ** 0.5, rel=1e-4)
+    one = pp.SeedStat.of([5.0])
+    assert one is not None and one.half is None and one.fmt() == "5.0 (n=1)"
+    assert pp.SeedStat.of([]) is None
+
+
+def test_steps_to_reach() -> None:
+    pts = [{"step": 200, "eval/score": 40.0}, {"step": 100, "eval/score": 10.0}, {"step": 300, "eval/score": 80.0}]
+    assert pp.steps_to_reach(pts, 35.0) == 200
+    assert pp.steps_to_reach(pts, 10.0) == 100
+    assert pp.steps_to_reach(pts, 81.0) is None
+
+
+def _cell(kind: str, ds: str, seed: int, score: float, *, g_ds: str | None = None, mode: str = "gfdt",
+          coverage: float | None = None, verdict: str = "PASS") -> tuple[Cell, dict[str, Any], dict[str, Any]]:
+    al = None if coverage is None else {"verdict": verdict, "checks": {"coverage": {"value": coverage},
+                                                                       "frechet_per_dim": {"value": 1 - coverage},
+                                                                       "mmd": {"value": 0.01}}}
+    c = Cell(kind, "hopper", ds, seed, "dql", mode, f"e-{kind}-{ds}-{g_ds}-{seed}", "d", guidance_dataset=g_ds)  # type: ignore[arg-type]
+    return c, {"score": score}, {"evals": [], "alignment": al}
+
+
+def test_section5_on_hand_made_cells() -> None:
+    # in-distribution GFDT: 100 on A, 50 on B (two seeds each)
+    cells = [_cell("grid", "A", s, 100.0) for s in (0, 1)] + [_cell("grid", "B", s, 50.0) for s in (0, 1)]
+    # guidance from B on A: far (coverage 0.2, FAIL), drops to 60 (-40 %); from A on B: close (0.9), 48 (-4 %)
+    cells += [_cell("cross", "A", s, 60.0, g_ds="B", coverage=0.2, verdict="FAIL") for s in (0, 1)]
+    cells += [_cell("cross", "B", s, 48.0, g_ds="A", coverage=0.9) for s in (0, 1)]
+    matrix, aucs, findings = pp.section5(pp.Results(cells=cells))
+    assert "| B | A | 100.0 ± 0.0 (n=2) | 60.0 ± 0.0 (n=2) | -40 % | 2/2 | FAIL | 0.2 |" in matrix
+    assert "| A | B | 50.0 ± 0.0 (n=2) | 48.0 ± 0.0 (n=2) | -4 % | 0/2 | PASS | 0.9 |" in matrix
+    assert "| 1 − coverage | 1.00 | 4 | 2 |" in aucs
+    assert "TP 2, FP 0, FN 0, TN 2" in aucs
+    assert findings[0].startswith("2 of 4 cross-dataset")
+
+
+def test_table_modes_on_hand_made_cells() -> None:
+    cells = []
+    for mode, base in (("joint", 50.0), ("gfdt", 60.0), ("gai", 40.0), ("bc", 30.0), ("unfreeze", 55.0)):
+        cells += [_cell("grid", "A", s, base + s, mode=mode) for s in (0, 1, 2)]
+    md, findings = pp.table_modes(pp.Results(cells=cells), "dql")
+    assert "| A | 51.0 ± 2.5 (n=3) | 61.0 ± 2.5 (n=3) | 41.0 ± 2.5 (n=3) | 31.0 ± 2.5 (n=3) | 56.0 ± 2.5 (n=3) " \
+           "| 10.0 ± 0.0 (n=3) |" in md
+    assert "on 1 of 1 datasets" in findings[0] and "do not overlap" in findings[1]
+
+
+def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
+    pytest.importorskip("gymnasium", reason="bench paper makes datasets and evaluates in MuJoCo")
+    pytest.importorskip("mujoco")
+    pytest.importorskip("matplotlib", reason="figure 2 is drawn with matplotlib")
+    preset = pp.PRESETS["micro"].model_copy(update={"seeds": (0,), "widths": (8,)})
+    rep = pp.run_paper(preset, out=tmp_path, home=_isolated_home, command="modhub bench paper --preset micro")
+    assert not rep.missing, rep.missing
+    names = sorted(f.name for f in rep.files)
+    assert names == sorted(["README.md", "table3-dql.md", "table4-edp.md", "table5-steps.md", "table6-params.md",
+                            "table7-plug-and-play.md", "section5-cross-dataset.md", "fig2-hopper-medium.png",
+                            "fig2-hopper-medium-replay.png", "results.json"])
+    for f in rep.files:
+        if f.suffix == ".md":
+            assert "Made by `modhub bench paper --preset micro`" in f.read_text(encoding="utf-8"), f
+    t3 = (rep.out / "table3-dql.md").read_text(encoding="utf-8")
+    assert "| hopper-medium |" in t3 and "| **average** |" in t3
+    raw = json.loads((rep.out / "results.json").read_text(encoding="utf-8"))
+    assert raw["command"] == "modhub bench paper --preset micro" and len(raw["cells"]) == 28
+    # a second run trains nothing: every task is finished
+    again = pp.run_paper(preset, out=tmp_path, home=_isolated_home, skip_table6=True)
+    assert sum(again.sweep["ran"].values()) == 0
+
+
+def test_cli_rejects_unknown_preset(_isolated_home: Path) -> None:
+    from modhub.cli import app
+
+    res = CliRunner().invoke(app, ["bench", "paper", "--preset", "huge", "--home", str(_isolated_home)])
+    assert res.exit_code != 0 and "huge" in res.output
