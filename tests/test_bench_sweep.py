@@ -219,3 +219,10 @@ def test_cli_sweep(_isolated_home: Path, tmp_path: Path) -> None:
     bad.write_text(json.dumps(_config(algos={"dql": ["nope"]})), encoding="utf-8")
     res = runner.invoke(app, ["sweep", str(bad), "--home", str(_isolated_home)])
     assert res.exit_code != 0 and "error: invalid" in res.output
+
+
+def test_example_config_parses() -> None:
+    cfg = sw.load_config(Path(__file__).resolve().parents[1] / "examples" / "sweep-hopper.toml")
+    p = sw.plan(cfg)
+    assert p.count("guidance") == 6  # td per dataset and seed; IDQL joint trains its own critic
+    assert {c.kind for c in p.cells} == {"grid", "swap", "cross"}

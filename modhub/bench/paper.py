@@ -18,10 +18,11 @@ Reporting rules (what is "honest" here):
   environment during training, with other episode seeds (10000, ...) than the final scores; they
   are measurements, never used to choose anything, and are labelled as such.
 
-Presets: ``small`` (Hopper, medium and medium-replay, 50k transitions, width 128, 1500 steps,
-3 seeds; sized for about an hour on 2 cores), ``full`` (three environments × four levels at D4RL
-size, the published widths, 1M steps; for big machines), ``micro`` (hidden, for tests: tiny
-everything, numbers meaningless).
+Presets: ``small`` (Hopper, medium and medium-replay, 50k transitions, width 128, 1200 steps,
+3 seeds: 78 training runs; sized from measured single-thread step rates, about 13-22 steps/s at
+width 128 on a loaded 2-core machine, plus rollouts, to about an hour with ``--workers 2``);
+``full`` (three environments × four levels at D4RL size, the published widths, 1M steps; for
+big machines); ``micro`` (hidden, for tests: tiny everything, numbers meaningless).
 """
 
 from __future__ import annotations
@@ -72,8 +73,8 @@ class PaperPreset(FrozenConfig):
 
 PRESETS: dict[str, PaperPreset] = {
     "small": PaperPreset(name="small", envs=("hopper",), datasets=("medium", "medium-replay"), dataset_size=50_000,
-                         seeds=(0, 1, 2), guidance_steps=1500, steps=1500, hidden=128, eval_every=300,
-                         curve_episodes=3, final_episodes=10),
+                         seeds=(0, 1, 2), guidance_steps=1200, steps=1200, hidden=128, eval_every=300,
+                         curve_episodes=2, final_episodes=10),
     "full": PaperPreset(name="full", envs=("hopper", "halfcheetah", "walker2d"),
                         datasets=("medium", "medium-replay", "medium-expert", "expert"), dataset_size=None,
                         seeds=(0, 1, 2), guidance_steps=1_000_000, steps=1_000_000, hidden=None, eval_every=20_000,
