@@ -161,3 +161,19 @@ def test_eval_on_hopper_stored_by_composition(hub: Hub, tmp_path: Path) -> None:
         pytest.skip(f"no OpenGL backend for MuJoCo here: {exc}")
     assert clip.reused and clip.video is not None and clip.video.seed == 0 and clip.video.frames > 0
     assert (tmp_path / "ep.gif").read_bytes()[:6] in (b"GIF87a", b"GIF89a")
+
+
+def test_unfreeze_model_acts_with_the_critic_it_went_on_training(tmp_path: Path) -> None:
+    """An unfreeze diffusion model is guided_by both the pretrained guidance and its trained critic; alone it
+    must act with the trained one (one critic, not two)."""
+    from modhub.data.synthetic import toy_dataset
+
+    with Hub(home=tmp_path / "hub") as h:
+        data = h.add_dataset(toy_dataset(20, seed=0), "toy")
+        iql = h.train_guidance(data.ref, algo="iql", steps=3, hidden=16)
+        diff, critic = h.train_diffusion(data.ref, algo="dql", mode="unfreeze", guidance_ref=iql.ref, steps=3,
+                                         hidden=16)
+        plan = h._plan(diff.ref, guidance2=None, settings=None, force=False)
+        assert [g.sha256 for g in plan.guidance] == [critic.sha256]
+        policy = h.load_policy(diff.ref)
+        assert policy(np.zeros((2, 3), dtype=np.float32)).shape == (2, 2)

@@ -377,10 +377,12 @@ class ComposeHubMixin:
             return _Plan(d, gs, ComposeSettings.model_validate(rec["settings"]), False, v, v.ref)
         if v.kind == "diffusion":
             # its own guidance: the live guidance modules it was trained with, then its native inference rule
-            gs = []
-            for e in self.registry.lineage(v.ref, direction="up", max_depth=1):
-                if e.relation == "guided_by" and e.parent_in_hub and e.parent_status == "ready":
-                    gs.append(self.registry.resolve(f"{e.parent_ref}@sha256:{e.parent_sha256}"))
+            edges = [e for e in self.registry.lineage(v.ref, direction="up", max_depth=1)
+                     if e.relation == "guided_by" and e.parent_in_hub and e.parent_status == "ready"]
+            # unfreeze records the pretrained guidance *and* the critic it went on training; the
+            # policy acts with the critic as it was at the end of training
+            trained = [e for e in edges if e.attrs.get("trained_jointly")]
+            gs = [self.registry.resolve(f"{e.parent_ref}@sha256:{e.parent_sha256}") for e in (trained or edges)]
             return _Plan(v, gs[:2], ComposeSettings() if gs else ComposeSettings(mode="none"), True, None, v.ref)
         raise ConfigError(f"{v.ref} is a {v.kind} artifact: evaluate a policy or a diffusion model, or a pair "
                           "(--guidance G --diffusion D)")
