@@ -208,3 +208,27 @@ def test_loop_resume_equals_uninterrupted(tmp_path: Any) -> None:
             assert torch.equal(value, resumed.modules[name].state_dict()[key]), f"{name}.{key}"
     for name, ema in straight.emas.items():
         assert all(torch.equal(v, resumed.emas[name].state_dict()[k]) for k, v in ema.state_dict().items())
+
+
+def test_recipe_inference_runs_the_guidance_strategy(iql_critic: TwinQ) -> None:
+    """``act`` is ``modhub.guidance.inference`` under the recipe's config: same actions, same seed, one source."""
+    from modhub.algos.policy import InferenceConfig
+    from modhub.guidance.critic import Critic
+    from modhub.guidance.inference import GradientShiftConfig, NoGuidanceConfig, SelectionConfig, build_inference
+
+    critic = copy.deepcopy(iql_critic)
+    algo = DQL(_config("dql", "gai", critic), critic=critic)
+    inf = algo.config.inference.model_copy(update={"grad_shift": 0.1, "temperature": 4.0})
+    strategy = inf.guidance()
+    assert isinstance(strategy, GradientShiftConfig) and strategy.at == "x_t" and strategy.scale == 0.1
+    assert strategy.select == SelectionConfig(n_candidates=50, mode="softmax", temperature=0.25)
+    obs = torch.randn(6, OBS)
+    mine = algo.policy(inference=inf).act(obs, torch.Generator().manual_seed(3))
+    ref = build_inference(strategy).act(algo.actor.model, obs, algo.actor.schedule, [Critic(critic)],
+                                        generator=torch.Generator().manual_seed(3), sampler=algo.config.actor.sampler,
+                                        act_dim=ACT)
+    assert torch.equal(mine, ref)
+    plain = InferenceConfig(candidates=1, selection="softmax")
+    assert isinstance(plain.guidance(), NoGuidanceConfig) and not plain.needs_critic
+    with pytest.raises(ConfigError, match="no critic is attached"):
+        DQL(_config("dql", "bc")).policy(inference=inf)

@@ -10,10 +10,10 @@ import torch
 from torch import Tensor, nn
 
 from modhub.diffusion.losses import epsilon_loss_terms
-from modhub.diffusion.samplers import DDPMConfig, DPMSolverConfig, sample
+from modhub.diffusion.samplers import DDIMConfig, DDPMConfig, DPMSolverConfig, sample
 from modhub.diffusion.schedules import LinearScheduleConfig, VPScheduleConfig, make_schedule
 from modhub.errors import ConfigError, IncompatibleComposition
-from modhub.guidance.critic import Critic, check_requirements, probe_q_grad
+from modhub.guidance.critic import Critic, CriticLike, as_critic, check_requirements, probe_q_grad
 from modhub.guidance.inference import (
     CandidateSelection,
     DoubleGuidance,
@@ -26,7 +26,7 @@ from modhub.guidance.inference import (
     build_inference,
     select_candidates,
 )
-from modhub.guidance.losses import DQLQLoss, DQLQLossConfig, EDPQLoss, build_q_loss
+from modhub.guidance.losses import DQLQLoss, DQLQLossConfig, EDPQLoss, EDPQLossConfig, build_q_loss
 from modhub.nn.critics import TwinQ, TwinQConfig, VNetwork, VNetworkConfig
 from modhub.nn.denoisers import DQLDenoiser, DQLDenoiserConfig
 
@@ -128,6 +128,41 @@ def test_edp_q_loss_uses_one_step_estimate() -> None:
     assert actor.net[0].weight.grad is not None and actor.net[0].weight.grad.abs().sum() > 0
     with pytest.raises(TypeError, match="bc_terms"):
         edp(actor, sched, critic, s, generator=None)
+
+
+def test_edp_q_loss_cross_head_form_and_any_chain_for_dql() -> None:
+    """Options the recipes need: CleanDiffuser's EDP normalises by the other head; DQL's chain may be any sampler."""
+    torch.manual_seed(0)
+    q = TwinQ(TwinQConfig(obs_dim=3, act_dim=2, hidden=(16,)))
+    s, a = torch.randn(32, 3), torch.randn(32, 2)
+    k = int(torch.randint(0, 2, (), generator=torch.Generator().manual_seed(4)))
+    qs = q(s, a)
+    other = EDPQLoss(EDPQLossConfig(alpha=1.0, denominator="other"))
+    got = other.loss_on(Critic(q), s, a, generator=torch.Generator().manual_seed(4))
+    assert torch.allclose(got, -qs[k].mean() / qs[1 - k].abs().mean())
+    # with the same head drawn, DQL's loss is that form too: one normalisation for both recipes
+    dql = DQLQLoss().loss_on(Critic(q), s, a, generator=torch.Generator().manual_seed(4))
+    assert torch.allclose(got, dql)
+    same = EDPQLoss(EDPQLossConfig(alpha=1.0)).loss_on(Critic(q), s, a, generator=torch.Generator().manual_seed(4))
+    assert torch.allclose(same, -qs[k].mean() / qs[k].abs().mean())
+    # DQL through a DDIM chain: still differentiable in the actor's parameters
+    sched = make_schedule(VPScheduleConfig(steps=5))
+    actor = DQLDenoiser(DQLDenoiserConfig(obs_dim=3, act_dim=2, hidden=(32,)))
+    ddim = DQLQLoss(DQLQLossConfig(sampler=DDIMConfig(steps=3)))
+    ddim(actor, sched, Critic(q.requires_grad_(False)), s, generator=torch.Generator().manual_seed(0)).backward()
+    assert actor.net[0].weight.grad is not None and actor.net[0].weight.grad.abs().sum() > 0
+    assert build_q_loss(ddim.config.model_dump(mode="json")).config == ddim.config
+
+
+def test_as_critic_wraps_bare_networks_once() -> None:
+    q = TwinQ(TwinQConfig(obs_dim=3, act_dim=2, hidden=(8,)))
+    wrapped = as_critic(q)
+    assert isinstance(wrapped, Critic) and isinstance(wrapped, CriticLike) and wrapped.q_net is q
+    assert as_critic(wrapped) is wrapped
+    v = VNetwork(VNetworkConfig(obs_dim=3, hidden=(8,)))
+    assert "v" in as_critic(q, v).capabilities
+    with pytest.raises(IncompatibleComposition, match="bare Q network"):
+        as_critic(wrapped, v)
 
 
 # ---------------------------------------------------------------- selection

@@ -23,7 +23,7 @@ decay 0.01, z-scored observations, rewards × 1000/(max − min episode return))
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Literal, get_args
+from typing import Literal, TypeVar, get_args
 
 import torch
 from pydantic import Field, model_validator
@@ -34,6 +34,7 @@ from torch.optim.lr_scheduler import CosineAnnealingLR, LRScheduler
 from modhub.config import FrozenConfig
 from modhub.data.normstats import ObsConvention, RewardConvention
 from modhub.errors import ConfigError, ShapeMismatch
+from modhub.nn.ema import EMA
 
 Mode = Literal["joint", "gfdt", "unfreeze", "bc", "gai"]
 MODES: tuple[str, ...] = get_args(Mode)
@@ -139,3 +140,54 @@ def check_dims(module: nn.Module, obs_dim: int, act_dim: int | None, what: str) 
         raise ShapeMismatch(f"{what}: obs_dim {got_obs} but the recipe has obs_dim {obs_dim}")
     if act_dim is not None and got_act is not None and got_act != act_dim:
         raise ShapeMismatch(f"{what}: act_dim {got_act} but the recipe has act_dim {act_dim}")
+
+
+class Parts:
+    """The named collections the training loop reads (``modhub.nn.algorithm.Algorithm``), filled per member.
+
+    Why one class: every recipe registers a trained network the same way (module, optimiser,
+    scheduler when there is one, EMA copy or target), and a frozen guidance the same way
+    (frozen once, listed in ``frozen``); the names are checkpoint keys, so the logic that files
+    them exists once.
+    """
+
+    def __init__(self) -> None:
+        self.modules: dict[str, nn.Module] = {}
+        self.optimizers: dict[str, Optimizer] = {}
+        self.schedulers: dict[str, LRScheduler] = {}
+        self.emas: dict[str, EMA] = {}
+        self.frozen: frozenset[str] = frozenset()
+
+    def add_trained(self, name: str, module: nn.Module, optimizer: Optimizer, scheduler: LRScheduler | None,
+                    ema: tuple[str, EMA] | None = None) -> None:
+        """A network this recipe trains, with its optimiser, its scheduler and (``(name, ema)``) its EMA copy."""
+        self.modules[name] = module
+        self.optimizers[name] = optimizer
+        if scheduler is not None:
+            self.schedulers[name] = scheduler
+        if ema is not None:
+            self.emas[ema[0]] = ema[1]
+
+    def add_frozen(self, name: str, module: nn.Module) -> None:
+        """A given network that must not change: frozen once here, and listed so the loop checks it."""
+        self.modules[name] = freeze(module)
+        self.frozen = self.frozen | {name}
+
+    def adopt(self, other: Parts) -> None:
+        """Take over every member of a sub-recipe (e.g. IDQL's IQL critic)."""
+        self.modules.update(other.modules)
+        self.optimizers.update(other.optimizers)
+        self.schedulers.update(other.schedulers)
+        self.emas.update(other.emas)
+        self.frozen = self.frozen | other.frozen
+
+
+W = TypeVar("W", bound=FrozenConfig)
+
+
+def widen(config: W, hidden: int | None) -> W:
+    """``config`` with every hidden layer ``hidden`` wide (an MLP config's ``hidden`` tuple); ``None`` keeps it."""
+    if hidden is None:
+        return config
+    layers = config.hidden  # type: ignore[attr-defined]
+    return config.model_copy(update={"hidden": (hidden,) * len(layers)})

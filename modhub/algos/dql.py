@@ -12,7 +12,9 @@ gradients through all T denoiser calls*. η = 1 (locomotion). Critic (joint/unfr
 step of :mod:`modhub.algos.td` with next actions from the EMA actor. Actor EMA 0.995 every 5 steps
 from step 1000 (weights held before), critic target Polyak 0.005 every step, Adam 3e-4, T = 5 VP
 schedule, per-task gradient clipping recorded as ``actor.optim.grad_clip`` (hopper-medium 9).
-Inference: 50 candidates from the online actor, one drawn from softmax(min Q_target).
+Inference: 50 candidates from the online actor, one drawn from softmax(min Q_target). The
+Q-loss is :class:`modhub.guidance.losses.DQLQLoss` through the actor's own sampler; selection
+and the gradient shift are :mod:`modhub.guidance.inference`'s (see :mod:`modhub.algos.policy`).
 
 Modes: see :mod:`modhub.algos.base`. ``gfdt``: BC + η·L_Q through the frozen critic only.
 
@@ -21,26 +23,25 @@ Deviations (all recorded in the config):
   schedule is per step when ``total_steps`` is given to :meth:`DQLConfig.create`, else constant.
 - The random head order uses torch's generator (the original: ``np.random.uniform() > 0.5``).
 - ``cleandiffuser``: CD's LayerNorm critic and swapped target rule, AdamW wd 0.01 on the actor,
-  positional(64) time embedding, softmax temperature and x_T scale of CD's inference, z-scored
-  observations and ×1000/(max−min return) rewards. CD's continuous cosine SDE is not offered
-  (``modhub.diffusion.schedules``); the discrete VP schedule is kept.
+  positional(64) time embedding, softmax temperature and x_T scale 0.5 of CD's inference (CD
+  samples with x_T scale 1 in training, for the Q-loss and the TD target, so the 0.5 lives in
+  ``inference.sampler`` only), z-scored observations and ×1000/(max−min return) rewards. CD's
+  continuous cosine SDE is not offered (``modhub.diffusion.schedules``); the discrete VP schedule
+  is kept.
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
-from torch import Tensor
-
 from modhub.algos.actor import ActorConfig
-from modhub.algos.base import GuidedConfig, GuidedDiffusion, _defaults_for_mode
-from modhub.algos.common import Conventions, DataConventions, Mode, OptimConfig
+from modhub.algos.base import GuidedConfig, GuidedDiffusion, assemble
+from modhub.algos.common import Conventions, DataConventions, Mode, OptimConfig, widen
 from modhub.algos.policy import InferenceConfig
-from modhub.algos.strategies import dql_q_loss
 from modhub.algos.td import CriticTrainConfig
-from modhub.diffusion.losses import BCTerms
 from modhub.diffusion.samplers import DDPMConfig
 from modhub.diffusion.schedules import VPScheduleConfig
+from modhub.guidance.losses import DQLQLossConfig
 from modhub.nn.critics import TwinQ, TwinQConfig
 from modhub.nn.denoisers import DQLDenoiserConfig
 from modhub.nn.ema import EMAConfig
@@ -69,18 +70,17 @@ class DQLConfig(GuidedConfig):
             actor_optim = OptimConfig.cleandiffuser(decay_steps=total_steps).model_copy(update={"grad_clip": grad_clip})
             training = CriticTrainConfig.cleandiffuser(
                 optim=OptimConfig(schedule="cosine" if total_steps else "constant", decay_steps=total_steps))
-            sampler, data = DDPMConfig.cleandiffuser(init_scale=0.5), DataConventions.cleandiffuser()
+            sampler, data = DDPMConfig.cleandiffuser(init_scale=1.0), DataConventions.cleandiffuser()
             inference = InferenceConfig(candidates=50, selection="softmax", temperature=100.0, q_network="target",
-                                        actor_network="ema")
-        if hidden is not None:
-            denoiser = denoiser.model_copy(update={"hidden": (hidden,) * len(denoiser.hidden)})
-            critic = critic.model_copy(update={"hidden": (hidden,) * len(critic.hidden)})
-        actor = ActorConfig(denoiser=denoiser, schedule=VPScheduleConfig(steps=steps), sampler=sampler,
-                            optim=actor_optim, ema=EMAConfig.dql_actor())
-        fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "mode": mode, "conventions": conventions,
-                                     "actor": actor, "eta": 1.0, "data": data,
-                                     **_defaults_for_mode(mode, critic, training, inference), **overrides}
-        return cls.model_validate(fields)
+                                        actor_network="ema", sampler=DDPMConfig.cleandiffuser(init_scale=0.5))
+        actor = ActorConfig(denoiser=widen(denoiser, hidden), schedule=VPScheduleConfig(steps=steps),
+                            sampler=sampler, optim=actor_optim, ema=EMAConfig.dql_actor())
+        return assemble(cls, obs_dim, act_dim, mode=mode, conventions=conventions, actor=actor, eta=1.0, data=data,
+                        critic=widen(critic, hidden), training=training, inference=inference, overrides=overrides)
+
+    def q_loss(self) -> DQLQLossConfig:
+        """DQL's loss through the actor's own chain (the sampler ``act`` uses, with gradients)."""
+        return DQLQLossConfig(eta=self.eta, sampler=self.actor.sampler)
 
 
 class DQL(GuidedDiffusion):
@@ -90,9 +90,3 @@ class DQL(GuidedDiffusion):
 
     def __init__(self, config: DQLConfig, *, critic: TwinQ | None = None) -> None:
         super().__init__(config, critic=critic)
-
-    def q_loss(self, obs: Tensor, terms: BCTerms) -> Tensor:
-        """``−Q_i/|Q_j|`` on actions sampled with gradients through every reverse step."""
-        assert self.critic is not None
-        a_pi = self.actor.sample(obs, ema=False, grad=True)
-        return dql_q_loss(self.critic, obs, a_pi, generator=None)

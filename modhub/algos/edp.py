@@ -7,10 +7,12 @@ DPM-Solver sampling); CleanDiffuser @05f17fc for ``conventions="cleandiffuser"``
 
 Actor step: one BC evaluation gives ``a_t = q_sample(a, t, ε)`` and ``ε̂``; the Q-loss is taken on
 ``â_0 = (a_t − √(1−ᾱ_t)·ε̂)/√ᾱ_t`` clipped to ±1 (``modhub.diffusion.losses.one_step_action``):
-``L = L_BC + α·(−Q_k(s, â_0).mean() / |Q_k(s, â_0)|.mean().detach())``, α = 2.0 (``eta``), so the
-actor never runs the chain. The critic's TD target (joint/unfreeze) still draws ``a'`` from the
-EMA policy through the full sampler: the approximation removes the chain only from the actor's
-gradient. Defaults: 1000-step linear schedule (improved-diffusion rescaling), DPM-Solver++(2M)
+``L = L_BC + α·(−Q_k(s, â_0).mean() / |Q_k(s, â_0)|.mean().detach())``, α = 2.0 (``eta``), ``k`` a
+random head (sail-sg/edp ``_train_step_td3``: ``qf1`` or ``qf2`` with probability ½), so the
+actor never runs the chain (:class:`modhub.guidance.losses.EDPQLoss`). The critic's TD target
+(joint/unfreeze) still draws ``a'`` from the EMA policy through the full sampler: the
+approximation removes the chain only from the actor's gradient. Defaults: 1000-step linear
+schedule (improved-diffusion rescaling), DPM-Solver++(2M)
 with 15 steps for TD targets and inference, DQL-shaped 3×256 Mish networks, AdamW wd 0, per-task
 gradient clipping as ``grad_clip``; inference: 50 candidates, categorical over logits = min Q.
 
@@ -19,7 +21,8 @@ Deviations:
   rescaled linear schedule is undefined for T < 50 (its betas exceed 1), and DPM-Solver then
   visits ``min(15, T)`` indices.
 - The actor EMA follows DQL's schedule (0.995 every 5 steps from step 1000), on which EDP builds.
-- ``k`` is the first head (TD3+BC's Q1), see :func:`modhub.algos.strategies.edp_q_loss`.
+- ``cleandiffuser``: CD trains EDP with DQL's cross-head form at η = 1
+  (``EDPQLossConfig(denominator="other")``).
 - Rewards: EDP min-max scales them to [−1, 1] (``DataConventions(reward="minmax")``, the default here).
 """
 
@@ -27,17 +30,14 @@ from __future__ import annotations
 
 from typing import Literal
 
-from torch import Tensor
-
 from modhub.algos.actor import ActorConfig
-from modhub.algos.base import GuidedConfig, GuidedDiffusion, _defaults_for_mode
-from modhub.algos.common import Conventions, DataConventions, Mode, OptimConfig
+from modhub.algos.base import GuidedConfig, GuidedDiffusion, assemble
+from modhub.algos.common import Conventions, DataConventions, Mode, OptimConfig, widen
 from modhub.algos.policy import InferenceConfig
-from modhub.algos.strategies import dql_q_loss, edp_q_loss
 from modhub.algos.td import CriticTrainConfig
-from modhub.diffusion.losses import BCTerms, one_step_action
 from modhub.diffusion.samplers import DPMSolverConfig
 from modhub.diffusion.schedules import LinearScheduleConfig, VPScheduleConfig
+from modhub.guidance.losses import EDPQLossConfig
 from modhub.nn.critics import TwinQ, TwinQConfig
 from modhub.nn.denoisers import DQLDenoiserConfig
 from modhub.nn.ema import EMAConfig
@@ -72,15 +72,16 @@ class EDPConfig(GuidedConfig):
             data = DataConventions.cleandiffuser()
             inference = InferenceConfig(candidates=50, selection="softmax", temperature=300.0, q_network="target",
                                         actor_network="ema")
-        if hidden is not None:
-            denoiser = denoiser.model_copy(update={"hidden": (hidden,) * len(denoiser.hidden)})
-            critic = critic.model_copy(update={"hidden": (hidden,) * len(critic.hidden)})
-        actor = ActorConfig(denoiser=denoiser, schedule=schedule, sampler=solver, optim=actor_optim,
+        actor = ActorConfig(denoiser=widen(denoiser, hidden), schedule=schedule, sampler=solver, optim=actor_optim,
                             ema=EMAConfig.dql_actor())
-        fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "mode": mode, "conventions": conventions,
-                                     "actor": actor, "eta": 2.0 if conventions == "original" else 1.0, "data": data,
-                                     **_defaults_for_mode(mode, critic, training, inference), **overrides}
-        return cls.model_validate(fields)
+        return assemble(cls, obs_dim, act_dim, mode=mode, conventions=conventions, actor=actor,
+                        eta=2.0 if conventions == "original" else 1.0, data=data, critic=widen(critic, hidden),
+                        training=training, inference=inference, overrides=overrides)
+
+    def q_loss(self) -> EDPQLossConfig:
+        """EDP's loss on â_0 clipped to ±1; CleanDiffuser's EDP normalises by the other head, as DQL."""
+        return EDPQLossConfig(alpha=self.eta, clip=1.0,
+                              denominator="other" if self.conventions == "cleandiffuser" else "same")
 
 
 class EDP(GuidedDiffusion):
@@ -90,11 +91,3 @@ class EDP(GuidedDiffusion):
 
     def __init__(self, config: EDPConfig, *, critic: TwinQ | None = None) -> None:
         super().__init__(config, critic=critic)
-
-    def q_loss(self, obs: Tensor, terms: BCTerms) -> Tensor:
-        """Normalised Q of the one-step estimate â_0 (one denoiser call, shared with the BC loss)."""
-        assert self.critic is not None
-        a0 = one_step_action(self.actor.schedule, terms, clip=1.0)
-        if self.config.conventions == "cleandiffuser":  # CD trains EDP with DQL's loss form, η = 1
-            return dql_q_loss(self.critic, obs, a0)
-        return edp_q_loss(self.critic, obs, a0)

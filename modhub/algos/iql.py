@@ -31,10 +31,8 @@ from typing import Literal
 import torch
 from pydantic import Field
 from torch import Tensor
-from torch.optim import Optimizer
-from torch.optim.lr_scheduler import LRScheduler
 
-from modhub.algos.common import Conventions, DataConventions, OptimConfig, check_dims, flat
+from modhub.algos.common import Conventions, DataConventions, OptimConfig, Parts, check_dims, flat, widen
 from modhub.config import FrozenConfig
 from modhub.nn.critics import TwinQ, TwinQConfig, VNetwork, VNetworkConfig
 from modhub.nn.ema import EMA, EMAConfig
@@ -75,15 +73,13 @@ class IQLConfig(FrozenConfig):
             base = {"target": EMAConfig.cleandiffuser_critic(every=2), "update_every": 2,
                     "critic_optim": OptimConfig.cleandiffuser(), "value_optim": OptimConfig.cleandiffuser(),
                     "data": DataConventions.cleandiffuser()}
-        if hidden is not None:
-            critic = critic.model_copy(update={"hidden": (hidden,) * len(critic.hidden)})
-            value = value.model_copy(update={"hidden": (hidden,) * len(value.hidden)})
         fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "conventions": conventions,
-                                     "critic": critic, "value": value, **base, **overrides}
+                                     "critic": widen(critic, hidden), "value": widen(value, hidden), **base,
+                                     **overrides}
         return cls.model_validate(fields)
 
 
-class IQL:
+class IQL(Parts):
     """An ``Algorithm`` for the shared loop: ``critic``, ``value``, their optimisers, the target critic.
 
     ``critic``/``value`` may be given (pretrained weights to continue from, e.g. IDQL's
@@ -91,6 +87,7 @@ class IQL:
     """
 
     def __init__(self, config: IQLConfig, *, critic: TwinQ | None = None, value: VNetwork | None = None) -> None:
+        super().__init__()
         self.config = config
         self.critic = critic if critic is not None else TwinQ(config.critic)
         self.value = value if value is not None else VNetwork(config.value)
@@ -98,16 +95,10 @@ class IQL:
         check_dims(self.value, config.obs_dim, None, "IQL value")
         self.critic_target = EMA(self.critic, config.target)
         critic_opt = config.critic_optim.build(self.critic.parameters())
+        self.add_trained("critic", self.critic, critic_opt, config.critic_optim.build_scheduler(critic_opt),
+                         ("critic_target", self.critic_target))
         value_opt = config.value_optim.build(self.value.parameters())
-        self.modules = {"critic": self.critic, "value": self.value}
-        self.optimizers: dict[str, Optimizer] = {"critic": critic_opt, "value": value_opt}
-        self.schedulers: dict[str, LRScheduler] = {}
-        for name, cfg in (("critic", config.critic_optim), ("value", config.value_optim)):
-            sched = cfg.build_scheduler(self.optimizers[name])
-            if sched is not None:
-                self.schedulers[name] = sched
-        self.emas = {"critic_target": self.critic_target}
-        self.frozen: frozenset[str] = frozenset()
+        self.add_trained("value", self.value, value_opt, config.value_optim.build_scheduler(value_opt))
 
     @property
     def grad_clip(self) -> dict[str, float]:

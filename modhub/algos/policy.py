@@ -6,13 +6,22 @@ Each algorithm's inference rule is data (decision 6), an :class:`InferenceConfig
 - IDQL (orig): N candidates from the *EMA* actor, greedy argmax of min Q_target.
 - EDP (orig): 50 candidates from the few-step sampler, categorical over logits = min Q.
 - GAI and the paper's inference-time guidance: the gradient shift
-  ``mean ← mean + λ·∇ₐQ/(‖∇ₐQ‖ + ε)`` at every reverse step (a sampler hook), optionally followed
-  by candidate selection.
+  ``a ← a + λ·∇ₐQ/(‖∇ₐQ‖ + ε)`` at every reverse step (a sampler hook), optionally followed by
+  candidate selection.
 
-The selection and shift maths come from :mod:`modhub.algos.strategies` (to move to
-``modhub.guidance``, shared with the composer); this module only wires a denoiser, a schedule,
-a sampler and a critic together, so evaluation and composition call one object. States are in
-the networks' (normalised) frame.
+Why this is not a second implementation: :class:`InferenceConfig` holds only what a *recipe*
+decides beyond the strategy (which actor and which critic network, the recipe-level vocabulary
+its presets are written in); :meth:`InferenceConfig.guidance` maps it onto one
+:mod:`modhub.guidance.inference` config, and :class:`DiffusionPolicy` runs that strategy. The
+composer runs the same strategies on artifacts, so a recipe's ``act()`` and a composed policy
+select and shift by the same code. States are in the networks' (normalised) frame.
+
+Semantics fixed by ``modhub.guidance`` (the recipes follow it):
+
+- ``temperature`` here is CleanDiffuser's ``w`` (logits ``w·min Q``), the number its per-task
+  configs list; the strategy's softmax is over ``min Q / temperature``, so the mapping inverts it.
+- The gradient shift takes ``∇ₐQ`` at the current noisy action ``a_t`` (the paper's Eq. 3 and
+  Algorithm 1, ``GradientShiftConfig.at="x_t"``).
 """
 
 from __future__ import annotations
@@ -23,11 +32,19 @@ import torch
 from pydantic import Field
 from torch import Tensor, nn
 
-from modhub.algos.strategies import GradientShiftHook, select_candidates
 from modhub.config import FrozenConfig
-from modhub.diffusion.samplers import SamplerConfig, run_sampler
+from modhub.diffusion.samplers import SamplerConfig
 from modhub.diffusion.schedules import NoiseSchedule
 from modhub.errors import ConfigError, ShapeMismatch
+from modhub.guidance.critic import CriticLike, as_critic
+from modhub.guidance.inference import (
+    AnyInferenceConfig,
+    GradientShiftConfig,
+    NoGuidanceConfig,
+    SamplerChoice,
+    SelectionConfig,
+    build_inference,
+)
 
 
 class InferenceConfig(FrozenConfig):
@@ -43,42 +60,46 @@ class InferenceConfig(FrozenConfig):
 
     @property
     def needs_critic(self) -> bool:
-        return (self.candidates > 1 and self.selection != "none") or self.grad_shift > 0.0
+        """Whether the strategy this rule maps to selects or shifts by Q (read off :meth:`guidance`)."""
+        return not isinstance(self.guidance(), NoGuidanceConfig)
 
     def without_critic(self) -> InferenceConfig:
         """One sample, no selection, no shift: the rule for a policy with no guidance."""
         return self.model_copy(update={"candidates": 1, "selection": "none", "grad_shift": 0.0})
 
+    def guidance(self) -> AnyInferenceConfig:
+        """This rule as a :mod:`modhub.guidance.inference` config (what ``act`` runs and artifacts record)."""
+        select = None
+        if self.candidates > 1 and self.selection != "none":
+            select = SelectionConfig(n_candidates=self.candidates, mode=self.selection,
+                                     temperature=1.0 / self.temperature)
+        if self.grad_shift > 0.0:
+            return GradientShiftConfig(scale=self.grad_shift, select=select)
+        return select if select is not None else NoGuidanceConfig()
+
 
 class DiffusionPolicy:
-    """``act(states, generator)``: candidates from the sampler (optionally Q-shifted), then selection."""
+    """``act(states, generator)``: the recipe's denoiser, schedule and sampler driven by one guidance strategy."""
 
-    def __init__(self, model: nn.Module, schedule: NoiseSchedule, sampler: object, inference: InferenceConfig,
-                 critic: nn.Module | None, *, act_dim: int) -> None:
+    def __init__(self, model: nn.Module, schedule: NoiseSchedule, sampler: SamplerChoice, inference: InferenceConfig,
+                 critic: nn.Module | CriticLike | None, *, act_dim: int) -> None:
         if inference.needs_critic and critic is None:
             raise ConfigError("this inference rule selects or shifts by Q but no critic is attached; "
                               "give a guidance critic or use InferenceConfig.without_critic()")
-        self.model, self.schedule, self.inference, self.critic = model, schedule, inference, critic
+        self.model, self.schedule, self.inference = model, schedule, inference
         self.act_dim = act_dim
         self.sampler = inference.sampler if inference.sampler is not None else sampler
+        self.strategy = build_inference(inference.guidance())
+        self.critics: tuple[CriticLike, ...] = ()
+        if self.strategy.requires:
+            assert critic is not None  # needs_critic above
+            self.critics = (as_critic(critic),)
 
     def act(self, state_batch: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """``(B, obs_dim)`` → ``(B, act_dim)``; the same generator state gives the same actions."""
         if state_batch.dim() != 2:
             raise ShapeMismatch(f"act: states must be (batch, obs_dim); got {tuple(state_batch.shape)}")
-        inf = self.inference
-        b, n = state_batch.shape[0], inf.candidates
-        states = state_batch.unsqueeze(1).expand(b, n, state_batch.shape[1]) if n > 1 else state_batch
-        hook = GradientShiftHook(self.critic, inf.grad_shift) if inf.grad_shift > 0.0 else None
-        actions = run_sampler(self.sampler, self.model, states, self.schedule, act_dim=self.act_dim,
-                              generator=generator, grad=False, hook=hook)
-        if n == 1:
-            return actions
-        if inf.selection == "none":
-            return actions[:, 0]
-        assert self.critic is not None
-        with torch.no_grad():
-            q = self.critic.q_min(states, actions)  # (B, N)
-        return select_candidates(actions, q, rule=inf.selection, temperature=inf.temperature, generator=generator)
+        return self.strategy.act(self.model, state_batch, self.schedule, self.critics, generator=generator,
+                                 sampler=self.sampler, act_dim=self.act_dim)
 
     __call__ = act

@@ -33,11 +33,10 @@ from typing import Literal
 import torch
 from pydantic import Field
 from torch import Tensor
-from torch.optim import Optimizer
 from torch.optim.lr_scheduler import LRScheduler
 
 from modhub.algos.actor import ActorConfig, DiffusionActor
-from modhub.algos.common import Conventions, DataConventions, OptimConfig, check_dims, flat
+from modhub.algos.common import Conventions, DataConventions, OptimConfig, Parts, check_dims, flat, widen
 from modhub.config import FrozenConfig
 from modhub.errors import ConfigError, ShapeMismatch
 from modhub.nn.critics import TwinQ, TwinQConfig
@@ -134,17 +133,14 @@ class TDConfig(FrozenConfig):
             training, data = CriticTrainConfig.cleandiffuser(), DataConventions.cleandiffuser()
             denoiser = DQLDenoiserConfig.cleandiffuser(obs_dim, act_dim)
             actor_optim = OptimConfig.cleandiffuser()
-        if hidden is not None:
-            critic = critic.model_copy(update={"hidden": (hidden,) * len(critic.hidden)})
-            denoiser = denoiser.model_copy(update={"hidden": (hidden,) * len(denoiser.hidden)})
-        behaviour = ActorConfig(denoiser=denoiser, optim=actor_optim) if stage1 else None
+        behaviour = ActorConfig(denoiser=widen(denoiser, hidden), optim=actor_optim) if stage1 else None
         fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "conventions": conventions,
-                                     "critic": critic, "training": training, "behaviour": behaviour, "data": data,
-                                     **overrides}
+                                     "critic": widen(critic, hidden), "training": training, "behaviour": behaviour,
+                                     "data": data, **overrides}
         return cls.model_validate(fields)
 
 
-class TD:
+class TD(Parts):
     """An ``Algorithm``: a TD critic of a given policy, or of a BC diffusion actor trained alongside.
 
     Modules: ``critic`` (and ``actor`` in stage 1). EMAs: ``critic_target`` (and ``actor_ema``).
@@ -154,27 +150,19 @@ class TD:
         if (policy is None) == (config.behaviour is None):
             raise ConfigError("TD critic: give exactly one source of next actions: a policy callable, or "
                               "config.behaviour (stage 1: a BC diffusion actor trained alongside)")
+        super().__init__()
         self.config = config
         self.critic = critic if critic is not None else TwinQ(config.critic)
         check_dims(self.critic, config.obs_dim, config.act_dim, "TD critic")
         self.trainer = CriticTrainer(self.critic, config.training)
-        self.modules: dict[str, torch.nn.Module] = {"critic": self.critic}
-        self.optimizers: dict[str, Optimizer] = {"critic": self.trainer.optimizer}
-        self.schedulers: dict[str, LRScheduler] = {}
-        if self.trainer.scheduler is not None:
-            self.schedulers["critic"] = self.trainer.scheduler
-        self.emas: dict[str, EMA] = {"critic_target": self.trainer.target}
-        self.frozen: frozenset[str] = frozenset()
+        self.add_trained("critic", self.critic, self.trainer.optimizer, self.trainer.scheduler,
+                         ("critic_target", self.trainer.target))
         self.actor: DiffusionActor | None = None
         if config.behaviour is not None:
             actor = DiffusionActor(config.behaviour)
             check_dims(actor.model, config.obs_dim, config.act_dim, "TD behaviour actor")
             self.actor = actor
-            self.modules["actor"] = actor.model
-            self.optimizers["actor"] = actor.optimizer
-            if actor.scheduler is not None:
-                self.schedulers["actor"] = actor.scheduler
-            self.emas["actor_ema"] = actor.ema
+            self.add_trained("actor", actor.model, actor.optimizer, actor.scheduler, ("actor_ema", actor.ema))
             self._next_actions: NextActions = lambda s: actor.sample(s, ema=True)
         else:
             assert policy is not None

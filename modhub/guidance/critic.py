@@ -93,6 +93,19 @@ class Critic(nn.Module):
         return self.q(state, action)
 
 
+def as_critic(critic: CriticLike | nn.Module, value: nn.Module | None = None) -> CriticLike:
+    """``critic`` itself if it already speaks :class:`CriticLike`, else a :class:`Critic` around it (and ``value``).
+
+    Why: recipes hold bare networks (``TwinQ``), the composer framed critics; every strategy call
+    site takes either without each building its own adapter.
+    """
+    if isinstance(critic, CriticLike):
+        if value is not None:
+            raise IncompatibleComposition("a value network goes with a bare Q network, not with a wrapped critic")
+        return critic
+    return Critic(critic, value)
+
+
 def reduce_q(critic: CriticLike, state: Tensor, action: Tensor, how: QReduce) -> Tensor:
     """One value per sample from the ensemble: ``min`` (clipped double Q) or ``mean``."""
     qs = critic.q(state, action)
