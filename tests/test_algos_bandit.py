@@ -120,7 +120,11 @@ def test_gai_and_gradient_shift_move_bc_samples_toward_high_mode(iql_critic: Twi
     assert base < 0.45  # the BC model itself is unguided: the low mode dominates
     shifted = _high_share(algo, inference=plain.model_copy(update={"grad_shift": 0.15}))
     assert shifted > base + 0.2
-    assert _high_share(algo) >= 0.9  # the recipe's own inference rule: 50 candidates, softmax over Q
+    # DQL's own rule (50 candidates, softmax over min Q at temperature 1) is near-uniform when Q spans
+    # only [0, 1], as on this bandit; greedy selection over the same candidates must find the high mode.
+    greedy = algo.config.inference.model_copy(update={"selection": "argmax"})
+    assert _high_share(algo, inference=greedy) >= 0.9
+    assert _high_share(algo) > base  # the softmax rule still leans the right way
 
 
 def test_same_seed_same_actions_after_rebuild() -> None:

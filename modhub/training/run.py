@@ -471,17 +471,10 @@ def train_guidance(
 def guidance_inference(inf: InferenceConfig) -> dict[str, Any]:
     """A recipe's inference rule in :mod:`modhub.guidance.inference` terms (what the composer reads).
 
-    The recipes' softmax is over ``w·min Q`` (``temperature`` = w); the strategies' is over
-    ``min Q / temperature``, so the temperature is inverted. The recipes' gradient shift is taken
-    at the unshifted next mean (``at="mean"``).
+    One translation, the recipe's own (:meth:`InferenceConfig.guidance`): what ``act`` runs is
+    exactly what the artifact records.
     """
-    select = None
-    if inf.candidates > 1 and inf.selection != "none":
-        select = {"name": "select", "n_candidates": inf.candidates, "mode": inf.selection,
-                  "temperature": 1.0 / inf.temperature, "value": "q", "q_reduce": "min"}
-    if inf.grad_shift > 0.0:
-        return {"name": "gradient_shift", "scale": inf.grad_shift, "at": "mean", "q_reduce": "min", "select": select}
-    return select if select is not None else {"name": "none"}
+    return inf.guidance().model_dump(mode="json")
 
 
 def _guidance_modules(guidance: Artifact) -> tuple[TwinQ, VNetwork | None]:
