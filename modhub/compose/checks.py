@@ -37,6 +37,7 @@ from modhub.config import FrozenConfig
 from modhub.data.normstats import NormStats
 from modhub.data.sketch import DatasetSketch
 from modhub.errors import ShapeMismatch
+from modhub.guidance.critic import q_statistics
 
 #: Bumped whenever a check, a metric or a default threshold changes: stored reports are keyed
 #: by (guidance sha256, diffusion sha256, checker version), so a new version recomputes.
@@ -76,10 +77,7 @@ class QStats(FrozenConfig):
 
     @classmethod
     def of(cls, q: np.ndarray) -> QStats:
-        q = np.asarray(q, dtype=np.float64).reshape(-1)
-        levels = (0.01, 0.05, 0.5, 0.95, 0.99)
-        return cls(mean=float(q.mean()), std=float(q.std()),
-                   quantiles={f"{lv:g}": float(v) for lv, v in zip(levels, np.quantile(q, levels), strict=True)})
+        return cls.model_validate(q_statistics(q))
 
 
 class ComponentFacts(FrozenConfig):

@@ -44,7 +44,7 @@ from modhub.data.sketch import DatasetSketch
 from modhub.diffusion.samplers import DDPMConfig, parse_sampler_config
 from modhub.diffusion.schedules import NoiseSchedule, make_schedule
 from modhub.errors import ConfigError, ManifestError, ShapeMismatch
-from modhub.guidance.critic import Critic, CriticLike
+from modhub.guidance.critic import Critic, CriticLike, q_on_sketch
 from modhub.guidance.inference import (
     AnyInferenceConfig,
     DoubleGuidanceConfig,
@@ -254,14 +254,6 @@ def _sketch_or_none(art: Artifact) -> DatasetSketch | None:
         return sketch_from_artifact(art)
     except ManifestError:
         return None
-
-
-def q_on_sketch(critic: CriticLike, normstats: NormStats, sketch: DatasetSketch) -> np.ndarray:
-    """The critic's min-Q on a sketch's raw (s, a) pairs, states mapped into the critic's frame."""
-    s = normstats.normalize_obs(torch.from_numpy(np.array(sketch.obs, dtype=np.float32)))
-    a = torch.from_numpy(np.array(sketch.act, dtype=np.float32))
-    with torch.no_grad():
-        return critic.q_min(s, a).numpy().astype(np.float64)
 
 
 def check_pair(guidance: Artifact, diffusion: Artifact | Any, *, guidance_ref: str, diffusion_ref: str,

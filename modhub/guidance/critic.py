@@ -19,11 +19,14 @@ training costs nothing and frozen weights stay frozen.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Literal, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
+from modhub.data.normstats import NormStats
+from modhub.data.sketch import DatasetSketch
 from modhub.errors import IncompatibleComposition, ShapeMismatch
 
 Q: str = "q"
@@ -140,3 +143,34 @@ def probe_q_grad(critic: CriticLike, state: Tensor, action: Tensor) -> bool:
         except RuntimeError:
             return False
     return grad is not None and bool(torch.isfinite(grad).all()) and bool(grad.abs().sum() > 0)
+
+
+#: Quantile levels of a critic's Q summary (the composer compares scales with the 1% and 99% ones).
+Q_LEVELS: tuple[float, ...] = (0.01, 0.05, 0.5, 0.95, 0.99)
+
+
+def q_statistics(q: np.ndarray | Tensor) -> dict[str, Any]:
+    """Mean, std and quantiles of Q values: what a guidance artifact records as ``details.q_stats``."""
+    arr = np.asarray(q.detach().cpu() if isinstance(q, Tensor) else q, dtype=np.float64).reshape(-1)
+    return {"mean": float(arr.mean()), "std": float(arr.std()),
+            "quantiles": {f"{lv:g}": float(v) for lv, v in zip(Q_LEVELS, np.quantile(arr, Q_LEVELS), strict=True)}}
+
+
+def q_on_sketch(critic: CriticLike, normstats: NormStats, sketch: DatasetSketch) -> np.ndarray:
+    """``min`` Q on a sketch's raw (s, a) pairs, states mapped into the critic's own frame.
+
+    One estimator for both sides of the composer's Q-scale check: training records it on the
+    guidance's own data, the composer applies it to the other model's data.
+    """
+    s = normstats.normalize_obs(torch.from_numpy(np.array(sketch.obs, dtype=np.float32)))
+    a = torch.from_numpy(np.array(sketch.act, dtype=np.float32))
+    module = critic if isinstance(critic, nn.Module) else None
+    was = module.training if module is not None else False
+    if module is not None:
+        module.eval()
+    try:
+        with torch.no_grad():
+            return critic.q_min(s, a).numpy().astype(np.float64)
+    finally:
+        if module is not None:
+            module.train(was)

@@ -30,9 +30,8 @@ Decisions (recorded in every manifest's ``training``/``details``):
   ``act()`` ranks candidates by the *target* critic; rebuilt from artifacts, it is the online one.
 - **Q statistics** (``details.q_stats``) are the min-over-heads Q on the guidance's own data
   sketch, mapped into its frame: the same estimator the composer applies to the other side's
-  sketch (``modhub.compose.policy.q_on_sketch``), so the two are comparable. Their format is
-  :class:`modhub.compose.checks.QStats` (tests check that the two agree; the compose layer
-  cannot be imported from here).
+  sketch (:func:`modhub.guidance.critic.q_on_sketch`), so the two are comparable. Their format is
+  :class:`modhub.compose.checks.QStats`; both sides use :func:`modhub.guidance.critic.q_statistics`.
 - **Alignment before GFDT.** The check needs :mod:`modhub.compose` (the same layer as this one,
   so not importable here); the caller runs it and passes the report as ``alignment=``. A FAIL
   verdict raises :class:`IncompatibleComposition` unless ``force=True``; a missing report is
@@ -83,6 +82,7 @@ from modhub.data.sketch import DatasetSketch
 from modhub.diffusion.samplers import parse_sampler_config, run_sampler
 from modhub.diffusion.schedules import make_schedule
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, ShapeMismatch
+from modhub.guidance.critic import q_on_sketch, q_statistics
 from modhub.nn.critics import TwinQ, VNetwork
 from modhub.training.loop import EvalHook, LoopConfig, TrainResult, module_digest, train
 
@@ -93,7 +93,6 @@ DIFFUSION_ALGOS: tuple[str, ...] = get_args(DiffusionAlgo)
 RUN_FILE = "run.json"
 DEFAULT_CKPT_EVERY = 10_000  # an interrupted long run loses at most this many steps (a few MB per checkpoint)
 CURVE_POINTS = 50  # training-curve records kept in an artifact's details (evenly spaced windows)
-_Q_LEVELS = (0.01, 0.05, 0.5, 0.95, 0.99)  # the levels of modhub.compose.checks.QStats.of
 
 
 class AlignmentReport(Protocol):
@@ -226,22 +225,8 @@ def _merge(old: Any, new: Any) -> Any:
     return new
 
 
-def q_statistics(q: np.ndarray) -> dict[str, Any]:
-    """Mean, std and quantiles of Q values, in :class:`modhub.compose.checks.QStats` form."""
-    q = np.asarray(q, dtype=np.float64).reshape(-1)
-    return {"mean": float(q.mean()), "std": float(q.std()),
-            "quantiles": {f"{lv:g}": float(v) for lv, v in zip(_Q_LEVELS, np.quantile(q, _Q_LEVELS), strict=True)}}
-
-
 def _q_on_own_sketch(critic: TwinQ, normstats: NormStats, sketch: DatasetSketch) -> dict[str, Any]:
-    s = normstats.normalize_obs(torch.from_numpy(np.array(sketch.obs, dtype=np.float32)))
-    a = torch.from_numpy(np.array(sketch.act, dtype=np.float32))
-    was = critic.training
-    critic.eval()
-    with torch.no_grad():
-        q = critic.q_min(s, a).numpy()
-    critic.train(was)
-    return q_statistics(q)
+    return q_statistics(q_on_sketch(critic, normstats, sketch))
 
 
 def _finite(x: Any) -> bool:
@@ -699,7 +684,6 @@ __all__ = [
     "TrainingData",
     "apply_overrides",
     "guidance_inference",
-    "q_statistics",
     "train_diffusion",
     "train_guidance",
 ]
