@@ -81,6 +81,13 @@ def test_ship_writes_policies_recipe_curves(shipped: dict[str, Path]) -> None:
     assert "mujoco" in recipe["versions"] and "--seed 5" in recipe["command"]
     assert (shipped["bench"] / "Hopper-v5.png").stat().st_size > 1000
     assert (shipped["bench"] / "run.csv").read_text().startswith("step,")
+    # re-shipping the same run keeps the files byte-identical (stable sha256, no git churn)
+    collect.ship("hopper", shipped["run"], assets_dir=assets, bench_dir=shipped["bench"],
+                 medium_band=(-math.inf, math.inf), expert_min=-math.inf, episodes=2, log=lambda s: None)
+    again = json.loads((assets / "hopper.json").read_text())
+    assert {k: v["sha256"] for k, v in again["policies"].items()} == \
+        {k: v["sha256"] for k, v in recipe["policies"].items()}
+    assert again["medium_replay"]["sha256"] == recipe["medium_replay"]["sha256"]
 
 
 def test_medium_replay_is_exactly_the_training_buffer(shipped: dict[str, Path]) -> None:

@@ -510,8 +510,13 @@ def load_curve(run_dir: str | Path) -> list[dict[str, float]]:
     return list(json.loads(path.read_text())["evals"])
 
 
-def plot_curve(runs: Mapping[str, str | Path], out_png: str | Path, title: str) -> Path:
-    """Deterministic and sampled eval returns by step, one line pair per run, into a PNG."""
+def plot_curve(runs: Mapping[str, str | Path], out_png: str | Path, title: str, *,
+               band: tuple[float, float] | None = None, expert_min: float | None = None) -> Path:
+    """Deterministic and sampled eval returns by step, one line pair per run, into a PNG.
+
+    ``band`` shades the medium target band and ``expert_min`` draws the expert threshold, so the
+    figure shows at a glance where the shipped levels come from.
+    """
     try:
         import matplotlib
 
@@ -525,6 +530,10 @@ def plot_curve(runs: Mapping[str, str | Path], out_png: str | Path, title: str) 
         steps = [r["step"] for r in rows]
         line = ax.plot(steps, [r["det_mean"] for r in rows], label=f"{label} deterministic")[0]
         ax.plot(steps, [r["sampled_mean"] for r in rows], "--", color=line.get_color(), label=f"{label} sampled")
+    if band is not None and all(map(math.isfinite, band)):
+        ax.axhspan(band[0], band[1], color="tab:orange", alpha=0.12, label="medium band (sampled)")
+    if expert_min is not None and math.isfinite(expert_min):
+        ax.axhline(expert_min, color="tab:green", ls=":", label="expert threshold (sampled)")
     ax.set_xlabel("environment steps")
     ax.set_ylabel("evaluation return")
     ax.set_title(title)

@@ -418,9 +418,16 @@ def choose_medium(run_dir: Path, band: tuple[float, float], *, episodes: int = 2
                    f"(curve candidates: {cands[:tries]})")
 
 
-def choose_expert(run_dir: Path, minimum: float, *, episodes: int = 20, tries: int = 4, late_fraction: float = 0.4,
+def choose_expert(run_dir: Path, minimum: float, *, episodes: int = 20, tries: int = 4, late_fraction: float = 0.5,
                   log: Any = print) -> tuple[Path, Measured]:
-    """Among late snapshots, the best-measured (sampled actions) one at or above ``minimum``."""
+    """Among late snapshots, the best-measured (sampled actions) one at or above ``minimum``.
+
+    "Late" = the last ``late_fraction`` of the run's steps. SAC's sampled-action return keeps
+    swinging after the deterministic one has plateaued (Hopper: 3100-3200 at 145-155k, 1100-2500 at
+    175-205k with deterministic ~3200 throughout), so the final snapshot is not always an expert
+    *with sampled actions*; the ``tries`` best late snapshots by the curve are measured afresh on
+    ``episodes`` episodes and the best is kept.
+    """
     curve = load_curve(run_dir)
     last = max(int(r["step"]) for r in curve)
     late = [r for r in curve if r["step"] >= (1 - late_fraction) * last]
@@ -448,6 +455,25 @@ def _snapshot(run_dir: Path, step: int) -> Path:
     if not path.exists():
         raise NotFound(f"snapshot {path} is missing")
     return path
+
+
+def _save_if_changed(actor: TanhGaussianActor, dest: Path, meta: dict[str, str]) -> None:
+    """Write ``dest`` unless it already holds these weights and metadata.
+
+    safetensors writes its metadata map in no fixed order, so saving equal content twice can give
+    different bytes; keeping the existing file keeps the shipped sha256 (and git) stable on a re-ship.
+    """
+    if dest.exists():
+        try:
+            old, old_meta = load_actor(dest), read_actor_metadata(dest)
+        except (ArtifactCorrupt, NotFound):
+            old, old_meta = None, {}
+        new_meta = {"format": old_meta.get("format"), "actor_config": actor.config.model_dump_json()} | meta
+        if old is not None and old_meta == new_meta and old.config == actor.config:
+            new_sd, old_sd = actor.state_dict(), old.state_dict()
+            if all(torch.equal(new_sd[k], old_sd[k]) for k in new_sd):
+                return
+    actor.save(dest, meta)
 
 
 def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium", "expert"),
@@ -499,8 +525,8 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
         else:
             raise ConfigError(f"only medium and expert are shipped policies, not {level!r}")
         dest = assets / f"{family}-{level}.safetensors"
-        load_actor(path).save(dest, {"env_id": cfg.env_id, "seed": str(cfg.seed), "step": str(m.step),
-                                     "level": level, "family": family})
+        _save_if_changed(load_actor(path), dest, {"env_id": cfg.env_id, "seed": str(cfg.seed), "step": str(m.step),
+                                                  "level": level, "family": family})
         recipe["policies"][level] = {"file": dest.name, "sha256": file_sha256(dest), "step": m.step,
                                      "returns": m.as_json()}
         log(f"shipped {dest.name} (step {m.step}, sampled {m.sampled_mean:.1f})")
@@ -517,7 +543,9 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
     recipe_path.write_text(json.dumps(recipe, indent=2, sort_keys=True) + "\n")
     bench.mkdir(parents=True, exist_ok=True)
     runs = {run_dir.name: run_dir} | {Path(r).name: Path(r) for r in extra_runs}
-    plot_curve(runs, bench / f"{cfg.env_id}.png", title=f"SAC on {cfg.env_id}: evaluation return")
+    plot_curve(runs, bench / f"{cfg.env_id}.png", title=f"SAC on {cfg.env_id}: evaluation return",
+               band=tuple(recipe["selection"]["medium_band_sampled"]),  # type: ignore[arg-type]
+               expert_min=recipe["selection"]["expert_min_sampled"])
     for name, rd in runs.items():
         shutil.copyfile(rd / "curve.csv", bench / f"{name}.csv")
     return recipe
