@@ -28,9 +28,11 @@ from modhub.data.sketch import DatasetSketch
 from modhub.errors import NotFound
 
 CALIBRATION_RULE = (
-    "coverage PASS >= 0.80: aligned pairs (same recipe, other seed) reach ~0.95 by construction of the 95% "
-    "nearest-neighbour radius, and 0.80 leaves room for sketch sampling noise; FAIL < 0.50: random<->medium "
-    "pairs measure 0.08-0.50; MMD and Fréchet warn well above the aligned pairs' values (<= 0.001 and <= 0.01)"
+    "coverage PASS >= coverage_pass: an aligned pair (same recipe, other seed) lands near the 95% "
+    "nearest-neighbour radius quantile by construction, and the margin absorbs sketch sampling noise; "
+    "coverage FAIL < coverage_warn: set so that guidance from random data on SAC data, and from one SAC level "
+    "on another it does not contain, fails; MMD and Fréchet warnings sit between the aligned pairs' values and "
+    "the shifted pairs' (ranges in the summary below)"
 )
 
 
@@ -120,16 +122,16 @@ def to_markdown(cal: Calibration, command: str) -> str:
               "|---|---|---|---|---|---|---|"]
     lines += [f"| {p.guidance_data} | {p.diffusion_data} | {p.relation} | {p.coverage:.3f} | {p.mmd:.4f} | "
               f"{p.frechet_per_dim:.3f} | {p.verdict} |" for p in cal.pairs]
-    aligned = [p for p in cal.pairs if p.relation == "aligned"]
-    shifted = [p for p in cal.pairs if p.relation == "shifted"]
-    if aligned and shifted:
-        lines += ["\n## Summary\n",
-                  f"- aligned pairs: {len(aligned)}, coverage {min(p.coverage for p in aligned):.3f}-"
-                  f"{max(p.coverage for p in aligned):.3f}, verdicts "
-                  f"{ {v: sum(p.verdict == v for p in aligned) for v in ('PASS', 'WARN', 'FAIL')} }",
-                  f"- shifted pairs: {len(shifted)}, coverage {min(p.coverage for p in shifted):.3f}-"
-                  f"{max(p.coverage for p in shifted):.3f}, verdicts "
-                  f"{ {v: sum(p.verdict == v for p in shifted) for v in ('PASS', 'WARN', 'FAIL')} }"]
+    lines.append("\n## Summary\n")
+    for relation in ("aligned", "shifted"):
+        group = [p for p in cal.pairs if p.relation == relation]
+        if not group:
+            continue
+        counts = {v: sum(p.verdict == v for p in group) for v in ("PASS", "WARN", "FAIL")}
+        lines.append(f"- {relation} pairs: {len(group)}; coverage {min(p.coverage for p in group):.3f}-"
+                     f"{max(p.coverage for p in group):.3f}, MMD² {min(p.mmd for p in group):.4f}-"
+                     f"{max(p.mmd for p in group):.4f}, Fréchet/dim {min(p.frechet_per_dim for p in group):.3f}-"
+                     f"{max(p.frechet_per_dim for p in group):.3f}; verdicts {counts}")
     return "\n".join(lines) + "\n"
 
 
