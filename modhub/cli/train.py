@@ -49,6 +49,10 @@ Seed = Annotated[int, typer.Option("--seed", min=0, help="Seed (network init, ba
 Name = Annotated[str | None, typer.Option("--name", help="Artifact name (default: derived from dataset, algo, mode).",
                                           show_default=False)]
 BatchSize = Annotated[int, typer.Option("--batch-size", min=1, help="Batch size.")]
+DiffusionSteps = Annotated[int | None, typer.Option("--diffusion-steps", min=1, help="Denoising steps T (default: "
+                                                   "the algorithm's).", show_default=False)]
+Warmup = Annotated[int, typer.Option("--warmup", min=0, help="Ramp the guidance weight η linearly from 0 over this "
+                                     "many steps (DQL, EDP; 0 = off).")]
 Hidden = Annotated[int | None, typer.Option("--hidden", min=1, help="Width of every hidden layer (default: the "
                                             "algorithm's published sizes).", show_default=False)]
 Conventions = Annotated[ConventionsOpt, typer.Option("--conventions", help="original: the algorithm authors' code; "
@@ -138,10 +142,8 @@ def train_diffusion(
     force: Annotated[bool, typer.Option("--force", help="Train even when the guidance/dataset alignment check "
                                         "FAILs (recorded as forced).")] = False,
     name: Name = None,
-    diffusion_steps: Annotated[int | None, typer.Option("--diffusion-steps", min=1, help="Denoising steps T "
-                                                        "(default: the algorithm's).", show_default=False)] = None,
-    warmup: Annotated[int, typer.Option("--warmup", min=0, help="Ramp the guidance weight η linearly from 0 over "
-                                        "this many steps (DQL, EDP; 0 = off).")] = 0,
+    diffusion_steps: DiffusionSteps = None,
+    warmup: Warmup = 0,
     batch_size: BatchSize = 256,
     hidden: Hidden = None,
     conventions: Conventions = ConventionsOpt.original,
@@ -168,10 +170,8 @@ def train_joint(
     steps: Steps,
     seed: Seed = 0,
     name: Name = None,
-    diffusion_steps: Annotated[int | None, typer.Option("--diffusion-steps", min=1, help="Denoising steps T "
-                                                        "(default: the algorithm's).", show_default=False)] = None,
-    warmup: Annotated[int, typer.Option("--warmup", min=0, help="Ramp η linearly from 0 over this many steps "
-                                        "(DQL, EDP; 0 = off).")] = 0,
+    diffusion_steps: DiffusionSteps = None,
+    warmup: Warmup = 0,
     batch_size: BatchSize = 256,
     hidden: Hidden = None,
     conventions: Conventions = ConventionsOpt.original,
