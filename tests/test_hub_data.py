@@ -17,6 +17,7 @@ from modhub.data.synthetic import toy_dataset
 from modhub.errors import DatasetFormatError, InvalidRef, NotFound
 from modhub.hub import Hub
 from modhub.hub.data import default_import_name, made_dataset_name
+from modhub.registry import store
 
 
 def _flat(n: int = 10) -> dict[str, np.ndarray]:
@@ -66,6 +67,31 @@ def test_add_load_round_trip_exact_digest(hub: Hub) -> None:
     assert again.existed and again.version == 1
     with pytest.raises(InvalidRef, match="expected a dataset ref"):
         hub.load_dataset("normstats/toy-zscore")
+
+
+@pytest.mark.parametrize("fail_after_rows", [1, 2])
+def test_add_dataset_is_one_transaction(hub: Hub, monkeypatch: pytest.MonkeyPatch, fail_after_rows: int) -> None:
+    """A failure after the dataset row (or after both rows, before the commit) leaves neither row."""
+    rows: list[str] = []
+
+    def fail(name: str) -> None:
+        if name == "after-row":
+            rows.append(name)
+            if len(rows) == fail_after_rows:
+                raise RuntimeError("injected failure")
+
+    monkeypatch.setattr(store, "crashpoint", fail)
+    ds = toy_dataset(5, seed=4)
+    with pytest.raises(RuntimeError, match="injected failure"):
+        hub.add_dataset(ds, "toy", alias="main")
+    assert hub.ls() == []
+    monkeypatch.undo()
+    v = hub.add_dataset(ds, "toy", alias="main")
+    assert v.ref == "dataset/toy:v1" and hub.normstats_of("toy").ref == "normstats/toy-zscore:v1"
+    again = hub.add_dataset(ds, "toy")
+    assert again.existed and again.ref == v.ref
+    assert [x.ref for x in hub.ls()] == ["dataset/toy:v1", "normstats/toy-zscore:v1"]
+    assert len(hub.lineage("normstats/toy-zscore")) == 1
 
 
 def test_normstats_shared_across_datasets_with_the_same_data(hub: Hub) -> None:

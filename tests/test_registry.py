@@ -26,6 +26,7 @@ from modhub.errors import (
     UnsafeFormat,
 )
 from modhub.hub import Hub
+from modhub.registry import Earlier, NewVersion
 from modhub.registry.db import head_revision
 
 
@@ -142,6 +143,45 @@ def test_lineage_written_with_the_version(hub: Hub) -> None:
     with pytest.raises(NotFound):
         hub.push("guidance", "iql", toy(seed=5), lineage=[("trained_on", "dataset/nope")])
     assert [v.version for v in hub.ls("guidance")] == [1]  # failed pushes left no versions
+
+
+def test_push_many_writes_rows_and_edges_between_them_together(hub: Hub) -> None:
+    d_src, n_src = toy("dataset", seed=1), toy("normstats", seed=1)
+    items = [NewVersion(kind="dataset", name="hopper", tensors=d_src[0], manifest=d_src[1], alias="main"),
+             NewVersion(kind="normstats", name="hopper-zscore", tensors=n_src[0], manifest=n_src[1],
+                        lineage=(("computed_from", Earlier(0), {"how": "zscore"}),))]
+    d, n = hub.push_many(items)
+    assert (d.ref, n.ref, d.existed, n.existed, d.aliases) == ("dataset/hopper:v1", "normstats/hopper-zscore:v1",
+                                                                False, False, ("main",))
+    (edge,) = hub.lineage(n.ref)
+    assert (edge.relation, edge.parent_ref, edge.parent_sha256, edge.attrs) == (
+        "computed_from", d.ref, d.sha256, {"how": "zscore"})
+    # identical content again: both existing versions come back, no new numbers, no duplicated edge
+    d2, n2 = hub.push_many(items)
+    assert (d2.ref, n2.ref, d2.existed, n2.existed) == (d.ref, n.ref, True, True)
+    assert len(hub.lineage(n.ref)) == 1
+    # new dataset content, same normstats content: the normstats' existing version gains the new edge
+    d3_src = toy("dataset", seed=2)
+    d3, n3 = hub.push_many([NewVersion(kind="dataset", name="hopper", tensors=d3_src[0], manifest=d3_src[1]),
+                            items[1]])
+    assert (d3.version, n3.version, n3.existed) == (2, 1, True)
+    assert {e.parent_ref for e in hub.lineage(n.ref)} == {"dataset/hopper:v1", "dataset/hopper:v2"}
+
+
+def test_push_many_refuses_a_forward_edge_before_writing_anything(hub: Hub) -> None:
+    src = toy("dataset", seed=1)
+    with pytest.raises(ConfigError, match="must be an earlier one"):
+        hub.push_many([NewVersion(kind="dataset", name="a", tensors=src[0], manifest=src[1],
+                                  lineage=(("composed_of", Earlier(0)),))])
+    with pytest.raises(ConfigError, match="at least one"):
+        hub.push_many([])
+    # a failure inside the transaction (a bad parent of the second item) rolls back the first row too
+    with pytest.raises(NotFound):
+        hub.push_many([NewVersion(kind="dataset", name="a", tensors=src[0], manifest=src[1]),
+                       NewVersion(kind="guidance", name="g", tensors=toy()[0], manifest=toy()[1],
+                                  lineage=(("trained_on", "dataset/nope"),))])
+    assert hub.ls() == []
+    assert list(hub.registry.blobs.iter_blobs()) != []  # blobs first: unreferenced ones are gc's job
 
 
 def test_push_from_files(hub: Hub, tmp_path: Path) -> None:

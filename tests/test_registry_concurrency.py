@@ -97,3 +97,24 @@ def test_crash_between_blob_and_row_leaves_nothing_dangling(hub: Hub, db_url: st
                           text=True, timeout=120)
     assert proc.returncode == 0 and "survived" in proc.stdout, proc.stderr
     assert hub.resolve("crashy").version == 1
+
+
+DATASET_CRASHER = r"""
+from modhub.data.synthetic import toy_dataset
+from modhub.hub import Hub
+Hub().add_dataset(toy_dataset(5, seed=4), "toy")
+print("survived")
+"""
+
+
+def test_crash_inside_a_multi_version_write_leaves_no_row(hub: Hub, db_url: str | None, _isolated_home: Path) -> None:
+    """A process killed after the dataset row, before the commit, leaves neither the dataset nor its normstats."""
+    env = dict(_env(_isolated_home, db_url), **{CRASHPOINT_ENV: "after-row"})
+    proc = subprocess.run([sys.executable, "-c", DATASET_CRASHER], env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 137 and "survived" not in proc.stdout, proc.stderr
+    assert hub.ls() == []
+    proc = subprocess.run([sys.executable, "-c", DATASET_CRASHER], env=_env(_isolated_home, db_url),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "survived" in proc.stdout, proc.stderr
+    assert [v.ref for v in hub.ls()] == ["dataset/toy:v1", "normstats/toy-zscore:v1"]

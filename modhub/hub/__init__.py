@@ -26,6 +26,7 @@ from modhub.registry import (
     GcReport,
     LineageEntry,
     LineageSpec,
+    NewVersion,
     Ref,
     Registry,
     VerifyReport,
@@ -90,6 +91,14 @@ class Hub(ComposeHubMixin, TrainingHubMixin, DataHubMixin):
             return self.registry.push(kind, name, file=source, manifest=manifest, lineage=lineage, alias=alias)
         kind_of = type(source).__name__
         raise ConfigError(f"push source must be a path, (tensors, manifest) or an Artifact, got {kind_of}")
+
+    def push_many(self, items: Sequence[NewVersion]) -> list[ArtifactVersion]:
+        """Store several versions all or nothing (one write transaction for every row and edge).
+
+        For versions that only make sense together, such as a dataset and its normstats; a
+        lineage target ``modhub.registry.Earlier(i)`` names item ``i`` of the same call.
+        """
+        return self.registry.push_many(items)
 
     def resolve(self, ref: str | Ref) -> ArtifactVersion:
         """The live version a ref names (raises NotFound / AmbiguousRef / InvalidRef)."""

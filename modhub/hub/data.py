@@ -23,7 +23,7 @@ import dataclasses
 import math
 import os
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -42,7 +42,7 @@ from modhub.data.normstats import NormStats
 from modhub.data.scores import normalized_score
 from modhub.data.sketch import DatasetSketch
 from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, ManifestError, NotFound
-from modhub.registry import ArtifactDetails, ArtifactVersion, LineageSpec, Ref
+from modhub.registry import ArtifactDetails, ArtifactVersion, Earlier, LineageSpec, NewVersion, Ref
 from modhub.registry.refs import NAME_RE, parse_ref, validate_name
 
 if TYPE_CHECKING:
@@ -74,6 +74,8 @@ class _HubCore(Protocol):
 
     def push(self, kind: str, name: str, source: Any, *, manifest: Any = None,
              lineage: Iterable[LineageSpec] = (), alias: str | None = None) -> ArtifactVersion: ...
+
+    def push_many(self, items: Sequence[NewVersion]) -> list[ArtifactVersion]: ...
 
 
 if TYPE_CHECKING:
@@ -194,7 +196,9 @@ class DataHubMixin(_Base):
                     assets_dir: str | os.PathLike[str] | None = None) -> ArtifactVersion:
         """Push ``dataset`` as ``dataset/NAME`` and its default normalisation as ``normstats/NAME-zscore``.
 
-        Both artifacts are built (digest, sketch, statistics) before either is pushed. With
+        Both artifacts are built (digest, sketch, statistics) before either is pushed, and both
+        rows (with the ``computed_from`` edge between them) are written in one transaction, so a
+        failure never leaves a dataset without its normstats. With
         ``behaviour`` (default), a behaviour policy recorded in the metadata by
         :mod:`modhub.training.collect` is registered as a ``policy`` artifact and linked with
         ``generated_by``; its file is looked up in ``assets_dir`` (default: the shipped assets).
@@ -213,8 +217,13 @@ class DataHubMixin(_Base):
         edges = list(lineage)
         if behaviour:
             edges += self._behaviour_edges(dataset, assets_dir)
-        version = self.push("dataset", name, (tensors, manifest), lineage=edges, alias=alias)
-        self.push("normstats", name + NORMSTATS_SUFFIX, n_source, lineage=[("computed_from", version.pinned_ref)])
+        n_tensors, n_manifest = n_source
+        version, _ = self.push_many([
+            NewVersion(kind="dataset", name=name, tensors=tensors, manifest=manifest, lineage=tuple(edges),
+                       alias=alias),
+            NewVersion(kind="normstats", name=name + NORMSTATS_SUFFIX, tensors=n_tensors, manifest=n_manifest,
+                       lineage=(("computed_from", Earlier(0)),)),
+        ])
         return version
 
     def import_dataset(self, path: str | os.PathLike[str], name: str | None = None, env_id: str | None = None, *,

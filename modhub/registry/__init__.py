@@ -15,7 +15,7 @@ from modhub.registry.entities import (
 )
 from modhub.registry.refs import Ref, format_ref, parse_ref, validate_alias
 from modhub.registry.results import CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
-from modhub.registry.store import LineageSpec, Registry
+from modhub.registry.store import Earlier, LineageSpec, NewVersion, Registry
 
 __all__ = [
     "RELATIONS",
@@ -23,11 +23,13 @@ __all__ = [
     "ArtifactDetails",
     "ArtifactVersion",
     "CompatQuestion",
+    "Earlier",
     "EvalQuestion",
     "ExportReport",
     "GcReport",
     "LineageEntry",
     "LineageSpec",
+    "NewVersion",
     "Ref",
     "Registry",
     "ResultStore",

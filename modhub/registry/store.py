@@ -10,7 +10,9 @@ Write protocol of a push (registry/FORMAT.md has the full story):
    and a failed attempt is rolled back before it is retried.
 
 A crash between 1 and 2 leaves an unreferenced blob, which ``gc`` removes after its grace
-period; there is never a row without its blob.
+period; there is never a row without its blob. :meth:`Registry.push_many` does the same for
+several versions at once: every blob first, then every row in one transaction, so versions that
+belong together (a dataset and its normstats) are stored together or not at all.
 """
 
 from __future__ import annotations
@@ -100,12 +102,39 @@ _PARENT_KINDS: dict[str, tuple[str, ...] | None] = {
     "computed_from": ("dataset",),  # a normstats -> the dataset its statistics were computed on
 }
 
-LineageSpec = tuple[str, "str | ArtifactVersion"] | tuple[str, "str | ArtifactVersion", Mapping[str, Any]]
+
+@dataclass(frozen=True)
+class Earlier:
+    """A lineage target inside :meth:`Registry.push_many`: the version item ``index`` of the same call wrote.
+
+    It cannot be a ref: the version number (or, with dedup, the existing version) is only known
+    inside the write transaction, and that is where the edge is resolved.
+    """
+
+    index: int
+
+
+LineageTarget = str | ArtifactVersion | Earlier
+LineageSpec = tuple[str, LineageTarget] | tuple[str, LineageTarget, Mapping[str, Any]]
+
+
+@dataclass(frozen=True)
+class NewVersion:
+    """One version to write with :meth:`Registry.push_many`: a file, or tensors with a manifest."""
+
+    kind: str
+    name: str
+    tensors: Mapping[str, Any] | None = None
+    manifest: Manifest | None = None
+    file: str | os.PathLike[str] | None = None
+    lineage: Sequence[LineageSpec] = ()
+    alias: str | None = None
 
 
 @dataclass(frozen=True)
 class _Parent:
-    """A lineage parent before the transaction: a ref to resolve, or an already-resolved form."""
+    """A lineage parent before the transaction: a ref to resolve, an earlier item of the same
+    ``push_many`` (``batch``), or an already-resolved form (``version_id`` when it is a local row)."""
 
     relation: str
     attrs: dict[str, Any]
@@ -114,6 +143,21 @@ class _Parent:
     name: str = ""
     version: int = 0
     sha256: str = ""
+    batch: int | None = None
+    version_id: int | None = None
+
+
+@dataclass(frozen=True)
+class _Staged:
+    """A ``push_many`` item whose blob is stored: everything its row needs."""
+
+    kind: str
+    name: str
+    sha256: str
+    size: int
+    manifest: Manifest
+    parents: tuple[_Parent, ...]
+    alias: str | None
 
 
 def _aware(dt: datetime | None) -> datetime | None:
@@ -250,27 +294,81 @@ class Registry:
              tensors: Mapping[str, Any] | None = None, manifest: Manifest | None = None,
              lineage: Iterable[LineageSpec] = (), alias: str | None = None) -> ArtifactVersion:
         """Store an artifact from a file or from (tensors, manifest); return its version."""
-        validate_kind(kind)
-        validate_name(name)
-        if alias is not None:
-            validate_alias(alias)
-        parents = [self._parent_spec(spec) for spec in lineage]
-        if (file is None) == (tensors is None):
-            raise ConfigError("push needs exactly one source: a file, or tensors with a manifest")
-        if tensors is not None:
-            if manifest is None:
-                raise ManifestError(f"pushing tensors as {kind}/{name} needs a manifest")
-            self._check_kind(manifest, kind, f"{kind}/{name}")
-            blob = self.blobs.put(lambda f: write_artifact_stream(f, tensors, manifest))
-            final = manifest
-        else:
-            assert file is not None
-            final, blob_sha, blob_size = self._ingest_file(Path(file), kind, name, manifest)
-            blob = None
-        sha = blob.sha256 if blob else blob_sha
-        size = blob.size if blob else blob_size
+        (version,) = self.push_many([NewVersion(kind=kind, name=name, tensors=tensors, manifest=manifest, file=file,
+                                                lineage=tuple(lineage), alias=alias)])
+        return version
+
+    def push_many(self, items: Sequence[NewVersion]) -> list[ArtifactVersion]:
+        """Store several versions all or nothing; return them in the order given.
+
+        Every item is checked and its blob stored first (the write protocol's step 1, for each),
+        then every row, lineage edge and alias is written in ONE transaction with the same version
+        allocation, dedup of identical content and UNIQUE backstop as :meth:`push`. A lineage
+        target :class:`Earlier` names an earlier item of this call, so edges between the new
+        versions are written in that transaction too. A failure anywhere before the commit
+        leaves no row of any item (only unreferenced blobs, which gc removes).
+        """
+        items = list(items)
+        if not items:
+            raise ConfigError("push_many needs at least one version to write")
+        checked = [self._check_item(i, item) for i, item in enumerate(items)]
+        staged = [self._stage(item, parents) for item, parents in zip(items, checked, strict=True)]
         crashpoint("before-row")
-        return self.db.write(lambda s: self._insert(s, kind, name, sha, size, final, parents, alias))
+        return self.db.write(lambda s: self._insert_many(s, staged))
+
+    def _check_item(self, index: int, item: NewVersion) -> tuple[_Parent, ...]:
+        """Validate one item before any blob is written; its lineage parents."""
+        validate_kind(item.kind)
+        validate_name(item.name)
+        if item.alias is not None:
+            validate_alias(item.alias)
+        if (item.file is None) == (item.tensors is None):
+            raise ConfigError("push needs exactly one source: a file, or tensors with a manifest")
+        if item.tensors is not None:
+            if item.manifest is None:
+                raise ManifestError(f"pushing tensors as {item.kind}/{item.name} needs a manifest")
+            self._check_kind(item.manifest, item.kind, f"{item.kind}/{item.name}")
+        parents = tuple(self._parent_spec(spec) for spec in item.lineage)
+        for p in parents:
+            if p.batch is not None and not 0 <= p.batch < index:
+                raise ConfigError(f"lineage of {item.kind}/{item.name} names item {p.batch} of the same push; "
+                                  f"it must be an earlier one (0..{index - 1})")
+        return parents
+
+    def _stage(self, item: NewVersion, parents: tuple[_Parent, ...]) -> _Staged:
+        """Store one item's blob (write protocol step 1)."""
+        if item.tensors is not None:
+            assert item.manifest is not None
+            manifest, tensors = item.manifest, item.tensors
+            blob = self.blobs.put(lambda f: write_artifact_stream(f, tensors, manifest))
+            sha, size, final = blob.sha256, blob.size, manifest
+        else:
+            assert item.file is not None
+            final, sha, size = self._ingest_file(Path(item.file), item.kind, item.name, item.manifest)
+        return _Staged(kind=item.kind, name=item.name, sha256=sha, size=size, manifest=final, parents=parents,
+                       alias=item.alias)
+
+    def _insert_many(self, s: Session, staged: Sequence[_Staged]) -> list[ArtifactVersion]:
+        """Write step 2 for every staged item inside one transaction (``s``)."""
+        rows: list[tuple[Version, Component]] = []
+        out: list[ArtifactVersion] = []
+        for item in staged:
+            parents = [self._earlier(p, rows) for p in item.parents]
+            v, comp, existed = self._insert_row(s, item.kind, item.name, item.sha256, item.size, item.manifest,
+                                                parents, item.alias)
+            rows.append((v, comp))
+            crashpoint("after-row")
+            out.append(self._entity(s, v, comp, existed=existed))
+        return out
+
+    @staticmethod
+    def _earlier(p: _Parent, rows: Sequence[tuple[Version, Component]]) -> _Parent:
+        """An :class:`Earlier` parent in resolved form, once its item's row exists in this transaction."""
+        if p.batch is None:
+            return p
+        v, comp = rows[p.batch]
+        return _Parent(relation=p.relation, attrs=p.attrs, kind=comp.kind, name=comp.name, version=v.version,
+                       sha256=v.sha256, version_id=v.id)
 
     @staticmethod
     def _check_kind(manifest: Manifest, kind: str, where: str) -> None:
@@ -311,6 +409,10 @@ class Registry:
             canonical_digest(attrs)
         except (TypeError, ValueError):
             raise ConfigError(f"lineage attrs for {relation} must be plain JSON, got {attrs!r}") from None
+        if isinstance(target, Earlier):
+            if not isinstance(target.index, int) or isinstance(target.index, bool):
+                raise ConfigError(f"Earlier() takes an item index, got {target.index!r}")
+            return _Parent(relation=relation, attrs=attrs, batch=target.index)
         if isinstance(target, ArtifactVersion):
             target = target.pinned_ref
         if not isinstance(target, str):
@@ -328,6 +430,12 @@ class Registry:
 
     def _insert(self, s: Session, kind: str, name: str, sha: str, size: int, manifest: Manifest,
                 parents: Sequence[_Parent], alias: str | None) -> ArtifactVersion:
+        v, comp, existed = self._insert_row(s, kind, name, sha, size, manifest, parents, alias)
+        return self._entity(s, v, comp, existed=existed)
+
+    def _insert_row(self, s: Session, kind: str, name: str, sha: str, size: int, manifest: Manifest,
+                    parents: Sequence[_Parent], alias: str | None) -> tuple[Version, Component, bool]:
+        """Step 2 of one push inside ``s``: dedup or allocate ``max(version) + 1``, edges, alias."""
         comp = self._get_component(s, kind, name)
         existing = s.scalar(select(Version).where(Version.component_id == comp.id, Version.sha256 == sha,
                                                   Version.status == STATUS_READY).order_by(Version.version).limit(1))
@@ -349,7 +457,7 @@ class Registry:
         self._add_edges(s, existing, comp, parents)
         if alias is not None:
             self._move_alias(s, comp, alias, existing)
-        return self._entity(s, existing, comp, existed=existed)
+        return existing, comp, existed
 
     def _add_edges(self, s: Session, child: Version, comp: Component, parents: Sequence[_Parent]) -> None:
         have = {(e.relation, e.parent_kind, e.parent_name, e.parent_sha256)
@@ -359,6 +467,8 @@ class Registry:
                 pv, pc = self._resolve(s, p.ref)
                 pid: int | None = pv.id
                 pkind, pname, pver, psha = pc.kind, pc.name, pv.version, pv.sha256
+            elif p.version_id is not None:
+                pid, pkind, pname, pver, psha = p.version_id, p.kind, p.name, p.version, p.sha256
             else:
                 local = s.execute(select(Version, Component).join(Component, Version.component_id == Component.id)
                                   .where(Component.kind == p.kind, Component.name == p.name,
