@@ -163,6 +163,45 @@ def test_eval_on_hopper_stored_by_composition(hub: Hub, tmp_path: Path) -> None:
     assert (tmp_path / "ep.gif").read_bytes()[:6] in (b"GIF87a", b"GIF89a")
 
 
+def test_training_alignment_report_is_stored_and_shared_with_the_composer(hub: Hub,
+                                                                        calls: list[tuple[str, str]]) -> None:
+    """GFDT's pre-training check lands in compat_reports keyed by (guidance, dataset); a rerun and the
+    composer's question about the same pair reuse it, and it is in the guidance's frame either way."""
+    from modhub.data.synthetic import toy_dataset
+
+    data = hub.add_dataset(toy_dataset(20, seed=0), "toy")
+    iql = hub.train_guidance(data.ref, algo="iql", steps=3, hidden=16)
+    assert hub.compat_ls() == []
+    (diff,) = hub.train_diffusion(data.ref, algo="dql", mode="gfdt", guidance_ref=iql.ref, steps=3, hidden=16)
+    assert calls == [(iql.ref, data.ref)]
+    (rec,) = hub.compat_ls()
+    assert (rec.report.guidance_sha256, rec.report.diffusion_sha256) == (iql.sha256, data.sha256)
+    assert rec.requires == ("q_grad",)
+    assert diff.manifest.training["alignment"]["verdict"] == rec.report.verdict.value
+    norm = next(c for c in rec.report.checks if c.name == "normalisation")
+    assert norm.status is Status.PASS  # the dataset side was put in the guidance's conventions
+    # a rerun (another name, so it really trains again) and the composer's question compute nothing
+    hub.train_diffusion(data.ref, algo="dql", mode="gfdt", guidance_ref=iql.ref, steps=3, hidden=16, name="again")
+    assert hub.check_training_alignment(iql.ref, data.ref) == rec.report
+    again = hub.compat_record(iql.ref, data.ref)
+    assert not again.computed and again.report == rec.report
+    assert calls == [(iql.ref, data.ref)] and len(hub.compat_ls()) == 1
+
+
+def test_composer_answers_a_dataset_side_question_in_the_guidance_frame(hub: Hub,
+                                                                     calls: list[tuple[str, str]]) -> None:
+    """Asked first through ``compat``, the (guidance, dataset) report is the one training would compute."""
+    from modhub.data.synthetic import toy_dataset
+
+    data = hub.add_dataset(toy_dataset(20, seed=0), "toy")
+    iql = hub.train_guidance(data.ref, algo="iql", steps=3, hidden=16)
+    first = hub.compat_record(iql.ref, data.ref)
+    assert first.computed
+    assert next(c for c in first.report.checks if c.name == "normalisation").status is Status.PASS
+    assert hub.check_training_alignment(iql.ref, data.ref) == first.report
+    assert calls == [(iql.ref, data.ref)] and len(hub.compat_ls()) == 1
+
+
 def test_unfreeze_model_acts_with_the_critic_it_went_on_training(tmp_path: Path) -> None:
     """An unfreeze diffusion model is guided_by both the pretrained guidance and its trained critic; alone it
     must act with the trained one (one critic, not two)."""

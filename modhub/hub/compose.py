@@ -6,6 +6,9 @@ stores the answers. This mixin joins them with refs:
 
 * :meth:`compat` resolves both refs to their bytes and asks the store first; a report is computed
   once per (guidance sha256, diffusion sha256, checker version, critic capabilities required).
+  A dataset on the diffusion side is the check frozen-guidance training makes, and is always
+  answered as training asks it (:func:`dataset_in_guidance_frame`), so the composer and
+  ``train_diffusion`` share one stored answer per key.
 * :meth:`compose` refuses a FAIL unless ``force`` and registers a ``policy`` artifact: no tensors,
   a manifest whose ``details.composition`` holds the resolved parts, the settings, the reports,
   the verdict and ``forced``; ``composed_of`` lineage to each part. Identical compositions are
@@ -34,6 +37,7 @@ from modhub.eval.video import VideoResult
 from modhub.registry import ArtifactVersion, CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
 
 if TYPE_CHECKING:
+    from modhub.data.normstats import NormStats
     from modhub.registry import Registry
 
 #: ``details`` key of a ``policy`` artifact's manifest holding its composition record.
@@ -183,6 +187,23 @@ def _progress(enabled: bool, total: int, what: str) -> Any:
     return bar
 
 
+def dataset_in_guidance_frame(guidance: Artifact, dataset: Artifact) -> NormStats:
+    """The dataset's statistics in the guidance's normalisation conventions (its obs and reward conventions).
+
+    A dataset artifact carries no normstats of its own; computing them in the guidance's
+    conventions makes the same data give the same digest (a PASS), as GFDT assumes. The frame is a
+    function of the guidance's bytes and the dataset's bytes alone, so the stored report's key
+    (both sha256s) already names it: there is only one dataset-side question per key.
+    """
+    from modhub.algos.common import DataConventions
+    from modhub.artifacts.codecs import normstats_from_artifact
+    from modhub.training.run import TrainingData
+
+    frame = normstats_from_artifact(guidance)
+    return TrainingData.of(dataset).normstats(DataConventions(obs=frame.obs_convention,
+                                                              reward=frame.reward_convention))
+
+
 def _match(pattern: str | None, v: ArtifactVersion) -> bool:
     """A glob against the name, or against ``name:vN`` / ``kind/name:vN`` when it says so."""
     if pattern is None:
@@ -228,8 +249,9 @@ class ComposeHubMixin:
             for v in (g, d):
                 if v.sha256 not in cache:
                     cache[v.sha256] = self._load(v)
+            frame = dataset_in_guidance_frame(cache[g.sha256], cache[d.sha256]) if d.kind == "dataset" else None
             report = check_pair(cache[g.sha256], cache[d.sha256], guidance_ref=g.ref, diffusion_ref=d.ref,
-                                settings=settings, slot=slot, n_guidance=n_guidance)
+                                settings=settings, slot=slot, n_guidance=n_guidance, diffusion_normstats=frame)
             return report.model_dump(mode="json")
 
         return self._record(self.results.compat(q, compute), g, d)

@@ -5,7 +5,9 @@ but knows no database; the registry knows refs and versions, but nothing of trai
 joins the two, and runs the one check that needs the composer before a run that starts from a
 given guidance (:func:`modhub.compose.policy.check_pair` of the guidance against the training
 dataset, the check GFDT makes before its first step): a FAIL is refused unless ``force=True``,
-and the verdict, forced or not, is stored in the trained artifact's manifest.
+and the verdict, forced or not, is stored in the trained artifact's manifest. The report itself is
+stored with the composer's (``compat_reports``, keyed by guidance and dataset sha256, checker
+version and requirements), so ``modhub compat ls`` lists it and a rerun does not recompute it.
 
 Every run works in ``$MODHUB_HOME/runs/<kind>-<name>-<digest>``, the digest taken over
 everything that decides the result (input sha256s, algorithm, mode, steps, seed, settings):
@@ -29,6 +31,8 @@ from modhub.registry.refs import parse_ref, validate_name
 
 if TYPE_CHECKING:
     from modhub.compose.checks import CompatReport
+    from modhub.compose.policy import ComposeSettings
+    from modhub.hub.compose import CompatRecord
     from modhub.training.run import TrainedArtifact
 
 RUNS_DIR = "runs"
@@ -48,6 +52,9 @@ class _HubCore(Protocol):
 
     def push(self, kind: str, name: str, source: Any, *, manifest: Any = None,
              lineage: Iterable[LineageSpec] = (), alias: str | None = None) -> ArtifactVersion: ...
+
+    def _compat_stored(self, g: ArtifactVersion, d: ArtifactVersion, settings: ComposeSettings, slot: int,
+                       n_guidance: int, arts: dict[str, Artifact] | None = None) -> CompatRecord: ...
 
 
 def _typed(ref: str | Ref, kind: str, what: str) -> Ref:
@@ -151,23 +158,23 @@ class TrainingHubMixin(_Base):
         """The compatibility report of a guidance against a dataset it would guide training on.
 
         The dataset's side is put in the guidance's normalisation conventions (its statistics on
-        this dataset), so that the same data gives the same normstats digest and a PASS.
+        this dataset), so that the same data gives the same normstats digest and a PASS. Computed
+        once and stored, like every compatibility report.
         """
         gv, gart = self._load_kind(guidance_ref, "guidance", "--guidance")
         dv, dart = self._load_kind(dataset_ref, "dataset", "the dataset")
         return self._alignment(gv, gart, dv, dart)
 
-    @staticmethod
-    def _alignment(gv: ArtifactVersion, gart: Artifact, dv: ArtifactVersion, dart: Artifact) -> CompatReport:
-        from modhub.algos.common import DataConventions
-        from modhub.artifacts.codecs import normstats_from_artifact
-        from modhub.compose.policy import check_pair
-        from modhub.training.run import TrainingData
+    def _alignment(self, gv: ArtifactVersion, gart: Artifact, dv: ArtifactVersion, dart: Artifact) -> CompatReport:
+        """The stored report of (guidance, dataset) under the default (gradient) settings, or computed and stored.
 
-        frame = normstats_from_artifact(gart)
-        own = TrainingData.of(dart).normstats(DataConventions(obs=frame.obs_convention,
-                                                              reward=frame.reward_convention))
-        return check_pair(gart, dart, guidance_ref=gv.ref, diffusion_ref=dv.ref, diffusion_normstats=own)
+        The composer's store answers it (the dataset put in the guidance's frame there, see
+        :func:`modhub.hub.compose.dataset_in_guidance_frame`); the loaded artifacts are handed over so
+        a new question loads nothing twice.
+        """
+        from modhub.compose.policy import ComposeSettings
+
+        return self._compat_stored(gv, dv, ComposeSettings(), 0, 1, {gv.sha256: gart, dv.sha256: dart}).report
 
     def train_diffusion(self, dataset_ref: str | Ref, *, algo: str, mode: str, steps: int, seed: int = 0,
                         guidance_ref: str | Ref | None = None, name: str | None = None, force: bool = False,
