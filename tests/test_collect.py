@@ -152,6 +152,9 @@ def test_shipped_policies_score_like_d4rl(family: str) -> None:
     """Random data scores near 0 and expert data near 100 (D4RL-normalised) for the shipped policies."""
     if family not in collect.FAMILIES:
         pytest.skip("no behaviour policies shipped yet")
+    shipped = json.loads((collect.ASSETS_DIR / f"{family}.json").read_text())["policies"]
+    if not {"medium", "expert"} <= set(shipped):
+        pytest.skip(f"{family}: only {sorted(shipped)} shipped so far (training continues)")
     rnd = collect.make_dataset(f"{family}-random", size=20_000)
     exp = collect.make_dataset(f"{family}-expert", size=20_000)
     med = collect.make_dataset(f"{family}-medium", size=20_000)
