@@ -26,6 +26,7 @@ def shipped(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
                           eval_every=200, eval_episodes=2, snapshot_every=200, log_every=10_000)
     run = BehaviourRun.open(root / "run", cfg, log=lambda s: None)
     run.train(700)
+    run.close()
     assets, bench = root / "assets", root / "bench"
     collect.ship("hopper", root / "run", assets_dir=assets, bench_dir=bench, medium_band=(-math.inf, math.inf),
                  expert_min=-math.inf, episodes=2, log=lambda s: None)

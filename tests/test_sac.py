@@ -158,6 +158,9 @@ def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
     first = BehaviourRun.open(tmp_path / "b", cfg, log=logs.append)
     first.train(300)
     assert 300 <= first.progress.step < 600
+    with pytest.raises(ConfigError, match="another process"):
+        BehaviourRun.open(tmp_path / "b", log=logs.append)  # still open: a second trainer is refused
+    first.close()
     resumed = BehaviourRun.open(tmp_path / "b", log=logs.append)  # config read back from the run dir
     assert resumed.progress.step == first.progress.step
     resumed.train(600)
@@ -202,6 +205,7 @@ def test_checkpoints_keep_last_two_and_ignore_incomplete(tmp_path: Path) -> None
     (partial / "learner.safetensors").write_bytes(b"")
     latest = latest_checkpoint(tmp_path / "r")
     assert latest is not None and latest.name == ckpts[-1]
+    run.close()
     again = BehaviourRun.open(tmp_path / "r", log=lambda s: None)
     assert again.progress.step == run.progress.step
 
@@ -210,7 +214,7 @@ def test_checkpoints_keep_last_two_and_ignore_incomplete(tmp_path: Path) -> None
 def test_open_refuses_a_different_config(tmp_path: Path) -> None:
     from modhub.training.behaviour import BehaviourRun
 
-    BehaviourRun.open(tmp_path / "r", _small_run_config(), log=lambda s: None)
+    BehaviourRun.open(tmp_path / "r", _small_run_config(), log=lambda s: None).close()
     with pytest.raises(ConfigError, match="different config"):
         BehaviourRun.open(tmp_path / "r", _small_run_config(seed=4), log=lambda s: None)
     with pytest.raises(NotFound):
@@ -236,3 +240,19 @@ def test_suite_moves_to_the_next_seed_when_one_stalls(tmp_path: Path) -> None:
     before = sorted(p.name for p in (tmp_path / "ok" / "Hopper-v5-seed0" / "checkpoints").iterdir())
     run_suite(tmp_path / "ok", [fine], log=lambda s: None)  # rerunning a finished suite trains nothing
     assert sorted(p.name for p in (tmp_path / "ok" / "Hopper-v5-seed0" / "checkpoints").iterdir()) == before
+
+
+@pytest.mark.gym
+def test_suite_stops_once_the_sampled_target_is_reached(tmp_path: Path) -> None:
+    from modhub.training.behaviour import SuitePlan, run_suite
+
+    small = tuple(dict(hidden=(16,), start_steps=50, batch_size=16, eval_every=100, eval_episodes=1,
+                       snapshot_every=100, log_every=10_000).items())
+    plans = [SuitePlan("Hopper-v5", 5_000, (0,), overrides=small, stop_sampled=-1e9, chunk=120),
+             SuitePlan("Walker2d-v5", 200, (0,), overrides=small)]
+    with pytest.raises(ConfigError, match="no suite plan"):
+        run_suite(tmp_path, plans, log=lambda s: None, envs=["Ant-v5"])
+    run_suite(tmp_path, plans, log=lambda s: None, envs=["Hopper-v5"])
+    done = int((tmp_path / "Hopper-v5-seed0" / "DONE").read_text())
+    assert 120 <= done < 5_000  # stopped after the first chunk that held a qualifying evaluation
+    assert not (tmp_path / "Walker2d-v5-seed0").exists()  # filtered out

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import fcntl
 import json
 import math
 import os
@@ -38,7 +39,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import torch
@@ -242,6 +243,18 @@ class _Progress:
     last_stats: dict[str, float] = field(default_factory=dict)
 
 
+def _lock_run_dir(run_dir: Path) -> IO[bytes]:
+    """An exclusive, non-blocking ``flock`` on ``run_dir/LOCK``; the kernel drops it if the process dies."""
+    f = open(run_dir / "LOCK", "ab")  # noqa: SIM115 (held open: the lock lives as long as the file)
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise ConfigError(f"{run_dir} is being trained by another process (or is already open in this one); "
+                          "train each run from one process at a time") from None
+    return f
+
+
 class BehaviourRun:
     """One SAC run in its own directory: ``open`` creates or resumes, ``train(until)`` advances it."""
 
@@ -260,6 +273,7 @@ class BehaviourRun:
         self.progress = _Progress()
         self.timing = _Timing()
         self._log_sink = log
+        self._lock: IO[bytes] | None = None
         self._wall_mark = time.monotonic()
         self._low = np.asarray(self.actor_config.action_low, np.float32)
         self._high = np.asarray(self.actor_config.action_high, np.float32)
@@ -268,9 +282,34 @@ class BehaviourRun:
 
     @classmethod
     def open(cls, run_dir: str | Path, config: BehaviourConfig | None = None, **kw: Any) -> BehaviourRun:
-        """Resume the run in ``run_dir`` from its latest checkpoint, or start it with ``config``."""
+        """Resume the run in ``run_dir`` from its latest checkpoint, or start it with ``config``.
+
+        The run directory is locked (``flock`` on ``run_dir/LOCK``) until :meth:`close` or process
+        exit: a second process, or a second open in this one, is refused instead of interleaving
+        checkpoints and snapshots of two diverging runs.
+        """
         run_dir = Path(run_dir)
         cfg_path = run_dir / "config.json"
+        if not cfg_path.exists() and config is None:
+            raise NotFound(f"{run_dir} holds no behaviour run (no config.json) and no config was given")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        lock = _lock_run_dir(run_dir)
+        try:
+            run = cls._open_locked(run_dir, cfg_path, config, **kw)
+        except BaseException:
+            lock.close()
+            raise
+        run._lock = lock
+        return run
+
+    def close(self) -> None:
+        """Release the run directory's lock (the object can still be read, but should not train)."""
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+    @classmethod
+    def _open_locked(cls, run_dir: Path, cfg_path: Path, config: BehaviourConfig | None, **kw: Any) -> BehaviourRun:
         if cfg_path.exists():
             stored = BehaviourConfig.model_validate_json(cfg_path.read_text())
             if config is not None and config != stored:
@@ -283,9 +322,7 @@ class BehaviourRun:
             if ckpt is not None:
                 run._restore(ckpt)
             return run
-        if config is None:
-            raise NotFound(f"{run_dir} holds no behaviour run (no config.json) and no config was given")
-        run_dir.mkdir(parents=True, exist_ok=True)
+        assert config is not None  # checked by open()
         run = cls(run_dir, config, **kw)
         payload = {"behaviour": config.model_dump(mode="json"), "sac": run.sac_config.model_dump(mode="json")}
         (run_dir / "config.json").write_text(config.model_dump_json(indent=2))
@@ -560,6 +597,17 @@ class SuitePlan:
     stall_step: int | None = None  # at this step, a run whose best deterministic eval is below
     stall_return: float = 0.0  # stall_return is abandoned for the next seed (Hopper SAC is seed-sensitive)
     overrides: tuple[tuple[str, Any], ...] = ()  # BehaviourConfig fields other than the defaults
+    #: stop early once an evaluation's sampled-action return reaches this: the expert level is then
+    #: in the run, and the rest of the budget (HalfCheetah: hours) would buy nothing the datasets use.
+    #: It sits a little above the expert threshold because ``ship`` re-measures on 20 fresh episodes.
+    stop_sampled: float | None = None
+    chunk: int = 10_000  # with ``stop_sampled``, how often (env steps) the curve is looked at
+
+    def reached(self, run: BehaviourRun) -> bool:
+        """Whether the run has an evaluation at or above ``stop_sampled``."""
+        if self.stop_sampled is None:
+            return False
+        return any(e["sampled_mean"] >= self.stop_sampled for e in run.progress.evals)
 
     def config(self, seed: int) -> BehaviourConfig:
         return BehaviourConfig(env_id=self.env_id, seed=seed, **dict(self.overrides))
@@ -567,8 +615,8 @@ class SuitePlan:
 
 SUITE: tuple[SuitePlan, ...] = (
     SuitePlan("Hopper-v5", 300_000, (0, 1, 2), stall_step=120_000, stall_return=1000.0),
-    SuitePlan("HalfCheetah-v5", 600_000, (0, 1)),
-    SuitePlan("Walker2d-v5", 600_000, (0, 1), stall_step=300_000, stall_return=2500.0),
+    SuitePlan("HalfCheetah-v5", 600_000, (0, 1), stop_sampled=10_300.0),
+    SuitePlan("Walker2d-v5", 600_000, (0, 1), stall_step=300_000, stall_return=2500.0, stop_sampled=4_600.0),
 )
 
 
@@ -584,10 +632,19 @@ def _stalled(run: BehaviourRun, plan: SuitePlan) -> bool:
 
 
 def run_suite(root: Path = DEFAULT_RUNS_ROOT, plans: Sequence[SuitePlan] = SUITE,
-              log: Callable[[str], None] | None = None) -> None:
-    """Train each environment in turn, resuming whatever is unfinished; rerunning it is always safe."""
+              log: Callable[[str], None] | None = None, envs: Sequence[str] | None = None) -> None:
+    """Train each environment in turn, resuming whatever is unfinished; rerunning it is always safe.
+
+    ``envs`` restricts the suite to some environments, so that two cores can train two of them at
+    once (each run directory is locked, so two processes never train the same run).
+    """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
+    if envs is not None:
+        unknown = sorted(set(envs) - {p.env_id for p in plans})
+        if unknown:
+            raise ConfigError(f"no suite plan for {unknown}; the suite has {[p.env_id for p in plans]}")
+        plans = [p for p in plans if p.env_id in set(envs)]
     for plan in plans:
         for seed in plan.seeds:
             rd = run_dir_for(root, plan.env_id, seed)
@@ -597,13 +654,20 @@ def run_suite(root: Path = DEFAULT_RUNS_ROOT, plans: Sequence[SuitePlan] = SUITE
             if plan.stall_step is not None and run.progress.step < plan.stall_step:
                 run.train(plan.stall_step)
             if _stalled(run, plan):
+                run.close()
                 best = max(e["det_mean"] for e in run.progress.evals)
                 (rd / "STALLED").write_text(
                     f"best deterministic eval {best:.1f} < {plan.stall_return} by step {plan.stall_step}\n")
                 run.log(f"seed {seed} stalled (best {best:.1f} < {plan.stall_return}); trying the next seed")
                 continue
-            run.train(plan.steps)
+            # chunked training is the same run as one call: train(until) stops at episode boundaries
+            # and resumes from in-memory state (tests/test_sac.py checks the equality)
+            while run.progress.step < plan.steps and not plan.reached(run):
+                run.train(min(plan.steps, run.progress.step + plan.chunk) if plan.stop_sampled else plan.steps)
+            if plan.reached(run):
+                run.log(f"reached sampled return {plan.stop_sampled} at step {run.progress.step}; stopping")
             (rd / "DONE").write_text(f"{run.progress.step}\n")
+            run.close()
             break
 
 
@@ -612,6 +676,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="cmd", required=True)
     p_suite = sub.add_parser("suite", help="train Hopper, HalfCheetah, Walker2d in turn, resuming what is unfinished")
     p_suite.add_argument("--root", type=Path, default=DEFAULT_RUNS_ROOT)
+    p_suite.add_argument("--env", action="append", default=None,
+                         help="only this environment (repeatable); run one suite per core with different --env")
     p_train = sub.add_parser("train", help="train (or resume) one run")
     p_train.add_argument("--env", required=True)
     p_train.add_argument("--seed", type=int, default=0)
@@ -623,11 +689,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if args.cmd == "suite":
-        run_suite(args.root)
+        run_suite(args.root, envs=args.env)
     elif args.cmd == "train":
         run = BehaviourRun.open(run_dir_for(args.root, args.env, args.seed),
                                 BehaviourConfig(env_id=args.env, seed=args.seed))
         run.train(args.steps)
+        run.close()
     else:
         runs = {d.name: d for d in args.run_dirs}
         plot_curve(runs, args.out, title=", ".join(runs))
