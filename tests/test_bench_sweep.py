@@ -50,6 +50,9 @@ def _gym() -> None:
     ({"swaps": [{"name": "x", "guidance": {"algo": "dql", "mode": "gfdt"},
                  "diffusion": {"algo": "edp", "mode": "gfdt"}}]}, "trains no critic"),
     ({"train": {"steps": 0}}, "train.steps"),
+    ({"datasets": ["medium", "expert"], "cross": {"guidance_datasets": ["expert"]}}, "repeats a level"),
+    ({"datasets": ["medium"], "cross": {"guidance_datasets": ["expert"], "pairs": [["medium", "expert"]]}},
+     "names a dataset the sweep does not make"),
 ])
 def test_config_errors_name_the_field(over: dict[str, Any], needle: str) -> None:
     with pytest.raises(ConfigError, match="invalid sweep config") as info:
@@ -92,11 +95,31 @@ def test_task_keys_stable_distinct_and_shared() -> None:
         ka = {k for k, t in a.tasks.items() if t.kind == kind}
         kb = {k for k, t in longer.tasks.items() if t.kind == kind}
         assert (ka == kb) is same, kind
+    # recipe overrides are part of a diffusion task's identity; an empty table keeps the old keys
+    empty = sw.plan(sw.parse_config(_config(seeds=[0, 1], algos={"dql": ["joint", "gfdt"], "edp": ["gfdt"]},
+                                            train={**TINY_TRAIN, "overrides": {}})))
+    assert list(empty.tasks) == list(a.tasks)
+    tuned = sw.plan(sw.parse_config(_config(seeds=[0, 1], algos={"dql": ["joint", "gfdt"], "edp": ["gfdt"]},
+                                            train={**TINY_TRAIN, "overrides": {"actor.ema.decay": 0.9}})))
+    assert {k for k, t in tuned.tasks.items() if t.kind == "diffusion"}.isdisjoint(
+        k for k, t in a.tasks.items() if t.kind == "diffusion")
     # dependencies come first
     seen: set[str] = set()
     for key, task in a.tasks.items():
         assert set(task.deps.values()) <= seen
         seen.add(key)
+
+
+def test_guidance_only_datasets_guide_every_grid_dataset() -> None:
+    p = sw.plan(sw.parse_config(_config(datasets=["medium", "medium-replay"], algos={"dql": ["gfdt"]},
+                                        cross={"guidance_datasets": ["expert", "random"]})))
+    cross = {(c.guidance_dataset, c.dataset) for c in p.cells if c.kind == "cross"}
+    levels = ("medium", "medium-replay", "expert", "random")
+    assert cross == {(f"hopper-{g}", f"hopper-{d}") for g in levels for d in ("medium", "medium-replay") if g != d}
+    assert p.count("dataset") == 4  # the guidance-only levels are made...
+    grid = {c.dataset for c in p.cells if c.kind == "grid"}
+    assert grid == {"hopper-medium", "hopper-medium-replay"}  # ...not trained on
+    assert p.count("guidance") == 4  # one critic per dataset and seed, shared by its cross cells
 
 
 def test_cross_and_swap_cells() -> None:
@@ -137,7 +160,7 @@ def test_sqlite_refused_on_a_cluster(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------- running
 def test_rerun_skips_and_guidance_is_trained_once(_isolated_home: Path) -> None:
     _gym()
-    p = sw.plan(sw.parse_config(_config()))
+    p = sw.plan(sw.parse_config(_config(train={**TINY_TRAIN, "overrides": {"actor.ema.start": 1}})))
     first = sw.run_sweep(p, home=_isolated_home)
     assert first.ok, first.failed
     assert first.ran == {"dataset": 1, "guidance": 1, "diffusion": 2, "eval": 2}
@@ -150,6 +173,8 @@ def test_rerun_skips_and_guidance_is_trained_once(_isolated_home: Path) -> None:
             assert [pt["step"] for pt in diff["evals"]] == [2, 4]  # the learning curve, every 2 steps
             assert diff["alignment"]["verdict"] == "PASS"
             assert ev["episodes"] == 1 and ev["score"] is not None, cell
+            recipe = hub.show(diff["ref"]).version.manifest.training["recipe"]
+            assert recipe["actor"]["ema"]["start"] == 1  # the sweep's override reached the recipe
     again = sw.run_sweep(p, home=_isolated_home)
     assert again.skipped == again.planned and sum(again.ran.values()) == 0
     # a record whose artifact was deleted is not finished: that task (and only it) runs again

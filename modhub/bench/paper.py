@@ -18,11 +18,19 @@ Reporting rules (what is "honest" here):
   environment during training, with other episode seeds (10000, ...) than the final scores; they
   are measurements, never used to choose anything, and are labelled as such.
 
-Presets: ``small`` (Hopper, medium and medium-replay, 50k transitions, width 128, 1200 steps,
-3 seeds: 78 training runs; sized from measured single-thread step rates, about 13-22 steps/s at
-width 128 on a loaded 2-core machine, plus rollouts, to about an hour with ``--workers 2``);
-``full`` (three environments × four levels at D4RL size, the published widths, 1M steps; for
-big machines); ``micro`` (hidden, for tests: tiny everything, numbers meaningless).
+Presets: ``small`` (Hopper, medium and medium-replay, 50k transitions, width 128, 3000 steps,
+3 seeds; expert and random data made only to pretrain cross-dataset guidance: 84 diffusion
+training runs. Sized from the first run's measured task times, about 1.3 s of one core per
+diffusion step summed over the grid, to about an hour with ``--workers 2``); ``full`` (three
+environments × four levels at D4RL size, the published widths, 1M steps; for big machines);
+``micro`` (hidden, for tests: tiny everything, numbers meaningless).
+
+The small preset shortens the policies' EMA window with its budget. The published schedules hold
+the EMA copy (which is what acts) at its initial weights for 1000 steps and then average over
+about 1000 steps (DQL/EDP: 0.995 every 5 steps; IDQL: 0.999 every step); at a few thousand steps
+that evaluates a policy that is still mostly its initialisation (the first small run, at 1200
+steps, scored BC above every guided mode for this reason). ``small`` uses 0.99 every step from
+step 0, a 100-step window; ``full`` keeps the published schedules.
 """
 
 from __future__ import annotations
@@ -69,12 +77,19 @@ class PaperPreset(FrozenConfig):
     width_target_s: float = Field(1.0, ge=0.0, description="Table 6: aim for each timed repeat to last this long")
     width_repeats: int = Field(3, ge=1)
     cross: bool = True
+    cross_guidance_datasets: tuple[str, ...] = ()  # levels made only to pretrain cross-dataset guidance
+    train_overrides: dict[str, Any] = Field(default_factory=dict)  # recipe keys for every diffusion run
 
+
+#: a 100-step EMA window for budgets of a few thousand steps (see the module docstring)
+SHORT_BUDGET_EMA: dict[str, Any] = {"actor.ema.decay": 0.99, "actor.ema.every": 1, "actor.ema.start": 0,
+                                    "actor.ema.before_start": "copy"}
 
 PRESETS: dict[str, PaperPreset] = {
     "small": PaperPreset(name="small", envs=("hopper",), datasets=("medium", "medium-replay"), dataset_size=50_000,
-                         seeds=(0, 1, 2), guidance_steps=1200, steps=1200, hidden=128, eval_every=300,
-                         curve_episodes=2, final_episodes=10),
+                         seeds=(0, 1, 2), guidance_steps=3000, steps=3000, hidden=128, eval_every=500,
+                         curve_episodes=2, final_episodes=10, cross_guidance_datasets=("expert", "random"),
+                         train_overrides=SHORT_BUDGET_EMA),
     "full": PaperPreset(name="full", envs=("hopper", "halfcheetah", "walker2d"),
                         datasets=("medium", "medium-replay", "medium-expert", "expert"), dataset_size=None,
                         seeds=(0, 1, 2), guidance_steps=1_000_000, steps=1_000_000, hidden=None, eval_every=20_000,
@@ -102,13 +117,14 @@ def sweep_config(preset: PaperPreset) -> SweepConfig:
         "guidance": {"steps": preset.guidance_steps, "hidden": preset.hidden, "batch_size": preset.batch_size},
         "train": {"steps": preset.steps, "hidden": preset.hidden, "batch_size": preset.batch_size,
                   "eval_every": preset.eval_every, "eval_episodes": preset.curve_episodes,
-                  "eval_envs": min(preset.curve_episodes, 5)},
+                  "eval_envs": min(preset.curve_episodes, 5), "overrides": dict(preset.train_overrides)},
         "eval": {"episodes": preset.final_episodes, "num_envs": min(preset.final_episodes, 5)},
         "swaps": [{"name": "dgid", "guidance": {"algo": "dql", "mode": "joint"},
                    "diffusion": {"algo": "idql", "mode": "joint"}},
                   {"name": "igdd", "guidance": {"algo": "idql", "mode": "joint"},
                    "diffusion": {"algo": "dql", "mode": "joint"}}],
-        **({"cross": {"algo": "dql", "mode": "gfdt"}} if preset.cross and len(preset.datasets) > 1 else {}),
+        **({"cross": {"algo": "dql", "mode": "gfdt", "guidance_datasets": list(preset.cross_guidance_datasets)}}
+           if preset.cross and len(preset.datasets) + len(preset.cross_guidance_datasets) > 1 else {}),
     }, source=f"paper preset {preset.name}")
 
 
@@ -532,7 +548,10 @@ def run_paper(preset: PaperPreset | str, *, out: str | os.PathLike[str] = "bench
             f"training seeds {list(p_.seeds)} ± 95 % Student-t half-width over seeds; each seed's score is the mean "
             f"of {p_.final_episodes} evaluation episodes. Budget: {p_.steps} diffusion steps, {p_.guidance_steps} "
             f"guidance steps, width {p_.hidden or 'published'}, datasets of "
-            f"{p_.dataset_size or 'D4RL-size'} transitions made by `Hub.make_dataset`.\n\n")
+            f"{p_.dataset_size or 'D4RL-size'} transitions made by `Hub.make_dataset`."
+            + (f" Recipe overrides for every diffusion run: {json.dumps(p_.train_overrides)} (the policy EMA "
+               "window scaled to the budget; see `modhub/bench/paper.py`)." if p_.train_overrides else "")
+            + "\n\n")
     if res.missing:
         note += f"**Incomplete:** {len(res.missing)} cells have no result yet (failed or not run): rerun to resume.\n\n"
     files: list[Path] = []

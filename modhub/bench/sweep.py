@@ -42,6 +42,7 @@ Config (TOML or JSON, validated by :class:`SweepConfig`, unknown keys rejected):
     diffusion = {algo = "idql", mode = "joint"}
     [cross]                 # section 5: guidance from one dataset guiding training on another
     algo = "dql"
+    guidance_datasets = ["expert", "random"]   # made and pretrained on only, to guide the grid datasets
 """
 
 from __future__ import annotations
@@ -102,6 +103,8 @@ class TrainSpec(FrozenConfig):
     eval_episodes: int = Field(5, ge=1)
     eval_envs: int = Field(5, ge=1)
     ckpt_every: int | None = Field(None, ge=1, description="checkpoint period (None: the training default)")
+    overrides: dict[str, Any] = Field(default_factory=dict,
+                                      description="recipe config keys, dotted (actor.ema.decay), for every algo")
 
 
 class EvalSpec(FrozenConfig):
@@ -153,11 +156,15 @@ class CrossSpec(FrozenConfig):
 
     Every ordered pair of the sweep's datasets (or ``pairs``, ``[guidance_level, diffusion_level]``)
     becomes a cell; the training is forced past a FAIL alignment verdict, which is recorded.
+    ``guidance_datasets`` are levels made only to pretrain guidance on (no grid cells: the paper's
+    section 5 borrows expert and random critics without training diffusion there); each of them
+    guides every grid dataset unless ``pairs`` says otherwise.
     """
 
     algo: DiffAlgo = "dql"
     mode: Literal["gfdt", "unfreeze"] = "gfdt"
     pairs: list[tuple[str, str]] | None = None
+    guidance_datasets: list[Level] = Field(default_factory=list)
 
 
 class SweepConfig(FrozenConfig):
@@ -218,12 +225,16 @@ class SweepConfig(FrozenConfig):
                 raise ValueError(f"swap {s.name}: cell {s.guidance.algo}/{s.guidance.mode} trains no critic of its "
                                  "own (joint and unfreeze do); name a pretrained guidance with {algo = \"td\"}")
         if self.cross is not None:
-            if len(self.datasets) < 2 and not self.cross.pairs:
-                raise ValueError("cross-dataset cells need at least two datasets")
+            if len(self.datasets) < 2 and not self.cross.pairs and not self.cross.guidance_datasets:
+                raise ValueError("cross-dataset cells need at least two datasets (or cross.guidance_datasets)")
+            extra = self.cross.guidance_datasets
+            if len(set(extra)) != len(extra) or set(extra) & set(self.datasets):
+                raise ValueError(f"cross.guidance_datasets {extra} repeats a level or one of datasets "
+                                 f"{self.datasets} (those guide each other already)")
             for g, d in self.cross.pairs or []:
-                if g not in self.datasets or d not in self.datasets:
+                if g not in [*self.datasets, *extra] or d not in self.datasets:
                     raise ValueError(f"cross pair ({g}, {d}) names a dataset the sweep does not make "
-                                     f"({self.datasets})")
+                                     f"(guidance from {[*self.datasets, *extra]}, diffusion on {self.datasets})")
                 if g == d:
                     raise ValueError(f"cross pair ({g}, {d}) is in-distribution; name two different datasets")
             if self.cross.algo not in self.guidance.algo:
@@ -320,7 +331,7 @@ def plan(config: SweepConfig) -> Plan:
     for env in config.envs:
         ds_keys = {lvl: add(Task.make("dataset", {"name": _dataset_name(env, lvl), "size": config.dataset_size,
                                                   "seed": config.dataset_seed}, {}, _dataset_name(env, lvl)))
-                   for lvl in config.datasets}
+                   for lvl in [*config.datasets, *(config.cross.guidance_datasets if config.cross else [])]}
 
         def guidance_key(level: str, recipe: str, seed: int, _env: str = env,
                          _ds: Mapping[str, str] = ds_keys) -> str:
@@ -333,6 +344,8 @@ def plan(config: SweepConfig) -> Plan:
                           _env: str = env, _ds: Mapping[str, str] = ds_keys) -> str:
             spec = {"algo": algo, "mode": mode, "seed": seed, **t_spec.model_dump(mode="json"),
                     "force": guidance_level is not None and guidance_level != level}
+            if not spec["overrides"]:
+                del spec["overrides"]  # keys of sweeps without overrides stay what they were
             deps = {"dataset": _ds[level]}
             if mode in _NEEDS_GUIDANCE:
                 deps["guidance"] = guidance_key(guidance_level or level, config.guidance.algo[algo], seed)
@@ -369,7 +382,8 @@ def plan(config: SweepConfig) -> Plan:
                                       s.diffusion.mode, e, d, swap=s.name))
         if config.cross is not None:
             c = config.cross
-            pairs = c.pairs or [(g, d) for g in config.datasets for d in config.datasets if g != d]
+            pairs = c.pairs or [(g, d) for g in [*config.datasets, *c.guidance_datasets] for d in config.datasets
+                                if g != d]
             for g_level, d_level in pairs:
                 for seed in config.seeds:
                     d = diffusion_key(d_level, c.algo, c.mode, seed, guidance_level=g_level)
@@ -482,6 +496,8 @@ def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) 
         options.update(eval_every=s["eval_every"], eval_episodes=s["eval_episodes"], eval_envs=s["eval_envs"])
     if s["ckpt_every"] is not None:
         options["ckpt_every"] = s["ckpt_every"]
+    if s.get("overrides"):
+        options["overrides"] = s["overrides"]
     alignment = None
     if guidance is not None:
         alignment = _alignment(hub.check_training_alignment(guidance["ref"], ds["ref"]))
