@@ -26,13 +26,14 @@ from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pydantic import computed_field
+
 from modhub.artifacts import Artifact, Manifest
 from modhub.compose.checks import CHECKER_VERSION, CompatReport, Status, verdict_of
 from modhub.compose.policy import ComposedPolicy, ComposeSettings, check_pair, compose, requirements
 from modhub.config import FrozenConfig, canonical_digest
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, MissingDependency
 from modhub.eval.envs import EnvSpec, env_spec
-from modhub.eval.evaluate import EvalResult
 from modhub.eval.video import VideoResult
 from modhub.registry import ArtifactVersion, CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
 
@@ -93,43 +94,27 @@ class CompatMatrix(FrozenConfig):
         return self.model_dump(mode="json")
 
 
-class EvalRecord(FrozenConfig):
-    """A stored evaluation of one composition (``reused``: answered from the store, not rolled out)."""
+class EvalRecord(StoredEval):
+    """A stored evaluation of one composition, as the hub hands it out.
+
+    It *is* the registry's :class:`StoredEval` (one field list, not a copy of it), plus what the
+    caller asked about: ``target`` as written, ``reused`` (answered from the store, not rolled out)
+    and the ``video`` made this time.
+    """
 
     target: str
-    eval_key: str
-    composition_key: str
-    composition: dict[str, Any]
-    policy_ref: str | None
-    diffusion_ref: str
-    guidance_ref: str | None
-    guidance2_ref: str | None
-    env_id: str
-    env_version: str | None
-    seed: int
-    seeds: tuple[int, ...]
-    episodes: int
-    num_envs: int
-    normalized_score: float | None
-    normalized_std: float | None
-    normalized_ci95: tuple[float, float] | None
-    return_mean: float
-    return_std: float
-    returns: tuple[float, ...]
-    result: EvalResult
-    created_at: datetime
     reused: bool
     video: VideoResult | None = None
 
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def normalized_score(self) -> float | None:
+        """The mean D4RL-normalised score (the store's ``normalized_mean``), under the name eval results use."""
+        return self.normalized_mean
+
     @classmethod
     def of(cls, s: StoredEval, target: str, video: VideoResult | None = None) -> EvalRecord:
-        return cls(target=target, eval_key=s.eval_key, composition_key=s.composition_key,
-                   composition=s.composition, policy_ref=s.policy_ref, diffusion_ref=s.diffusion_ref,
-                   guidance_ref=s.guidance_ref, guidance2_ref=s.guidance2_ref, env_id=s.env_id,
-                   env_version=s.env_version, seed=s.seed, seeds=s.seeds, episodes=s.episodes, num_envs=s.num_envs,
-                   normalized_score=s.normalized_mean, normalized_std=s.normalized_std,
-                   normalized_ci95=s.normalized_ci95, return_mean=s.return_mean, return_std=s.return_std,
-                   returns=s.returns, result=s.result, created_at=s.created_at, reused=not s.computed, video=video)
+        return cls(**dict(s), target=target, reused=not s.computed, video=video)
 
     @property
     def parts(self) -> str:
