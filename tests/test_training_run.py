@@ -244,3 +244,34 @@ def test_overrides_and_inference_translation() -> None:
     shift = parse_inference_config(guidance_inference(InferenceConfig(candidates=1, selection="none",
                                                                       grad_shift=0.1)))
     assert shift.name == "gradient_shift" and shift.scale == 0.1 and shift.select is None
+
+
+@pytest.mark.parametrize("algo", ["dql", "edp", "idql"])
+def test_short_budget_ema_acts_with_trained_weights(algo: str) -> None:
+    """The published EMA schedules act with mostly initial weights after 1500 steps; the override does not."""
+    from modhub.algos.dql import DQLConfig
+    from modhub.algos.edp import EDPConfig
+    from modhub.algos.idql import IDQLConfig
+    from modhub.nn.ema import EMA
+    from modhub.training.run import apply_overrides, short_budget_ema
+
+    def init_share(ema_cfg: Any, steps: int = 1500) -> float:
+        torch.manual_seed(0)
+        src = torch.nn.Linear(4, 4)
+        ema = EMA(src, ema_cfg)
+        start = src.weight.detach().clone()
+        target = torch.randn(4, 4)
+        with torch.no_grad():
+            src.weight.copy_(target)  # the source jumps to its trained weights at once
+        for step in range(steps):
+            ema.update(step)
+        shadow = next(iter(ema.parameters())).detach()
+        return float((shadow - target).norm() / (start - target).norm())  # 1: initial, 0: trained
+
+    published = {"dql": DQLConfig, "edp": EDPConfig, "idql": IDQLConfig}[algo].create(11, 3)
+    short = apply_overrides(published, short_budget_ema(100))
+    assert short.actor.ema.decay == 0.99 and short.actor.ema.every == 1 and short.actor.ema.start == 0
+    assert init_share(published.actor.ema) > 0.2  # DQL/EDP: 0.61, IDQL: 0.22
+    assert init_share(short.actor.ema) < 1e-3
+    with pytest.raises(ConfigError, match="at least one step"):
+        short_budget_ema(0)

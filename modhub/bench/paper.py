@@ -51,6 +51,7 @@ from pydantic import Field
 from modhub.bench.sweep import Cell, Plan, SweepConfig, cell_results, parse_config, plan, run_sweep
 from modhub.config import FrozenConfig, code_version
 from modhub.errors import ConfigError, MissingDependency
+from modhub.training.run import short_budget_ema
 
 MODE_COLUMNS: tuple[tuple[str, str], ...] = (("joint", "Baseline (joint)"), ("gfdt", "GFDT"), ("gai", "GAI"),
                                              ("bc", "BC"), ("unfreeze", "Unfreeze"))
@@ -82,8 +83,7 @@ class PaperPreset(FrozenConfig):
 
 
 #: a 100-step EMA window for budgets of a few thousand steps (see the module docstring)
-SHORT_BUDGET_EMA: dict[str, Any] = {"actor.ema.decay": 0.99, "actor.ema.every": 1, "actor.ema.start": 0,
-                                    "actor.ema.before_start": "copy"}
+SHORT_BUDGET_EMA: dict[str, Any] = short_budget_ema(100)
 
 PRESETS: dict[str, PaperPreset] = {
     "small": PaperPreset(name="small", envs=("hopper",), datasets=("medium", "medium-replay"), dataset_size=50_000,

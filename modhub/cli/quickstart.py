@@ -29,6 +29,9 @@ def quickstart(
     hidden: Annotated[int | None, typer.Option("--hidden", min=1, help="Network width (default: published).",
                                                show_default=False)] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of every step.")] = 0,
+    ema_window: Annotated[int, typer.Option(
+        "--ema-window", min=0, help="Steps the acting EMA policy averages over; 0 keeps DQL's published schedule "
+                                    "(held at its initial weights for 1000 steps).")] = 100,
     json_out: Json = False,
 ) -> None:
     """The GFDT story end to end: data, guidance once, GFDT vs joint DQL, a swap, a refused pair, scores."""
@@ -36,7 +39,7 @@ def quickstart(
     from modhub.hub.quickstart import QuickstartConfig, run_quickstart
 
     cfg = QuickstartConfig(dataset_size=size, guidance_steps=guidance_steps, diffusion_steps=diffusion_steps,
-                           episodes=episodes, hidden=hidden, seed=seed)
+                           episodes=episodes, hidden=hidden, seed=seed, ema_window=ema_window or None)
     root = home if home is not None else Path(tempfile.mkdtemp(prefix="modhub-quickstart-"))
     say = (lambda _m: None) if json_out else console.print
     try:

@@ -19,11 +19,15 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
+
+from pydantic import Field
 
 from modhub.compose.checks import CompatReport, Status
 from modhub.config import FrozenConfig
 from modhub.errors import IncompatibleComposition
 from modhub.hub import Hub
+from modhub.training.run import short_budget_ema
 
 
 class QuickstartConfig(FrozenConfig):
@@ -36,6 +40,9 @@ class QuickstartConfig(FrozenConfig):
     seed: int = 0
     lam: float = 0.05
     hidden: int | None = None
+    #: the acting EMA policy's averaging window; None keeps DQL's published schedule, which at this
+    #: budget acts with mostly initial weights (see ``modhub.training.run.short_budget_ema``)
+    ema_window: int | None = Field(100, ge=1)
 
 
 @dataclass
@@ -64,7 +71,8 @@ def run_quickstart(hub: Hub, config: QuickstartConfig | None = None,
     cfg = config or QuickstartConfig()
     res = QuickstartResult()
     t0 = time.perf_counter()
-    opts = {} if cfg.hidden is None else {"hidden": cfg.hidden}
+    opts: dict[str, Any] = {} if cfg.hidden is None else {"hidden": cfg.hidden}
+    diff_opts = {**opts, **({} if cfg.ema_window is None else {"overrides": short_budget_ema(cfg.ema_window)})}
 
     say(f"1. datasets: hopper-medium and hopper-random, {cfg.dataset_size} transitions each")
     medium = hub.make_dataset("hopper-medium", size=cfg.dataset_size, seed=cfg.seed)
@@ -77,14 +85,15 @@ def run_quickstart(hub: Hub, config: QuickstartConfig | None = None,
     res.refs["iql"] = iql.ref
     say(f"   {iql.ref}")
 
-    say(f"3. GFDT: DQL diffusion trained with the frozen IQL guidance, {cfg.diffusion_steps} steps")
+    ema = f", acting EMA over {cfg.ema_window} steps" if cfg.ema_window else ", DQL's published EMA schedule"
+    say(f"3. GFDT: DQL diffusion trained with the frozen IQL guidance, {cfg.diffusion_steps} steps{ema}")
     (gfdt, *_) = hub.train_diffusion(medium.ref, algo="dql", mode="gfdt", guidance_ref=iql.ref,
-                                     steps=cfg.diffusion_steps, seed=cfg.seed, **opts)
+                                     steps=cfg.diffusion_steps, seed=cfg.seed, **diff_opts)
     res.refs["gfdt"] = gfdt.ref
     say(f"   {gfdt.ref}")
 
     say(f"4. baseline: DQL joint (critic and diffusion together), {cfg.diffusion_steps} steps")
-    joint, joint_critic = hub.train(medium.ref, algo="dql", steps=cfg.diffusion_steps, seed=cfg.seed, **opts)
+    joint, joint_critic = hub.train(medium.ref, algo="dql", steps=cfg.diffusion_steps, seed=cfg.seed, **diff_opts)
     res.refs.update(joint=joint.ref, joint_critic=joint_critic.ref)
     say(f"   {joint.ref} and its critic {joint_critic.ref}")
 

@@ -216,6 +216,21 @@ def apply_overrides(config: FrozenConfig, overrides: Mapping[str, Any] | None) -
         raise ConfigError(f"invalid override(s) {dict(overrides)!r} for {type(config).__name__}: {exc}") from None
 
 
+def short_budget_ema(window: int = 100) -> dict[str, Any]:
+    """Overrides giving the acting (EMA) policy a ``window``-step average from step 0, for short runs.
+
+    Why: the published schedules hold the EMA copy, which is the network that acts, at its initial
+    weights for 1000 steps and then average over about 1000 more (DQL/EDP 0.995 every 5 steps from
+    step 1000; IDQL 0.999 every step). Over a budget of a few thousand steps that evaluates a policy
+    that is still mostly its initialisation: at 1500 steps DQL's EMA is 61 % initial weights.
+    Runs of the published length keep the published schedule; this is for demos and small presets.
+    """
+    if window < 1:
+        raise ConfigError(f"an EMA window is at least one step, got {window}")
+    return {"actor.ema.decay": 1.0 - 1.0 / window, "actor.ema.every": 1, "actor.ema.start": 0,
+            "actor.ema.before_start": "copy"}
+
+
 def _merge(old: Any, new: Any) -> Any:
     if isinstance(old, dict) and isinstance(new, Mapping):
         out = dict(old)
@@ -684,6 +699,7 @@ __all__ = [
     "TrainingData",
     "apply_overrides",
     "guidance_inference",
+    "short_budget_ema",
     "train_diffusion",
     "train_guidance",
 ]
