@@ -79,17 +79,21 @@ def test_bc_reproduces_both_modes() -> None:
     assert near_mode.float().mean().item() > 0.55  # a 5-step chain at width 32 smooths the modes somewhat
 
 
+# bf16: the speed-up `bench speed --bf16` measures is kept only if these learning checks hold under it
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 @pytest.mark.parametrize("name", ["dql", "edp", "idql"])
-def test_joint_picks_high_reward_mode(name: str) -> None:
+def test_joint_picks_high_reward_mode(name: str, precision: str) -> None:
     torch.manual_seed(0)
     algo = RECIPES[name][1](_config(name, "joint"))
     assert {"critic", "actor"} <= set(algo.optimizers) and "critic_target" in algo.emas
-    train(algo, bandit(), STEPS, batch_size=BATCH)
+    train(algo, bandit(), STEPS, batch_size=BATCH, precision=precision)  # type: ignore[arg-type]
+    assert all(p.dtype == torch.float32 for p in algo.actor.model.parameters())  # fp32 master weights
     assert _high_share(algo) >= 0.9
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 @pytest.mark.parametrize("name", ["dql", "edp", "idql"])
-def test_gfdt_picks_high_mode_with_frozen_critic(name: str, iql_critic: TwinQ) -> None:
+def test_gfdt_picks_high_mode_with_frozen_critic(name: str, precision: str, iql_critic: TwinQ) -> None:
     torch.manual_seed(0)
     critic = copy.deepcopy(iql_critic)
     before = {k: v.clone() for k, v in critic.state_dict().items()}
@@ -100,7 +104,7 @@ def test_gfdt_picks_high_mode_with_frozen_critic(name: str, iql_critic: TwinQ) -
     assert not any(p.requires_grad for p in critic.parameters()) and not critic.training
     calls: list[int] = []
     critic.register_forward_hook(lambda m, i, o: calls.append(o.shape[-1]))
-    logs = train(algo, bandit(), STEPS, batch_size=BATCH)
+    logs = train(algo, bandit(), STEPS, batch_size=BATCH, precision=precision)  # type: ignore[arg-type]
     # DQL/EDP: exactly one critic forward per step (the Q-loss); IDQL: none (selection only at inference)
     assert calls == ([BATCH] * STEPS if name != "idql" else [])
     assert all("critic_loss" not in m for m in logs)

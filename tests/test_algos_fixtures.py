@@ -23,6 +23,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from modhub.training.loop import Precision, precision_context
+
 CHAIN_STATES = 5  # states 0..4; 4 is terminal and never a start state
 CHAIN_GAMMA = 0.9
 BANDIT_LOW, BANDIT_HIGH, BANDIT_P_HIGH = -0.5, 0.5, 0.3
@@ -110,13 +112,15 @@ def batches(data: Mapping[str, Tensor], batch_size: int, seed: int) -> Iterator[
 
 
 def train(algo: object, data: Mapping[str, Tensor], steps: int, batch_size: int = 128, seed: int = 0,
-          start: int = 0) -> list[Mapping[str, float]]:
-    """Drive ``algo`` for ``steps`` steps as the training loop does: ``update``, then EMAs in name order."""
+          start: int = 0, precision: Precision = "fp32") -> list[Mapping[str, float]]:
+    """Drive ``algo`` for ``steps`` steps as the training loop does: ``update`` (in the loop's
+    precision context), then EMAs in name order."""
     torch.manual_seed(seed)
     stream = batches(data, batch_size, seed)
     logs = []
     for step in range(start, start + steps):
-        logs.append(algo.update(next(stream), step))  # type: ignore[attr-defined]
+        with precision_context(precision):
+            logs.append(algo.update(next(stream), step))  # type: ignore[attr-defined]
         for name in sorted(algo.emas):  # type: ignore[attr-defined]
             algo.emas[name].update(step)  # type: ignore[attr-defined]
     return logs

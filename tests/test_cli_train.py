@@ -54,12 +54,14 @@ def test_train_guidance_records_dataset_lineage_and_overrides(hub_home: Path) ->
     with Hub(home=hub_home) as h:
         m = h.load("guidance/toy-iql:v1").manifest
     assert m.training["recipe"]["expectile"] == 0.8 and m.algo == "iql"
+    assert m.training["loop"]["precision"] == "fp32"
     code, out, _ = _run(hub_home, "train-guidance", "--dataset", "dataset/toy", "--algo", "td", "--name", "toy-td",
-                        "--json", *TINY)
+                        "--precision", "bf16", "--json", *TINY)
     assert code == 0
     doc = json.loads(out)
     assert doc["ref"] == "guidance/toy-td:v1" and doc["refs"] == ["guidance/toy-td:v1"]
     assert doc["versions"][0]["manifest"]["training"]["next_actions"] == "stage1_bc_actor"
+    assert doc["versions"][0]["manifest"]["training"]["loop"]["precision"] == "bf16"  # recorded with the artifact
 
 
 @pytest.mark.parametrize("algo", ["dql", "edp", "idql"])

@@ -180,6 +180,20 @@ def test_evaluation_frequency_does_not_change_training() -> None:
     assert b.actor.training  # the hook's .eval() was undone
 
 
+def test_bf16_precision_runs_matmuls_in_bf16_and_keeps_fp32_state() -> None:
+    seen: list[torch.dtype] = []
+    a, b = ToyActorCritic(0), ToyActorCritic(0)
+    a.critic[0].register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+    train(a, _sampler(), _cfg(steps=6, eval_every=None, ckpt_every=None, precision="bf16"))
+    train(b, _sampler(), _cfg(steps=6, eval_every=None, ckpt_every=None))
+    assert seen and set(seen) == {torch.bfloat16}  # autocast was on inside update
+    state_a, state_b = _state(a), _state(b)
+    assert all(v.dtype == state_b[k].dtype for k, v in state_a.items())  # weights and moments stay fp32
+    assert any(not torch.equal(v, state_b[k]) for k, v in state_a.items())  # and the numbers did change
+    with pytest.raises(ValueError, match="precision"):
+        _cfg(precision="fp16")
+
+
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path: Path) -> None:
     with pytest.raises(TrainingDiverged, match=r"step 12: critic_loss = nan is not finite") as info:
         train(ToyActorCritic(0, nan_at=12), _sampler(), _cfg(steps=20), checkpoint_dir=tmp_path / "bad")

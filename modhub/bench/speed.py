@@ -61,9 +61,9 @@ from torch import Tensor, nn
 from modhub.config import FrozenConfig, code_version, set_threads
 from modhub.data import BatchSampler, OfflineDataset
 from modhub.errors import ConfigError, ModhubError
+from modhub.training.loop import Precision
 
 Section = Literal["limit", "sampling", "train", "latency", "eval"]
-Precision = Literal["fp32", "bf16"]
 SECTIONS: tuple[str, ...] = ("limit", "sampling", "train", "latency", "eval")
 ALGOS: tuple[str, ...] = ("dql", "edp", "idql", "iql", "td")
 #: Every training case: (algo, mode). ``td``'s modes are the two sources of next actions.
@@ -420,7 +420,7 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
     ``precision="bf16"`` runs every step under ``torch.autocast("cpu", torch.bfloat16)``: matmuls
     in bf16, weights, gradients and optimiser state stay fp32 (the recipes are unchanged).
     """
-    from modhub.training.loop import LoopConfig, peak_rss_mb, train
+    from modhub.training.loop import LoopConfig, peak_rss_mb, precision_context, train
 
     set_threads(cfg.threads)
     if dataset is None:
@@ -431,13 +431,10 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
     algorithm = build_algorithm(algo, mode, cfg)
     clip = getattr(algorithm, "grad_clip", None) or None
 
-    def autocast() -> Any:
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
-
     def run(steps: int) -> dict[str, Any]:
-        loop = LoopConfig(steps=steps, batch_size=cfg.batch, log_every=steps, threads=cfg.threads, grad_clip=clip)
-        with autocast():
-            return train(algorithm, sampler, loop, progress=False).summary
+        loop = LoopConfig(steps=steps, batch_size=cfg.batch, log_every=steps, threads=cfg.threads, grad_clip=clip,
+                          precision=precision)
+        return train(algorithm, sampler, loop, progress=False).summary
 
     warm = run(cfg.warmup)
     step_s = warm["wall_s"] / cfg.warmup
@@ -445,13 +442,13 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
     rates = [float(run(steps)["steps_per_s"]) for _ in range(cfg.repeats)]
     med = statistics.median(rates)
 
-    with autocast():
+    with precision_context(precision):
         flops = step_flops(algorithm, sampler.sample(), cfg.warmup + steps * cfg.repeats)
 
     params = {p.untyped_storage().data_ptr() for net in algorithm.modules.values() for p in net.parameters()}
     params |= {p.untyped_storage().data_ptr() for e in algorithm.emas.values() for p in e.module.parameters()}
     tracker = SavedTensorTracker(params)
-    with autocast(), torch.autograd.graph.saved_tensors_hooks(tracker.pack, tracker.unpack):
+    with precision_context(precision), torch.autograd.graph.saved_tensors_hooks(tracker.pack, tracker.unpack):
         algorithm.update(sampler.sample(), cfg.warmup + steps * cfg.repeats + 1)
     rss_after = peak_rss_mb()
 

@@ -105,6 +105,7 @@ class TrainSpec(FrozenConfig):
     ckpt_every: int | None = Field(None, ge=1, description="checkpoint period (None: the training default)")
     overrides: dict[str, Any] = Field(default_factory=dict,
                                       description="recipe config keys, dotted (actor.ema.decay), for every algo")
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16: CPU bf16 autocast, fp32 master weights")
 
 
 class EvalSpec(FrozenConfig):
@@ -344,8 +345,9 @@ def plan(config: SweepConfig) -> Plan:
                           _env: str = env, _ds: Mapping[str, str] = ds_keys) -> str:
             spec = {"algo": algo, "mode": mode, "seed": seed, **t_spec.model_dump(mode="json"),
                     "force": guidance_level is not None and guidance_level != level}
-            if not spec["overrides"]:
-                del spec["overrides"]  # keys of sweeps without overrides stay what they were
+            for later, default in (("overrides", {}), ("precision", "fp32")):  # fields added after release:
+                if spec[later] == default:  # at their defaults they leave the keys what they were
+                    del spec[later]
             deps = {"dataset": _ds[level]}
             if mode in _NEEDS_GUIDANCE:
                 deps["guidance"] = guidance_key(guidance_level or level, config.guidance.algo[algo], seed)
@@ -498,6 +500,8 @@ def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) 
         options["ckpt_every"] = s["ckpt_every"]
     if s.get("overrides"):
         options["overrides"] = s["overrides"]
+    if s.get("precision", "fp32") != "fp32":
+        options["precision"] = s["precision"]
     alignment = None
     if guidance is not None:
         alignment = _alignment(hub.check_training_alignment(guidance["ref"], ds["ref"]))

@@ -42,6 +42,11 @@ class ConventionsOpt(StrEnum):
     cleandiffuser = "cleandiffuser"
 
 
+class PrecisionOpt(StrEnum):
+    fp32 = "fp32"
+    bf16 = "bf16"
+
+
 DatasetRef = Annotated[str, typer.Option("--dataset", metavar="REF", help="The dataset to train on.",
                                          show_default=False)]
 Steps = Annotated[int, typer.Option("--steps", min=1, help="Gradient steps.", show_default=False)]
@@ -59,6 +64,8 @@ Conventions = Annotated[ConventionsOpt, typer.Option("--conventions", help="orig
                                                      "cleandiffuser: the paper's framework.")]
 Sets = Annotated[list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="Override a recipe config key "
                                                 "(dotted path, JSON value), e.g. --set expectile=0.9 (repeatable).")]
+PrecisionArg = Annotated[PrecisionOpt, typer.Option("--precision", help="bf16: CPU bf16 autocast with fp32 master "
+                                                    "weights (faster matmuls on CPUs with AMX/AVX512-BF16).")]
 Alias = Annotated[str | None, typer.Option("--alias", help="Point this alias at the stored version.")]
 KeepRun = Annotated[bool, typer.Option("--keep-run", help="Keep the run folder (checkpoints) after pushing.")]
 Progress = Annotated[bool | None, typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr "
@@ -96,9 +103,12 @@ def _render(versions: list[Any], as_json: bool) -> None:
 
 
 def _common(batch_size: int, hidden: int | None, conventions: ConventionsOpt, sets: list[str] | None,
-            progress: bool | None) -> dict[str, Any]:
-    return {"batch_size": batch_size, "hidden": hidden, "conventions": conventions.value,
-            "overrides": parse_sets(sets) or None, "progress": progress}
+            progress: bool | None, precision: PrecisionOpt) -> dict[str, Any]:
+    out = {"batch_size": batch_size, "hidden": hidden, "conventions": conventions.value,
+           "overrides": parse_sets(sets) or None, "progress": progress}
+    if precision is not PrecisionOpt.fp32:  # absent at the default: run folders of older versions still resume
+        out["precision"] = precision.value
+    return out
 
 
 @command(name="train-guidance")
@@ -115,6 +125,7 @@ def train_guidance(
     hidden: Hidden = None,
     conventions: Conventions = ConventionsOpt.original,
     sets: Sets = None,
+    precision: PrecisionArg = PrecisionOpt.fp32,
     alias: Alias = None,
     keep_run: KeepRun = False,
     progress: Progress = None,
@@ -124,7 +135,8 @@ def train_guidance(
     """Train a guidance module (critic) on a hub dataset and store it as guidance/NAME."""
     with hub(home) as h:
         v = h.train_guidance(dataset, algo=algo.value, steps=steps, seed=seed, name=name, policy_ref=policy,
-                             alias=alias, keep_run=keep_run, **_common(batch_size, hidden, conventions, sets, progress))
+                             alias=alias, keep_run=keep_run,
+                             **_common(batch_size, hidden, conventions, sets, progress, precision))
     _render([v], as_json)
 
 
@@ -148,6 +160,7 @@ def train_diffusion(
     hidden: Hidden = None,
     conventions: Conventions = ConventionsOpt.original,
     sets: Sets = None,
+    precision: PrecisionArg = PrecisionOpt.fp32,
     alias: Alias = None,
     keep_run: KeepRun = False,
     progress: Progress = None,
@@ -159,7 +172,7 @@ def train_diffusion(
         versions = h.train_diffusion(dataset, algo=algo.value, mode=mode.value, steps=steps, seed=seed,
                                      guidance_ref=guidance, name=name, force=force, alias=alias, keep_run=keep_run,
                                      diffusion_steps=diffusion_steps, warmup_steps=warmup,
-                                     **_common(batch_size, hidden, conventions, sets, progress))
+                                     **_common(batch_size, hidden, conventions, sets, progress, precision))
     _render(versions, as_json)
 
 
@@ -176,6 +189,7 @@ def train_joint(
     hidden: Hidden = None,
     conventions: Conventions = ConventionsOpt.original,
     sets: Sets = None,
+    precision: PrecisionArg = PrecisionOpt.fp32,
     alias: Alias = None,
     keep_run: KeepRun = False,
     progress: Progress = None,
@@ -186,5 +200,5 @@ def train_joint(
     with hub(home) as h:
         versions = h.train(dataset, algo=algo.value, steps=steps, seed=seed, name=name, alias=alias,
                            keep_run=keep_run, diffusion_steps=diffusion_steps, warmup_steps=warmup,
-                           **_common(batch_size, hidden, conventions, sets, progress))
+                           **_common(batch_size, hidden, conventions, sets, progress, precision))
     _render(versions, as_json)

@@ -43,7 +43,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import torch
 from pydantic import Field, field_validator
@@ -69,6 +69,23 @@ METRICS_FILE = "metrics.json"
 _RESUME_FIELDS = ("seed", "batch_size", "grad_clip")
 
 
+Precision = Literal["fp32", "bf16"]
+
+
+def precision_context(precision: Precision) -> contextlib.AbstractContextManager[Any]:
+    """The autocast region one update runs in: bf16 matmuls on the CPU's matrix units, fp32 state.
+
+    Why autocast and not bf16 weights: Adam's moments and small updates (lr 3e-4 times a gradient)
+    vanish in bf16's 8-bit mantissa; autocast keeps every parameter, gradient and moment fp32 and
+    only casts matmul/linear inputs. The one place this is decided (the loop and ``bench speed``).
+    """
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    if precision == "bf16":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    raise ConfigError(f"unknown precision {precision!r}; choose fp32 or bf16")
+
+
 class LoopConfig(FrozenConfig):
     """Settings of the loop itself (the recipe's hyperparameters live in the recipe's config)."""
 
@@ -84,6 +101,8 @@ class LoopConfig(FrozenConfig):
     explode_threshold: float | None = Field(1e8, gt=0, description="|loss| above this stops the run")
     threads: int | None = Field(None, ge=1, description="torch intra-op threads; None: MODHUB_THREADS (default 1)")
     keep_checkpoints: int = Field(2, ge=1)
+    precision: Precision = Field("fp32", description="bf16: each update under CPU bf16 autocast (fp32 master "
+                                                     "weights, gradients and optimiser state)")
 
     @field_validator("grad_clip")
     @classmethod
@@ -439,7 +458,8 @@ def train(
             batch = sampler.sample()
             t1 = perf()
             try:
-                raw = algorithm.update(batch, step)
+                with precision_context(config.precision):
+                    raw = algorithm.update(batch, step)
             except _NonFiniteGrad as exc:
                 bad = {"step": step, "metric": f"grad_norm/{exc.name}", "value": exc.norm}
                 write_metrics(done, _json_safe(bad))

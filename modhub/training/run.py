@@ -84,7 +84,7 @@ from modhub.diffusion.schedules import make_schedule
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, ShapeMismatch
 from modhub.guidance.critic import q_on_sketch, q_statistics
 from modhub.nn.critics import TwinQ, VNetwork
-from modhub.training.loop import EvalHook, LoopConfig, TrainResult, module_digest, train
+from modhub.training.loop import EvalHook, LoopConfig, Precision, TrainResult, module_digest, train
 
 GuidanceAlgo = Literal["iql", "td"]
 DiffusionAlgo = Literal["dql", "edp", "idql"]
@@ -183,10 +183,20 @@ class RunOptions(FrozenConfig):
     log_every: int = 100
     threads: int | None = None
     eval_every: int | None = None
+    precision: Precision = "fp32"
+
+    def identity(self) -> dict[str, Any]:
+        """These options as they pin a run directory. Fields added later are left out at their
+        defaults, so a run interrupted under an older modhub still resumes under this one."""
+        out = self.model_dump(mode="json")
+        if out["precision"] == "fp32":
+            del out["precision"]
+        return out
 
     def loop(self) -> LoopConfig:
         return LoopConfig(steps=self.steps, batch_size=self.batch_size, seed=self.seed, ckpt_every=self.ckpt_every,
-                          log_every=min(self.log_every, self.steps), threads=self.threads, eval_every=self.eval_every)
+                          log_every=min(self.log_every, self.steps), threads=self.threads, eval_every=self.eval_every,
+                          precision=self.precision)
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -414,6 +424,7 @@ def train_guidance(
     ckpt_every: int | None = DEFAULT_CKPT_EVERY,
     log_every: int = 100,
     threads: int | None = None,
+    precision: Precision = "fp32",
     progress: bool | None = False,
     resume: bool = True,
 ) -> TrainedArtifact:
@@ -430,7 +441,7 @@ def train_guidance(
         raise ConfigError("IQL is an in-sample critic and needs no policy; a policy is for --algo td")
     data = TrainingData.of(dataset)
     opts = RunOptions(steps=steps, seed=seed, batch_size=batch_size, ckpt_every=ckpt_every, log_every=log_every,
-                      threads=threads)
+                      threads=threads, precision=precision)
     obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
     config: IQLConfig | TDConfig
     if algo == "iql":
@@ -448,7 +459,7 @@ def train_guidance(
         algorithm = TD(config, policy=next_actions)
     out = Path(out_dir)
     run = {"entry": "train_guidance", "algo": algo, "recipe": config.model_dump(mode="json"),
-           "options": opts.model_dump(mode="json"), "dataset": data.dataset.digest(), "normstats": stats.digest(),
+           "options": opts.identity(), "dataset": data.dataset.digest(), "normstats": stats.digest(),
            "policy": policy.sha256 if policy is not None else None}
     result = _run_loop(algorithm, data, stats, opts, out, run, progress=progress, resume=resume,
                        description=f"{algo} guidance")
@@ -564,6 +575,7 @@ def train_diffusion(
     ckpt_every: int | None = DEFAULT_CKPT_EVERY,
     log_every: int = 100,
     threads: int | None = None,
+    precision: Precision = "fp32",
     progress: bool | None = False,
     resume: bool = True,
     eval_every: int | None = None,
@@ -595,7 +607,7 @@ def train_diffusion(
     ev = EvalOptions(every=eval_every, episodes=eval_episodes, seed=eval_seed, num_envs=eval_envs) \
         if eval_every is not None else None
     opts = RunOptions(steps=steps, seed=seed, batch_size=batch_size, ckpt_every=ckpt_every, log_every=log_every,
-                      threads=threads, eval_every=eval_every)
+                      threads=threads, eval_every=eval_every, precision=precision)
     obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
     critic: TwinQ | None = None
     value: VNetwork | None = None
@@ -625,7 +637,7 @@ def train_diffusion(
     frozen_digest = module_digest(critic) if critic is not None and "critic" in algorithm.frozen else None
     out = Path(out_dir)
     run = {"entry": "train_diffusion", "algo": algo, "mode": mode, "recipe": config.model_dump(mode="json"),
-           "options": opts.model_dump(mode="json"), "dataset": data.dataset.digest(), "normstats": stats.digest(),
+           "options": opts.identity(), "dataset": data.dataset.digest(), "normstats": stats.digest(),
            "guidance": guidance.sha256 if guidance is not None else None, "force": force,
            **({"eval": ev.model_dump(mode="json")} if ev is not None else {})}
     hooks = [_eval_hook(data.dataset.env_id, stats, ev)] if ev is not None else []
