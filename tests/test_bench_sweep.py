@@ -236,10 +236,13 @@ def test_cli_sweep(_isolated_home: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "s.json"
     cfg.write_text(json.dumps(_config(algos={"dql": ["bc"]})), encoding="utf-8")
     runner = CliRunner()
-    res = runner.invoke(app, ["sweep", str(cfg), "--home", str(_isolated_home), "--json"])
+    table = tmp_path / "out" / "cells.md"
+    res = runner.invoke(app, ["sweep", str(cfg), "--home", str(_isolated_home), "--json", "--table", str(table)])
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
     assert out["ok"] and out["ran"]["eval"] == 1
+    rows = [line for line in table.read_text(encoding="utf-8").splitlines() if line.startswith("| grid")]
+    assert len(rows) == 1 and "| hopper-medium | dql bc |" in rows[0] and "s0: " in rows[0]  # one cell, its score
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(_config(algos={"dql": ["nope"]})), encoding="utf-8")
     res = runner.invoke(app, ["sweep", str(bad), "--home", str(_isolated_home)])
@@ -251,3 +254,19 @@ def test_example_config_parses() -> None:
     p = sw.plan(cfg)
     assert p.count("guidance") == 6  # td per dataset and seed; IDQL joint trains its own critic
     assert {c.kind for c in p.cells} == {"grid", "swap", "cross"}
+
+
+def test_bf16_check_shares_the_paper_presets_data_and_guidance() -> None:
+    """bench/configs/bf16-check.toml differs from the small preset's DQL cells only in precision."""
+    from modhub.bench.paper import get_preset, sweep_config
+
+    check = sw.plan(sw.load_config(Path(__file__).resolve().parents[1] / "bench" / "configs" / "bf16-check.toml"))
+    paper = sw.plan(sweep_config(get_preset("small")))
+    for kind in ("dataset", "guidance"):
+        mine = {k for k, t in check.tasks.items() if t.kind == kind}
+        assert mine and mine <= {k for k, t in paper.tasks.items() if t.kind == kind}, kind
+    first = next(t for t in check.tasks.values() if t.kind == "diffusion")
+    twin = next(t for t in paper.tasks.values() if t.kind == "diffusion" and t.deps == first.deps
+                and (t.spec["algo"], t.spec["mode"], t.spec["seed"]) == ("dql", first.spec["mode"], first.spec["seed"]))
+    assert {k: v for k, v in first.spec.items() if k != "precision"} == twin.spec
+    assert first.spec["precision"] == "bf16"

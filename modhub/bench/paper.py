@@ -255,6 +255,26 @@ def _avg_over_datasets(per_dataset: Sequence[Mapping[int, float]]) -> SeedStat |
     return SeedStat.of(float(np.mean([d[s] for d in per_dataset])) for s in sorted(seeds))
 
 
+def cells_table(p: Plan, home: str | os.PathLike[str]) -> str:
+    """Any sweep's cells as one Markdown table: mean score over seeds with its 95 % interval, the
+    per-seed scores, and training speed (what ``modhub sweep --table`` writes)."""
+    res = collect(p, home)
+    groups = _group(res.cells, lambda c: (c[0].kind, c[0].dataset, c[0].algo, c[0].mode, c[0].swap,
+                                          c[0].guidance_dataset))
+    rows = []
+    for (kind, ds, algo, mode, swap, g_ds), cells in groups.items():
+        label = swap or f"{algo} {mode}" + (f" (guidance from {g_ds})" if g_ds else "")
+        per_seed = res.scores(cells)
+        speeds = [d["metrics"].get("steps_per_s") for _, _, d in cells if d.get("metrics")]
+        rows.append([kind, ds, label, _fmt(SeedStat.of(per_seed.values())),
+                     ", ".join(f"s{k}: {v:.1f}" for k, v in sorted(per_seed.items())),
+                     _num(float(np.mean([x for x in speeds if x is not None]))) if any(speeds) else "-"])
+    out = _md(["cell", "dataset", "what", "score (mean ± 95 % CI)", "per seed", "train steps/s"], rows)
+    if res.missing:
+        out += f"\n{len(res.missing)} cells unfinished: {', '.join(res.missing)}\n"
+    return out
+
+
 def table_modes(res: Results, algo: str) -> tuple[str, list[str]]:
     """Tables 3/4: one row per dataset, a column per mode, the average row, and GFDT − baseline (paired)."""
     header = ["dataset", *(label for _, label in MODE_COLUMNS), "GFDT − baseline (paired)"]

@@ -22,6 +22,9 @@ def sweep(
     address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (default: start a local "
                                                 "Ray instance); a cluster needs PostgreSQL and a shared "
                                                 "MODHUB_HOME.", show_default=False)] = None,
+    table: Annotated[Path | None, typer.Option("--table", metavar="PATH", help="Also write every cell's score "
+                                               "(mean ± 95 % CI over seeds, per seed) and training speed as a "
+                                               "Markdown table.", show_default=False)] = None,
     as_json: Json = False,
     home: Home = None,
 ) -> None:
@@ -31,12 +34,18 @@ def sweep(
     when done, so finished cells are skipped and a guidance is trained once for every cell that needs
     it. Exits 1 when a task failed (the others still ran; rerun to retry).
     """
-    from modhub.bench.sweep import load_config, run_sweep
+    from modhub.bench.paper import cells_table
+    from modhub.bench.sweep import load_config, plan, run_sweep
+    from modhub.settings import get_settings
 
     cfg = load_config(config)
     err = Console(stderr=True, highlight=False)
     report = run_sweep(cfg, home=home, workers=workers, backend=backend, address=address,  # type: ignore[arg-type]
                        log=None if as_json else (lambda msg: err.print(f"[dim]{msg}[/dim]")))
+    if table is not None:
+        table.parent.mkdir(parents=True, exist_ok=True)
+        table.write_text(f"# sweep {cfg.name}\n\nMade by `modhub sweep {config} --table {table}`.\n\n"
+                         + cells_table(plan(cfg), get_settings(home=home).home), encoding="utf-8")
     if as_json:
         emit_json(report.to_json())
     else:
