@@ -256,3 +256,22 @@ def test_suite_stops_once_the_sampled_target_is_reached(tmp_path: Path) -> None:
     done = int((tmp_path / "Hopper-v5-seed0" / "DONE").read_text())
     assert 120 <= done < 5_000  # stopped after the first chunk that held a qualifying evaluation
     assert not (tmp_path / "Walker2d-v5-seed0").exists()  # filtered out
+
+
+@pytest.mark.gym
+def test_resume_forgets_what_a_killed_process_wrote_past_the_checkpoint(tmp_path: Path) -> None:
+    import shutil
+
+    from modhub.training.behaviour import BehaviourRun
+
+    run = BehaviourRun.open(tmp_path / "r", _small_run_config(checkpoint_every=10_000), log=lambda s: None)
+    run.train(300)  # ends with a checkpoint
+    at = run.progress.step
+    run.train(700)  # snapshots and evals at 400 and 600, then a checkpoint...
+    run.close()
+    shutil.rmtree(sorted((tmp_path / "r" / "checkpoints").iterdir())[-1])  # ...that the kill prevented
+    again = BehaviourRun.open(tmp_path / "r", log=lambda s: None)
+    assert again.progress.step == at
+    snaps = sorted(int(p.stem.removeprefix("actor-step")) for p in (tmp_path / "r" / "snapshots").iterdir())
+    assert snaps == [200]  # 400 and 600 were products of steps this run has not taken
+    assert (tmp_path / "r" / "curve.csv").read_text().count("\n") == 1 + len(again.progress.evals) == 2

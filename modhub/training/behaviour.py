@@ -519,7 +519,20 @@ class BehaviourRun:
             if state["versions"].get(pkg) != now[pkg]:
                 self.log(f"warning: checkpoint made with {pkg} {state['versions'].get(pkg)}, now {now[pkg]}: "
                          "the resumed run will not match an uninterrupted one bit-for-bit")
+        self._forget_after(p.step)
         self.log(f"resumed from {ckpt.name} (step {p.step}, episode {p.episode})")
+
+    def _forget_after(self, step: int) -> None:
+        """Drop what a killed process wrote past the checkpoint (snapshots, curve rows).
+
+        The resumed run rewrites them identically if it trains on; if it stops here instead (an
+        early stop, a shorter budget) they would be products of steps this run never took, and
+        ``collect.ship`` could choose one of them.
+        """
+        for snap in (self.run_dir / "snapshots").glob("actor-step*.safetensors"):
+            if int(snap.stem.removeprefix("actor-step")) > step:
+                snap.unlink()
+        self._write_curve()
 
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
@@ -615,7 +628,7 @@ class SuitePlan:
 
 SUITE: tuple[SuitePlan, ...] = (
     SuitePlan("Hopper-v5", 300_000, (0, 1, 2), stall_step=120_000, stall_return=1000.0),
-    SuitePlan("HalfCheetah-v5", 600_000, (0, 1), stop_sampled=10_300.0),
+    SuitePlan("HalfCheetah-v5", 600_000, (0, 1), stop_sampled=10_100.0),  # first reached at 285k (10245)
     SuitePlan("Walker2d-v5", 600_000, (0, 1), stall_step=300_000, stall_return=2500.0, stop_sampled=4_600.0),
 )
 
