@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("gymnasium")
 
+from modhub.data.scores import normalized_score
 from modhub.errors import ArtifactCorrupt, InvalidRef, NotFound
 from modhub.training import collect
 from modhub.training.behaviour import BehaviourConfig, BehaviourRun
@@ -150,7 +151,13 @@ SHIPPED = [f for f in collect.FAMILIES if (collect.ASSETS_DIR / f"{f}.json").exi
 @pytest.mark.slow
 @pytest.mark.parametrize("family", SHIPPED or ["(none shipped)"])
 def test_shipped_policies_score_like_d4rl(family: str) -> None:
-    """Random data scores near 0 and expert data near 100 (D4RL-normalised) for the shipped policies."""
+    """Random data scores near 0 and expert data near 100 (D4RL-normalised) for the shipped policies.
+
+    "Near 100" is the expert threshold's own score: D4RL's reference expert returns are above its
+    expert *data* for HalfCheetah (12135 against the data's ~10656, normalised 89), and the
+    threshold the issue sets (sampled return >= 10000) normalises to 82.8; Hopper's 3000 gives 92.8,
+    Walker2d's 4300 gives 93.6. The expert data must score within 3 points of its threshold.
+    """
     if family not in collect.FAMILIES:
         pytest.skip("no behaviour policies shipped yet")
     shipped = json.loads((collect.ASSETS_DIR / f"{family}.json").read_text())["policies"]
@@ -160,6 +167,7 @@ def test_shipped_policies_score_like_d4rl(family: str) -> None:
     exp = collect.make_dataset(f"{family}-expert", size=20_000)
     med = collect.make_dataset(f"{family}-medium", size=20_000)
     assert abs(rnd.metadata["return_stats"]["normalized_mean"]) < 10
-    assert exp.metadata["return_stats"]["normalized_mean"] > 85
+    floor = float(normalized_score(collect.FAMILIES[family], collect.EXPERT_MIN[family]))
+    assert exp.metadata["return_stats"]["normalized_mean"] > max(floor - 3.0, 75.0)
     lo, hi = collect.MEDIUM_BANDS[family]
     assert 0.85 * lo <= med.metadata["return_stats"]["return_mean"] <= 1.15 * hi
