@@ -157,6 +157,15 @@ def test_sqlite_refused_on_a_cluster(tmp_path: Path) -> None:
     assert str(tmp_path) in warn
 
 
+def test_cluster_warning_names_a_local_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import modhub.registry.db as db
+
+    for kind, needle in (("ext4", "looks local"), ("nfs4", "modhub cannot check"), (None, "modhub cannot check")):
+        monkeypatch.setattr(db, "filesystem_type", lambda path, mounts=None, _k=kind: _k)
+        (warn,) = sw.check_cluster_storage("ray", "ray://head:10001", "postgresql://u@db/modhub", tmp_path)
+        assert needle in warn, kind
+
+
 # ---------------------------------------------------------------------------------------------- running
 def test_rerun_skips_and_guidance_is_trained_once(_isolated_home: Path) -> None:
     _gym()

@@ -340,3 +340,36 @@ def test_hub_uses_modhub_home_lazily(tmp_path: Path, monkeypatch: pytest.MonkeyP
     h.push("normstats", "hopper", toy("normstats"))
     assert (tmp_path / "lazy" / "registry.db").exists() and os.listdir(tmp_path / "lazy" / "blobs")
     h.close()
+
+
+MOUNTS = """\
+/dev/sda1 / ext4 rw,relatime 0 0
+server:/export /mnt/shared nfs4 rw,relatime 0 0
+server:/export/a\\040b /mnt/sp\\040ace cifs rw 0 0
+tmpfs /mnt/shared/scratch tmpfs rw 0 0
+"""
+
+
+def test_filesystem_type_takes_the_longest_mount_prefix() -> None:
+    from modhub.registry.db import filesystem_type
+
+    assert filesystem_type("/mnt/shared/team/hub/registry.db", MOUNTS) == "nfs4"
+    assert filesystem_type("/mnt/shared/scratch/registry.db", MOUNTS) == "tmpfs"
+    assert filesystem_type("/mnt/sp ace/registry.db", MOUNTS) == "cifs"
+    assert filesystem_type("/mnt/sharedx/registry.db", MOUNTS) == "ext4"  # a prefix of the name is not a parent
+    assert filesystem_type("/home/u/.modhub/registry.db", MOUNTS) == "ext4"
+
+
+def test_sqlite_on_a_network_filesystem_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import modhub.registry.db as db
+    from modhub.errors import RegistryUnavailable
+
+    monkeypatch.setattr(db, "filesystem_type", lambda path, mounts=None: "nfs4")
+    url = f"sqlite:///{tmp_path / 'registry.db'}"
+    with pytest.raises(RegistryUnavailable, match=r"nfs4 filesystem.*PostgreSQL"):
+        db.make_engine(url)
+    monkeypatch.setenv(db.ALLOW_NETWORK_SQLITE_ENV, "1")  # a single writer may insist
+    db.make_engine(url).dispose()
+    monkeypatch.setattr(db, "filesystem_type", lambda path, mounts=None: "ext4")
+    monkeypatch.delenv(db.ALLOW_NETWORK_SQLITE_ENV)
+    db.make_engine(url).dispose()

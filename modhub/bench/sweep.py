@@ -693,6 +693,13 @@ def check_cluster_storage(backend: str, address: str | None, db_url: str, home: 
                           "on one machine's local disk; set MODHUB_DB_URL=postgresql://... (one database for every "
                           "node) and put MODHUB_HOME on a filesystem every node mounts (the blob store), or run "
                           "without --address (a local Ray instance)")
+    from modhub.registry.db import NETWORK_FILESYSTEMS, filesystem_type
+
+    kind = filesystem_type(home)
+    if kind is not None and kind not in NETWORK_FILESYSTEMS:
+        return [f"Ray cluster: MODHUB_HOME {home} is on a {kind} filesystem, which looks local to this machine; "
+                "every node must see the blob store at the same path (a shared mount), or its tasks will fail "
+                "to find their inputs"]
     return [f"Ray cluster: every node must see the blob store at the same path, {home} (MODHUB_HOME); "
             "modhub cannot check that from the driver"]
 

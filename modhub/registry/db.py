@@ -15,6 +15,7 @@ Both: short transactions, and any failed attempt is rolled back before it is ret
 from __future__ import annotations
 
 import functools
+import os
 import random
 import time
 from collections.abc import Callable, Iterator
@@ -37,12 +38,56 @@ _PG_MIGRATION_LOCK = 0x6D6F646875620001  # "modhub" + 1: advisory lock key for s
 _RETRIES = 12
 
 
+#: filesystems on which SQLite's locking (and WAL's shared memory) is unreliable or absent:
+#: SQLite's own FAQ and "How To Corrupt An SQLite Database File", section 2.1
+NETWORK_FILESYSTEMS = frozenset({
+    "nfs", "nfs4", "cifs", "smb3", "smbfs", "fuse.sshfs", "9p", "ceph", "fuse.ceph", "glusterfs",
+    "fuse.glusterfs", "lustre", "gpfs", "beegfs", "afs", "fuse.s3fs", "fuse.gcsfuse", "fuse.rclone", "davfs",
+})
+ALLOW_NETWORK_SQLITE_ENV = "MODHUB_ALLOW_NETWORK_SQLITE"
+
+
+def filesystem_type(path: str | Path, mounts: str | None = None) -> str | None:
+    """The type of the filesystem holding ``path`` (longest mount-point prefix in ``/proc/mounts``).
+
+    None where that cannot be known (no ``/proc/mounts``: macOS, Windows). ``mounts`` is the
+    file's text, for tests.
+    """
+    if mounts is None:
+        try:
+            mounts = Path("/proc/mounts").read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return None
+    target = Path(os.path.realpath(path))  # symlinks resolved; a database not made yet is fine
+    best, kind = -1, None
+    for line in mounts.splitlines():
+        fields = line.split()
+        if len(fields) < 3:
+            continue
+        point = fields[1].replace("\\040", " ")  # /proc/mounts escapes spaces
+        if (target == Path(point) or Path(point) in target.parents) and len(point) > best:
+            best, kind = len(point), fields[2]
+    return kind
+
+
+def _refuse_network_sqlite(database: str) -> None:
+    kind = filesystem_type(database)
+    if kind in NETWORK_FILESYSTEMS and os.environ.get(ALLOW_NETWORK_SQLITE_ENV) != "1":
+        raise RegistryUnavailable(
+            f"the SQLite registry {database} is on a {kind} filesystem, where SQLite's file locks do not "
+            "hold and WAL needs shared memory the machines do not share: concurrent writers would corrupt "
+            "it. Put MODHUB_HOME on a local disk, or use PostgreSQL (MODHUB_DB_URL=postgresql://...) "
+            f"with the blob store on the shared filesystem; {ALLOW_NETWORK_SQLITE_ENV}=1 overrides this "
+            "for a single writer")
+
+
 def make_engine(url: str) -> Engine:
     """An engine with modhub's connection policy (see the module docstring)."""
     u = make_url(url)
     if u.get_backend_name() == "sqlite":
         if u.database and u.database != ":memory:":
             Path(u.database).parent.mkdir(parents=True, exist_ok=True)
+            _refuse_network_sqlite(u.database)
         engine = create_engine(url, connect_args={"timeout": 30})
 
         @event.listens_for(engine, "connect")
