@@ -28,9 +28,10 @@ environments × four levels at D4RL size, the published widths, 1M steps; for bi
 The small preset shortens the policies' EMA window with its budget. The published schedules hold
 the EMA copy (which is what acts) at its initial weights for 1000 steps and then average over
 about 1000 steps (DQL/EDP: 0.995 every 5 steps; IDQL: 0.999 every step); at a few thousand steps
-that evaluates a policy that is still mostly its initialisation (the first small run, at 1200
-steps, scored BC above every guided mode for this reason). ``small`` uses 0.99 every step from
-step 0, a 100-step window; ``full`` keeps the published schedules.
+that evaluates a policy that is still mostly its initialisation (at 1200 steps, the first small
+run's budget, DQL's acting copy was 82 % initial weights). ``small`` uses 0.99 every step from
+step 0, a 100-step window; ``full`` keeps the published schedules. (BC still scored highest at
+3000 steps with the short window: the window was not the reason guided modes trailed.)
 """
 
 from __future__ import annotations
