@@ -44,7 +44,8 @@ def sweep(
                        log=None if as_json else (lambda msg: err.print(f"[dim]{msg}[/dim]")))
     if table is not None:
         table.parent.mkdir(parents=True, exist_ok=True)
-        table.write_text(f"# sweep {cfg.name}\n\nMade by `modhub sweep {config} --table {table}`.\n\n"
+        where = f" --home {home}" if home is not None else ""
+        table.write_text(f"# sweep {cfg.name}\n\nMade by `modhub sweep {config}{where} --table {table}`.\n\n"
                          + cells_table(plan(cfg), get_settings(home=home).home), encoding="utf-8")
     if as_json:
         emit_json(report.to_json())
