@@ -148,8 +148,8 @@ class _Parent:
 
 
 @dataclass(frozen=True)
-class _Staged:
-    """A ``push_many`` item whose blob is stored: everything its row needs."""
+class _VersionRow:
+    """What a new version's row and lineage need once its blob is checked; push and import share it."""
 
     kind: str
     name: str
@@ -157,6 +157,12 @@ class _Staged:
     size: int
     manifest: Manifest
     parents: tuple[_Parent, ...]
+
+
+@dataclass(frozen=True)
+class _Staged(_VersionRow):
+    """A ``push_many`` item whose blob is stored, with the alias to point at it."""
+
     alias: str | None
 
 
@@ -905,15 +911,9 @@ class Registry:
 
 
 @dataclass(frozen=True)
-class _BundleEntry:
+class _BundleEntry(_VersionRow):
     """One bundle entry after every check, ready to write."""
 
-    kind: str
-    name: str
-    sha256: str
-    size: int
-    manifest: Manifest
-    parents: tuple[_Parent, ...]
     member: tarfile.TarInfo
 
 
