@@ -275,3 +275,14 @@ def test_short_budget_ema_acts_with_trained_weights(algo: str) -> None:
     assert init_share(short.actor.ema) < 1e-3
     with pytest.raises(ConfigError, match="at least one step"):
         short_budget_ema(0)
+
+
+def test_default_precision_leaves_run_identities_unchanged() -> None:
+    """Runs interrupted under a modhub without ``precision`` resume: fp32 is absent from both identities."""
+    from modhub.hub.training import _run_options
+    from modhub.training.run import RunOptions
+
+    assert "precision" not in RunOptions(steps=5).identity()
+    assert RunOptions(steps=5, precision="bf16").identity()["precision"] == "bf16"
+    assert _run_options({"hidden": 8, "precision": "fp32"}) == {"hidden": 8}
+    assert _run_options({"hidden": 8, "precision": "bf16"}) == {"hidden": 8, "precision": "bf16"}

@@ -500,8 +500,7 @@ def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) 
         options["ckpt_every"] = s["ckpt_every"]
     if s.get("overrides"):
         options["overrides"] = s["overrides"]
-    if s.get("precision", "fp32") != "fp32":
-        options["precision"] = s["precision"]
+    options["precision"] = s.get("precision", "fp32")
     alignment = None
     if guidance is not None:
         alignment = _alignment(hub.check_training_alignment(guidance["ref"], ds["ref"]))

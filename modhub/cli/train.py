@@ -104,11 +104,8 @@ def _render(versions: list[Any], as_json: bool) -> None:
 
 def _common(batch_size: int, hidden: int | None, conventions: ConventionsOpt, sets: list[str] | None,
             progress: bool | None, precision: PrecisionOpt) -> dict[str, Any]:
-    out = {"batch_size": batch_size, "hidden": hidden, "conventions": conventions.value,
-           "overrides": parse_sets(sets) or None, "progress": progress}
-    if precision is not PrecisionOpt.fp32:  # absent at the default: run folders of older versions still resume
-        out["precision"] = precision.value
-    return out
+    return {"batch_size": batch_size, "hidden": hidden, "conventions": conventions.value,
+            "overrides": parse_sets(sets) or None, "progress": progress, "precision": precision.value}
 
 
 @command(name="train-guidance")

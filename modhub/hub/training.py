@@ -38,6 +38,12 @@ if TYPE_CHECKING:
 RUNS_DIR = "runs"
 
 
+
+def _run_options(options: dict[str, Any]) -> dict[str, Any]:
+    """Options as they name a run folder. Options added after release are left out at their
+    defaults, so a run interrupted under an older modhub resumes in the same folder."""
+    return {k: v for k, v in options.items() if not (k == "precision" and v == "fp32")}
+
 class _HubCore(Protocol):
     """The part of :class:`modhub.hub.Hub` this mixin builds on."""
 
@@ -146,7 +152,8 @@ class TrainingHubMixin(_Base):
             pv, policy = self._load_kind(policy_ref, "diffusion", "the policy")
             parents["policy"] = pv
         run = {"entry": "guidance", "dataset": dv.sha256, "algo": algo, "steps": steps, "seed": seed,
-               "policy": parents["policy"].sha256 if policy is not None else None, "options": options}
+               "policy": parents["policy"].sha256 if policy is not None else None,
+               "options": _run_options(options)}
         run_dir = self._run_dir("guidance", name, run)
         out = train_guidance(dart, algo=algo, steps=steps, seed=seed, policy=policy, out_dir=run_dir, **options)
         (version,) = self._publish([out], {"guidance": name}, parents, alias)
@@ -202,7 +209,7 @@ class TrainingHubMixin(_Base):
             report = self._alignment(gv, guidance, dv, dart)
         run = {"entry": "diffusion", "dataset": dv.sha256, "algo": algo, "mode": mode, "steps": steps, "seed": seed,
                "guidance": parents["guidance"].sha256 if guidance is not None else None, "force": force,
-               "options": options}
+               "options": _run_options(options)}
         run_dir = self._run_dir("diffusion", name, run)
         outs = train_diffusion(dart, algo=algo, mode=mode, steps=steps, seed=seed, guidance=guidance,
                                alignment=report, force=force, out_dir=run_dir, **options)
