@@ -38,6 +38,22 @@ def canonical_digest(obj: Any) -> str:
     return hashlib.sha256(canonical_json(obj).encode()).hexdigest()
 
 
+def hash_file(path: str | Path, chunk: int = 1 << 20) -> tuple[str, int]:
+    """Streaming sha256 (hex) and size of a file: the one file hash every layer uses."""
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+            size += len(block)
+    return h.hexdigest(), size
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 (hex) of a file's bytes."""
+    return hash_file(path)[0]
+
+
 @functools.cache
 def code_version() -> str:
     """Package version plus git commit (and ``+dirty``) when run from a checkout.

@@ -123,6 +123,36 @@ def test_medium_and_medium_expert(shipped: dict[str, Path]) -> None:
     assert me.metadata["behaviour_policy"]["kind"] == "mixture"
 
 
+def test_an_expert_from_a_forked_run_records_both_runs(shipped: dict[str, Path], tmp_path: Path) -> None:
+    import shutil
+
+    from modhub.training.behaviour import fork_run
+
+    runs, assets, bench = tmp_path / "runs", tmp_path / "assets", tmp_path / "bench"
+    shutil.copytree(shipped["run"], runs / "run", ignore=shutil.ignore_patterns("LOCK"))
+    shutil.copytree(shipped["assets"], assets)
+    before = json.loads((assets / "hopper.json").read_text())
+    child = fork_run(runs / "run", runs / "run-auto", {"auto_alpha": True}, log=lambda s: None)
+    forked_at = child.progress.step
+    child.train(forked_at + 400)
+    child.close()
+    collect.ship("hopper", runs / "run-auto", levels=("expert",), assets_dir=assets, bench_dir=bench,
+                 expert_min=-math.inf, episodes=2, extra_runs=[runs / "run"], log=lambda s: None)
+    recipe = json.loads((assets / "hopper.json").read_text())
+    expert = recipe["policies"]["expert"]
+    assert expert["run"]["run"] == "run-auto" and expert["step"] > forked_at
+    assert expert["run"]["train"]["parent"]["run"] == "run" and expert["run"]["train"]["auto_alpha"]
+    cmd = expert["run"]["command"]
+    assert f"--steps {forked_at}  &&" in cmd and "--set auto_alpha=true" in cmd and "--levels expert" in cmd
+    # the medium policy, the medium-replay buffer and the top level still describe the run they came from
+    assert recipe["policies"]["medium"] == before["policies"]["medium"]
+    assert recipe["command"] == before["command"] and recipe["train"] == before["train"]
+    assert recipe["medium_replay"] == before["medium_replay"] and recipe["other_runs"] == ["run"]
+    ds = collect.make_dataset("hopper-expert", size=200, assets_dir=assets)
+    assert ds.metadata["behaviour_policy"]["train_run"] == "run-auto"
+    assert (bench / "run-auto.csv").exists() and (bench / "run.csv").exists()
+
+
 def test_tampered_assets_are_refused(shipped: dict[str, Path], tmp_path: Path) -> None:
     import shutil
 

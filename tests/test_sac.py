@@ -275,3 +275,50 @@ def test_resume_forgets_what_a_killed_process_wrote_past_the_checkpoint(tmp_path
     snaps = sorted(int(p.stem.removeprefix("actor-step")) for p in (tmp_path / "r" / "snapshots").iterdir())
     assert snaps == [200]  # 400 and 600 were products of steps this run has not taken
     assert (tmp_path / "r" / "curve.csv").read_text().count("\n") == 1 + len(again.progress.evals) == 2
+
+
+@pytest.mark.gym
+def test_fork_continues_the_parent_with_new_hyperparameters(tmp_path: Path) -> None:
+    from modhub.training.behaviour import BehaviourRun, fork_run, main, parse_changes
+
+    quiet = dict(log=lambda s: None)
+    parent = BehaviourRun.open(tmp_path / "p", _small_run_config(), **quiet)
+    parent.train(300)
+    at, parent_sac = parent.progress.step, parent.sac.state_tensors()[0]
+    parent.close()
+
+    with pytest.raises(ConfigError, match="cannot change"):
+        fork_run(tmp_path / "p", tmp_path / "bad", {"seed": 9})
+    with pytest.raises(ConfigError, match="changes nothing"):
+        fork_run(tmp_path / "p", tmp_path / "bad", {"alpha": 0.2})
+    with pytest.raises(ConfigError, match="unknown"):
+        fork_run(tmp_path / "p", tmp_path / "bad", {"alfa": 0.1})
+    with pytest.raises(ConfigError, match="FIELD=JSON"):
+        parse_changes(["auto_alpha"])
+    assert not (tmp_path / "bad" / "config.json").exists()
+
+    child = fork_run(tmp_path / "p", tmp_path / "c", parse_changes(["auto_alpha=true", "actor_lr=3e-4"]), **quiet)
+    cfg = child.config
+    assert cfg.auto_alpha and cfg.actor_lr == 3e-4 and cfg.parent is not None
+    assert cfg.parent.step == at and cfg.parent.run == "p" and cfg.parent.config == _small_run_config()
+    # the parent's learner, buffer and counters carried over; the child's own hyperparameters apply
+    child_sac = child.sac.state_tensors()[0]
+    assert all(torch.equal(parent_sac[k], child_sac[k]) for k in parent_sac)
+    assert child.progress.step == at and child.buffer.size == at and child.progress.evals == []
+    assert child.sac.alpha_opt is not None and child.sac.actor_opt.param_groups[0]["lr"] == 3e-4
+    assert math.isclose(child.sac.alpha, 0.2, rel_tol=1e-6)
+    with pytest.raises(ConfigError, match="already holds a run"):
+        fork_run(tmp_path / "p", tmp_path / "c", {"auto_alpha": True})
+    child.train(500)
+    assert child.sac.alpha < 0.2  # α is learned now (entropy is above the -act_dim target)
+    snaps = sorted(int(p.stem.removeprefix("actor-step")) for p in (tmp_path / "c" / "snapshots").iterdir())
+    assert snaps == [400] and [int(e["step"]) for e in child.progress.evals] == [400]
+    child.close()
+    # the child resumes from its own checkpoints, and a fork trained in two calls equals one trained straight
+    assert main(["train", "--run-dir", str(tmp_path / "c"), "--steps", "700"]) == 0
+    straight = fork_run(tmp_path / "p", tmp_path / "c2", {"auto_alpha": True, "actor_lr": 3e-4}, **quiet)
+    straight.train(700)
+    resumed = BehaviourRun.open(tmp_path / "c", **quiet)
+    assert resumed.progress.step == straight.progress.step and resumed.progress.evals == straight.progress.evals
+    ta, tb = straight.sac.state_tensors()[0], resumed.sac.state_tensors()[0]
+    assert all(torch.equal(ta[k], tb[k]) for k in ta)

@@ -16,9 +16,9 @@ import torch
 
 from modhub.artifacts import Artifact, read_artifact
 from modhub.artifacts.codecs import dataset_to_artifact, decode_modules, normstats_from_artifact, sketch_from_artifact
-from modhub.artifacts.safefile import hash_file
 from modhub.compose.checks import QStats, Status
 from modhub.compose.policy import check_pair, compose, q_on_sketch
+from modhub.config import hash_file
 from modhub.data.dataset import OfflineDataset
 from modhub.data.synthetic import toy_dataset
 from modhub.errors import ConfigError, IncompatibleComposition

@@ -301,8 +301,16 @@ class SAC:
                 json_state[name]["state_keys"][str(idx)] = keys  # type: ignore[index]
         return tensors, json_state
 
-    def load_state_tensors(self, tensors: Mapping[str, torch.Tensor], json_state: Mapping[str, object]) -> None:
-        """Inverse of :meth:`state_tensors`; raises :class:`ArtifactCorrupt` on any mismatch."""
+    def load_state_tensors(self, tensors: Mapping[str, torch.Tensor], json_state: Mapping[str, object], *,
+                           with_this_config: bool = False) -> None:
+        """Inverse of :meth:`state_tensors`; raises :class:`ArtifactCorrupt` on any mismatch.
+
+        ``with_this_config`` loads a learner saved under other hyperparameters (a forked run) and
+        goes on with this object's: learning rates are set from this config (an optimiser's saved
+        state carries its own), an optimiser the saved learner did not have (``alpha_opt`` when α
+        becomes learned) starts fresh, and α starts at the saved value only when it was and stays
+        learned, otherwise at this config's ``alpha``. Networks, targets and Adam moments carry over.
+        """
         try:
             for prefix, module in (
                 ("actor", self.actor), ("critic", self.critic), ("critic_target", self.critic_target)
@@ -310,9 +318,17 @@ class SAC:
                 # "critic_target.x" does not start with "critic.", so the prefixes never overlap.
                 sd = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
                 module.load_state_dict(sd, strict=True)
+            keep_alpha = not with_this_config or (self.config.auto_alpha and "alpha_opt" in json_state)
             with torch.no_grad():
-                self.log_alpha.copy_(tensors["log_alpha"].reshape(()))
+                if keep_alpha:
+                    self.log_alpha.copy_(tensors["log_alpha"].reshape(()))
+                else:
+                    self.log_alpha.fill_(math.log(self.config.alpha))
+            lrs = {"actor_opt": self.config.actor_lr, "critic_opt": self.config.critic_lr,
+                   "alpha_opt": self.config.alpha_lr}
             for name, opt in self._optimisers().items():
+                if with_this_config and name not in json_state:
+                    continue
                 info = json_state[name]
                 assert isinstance(info, Mapping)
                 state = {
@@ -320,5 +336,8 @@ class SAC:
                     for idx, keys in info["state_keys"].items()
                 }
                 opt.load_state_dict({"state": state, "param_groups": info["param_groups"]})
+                if with_this_config:
+                    for group in opt.param_groups:
+                        group["lr"] = lrs[name]
         except (KeyError, RuntimeError, ValueError) as exc:
             raise ArtifactCorrupt(f"SAC checkpoint does not match this SAC config: {exc!r}") from exc

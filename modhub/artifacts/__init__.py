@@ -23,7 +23,8 @@ from modhub.artifacts.io import (
     write_artifact_stream,
 )
 from modhub.artifacts.manifest import FORMAT_VERSION, KINDS, Architecture, Kind, Manifest, load_manifest
-from modhub.artifacts.safefile import TensorInfo, hash_file
+from modhub.artifacts.safefile import TensorInfo
+from modhub.config import hash_file
 
 __all__ = [
     "FORMAT_VERSION",

@@ -28,13 +28,13 @@ from modhub.artifacts.safefile import (
     TensorInfo,
     decode_numpy,
     decode_torch,
-    hash_file,
     parse_header,
     read_file_bytes,
     read_header_hashed,
     read_stream_header_hashed,
     write_stream,
 )
+from modhub.config import hash_file
 from modhub.errors import ArtifactCorrupt, ManifestError
 
 META_FORMAT = "modhub.format"

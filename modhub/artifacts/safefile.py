@@ -170,17 +170,6 @@ def _tensor_info(name: str, entry: Any, source: str) -> TensorInfo:
 # --------------------------------------------------------------------------------------- reading
 
 
-def hash_file(path: Path) -> tuple[str, int]:
-    """Streaming sha256 and size of a file."""
-    h = hashlib.sha256()
-    size = 0
-    with open(path, "rb") as f:
-        while chunk := f.read(CHUNK):
-            h.update(chunk)
-            size += len(chunk)
-    return h.hexdigest(), size
-
-
 def read_header_hashed(path: Path, source: str | None = None) -> tuple[Header, str, int]:
     """Parse the header and hash the whole file in one streaming pass (tensors never loaded)."""
     src = source or str(path)

@@ -35,7 +35,6 @@ truncations``; nothing is dropped.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 import zipfile
@@ -46,6 +45,7 @@ from typing import Any, Literal
 import h5py
 import numpy as np
 
+from modhub.config import file_sha256
 from modhub.data.dataset import OfflineDataset, check_finite
 from modhub.errors import DatasetFormatError, NotFound
 
@@ -59,14 +59,6 @@ _SMALL_META = 64  # metadata arrays up to this many elements are kept as JSON li
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _require_file(path: str | Path) -> Path:
     p = Path(path).expanduser()
     if not p.exists():
@@ -259,7 +251,7 @@ def load_d4rl_hdf5(path: str | Path, *, env_id: str | None = None, mode: ImportM
     """
     p = _require_file(path)
     flat = _read_hdf5_flat(p)
-    source = {"format": "d4rl-hdf5", "file": p.name, "sha256": _file_sha256(p)}
+    source = {"format": "d4rl-hdf5", "file": p.name, "sha256": file_sha256(p)}
     return _from_flat(flat, source=source, env_id=env_id or _default_env_id(p), mode=mode,
                       max_episode_steps=max_episode_steps)
 
@@ -289,7 +281,7 @@ def load_npz(path: str | Path, *, env_id: str | None = None, mode: ImportMode = 
                         from exc
     except (OSError, zipfile.BadZipFile) as exc:
         raise DatasetFormatError(f"{p}: unreadable npz archive ({exc})") from exc
-    source = {"format": "npz", "file": p.name, "sha256": _file_sha256(p)}
+    source = {"format": "npz", "file": p.name, "sha256": file_sha256(p)}
     return _from_flat(flat, source=source, env_id=env_id or _default_env_id(p), mode=mode,
                       max_episode_steps=max_episode_steps)
 
@@ -394,7 +386,7 @@ def load_minari(path: str | Path, *, env_id: str | None = None) -> OfflineDatase
         raise DatasetFormatError(f"episodes disagree on dimensions: observations {sorted(obs_dims)}, "
                                  f"actions {sorted(act_dims)}")
     trunc = np.concatenate(parts["trunc"])
-    source: dict[str, Any] = {"format": "minari-hdf5", "file": h5_path.name, "sha256": _file_sha256(h5_path),
+    source: dict[str, Any] = {"format": "minari-hdf5", "file": h5_path.name, "sha256": file_sha256(h5_path),
                               "episodes": len(numbered), "rows": total_steps, "episodes_cut": episodes_cut}
     source["metadata"] = {k: _jsonable(meta[k]) for k in _MINARI_META_KEYS if k in meta}
     return OfflineDataset(

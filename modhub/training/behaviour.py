@@ -23,6 +23,9 @@ Command line (one core, one process)::
 
     OMP_NUM_THREADS=1 python -m modhub.training.behaviour suite            # resume whatever is unfinished
     OMP_NUM_THREADS=1 python -m modhub.training.behaviour train --env Hopper-v5 --seed 0 --steps 300000
+    # continue a run's latest checkpoint with learned α, in a run of its own (see fork_run)
+    python -m modhub.training.behaviour fork RUNS/W-seed0 RUNS/W-seed0-autoalpha --set auto_alpha=true
+    OMP_NUM_THREADS=1 python -m modhub.training.behaviour train --run-dir RUNS/W-seed0-autoalpha --steps 1000000
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ from pydantic import Field
 from safetensors.torch import load_file, save_file
 
 from modhub.algos.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor
-from modhub.config import FrozenConfig, code_version, set_threads
+from modhub.config import FrozenConfig, code_version, file_sha256, set_threads
 from modhub.errors import ArtifactCorrupt, ConfigError, MissingDependency, NotFound
 from modhub.eval.envs import make_env
 
@@ -55,8 +58,24 @@ CHECKPOINT_FORMAT = "modhub.behaviour.checkpoint/1"
 DEFAULT_RUNS_ROOT = Path.home() / ".cache" / "modhub" / "behaviour-runs"
 
 
+class ParentRun(FrozenConfig):
+    """The checkpoint a forked run started from (see :func:`fork_run`): enough to find and verify it."""
+
+    run: str  # the parent run's directory name
+    checkpoint: str  # its checkpoint folder, e.g. "step000480000"
+    step: int = Field(ge=0)
+    episode: int = Field(ge=0)
+    state_sha256: str  # of the checkpoint's state.json
+    learner_sha256: str  # of its learner.safetensors
+    config: BehaviourConfig
+
+
 class BehaviourConfig(FrozenConfig):
-    """One online SAC run. The step budget is not part of it: a run can always be extended."""
+    """One online SAC run. The step budget is not part of it: a run can always be extended.
+
+    ``parent`` is set on a forked run: it continues another run's checkpoint (networks, replay
+    buffer, counters, random streams) with some learner hyperparameters changed.
+    """
 
     env_id: str
     seed: int = Field(ge=0)
@@ -78,12 +97,19 @@ class BehaviourConfig(FrozenConfig):
     checkpoint_every: int = Field(50_000, ge=1)
     checkpoint_seconds: float = Field(480.0, gt=0)
     keep_checkpoints: int = Field(2, ge=1)
+    parent: ParentRun | None = None
 
     def sac_config(self, actor: ActorConfig) -> SACConfig:
         return SACConfig(
             actor=actor, critic_hidden=self.hidden, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
             gamma=self.gamma, tau=self.tau, batch_size=self.batch_size, alpha=self.alpha, auto_alpha=self.auto_alpha,
         )
+
+
+ParentRun.model_rebuild()
+
+#: what a fork may not change: the environment, the random streams, the shapes of networks and buffer
+FORK_FIXED = frozenset({"env_id", "seed", "hidden", "buffer_capacity", "start_steps", "parent"})
 
 
 def derived_seed(*parts: int) -> int:
@@ -332,7 +358,7 @@ class BehaviourRun:
     # -- logging
 
     def log(self, msg: str) -> None:
-        line = f"[{self.config.env_id} seed{self.config.seed}] {msg}"
+        line = f"[{self.run_dir.name}] {msg}"  # the folder names the run (a fork shares env and seed)
         if self._log_sink is not None:
             self._log_sink(line)
         else:
@@ -499,28 +525,33 @@ class BehaviourRun:
         self.log(f"checkpoint {final.name} ({_dir_mb(final):.1f} MB, {time.monotonic() - t0:.1f}s)")
         return final
 
-    def _restore(self, ckpt: Path) -> None:
+    def _restore(self, ckpt: Path, *, fork: bool = False) -> None:
+        """Load ``ckpt``: one of this run's own checkpoints, or (``fork``) the parent's it starts from."""
         state = json.loads((ckpt / "state.json").read_text())
         if state.get("format") != CHECKPOINT_FORMAT:
             raise ArtifactCorrupt(f"{ckpt}: unknown checkpoint format {state.get('format')!r}")
-        if BehaviourConfig.model_validate(state["config"]) != self.config:
+        expected = self.config.parent.config if fork and self.config.parent is not None else self.config
+        if BehaviourConfig.model_validate(state["config"]) != expected:
             raise ArtifactCorrupt(f"{ckpt}: checkpoint config differs from {self.run_dir / 'config.json'}")
         tensors = load_file(str(ckpt / "learner.safetensors"))
         self.gen.set_state(tensors.pop("torch_generator"))
-        self.sac.load_state_tensors(tensors, state["sac"])
+        self.sac.load_state_tensors(tensors, state["sac"], with_this_config=fork)
         self.buffer = ReplayBuffer.load(ckpt / "replay.npz", self.config.buffer_capacity)
         self.rng.bit_generator.state = state["numpy_rng"]
         p = self.progress
         p.step, p.episode = int(state["step"]), int(state["episode"])
-        p.episodes, p.evals, p.last_stats = state["episodes"], state["evals"], state["last_stats"]
-        self.timing = _Timing(**state["timing"])
+        # a fork's curve holds its own evaluations only: the parent's curve is the parent's (and its
+        # snapshots are not in this run's folder, so ``collect.ship`` could not choose them)
+        p.episodes, p.evals, p.last_stats = state["episodes"], [] if fork else state["evals"], state["last_stats"]
+        self.timing = _Timing(**state["timing"])  # a fork's totals include what its parent spent
         now = library_versions()
         for pkg in ("torch", "numpy", "gymnasium", "mujoco"):
             if state["versions"].get(pkg) != now[pkg]:
                 self.log(f"warning: checkpoint made with {pkg} {state['versions'].get(pkg)}, now {now[pkg]}: "
                          "the resumed run will not match an uninterrupted one bit-for-bit")
         self._forget_after(p.step)
-        self.log(f"resumed from {ckpt.name} (step {p.step}, episode {p.episode})")
+        self.log(f"{'forked from ' + str(ckpt) if fork else 'resumed from ' + ckpt.name} "
+                 f"(step {p.step}, episode {p.episode})")
 
     def _forget_after(self, step: int) -> None:
         """Drop what a killed process wrote past the checkpoint (snapshots, curve rows).
@@ -533,6 +564,90 @@ class BehaviourRun:
             if int(snap.stem.removeprefix("actor-step")) > step:
                 snap.unlink()
         self._write_curve()
+
+
+def fork_run(parent_dir: str | Path, child_dir: str | Path, changes: Mapping[str, Any], *,
+             log: Callable[[str], None] | None = None) -> BehaviourRun:
+    """A new run in ``child_dir`` that continues ``parent_dir``'s latest checkpoint with ``changes``.
+
+    Why: SAC's fixed-α recipe (lr 1e-3, α 0.2) gets to D4RL's medium levels fast but plateaus below
+    the expert level on Walker2d; learning α from there is a cheaper way to the expert level than a
+    fresh run. Networks, Adam moments, replay buffer, counters and random streams carry over, so the
+    fork is the parent's run up to its checkpoint and a different run after it; ``changes`` may touch
+    learner and bookkeeping fields, never :data:`FORK_FIXED`. The child's config records the parent
+    (run, checkpoint, sha256 of its state and learner files, config), and its first checkpoint is
+    written at once, so resuming the child never reads the parent again.
+    """
+    parent_dir, child_dir = Path(parent_dir), Path(child_dir)
+    if (child_dir / "config.json").exists():
+        raise ConfigError(f"{child_dir} already holds a run; resume it instead of forking into it")
+    bad = sorted(set(changes) & FORK_FIXED)
+    if bad:
+        raise ConfigError(f"a fork cannot change {bad}: they fix the environment, random streams and shapes")
+    unknown = sorted(set(changes) - set(BehaviourConfig.model_fields))
+    if unknown:
+        raise ConfigError(f"unknown behaviour config fields {unknown}")
+    cfg_path = parent_dir / "config.json"
+    if not cfg_path.exists():
+        raise NotFound(f"{parent_dir} holds no behaviour run (no config.json)")
+    parent_cfg = BehaviourConfig.model_validate_json(cfg_path.read_text())
+    ckpt = latest_checkpoint(parent_dir)
+    if ckpt is None:
+        raise NotFound(f"{parent_dir} has no checkpoint to fork from")
+    state = json.loads((ckpt / "state.json").read_text())
+    ref = ParentRun(run=parent_dir.name, checkpoint=ckpt.name, step=int(state["step"]), episode=int(state["episode"]),
+                    state_sha256=file_sha256(ckpt / "state.json"),
+                    learner_sha256=file_sha256(ckpt / "learner.safetensors"), config=parent_cfg)
+    config = BehaviourConfig.model_validate(parent_cfg.model_dump() | dict(changes) | {"parent": ref})
+    if config.model_copy(update={"parent": None}) == parent_cfg:
+        raise ConfigError("the fork changes nothing; resume the parent instead")
+    child_dir.mkdir(parents=True, exist_ok=True)
+    lock = _lock_run_dir(child_dir)
+    try:
+        run = BehaviourRun(child_dir, config, log=log)
+        run._restore(ckpt, fork=True)
+        if (file_sha256(ckpt / "state.json"), file_sha256(ckpt / "learner.safetensors")) != (
+                ref.state_sha256, ref.learner_sha256):
+            raise ConfigError(f"{ckpt} changed while it was read (is the parent still training?); fork again")
+        (child_dir / "sac_config.json").write_text(json.dumps(run.sac_config.model_dump(mode="json"), indent=2))
+        run.checkpoint()
+        (child_dir / "config.json").write_text(config.model_dump_json(indent=2))  # last: marks a complete fork
+    except BaseException:
+        lock.close()
+        raise
+    run._lock = lock
+    return run
+
+
+def parse_changes(items: Sequence[str]) -> dict[str, Any]:
+    """``["auto_alpha=true", "actor_lr=3e-4"]`` -> ``{"auto_alpha": True, "actor_lr": 0.0003}`` (values are JSON)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"expected FIELD=JSON, got {item!r}")
+        try:
+            out[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{item!r}: the value is not JSON ({exc.msg}); quote strings as JSON") from exc
+    return out
+
+
+def train_to(run: BehaviourRun, steps: int, *, stop_sampled: float | None = None, chunk: int = 10_000) -> bool:
+    """Train ``run`` to ``steps``, or until an evaluation's sampled return reaches ``stop_sampled``.
+
+    Chunked training is the same run as one call: ``train(until)`` stops at episode boundaries and
+    resumes from in-memory state (tests/test_sac.py checks the equality). Returns whether the target
+    was reached.
+    """
+    def reached() -> bool:
+        return stop_sampled is not None and any(e["sampled_mean"] >= stop_sampled for e in run.progress.evals)
+
+    while run.progress.step < steps and not reached():
+        run.train(min(steps, run.progress.step + chunk) if stop_sampled is not None else steps)
+    if reached():
+        run.log(f"reached sampled return {stop_sampled} at step {run.progress.step}; stopping")
+    return reached()
 
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
@@ -616,12 +731,6 @@ class SuitePlan:
     stop_sampled: float | None = None
     chunk: int = 10_000  # with ``stop_sampled``, how often (env steps) the curve is looked at
 
-    def reached(self, run: BehaviourRun) -> bool:
-        """Whether the run has an evaluation at or above ``stop_sampled``."""
-        if self.stop_sampled is None:
-            return False
-        return any(e["sampled_mean"] >= self.stop_sampled for e in run.progress.evals)
-
     def config(self, seed: int) -> BehaviourConfig:
         return BehaviourConfig(env_id=self.env_id, seed=seed, **dict(self.overrides))
 
@@ -629,7 +738,8 @@ class SuitePlan:
 SUITE: tuple[SuitePlan, ...] = (
     SuitePlan("Hopper-v5", 300_000, (0, 1, 2), stall_step=120_000, stall_return=1000.0),
     SuitePlan("HalfCheetah-v5", 600_000, (0, 1), stop_sampled=10_100.0),  # first reached at 285k (10245)
-    SuitePlan("Walker2d-v5", 600_000, (0, 1), stall_step=300_000, stall_return=2500.0, stop_sampled=4_600.0),
+    # seed 0 sat at 3400-3650 sampled from 355k to 480k: the budget was raised from 600k to 1.2M
+    SuitePlan("Walker2d-v5", 1_200_000, (0, 1), stall_step=300_000, stall_return=2500.0, stop_sampled=4_600.0),
 )
 
 
@@ -673,12 +783,7 @@ def run_suite(root: Path = DEFAULT_RUNS_ROOT, plans: Sequence[SuitePlan] = SUITE
                     f"best deterministic eval {best:.1f} < {plan.stall_return} by step {plan.stall_step}\n")
                 run.log(f"seed {seed} stalled (best {best:.1f} < {plan.stall_return}); trying the next seed")
                 continue
-            # chunked training is the same run as one call: train(until) stops at episode boundaries
-            # and resumes from in-memory state (tests/test_sac.py checks the equality)
-            while run.progress.step < plan.steps and not plan.reached(run):
-                run.train(min(plan.steps, run.progress.step + plan.chunk) if plan.stop_sampled else plan.steps)
-            if plan.reached(run):
-                run.log(f"reached sampled return {plan.stop_sampled} at step {run.progress.step}; stopping")
+            train_to(run, plan.steps, stop_sampled=plan.stop_sampled, chunk=plan.chunk)
             (rd / "DONE").write_text(f"{run.progress.step}\n")
             run.close()
             break
@@ -692,10 +797,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_suite.add_argument("--env", action="append", default=None,
                          help="only this environment (repeatable); run one suite per core with different --env")
     p_train = sub.add_parser("train", help="train (or resume) one run")
-    p_train.add_argument("--env", required=True)
+    p_train.add_argument("--env", help="start or resume ROOT/ENV-seedSEED (or give --run-dir)")
     p_train.add_argument("--seed", type=int, default=0)
+    p_train.add_argument("--run-dir", type=Path, help="resume this run (e.g. a fork) instead of --env/--seed")
     p_train.add_argument("--steps", type=int, required=True)
+    p_train.add_argument("--stop-sampled", type=float, default=None,
+                         help="stop once an evaluation's sampled-action return reaches this")
     p_train.add_argument("--root", type=Path, default=DEFAULT_RUNS_ROOT)
+    p_fork = sub.add_parser("fork", help="continue a run's latest checkpoint in a new run with other hyperparameters")
+    p_fork.add_argument("parent", type=Path)
+    p_fork.add_argument("child", type=Path)
+    p_fork.add_argument("--set", dest="changes", action="append", required=True, metavar="FIELD=JSON",
+                        help='a changed config field, value as JSON (e.g. auto_alpha=true, actor_lr=3e-4); repeatable')
     p_plot = sub.add_parser("plot", help="write a return-curve PNG and CSV for runs")
     p_plot.add_argument("run_dirs", nargs="+", type=Path)
     p_plot.add_argument("--out", type=Path, required=True, help="PNG path; the CSVs are copied beside it")
@@ -704,10 +817,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.cmd == "suite":
         run_suite(args.root, envs=args.env)
     elif args.cmd == "train":
-        run = BehaviourRun.open(run_dir_for(args.root, args.env, args.seed),
-                                BehaviourConfig(env_id=args.env, seed=args.seed))
-        run.train(args.steps)
+        if (args.env is None) == (args.run_dir is None):
+            parser.error("train needs exactly one of --env and --run-dir")
+        if args.run_dir is not None:
+            run = BehaviourRun.open(args.run_dir)
+        else:
+            run = BehaviourRun.open(run_dir_for(args.root, args.env, args.seed),
+                                    BehaviourConfig(env_id=args.env, seed=args.seed))
+        train_to(run, args.steps, stop_sampled=args.stop_sampled)
         run.close()
+    elif args.cmd == "fork":
+        fork_run(args.parent, args.child, parse_changes(args.changes)).close()
     else:
         runs = {d.name: d for d in args.run_dirs}
         plot_curve(runs, args.out, title=", ".join(runs))

@@ -48,7 +48,7 @@ from torch import Tensor, nn
 from torch.optim import Optimizer
 from torch.optim.lr_scheduler import LRScheduler
 
-from modhub.config import code_version
+from modhub.config import code_version, hash_file
 from modhub.errors import ArtifactCorrupt, ConfigError, NotFound, UnsafeFormat
 from modhub.nn.ema import EMA
 
@@ -218,14 +218,6 @@ def _check_name(kind: str, name: str) -> None:
         raise ConfigError(f"{kind} name {name!r} must match [A-Za-z0-9_.-]+ (it becomes a checkpoint key)")
 
 
-def _hash_file(path: Path) -> tuple[str, int]:
-    h = hashlib.sha256()
-    size = 0
-    with open(path, "rb") as fh:
-        while chunk := fh.read(1 << 20):
-            h.update(chunk)
-            size += len(chunk)
-    return h.hexdigest(), size
 
 
 def _refuse_non_safetensors(data: bytes, where: Path) -> None:
@@ -329,7 +321,7 @@ def save_checkpoint(
         st_save_file(enc.tensors, tmp / TENSORS_FILE, metadata={"modhub.checkpoint": str(SCHEMA_VERSION)})
         with open(tmp / TENSORS_FILE, "rb+") as fh:
             os.fsync(fh.fileno())
-        blob_sha, blob_size = _hash_file(tmp / TENSORS_FILE)
+        blob_sha, blob_size = hash_file(tmp / TENSORS_FILE)
         _write_synced(tmp / STATE_FILE, state_bytes)
         index = {
             "schema_version": SCHEMA_VERSION,

@@ -31,7 +31,6 @@ measured), and MuJoCo amplifies any difference over an episode. The statistics d
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import shutil
 import sys
@@ -44,6 +43,7 @@ import numpy as np
 import torch
 
 from modhub.algos.sac import TanhGaussianActor, load_actor, read_actor_metadata
+from modhub.config import file_sha256
 from modhub.data.dataset import OfflineDataset, concat
 from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, NotFound
 from modhub.eval.envs import EnvSpec, env_spec, make_env
@@ -93,14 +93,6 @@ def level_seed_base(seed: int, level: str) -> int:
     if seed < 0:
         raise ConfigError(f"seed must be >= 0, got {seed}")
     return derived_seed(seed, _LEVEL_STREAM[level])
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ---- policies ------------------------------------------------------------------------------------
@@ -171,7 +163,8 @@ def behaviour_actor(family: str, level: str, assets_dir: Path | None = None) -> 
 def _policy_identity(family: str, level: str, entry: dict[str, Any], recipe: dict[str, Any]) -> dict[str, Any]:
     return {
         "kind": "sac-actor", "name": f"{family}-{level}-behaviour", "file": entry["file"], "sha256": entry["sha256"],
-        "train_env_id": recipe["env_id"], "train_seed": recipe["train"]["seed"], "train_step": entry["step"],
+        "train_env_id": recipe["env_id"], "train_seed": entry.get("run", recipe)["train"]["seed"],
+        "train_run": entry.get("run", {}).get("run"), "train_step": entry["step"],
         "actions": "sampled", "measured_returns": entry.get("returns"),
     }
 
@@ -502,20 +495,18 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
         recipe = load_recipe(family, assets)
     except NotFound:
         recipe = {"policies": {}}
+    made = _run_provenance(family, run_dir, cfg, state, levels)
     recipe |= {
         "format": RECIPE_FORMAT, "env_id": cfg.env_id,
-        "command": (f"python -m modhub.training.behaviour train --env {cfg.env_id} --seed {cfg.seed} "
-                    f"--steps {state['step']}  &&  python -m modhub.training.collect ship {family} {run_dir}"),
-        "train": cfg.model_dump(mode="json") | {"steps_trained": state["step"], "episodes": state["episode"],
-                                               "updates": state["timing"]["updates"],
-                                               "wall_s": state["timing"]["wall_s"]},
-        "sac": json.loads((run_dir / "sac_config.json").read_text()),
-        "versions": state["versions"],
         "selection": {"medium_band_sampled": list(medium_band or MEDIUM_BANDS[family]),
                       "expert_min_sampled": expert_min if expert_min is not None else EXPERT_MIN[family],
                       "episodes_measured": episodes},
-        "other_runs": [str(Path(r).name) for r in extra_runs],
+        "other_runs": sorted(set(recipe.get("other_runs", [])) | {str(Path(r).name) for r in extra_runs}),
     }
+    if "medium" in levels or "train" not in recipe:
+        # the top level describes the run of the medium policy and the medium-replay buffer;
+        # each policy entry also names its own run (an expert may come from a longer or forked one)
+        recipe |= made
     for level in levels:
         if level == "medium":
             path, m = choose_medium(run_dir, medium_band or MEDIUM_BANDS[family], episodes=episodes, log=log)
@@ -528,7 +519,7 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
         _save_if_changed(load_actor(path), dest, {"env_id": cfg.env_id, "seed": str(cfg.seed), "step": str(m.step),
                                                   "level": level, "family": family})
         recipe["policies"][level] = {"file": dest.name, "sha256": file_sha256(dest), "step": m.step,
-                                     "returns": m.as_json()}
+                                     "returns": m.as_json(), "run": made}
         log(f"shipped {dest.name} (step {m.step}, sampled {m.sampled_mean:.1f})")
         if level == "medium":
             ds, lengths = buffer_dataset(run_dir, m.step)
@@ -549,6 +540,32 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
     for name, rd in runs.items():
         shutil.copyfile(rd / "curve.csv", bench / f"{name}.csv")
     return recipe
+
+
+def _run_provenance(family: str, run_dir: Path, cfg: BehaviourConfig, state: dict[str, Any],
+                    levels: Sequence[str]) -> dict[str, Any]:
+    """How the run in ``run_dir`` was made: the commands that remake it, its config, cost and library versions."""
+    behaviour = "python -m modhub.training.behaviour"
+    if cfg.parent is None:
+        steps = [f"{behaviour} train --env {cfg.env_id} --seed {cfg.seed} --steps {state['step']}"]
+    else:
+        parent_dir = run_dir.parent / cfg.parent.run
+        changed = {k: v for k, v in cfg.model_dump(mode="json", exclude={"parent"}).items()
+                   if v != cfg.parent.config.model_dump(mode="json")[k]}
+        steps = [f"{behaviour} train --env {cfg.env_id} --seed {cfg.seed} --steps {cfg.parent.step}",
+                 f"{behaviour} fork {parent_dir} {run_dir} "
+                 + " ".join(f"--set {k}={json.dumps(v)}" for k, v in sorted(changed.items())),
+                 f"{behaviour} train --run-dir {run_dir} --steps {state['step']}"]
+    steps.append(f"python -m modhub.training.collect ship {family} {run_dir} --levels {','.join(levels)}")
+    return {
+        "run": run_dir.name,
+        "command": "  &&  ".join(steps),
+        "train": cfg.model_dump(mode="json") | {"steps_trained": state["step"], "episodes": state["episode"],
+                                               "updates": state["timing"]["updates"],
+                                               "wall_s": state["timing"]["wall_s"]},
+        "sac": json.loads((run_dir / "sac_config.json").read_text()),
+        "versions": state["versions"],
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
