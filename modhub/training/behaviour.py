@@ -570,11 +570,12 @@ def fork_run(parent_dir: str | Path, child_dir: str | Path, changes: Mapping[str
              log: Callable[[str], None] | None = None) -> BehaviourRun:
     """A new run in ``child_dir`` that continues ``parent_dir``'s latest checkpoint with ``changes``.
 
-    Why: SAC's fixed-α recipe (lr 1e-3, α 0.2) gets to D4RL's medium levels fast but plateaus below
-    the expert level on Walker2d; learning α from there is a cheaper way to the expert level than a
-    fresh run. Networks, Adam moments, replay buffer, counters and random streams carry over, so the
-    fork is the parent's run up to its checkpoint and a different run after it; ``changes`` may touch
-    learner and bookkeeping fields, never :data:`FORK_FIXED`. The child's config records the parent
+    Why: SAC's fixed-α recipe (lr 1e-3, α 0.2) gets to D4RL's medium levels fast, but its Walker2d
+    seed 0 sat at 3400-3700 sampled return from 355k to 480k steps; a fork tries other learner
+    settings from there (learned α, a lower lr) without paying for those steps again. Networks, Adam
+    moments, replay buffer, counters and random streams carry over, so the fork is the parent's run
+    up to its checkpoint and a different run after it; ``changes`` may touch learner and
+    bookkeeping fields, never :data:`FORK_FIXED`. The child's config records the parent
     (run, checkpoint, sha256 of its state and learner files, config), and its first checkpoint is
     written at once, so resuming the child never reads the parent again.
     """
