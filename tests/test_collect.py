@@ -134,23 +134,35 @@ def test_an_expert_from_a_forked_run_records_both_runs(shipped: dict[str, Path],
     before = json.loads((assets / "hopper.json").read_text())
     child = fork_run(runs / "run", runs / "run-auto", {"auto_alpha": True}, log=lambda s: None)
     forked_at = child.progress.step
-    child.train(forked_at + 400)
+    child.train(forked_at + 200)
     child.close()
-    collect.ship("hopper", runs / "run-auto", levels=("expert",), assets_dir=assets, bench_dir=bench,
+    grandchild = fork_run(runs / "run-auto", runs / "run-lr", {"actor_lr": 3e-4}, log=lambda s: None)
+    forked_again = grandchild.progress.step
+    grandchild.train(forked_again + 200)
+    grandchild.close()
+    collect.ship("hopper", runs / "run-lr", levels=("expert",), assets_dir=assets, bench_dir=bench,
                  expert_min=-math.inf, episodes=2, extra_runs=[runs / "run"], log=lambda s: None)
     recipe = json.loads((assets / "hopper.json").read_text())
     expert = recipe["policies"]["expert"]
-    assert expert["run"]["run"] == "run-auto" and expert["step"] > forked_at
-    assert expert["run"]["train"]["parent"]["run"] == "run" and expert["run"]["train"]["auto_alpha"]
-    cmd = expert["run"]["command"]
-    assert f"--steps {forked_at}  &&" in cmd and "--set auto_alpha=true" in cmd and "--levels expert" in cmd
+    assert expert["run"]["run"] == "run-lr" and expert["step"] > forked_again
+    train = expert["run"]["train"]
+    assert train["parent"]["run"] == "run-auto" and train["auto_alpha"] and train["actor_lr"] == 3e-4
+    assert train["parent"]["config"]["parent"]["run"] == "run"
+    # the command remakes the whole chain: the root run, each fork with only what it changed, each extension
+    cmd = expert["run"]["command"].split("  &&  ")
+    assert cmd[0].endswith(f"train --env Hopper-v5 --seed 5 --steps {forked_at}")
+    assert cmd[1].endswith(f"{runs / 'run'} {runs / 'run-auto'} --set auto_alpha=true")
+    assert cmd[2].endswith(f"train --run-dir {runs / 'run-auto'} --steps {forked_again}")
+    assert cmd[3].endswith(f"{runs / 'run-auto'} {runs / 'run-lr'} --set actor_lr=0.0003")
+    assert cmd[4].endswith(f"train --run-dir {runs / 'run-lr'} --steps {expert['run']['train']['steps_trained']}")
+    assert cmd[5].endswith("--levels expert") and len(cmd) == 6
     # the medium policy, the medium-replay buffer and the top level still describe the run they came from
     assert recipe["policies"]["medium"] == before["policies"]["medium"]
     assert recipe["command"] == before["command"] and recipe["train"] == before["train"]
     assert recipe["medium_replay"] == before["medium_replay"] and recipe["other_runs"] == ["run"]
     ds = collect.make_dataset("hopper-expert", size=200, assets_dir=assets)
-    assert ds.metadata["behaviour_policy"]["train_run"] == "run-auto"
-    assert (bench / "run-auto.csv").exists() and (bench / "run.csv").exists()
+    assert ds.metadata["behaviour_policy"]["train_run"] == "run-lr"
+    assert (bench / "run-lr.csv").exists() and (bench / "run.csv").exists()
 
 
 def test_tampered_assets_are_refused(shipped: dict[str, Path], tmp_path: Path) -> None:

@@ -545,17 +545,7 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
 def _run_provenance(family: str, run_dir: Path, cfg: BehaviourConfig, state: dict[str, Any],
                     levels: Sequence[str]) -> dict[str, Any]:
     """How the run in ``run_dir`` was made: the commands that remake it, its config, cost and library versions."""
-    behaviour = "python -m modhub.training.behaviour"
-    if cfg.parent is None:
-        steps = [f"{behaviour} train --env {cfg.env_id} --seed {cfg.seed} --steps {state['step']}"]
-    else:
-        parent_dir = run_dir.parent / cfg.parent.run
-        changed = {k: v for k, v in cfg.model_dump(mode="json", exclude={"parent"}).items()
-                   if v != cfg.parent.config.model_dump(mode="json")[k]}
-        steps = [f"{behaviour} train --env {cfg.env_id} --seed {cfg.seed} --steps {cfg.parent.step}",
-                 f"{behaviour} fork {parent_dir} {run_dir} "
-                 + " ".join(f"--set {k}={json.dumps(v)}" for k, v in sorted(changed.items())),
-                 f"{behaviour} train --run-dir {run_dir} --steps {state['step']}"]
+    steps = _remake_commands(cfg, run_dir, int(state["step"]))
     steps.append(f"python -m modhub.training.collect ship {family} {run_dir} --levels {','.join(levels)}")
     return {
         "run": run_dir.name,
@@ -566,6 +556,19 @@ def _run_provenance(family: str, run_dir: Path, cfg: BehaviourConfig, state: dic
         "sac": json.loads((run_dir / "sac_config.json").read_text()),
         "versions": state["versions"],
     }
+
+
+def _remake_commands(cfg: BehaviourConfig, run_dir: Path, steps: int) -> list[str]:
+    """The commands that remake ``run_dir`` at ``steps``: its ancestors' first (forks of forks included)."""
+    behaviour = "python -m modhub.training.behaviour"
+    if cfg.parent is None:
+        return [f"{behaviour} train --env {cfg.env_id} --seed {cfg.seed} --steps {steps}"]
+    parent_dir = run_dir.parent / cfg.parent.run
+    mine, theirs = cfg.model_dump(mode="json", exclude={"parent"}), cfg.parent.config.model_dump(mode="json")
+    changed = " ".join(f"--set {k}={json.dumps(v)}" for k, v in sorted(mine.items()) if v != theirs[k])
+    return [*_remake_commands(cfg.parent.config, parent_dir, cfg.parent.step),
+            f"{behaviour} fork {parent_dir} {run_dir} {changed}",
+            f"{behaviour} train --run-dir {run_dir} --steps {steps}"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
