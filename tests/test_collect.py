@@ -165,6 +165,16 @@ def test_an_expert_from_a_forked_run_records_both_runs(shipped: dict[str, Path],
     assert (bench / "run-lr.csv").exists() and (bench / "run.csv").exists()
 
 
+def test_measure_run_matches_ship_and_skips_what_it_measured(shipped: dict[str, Path], tmp_path: Path) -> None:
+    out, logs = tmp_path / "measured.json", []
+    got = collect.measure_run(shipped["run"], from_step=400, episodes=2, out=out, log=logs.append)
+    assert sorted(got, key=int) == ["400", "600"] and len(logs) == 2
+    snap = collect.measure_snapshot(shipped["run"] / "snapshots" / "actor-step000000600.safetensors", "Hopper-v5", 2)
+    assert got["600"] == snap.as_json() and json.loads(out.read_text()) == got
+    again = collect.measure_run(shipped["run"], from_step=200, episodes=2, out=out, log=logs.append)
+    assert sorted(again, key=int) == ["200", "400", "600"] and len(logs) == 3  # only 200 was new
+
+
 def test_tampered_assets_are_refused(shipped: dict[str, Path], tmp_path: Path) -> None:
     import shutil
 

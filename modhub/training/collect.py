@@ -395,6 +395,30 @@ def measure_snapshot(path: Path, env_id: str, episodes: int, *, num_envs: int = 
     return Measured(step, res[False][0], res[False][1], res[True][0], res[True][1], episodes)
 
 
+def measure_run(run_dir: Path, *, from_step: int = 0, episodes: int = 20, out: Path | None = None,
+                log: Any = print) -> dict[str, dict[str, Any]]:
+    """Every snapshot at or after ``from_step`` measured as :func:`measure_snapshot` does (step -> returns).
+
+    Why: the 5-episode curve is too noisy to tell 4200 from 4300; this is how a run is watched for
+    the expert threshold before shipping. With ``out``, results accumulate in that JSON file and a
+    snapshot measured before is not measured again (each takes ~10 s on one core for Walker2d).
+    """
+    run_dir = Path(run_dir)
+    env_id = _env_id(run_dir)
+    done: dict[str, dict[str, Any]] = json.loads(out.read_text()) if out is not None and out.exists() else {}
+    for path in sorted((run_dir / "snapshots").glob("actor-step*.safetensors")):
+        step = int(path.stem.removeprefix("actor-step"))
+        if step < from_step or str(step) in done:
+            continue
+        m = measure_snapshot(path, env_id, episodes)
+        done[str(step)] = m.as_json()
+        log(f"step {step}: sampled {m.sampled_mean:.1f} ± {m.sampled_std:.1f}, "
+            f"deterministic {m.deterministic_mean:.1f} ± {m.deterministic_std:.1f} ({episodes} episodes)")
+        if out is not None:
+            out.write_text(json.dumps(dict(sorted(done.items(), key=lambda kv: int(kv[0]))), indent=1) + "\n")
+    return done
+
+
 def choose_medium(run_dir: Path, band: tuple[float, float], *, episodes: int = 20, tries: int = 6,
                   log: Any = print) -> tuple[Path, Measured]:
     """The first snapshot whose sampled-action return falls in ``band``, confirmed on ``episodes`` fresh episodes."""
@@ -579,6 +603,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_ship.add_argument("run_dir", type=Path)
     p_ship.add_argument("--levels", default="medium,expert")
     p_ship.add_argument("--extra-run", action="append", default=[], type=Path)
+    p_measure = sub.add_parser("measure", help="re-measure a run's snapshots on fresh episodes (what ship would see)")
+    p_measure.add_argument("run_dir", type=Path)
+    p_measure.add_argument("--from-step", type=int, default=0)
+    p_measure.add_argument("--episodes", type=int, default=20)
+    p_measure.add_argument("--out", type=Path, help="JSON file; snapshots already in it are not measured again")
     p_make = sub.add_parser("make", help="make a dataset and save it as .npz (the hub's `data make` registers it)")
     p_make.add_argument("name", choices=DATASET_NAMES)
     p_make.add_argument("--size", type=int)
@@ -587,6 +616,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.cmd == "ship":
         ship(args.family, args.run_dir, levels=args.levels.split(","), extra_runs=args.extra_run)
+    elif args.cmd == "measure":
+        measure_run(args.run_dir, from_step=args.from_step, episodes=args.episodes, out=args.out)
     else:
         ds = make_dataset(args.name, args.size, args.seed, progress=True)
         with open(args.out, "wb") as f:
