@@ -350,10 +350,13 @@ class BehaviourRun:
             return run
         assert config is not None  # checked by open()
         run = cls(run_dir, config, **kw)
-        payload = {"behaviour": config.model_dump(mode="json"), "sac": run.sac_config.model_dump(mode="json")}
-        (run_dir / "config.json").write_text(config.model_dump_json(indent=2))
-        (run_dir / "sac_config.json").write_text(json.dumps(payload["sac"], indent=2))
+        run._write_config_files()
         return run
+
+    def _write_config_files(self) -> None:
+        """``sac_config.json`` (derived, for readers), then ``config.json``: its presence marks a run."""
+        (self.run_dir / "sac_config.json").write_text(json.dumps(self.sac_config.model_dump(mode="json"), indent=2))
+        (self.run_dir / "config.json").write_text(self.config.model_dump_json(indent=2))
 
     # -- logging
 
@@ -610,9 +613,8 @@ def fork_run(parent_dir: str | Path, child_dir: str | Path, changes: Mapping[str
         if (file_sha256(ckpt / "state.json"), file_sha256(ckpt / "learner.safetensors")) != (
                 ref.state_sha256, ref.learner_sha256):
             raise ConfigError(f"{ckpt} changed while it was read (is the parent still training?); fork again")
-        (child_dir / "sac_config.json").write_text(json.dumps(run.sac_config.model_dump(mode="json"), indent=2))
         run.checkpoint()
-        (child_dir / "config.json").write_text(config.model_dump_json(indent=2))  # last: marks a complete fork
+        run._write_config_files()  # last: config.json marks a complete fork
     except BaseException:
         lock.close()
         raise
