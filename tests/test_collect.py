@@ -175,6 +175,34 @@ def test_measure_run_matches_ship_and_skips_what_it_measured(shipped: dict[str, 
     assert sorted(again, key=int) == ["200", "400", "600"] and len(logs) == 3  # only 200 was new
 
 
+def test_expert_candidates_are_ranked_by_measured_returns(shipped: dict[str, Path], tmp_path: Path) -> None:
+    """A measure_run result outranks the 5-episode curve; the chosen snapshot is still measured afresh."""
+    run = shipped["run"]
+    late = sorted((r["sampled_mean"], int(r["step"])) for r in collect.load_curve(run) if r["step"] >= 300)
+    (_, curve_worst), (_, curve_best) = late[0], late[-1]
+    path, m = collect.choose_expert(run, -math.inf, episodes=2, tries=1, log=lambda s: None)
+    assert m.step == curve_best
+    measured = {str(curve_worst): {"sampled": {"mean": 1e9, "std": 0.0, "episodes": 2}}}
+    path, m = collect.choose_expert(run, -math.inf, episodes=2, tries=1, measured=measured, log=lambda s: None)
+    assert m.step == curve_worst and path.name == f"actor-step{curve_worst:09d}.safetensors"
+    assert m == collect.measure_snapshot(path, "Hopper-v5", 2)  # the ranking estimate is not what is recorded
+    # ship records the measurement in the commands that remake the choice
+    import shutil
+
+    assets, out = tmp_path / "assets", tmp_path / "measured.json"
+    shutil.copytree(shipped["assets"], assets)
+    with pytest.raises(NotFound, match="collect measure --out"):
+        collect.ship("hopper", run, levels=("expert",), assets_dir=assets, bench_dir=tmp_path / "bench",
+                     expert_min=-math.inf, episodes=2, measured=out, log=lambda s: None)
+    out.write_text(json.dumps(measured))
+    recipe = collect.ship("hopper", run, levels=("expert",), assets_dir=assets, bench_dir=tmp_path / "bench",
+                          expert_min=-math.inf, episodes=2, measured=out, log=lambda s: None)
+    assert recipe["policies"]["expert"]["step"] == curve_worst
+    cmd = recipe["policies"]["expert"]["run"]["command"].split("  &&  ")
+    assert cmd[-2].endswith(f"measure {run} --from-step {curve_worst} --episodes 2 --out {out}")
+    assert cmd[-1].endswith(f"--levels expert --measured {out}")
+
+
 def test_tampered_assets_are_refused(shipped: dict[str, Path], tmp_path: Path) -> None:
     import shutil
 

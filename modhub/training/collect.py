@@ -34,7 +34,7 @@ import argparse
 import json
 import shutil
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -436,24 +436,31 @@ def choose_medium(run_dir: Path, band: tuple[float, float], *, episodes: int = 2
 
 
 def choose_expert(run_dir: Path, minimum: float, *, episodes: int = 20, tries: int = 4, late_fraction: float = 0.5,
-                  log: Any = print) -> tuple[Path, Measured]:
+                  measured: Mapping[str, Mapping[str, Any]] | None = None, log: Any = print) -> tuple[Path, Measured]:
     """Among late snapshots, the best-measured (sampled actions) one at or above ``minimum``.
 
     "Late" = the last ``late_fraction`` of the run's steps. SAC's sampled-action return keeps
     swinging after the deterministic one has plateaued (Hopper: 3100-3200 at 145-155k, 1100-2500 at
     175-205k with deterministic ~3200 throughout), so the final snapshot is not always an expert
-    *with sampled actions*; the ``tries`` best late snapshots by the curve are measured afresh on
-    ``episodes`` episodes and the best is kept.
+    *with sampled actions*; the ``tries`` best late snapshots are measured afresh on ``episodes``
+    episodes and the best is kept. They are ranked by the 5-episode curve, or, for the steps in
+    ``measured`` (what :func:`measure_run` wrote), by that measurement: near a threshold the curve
+    cannot rank them (Walker2d: a 4325 on the curve measured 4199 on 20 episodes).
     """
     curve = load_curve(run_dir)
     last = max(int(r["step"]) for r in curve)
-    late = [r for r in curve if r["step"] >= (1 - late_fraction) * last]
-    late.sort(key=lambda r: r["sampled_mean"], reverse=True)
+    known = measured or {}
+
+    def estimate(step: int, curve_mean: float) -> float:
+        return float(known[str(step)]["sampled"]["mean"]) if str(step) in known else curve_mean
+
+    late = sorted((estimate(int(r["step"]), r["sampled_mean"]), int(r["step"])) for r in curve
+                  if r["step"] >= (1 - late_fraction) * last)
     best: tuple[Path, Measured] | None = None
-    for r in late[:tries]:
-        path = _snapshot(run_dir, int(r["step"]))
+    for _, step in late[::-1][:tries]:
+        path = _snapshot(run_dir, step)
         m = measure_snapshot(path, _env_id(run_dir), episodes)
-        log(f"expert candidate step {int(r['step'])}: sampled {m.sampled_mean:.1f} ± {m.sampled_std:.1f}, "
+        log(f"expert candidate step {step}: sampled {m.sampled_mean:.1f} ± {m.sampled_std:.1f}, "
             f"deterministic {m.deterministic_mean:.1f}")
         if best is None or m.sampled_mean > best[1].sampled_mean:
             best = (path, m)
@@ -496,11 +503,13 @@ def _save_if_changed(actor: TanhGaussianActor, dest: Path, meta: dict[str, str])
 def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium", "expert"),
          assets_dir: str | Path | None = None, bench_dir: str | Path | None = None,
          medium_band: tuple[float, float] | None = None, expert_min: float | None = None,
-         episodes: int = 20, extra_runs: Sequence[str | Path] = (), log: Any = print) -> dict[str, Any]:
+         episodes: int = 20, extra_runs: Sequence[str | Path] = (), measured: Path | None = None,
+         log: Any = print) -> dict[str, Any]:
     """Choose the medium/expert snapshots of a finished run, copy them into the assets with a recipe.
 
     Also writes the medium-replay action file (when "medium" is shipped) and the return curve (CSV +
     PNG) into ``bench_dir``. ``extra_runs`` (e.g. a stalled seed) are plotted beside it and recorded.
+    ``measured`` is a :func:`measure_run` JSON file of this run that ranks the expert candidates.
     """
     if family not in FAMILIES:
         raise InvalidRef(f"unknown family {family!r}; expected one of {sorted(FAMILIES)}")
@@ -519,7 +528,10 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
         recipe = load_recipe(family, assets)
     except NotFound:
         recipe = {"policies": {}}
-    made = _run_provenance(family, run_dir, cfg, state, levels)
+    if measured is not None and not measured.exists():
+        raise NotFound(f"measured returns {measured} do not exist (write them with `collect measure --out`)")
+    known = json.loads(measured.read_text()) if measured is not None else {}
+    made = _run_provenance(family, run_dir, cfg, state, levels, measured, min(map(int, known), default=0), episodes)
     recipe |= {
         "format": RECIPE_FORMAT, "env_id": cfg.env_id,
         "selection": {"medium_band_sampled": list(medium_band or MEDIUM_BANDS[family]),
@@ -536,7 +548,8 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
             path, m = choose_medium(run_dir, medium_band or MEDIUM_BANDS[family], episodes=episodes, log=log)
         elif level == "expert":
             path, m = choose_expert(run_dir, expert_min if expert_min is not None else EXPERT_MIN[family],
-                                    episodes=episodes, log=log)
+                                    episodes=episodes, log=log,
+                                    measured=known)
         else:
             raise ConfigError(f"only medium and expert are shipped policies, not {level!r}")
         dest = assets / f"{family}-{level}.safetensors"
@@ -567,10 +580,15 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
 
 
 def _run_provenance(family: str, run_dir: Path, cfg: BehaviourConfig, state: dict[str, Any],
-                    levels: Sequence[str]) -> dict[str, Any]:
+                    levels: Sequence[str], measured: Path | None, measured_from: int, episodes: int) -> dict[str, Any]:
     """How the run in ``run_dir`` was made: the commands that remake it, its config, cost and library versions."""
     steps = _remake_commands(cfg, run_dir, int(state["step"]))
-    steps.append(f"python -m modhub.training.collect ship {family} {run_dir} --levels {','.join(levels)}")
+    ship_cmd = f"python -m modhub.training.collect ship {family} {run_dir} --levels {','.join(levels)}"
+    if measured is not None:
+        steps.append(f"python -m modhub.training.collect measure {run_dir} --from-step {measured_from} "
+                     f"--episodes {episodes} --out {measured}")
+        ship_cmd += f" --measured {measured}"
+    steps.append(ship_cmd)
     return {
         "run": run_dir.name,
         "command": "  &&  ".join(steps),
@@ -603,6 +621,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_ship.add_argument("run_dir", type=Path)
     p_ship.add_argument("--levels", default="medium,expert")
     p_ship.add_argument("--extra-run", action="append", default=[], type=Path)
+    p_ship.add_argument("--measured", type=Path, help="`measure --out` JSON of this run: ranks the expert candidates")
     p_measure = sub.add_parser("measure", help="re-measure a run's snapshots on fresh episodes (what ship would see)")
     p_measure.add_argument("run_dir", type=Path)
     p_measure.add_argument("--from-step", type=int, default=0)
@@ -615,7 +634,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_make.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     if args.cmd == "ship":
-        ship(args.family, args.run_dir, levels=args.levels.split(","), extra_runs=args.extra_run)
+        ship(args.family, args.run_dir, levels=args.levels.split(","), extra_runs=args.extra_run,
+             measured=args.measured)
     elif args.cmd == "measure":
         measure_run(args.run_dir, from_step=args.from_step, episodes=args.episodes, out=args.out)
     else:
