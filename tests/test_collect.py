@@ -12,9 +12,9 @@ import pytest
 pytest.importorskip("gymnasium")
 
 from modhub.data.scores import normalized_score
-from modhub.errors import ArtifactCorrupt, InvalidRef, NotFound
+from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, NotFound
 from modhub.training import collect
-from modhub.training.behaviour import BehaviourConfig, BehaviourRun
+from modhub.training.behaviour import BehaviourConfig, BehaviourRun, latest_checkpoint
 
 pytestmark = pytest.mark.gym
 
@@ -201,6 +201,26 @@ def test_expert_candidates_are_ranked_by_measured_returns(shipped: dict[str, Pat
     cmd = recipe["policies"]["expert"]["run"]["command"].split("  &&  ")
     assert cmd[-2].endswith(f"measure {run} --from-step {curve_worst} --episodes 2 --out {out}")
     assert cmd[-1].endswith(f"--levels expert --measured {out}")
+
+
+def test_ship_writes_nothing_when_a_level_cannot_be_shipped(shipped: dict[str, Path], tmp_path: Path) -> None:
+    """A snapshot past the last checkpoint (a stopped run) is refused before any asset is rewritten."""
+    import shutil
+
+    run, assets = tmp_path / "run", tmp_path / "assets"
+    shutil.copytree(shipped["run"], run, ignore=shutil.ignore_patterns("LOCK"))
+    shutil.copytree(shipped["assets"], assets)
+    state_path = latest_checkpoint(run) / "state.json"
+    state = json.loads(state_path.read_text())
+    state_path.write_text(json.dumps(state | {"step": 300}))  # as if the run died after its 300-step checkpoint
+    before = {f.name: (f.stat().st_mtime_ns, f.read_bytes()) for f in assets.iterdir()}
+    with pytest.raises(ConfigError, match=r"newer than the run's last checkpoint \(step 300\)"):
+        collect.ship("hopper", run, assets_dir=assets, bench_dir=tmp_path / "bench", medium_band=(-math.inf, math.inf),
+                     expert_min=-math.inf, episodes=2, log=lambda s: None)
+    with pytest.raises(ConfigError, match="only medium and expert"):
+        collect.ship("hopper", run, levels=("medium", "random"), assets_dir=assets, bench_dir=tmp_path / "bench",
+                     log=lambda s: None)
+    assert {f.name: (f.stat().st_mtime_ns, f.read_bytes()) for f in assets.iterdir()} == before
 
 
 def test_tampered_assets_are_refused(shipped: dict[str, Path], tmp_path: Path) -> None:

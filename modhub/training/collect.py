@@ -543,15 +543,23 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
         # the top level describes the run of the medium policy and the medium-replay buffer;
         # each policy entry also names its own run (an expert may come from a longer or forked one)
         recipe |= made
+    unknown = sorted(set(levels) - {"medium", "expert"})
+    if unknown:
+        raise ConfigError(f"only medium and expert are shipped policies, not {unknown}")
+    # choose every level before writing any, so that a level that cannot be shipped leaves the assets as they were
+    chosen: dict[str, tuple[Path, Measured]] = {}
     for level in levels:
         if level == "medium":
-            path, m = choose_medium(run_dir, medium_band or MEDIUM_BANDS[family], episodes=episodes, log=log)
-        elif level == "expert":
-            path, m = choose_expert(run_dir, expert_min if expert_min is not None else EXPERT_MIN[family],
-                                    episodes=episodes, log=log,
-                                    measured=known)
+            chosen[level] = choose_medium(run_dir, medium_band or MEDIUM_BANDS[family], episodes=episodes, log=log)
         else:
-            raise ConfigError(f"only medium and expert are shipped policies, not {level!r}")
+            chosen[level] = choose_expert(run_dir, expert_min if expert_min is not None else EXPERT_MIN[family],
+                                          episodes=episodes, measured=known, log=log)
+        if chosen[level][1].step > state["step"]:
+            # a stopped run can hold snapshots past its last checkpoint; the recorded remake command trains
+            # to the checkpoint's step, so it would not reach this snapshot
+            raise ConfigError(f"{run_dir}: the chosen {level} snapshot (step {chosen[level][1].step}) is newer than "
+                              f"the run's last checkpoint (step {state['step']}); resume the run past it first")
+    for level, (path, m) in chosen.items():
         dest = assets / f"{family}-{level}.safetensors"
         _save_if_changed(load_actor(path), dest, {"env_id": cfg.env_id, "seed": str(cfg.seed), "step": str(m.step),
                                                   "level": level, "family": family})
