@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import pytest
 import torch
@@ -133,6 +134,23 @@ def test_bf16_autocast_is_measured_beside_fp32() -> None:
     assert train["bf16"]["params"]["speedup_vs_fp32"] > 0 and train["bf16"]["params"]["share_of_limit"] > 0
     mem = [r for r in recs if r["metric"] == "activations_peak_mb"]
     assert {r["params"]["precision"] for r in mem} == {"fp32", "bf16"}
+
+
+@pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
+                    reason="torch.compile's inductor needs a C++ compiler")
+def test_compiled_networks_are_measured_beside_eager() -> None:
+    cfg = SpeedConfig.quick_preset(hidden=8, algos=("iql",), sections=("train",), compile=True)
+    report = run_speed(cfg)
+    recs = records_json(report)
+    _check_records(recs)
+    train = {r["params"]["compiled"]: r for r in recs if r["section"] == "train"}
+    assert set(train) == {False, True}
+    eager, compiled = train[False]["params"], train[True]["params"]
+    assert compiled["speedup_vs_fp32"] > 0 and compiled["compile_s"] > 0 and "compile_s" not in eager
+    assert compiled["gflop_per_step"] == eager["gflop_per_step"] > 0  # the same products, counted once eagerly
+    assert {r["params"]["precision"] for r in recs if r["section"] == "memory"} == {"fp32"}  # eager only
+    assert "| iql |  | fp32 compiled |" in render_markdown(report, "test")
+    assert f"| {compiled['compile_s']:.3g} |" in render_markdown(report, "test")
 
 
 @pytest.mark.gym

@@ -19,7 +19,11 @@ T = 5, batch 256, Hopper dimensions obs 11 / act 3, one torch thread unless told
   matrix products actually executed, forward and backward), the GFLOP/s it reaches, its share
   of the measured matmul rate at the step's shape in the same precision, and (for the
   diffusion recipes) its cost relative to the same recipe's joint step. ``bf16`` adds every case
-  again under CPU bf16 autocast (fp32 master weights), with its speed-up over fp32. Each repeat
+  again under CPU bf16 autocast (fp32 master weights), with its speed-up over fp32; ``compile``
+  adds every case again in fp32 with each network's forward compiled by ``torch.compile``
+  (inductor, ``nn.Module.compile`` so checkpoint keys do not change), with its speed-up over eager
+  and the seconds the first compiled steps took; its memory is not tracked (saved-tensor hooks
+  and FLOP counting see a compiled graph differently), and its FLOPs are the eager step's. Each repeat
   is a fresh ``train`` call from step 0, so DQL/EDP's actor EMA (from step 1000, every 5 steps)
   is not active during the measured window.
 - ``memory`` per training case: ``state_mb`` (exact tensor bytes of parameters, gradients,
@@ -100,6 +104,7 @@ class SpeedConfig(FrozenConfig):
     sections: tuple[str, ...] = SECTIONS
     isolate: bool = Field(True, description="each training case in a fresh process (per-case peak RSS)")
     bf16: bool = Field(False, description="also measure every training case under bf16 autocast (fp32 master weights)")
+    compile: bool = Field(False, description="also measure every training case with torch.compile'd networks (fp32)")
 
     @classmethod
     def quick_preset(cls, **overrides: Any) -> SpeedConfig:
@@ -414,11 +419,13 @@ def measure_sampling(cfg: SpeedConfig, dataset: OfflineDataset) -> list[Record]:
 
 
 def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: OfflineDataset | None = None,
-                       precision: Precision = "fp32") -> list[Record]:
+                       precision: Precision = "fp32", compiled: bool = False) -> list[Record]:
     """Steps/s through ``modhub.training.loop.train``, the step's FLOPs, and its memory.
 
     ``precision="bf16"`` runs every step under ``torch.autocast("cpu", torch.bfloat16)``: matmuls
     in bf16, weights, gradients and optimiser state stay fp32 (the recipes are unchanged).
+    ``compiled`` compiles every network (EMA copies included) before the warm-up; the first warm-up
+    pays for compilation and is timed apart (``compile_s``), a second one sizes the repeats.
     """
     from modhub.training.loop import LoopConfig, peak_rss_mb, precision_context, train
 
@@ -430,20 +437,43 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
     rss_before = peak_rss_mb()
     algorithm = build_algorithm(algo, mode, cfg)
     clip = getattr(algorithm, "grad_clip", None) or None
+    if compiled:
+        with precision_context(precision):  # counted on the eager networks: compiling does not change the products
+            flops = step_flops(algorithm, sampler.sample(), 0)
+        for net in [*algorithm.modules.values(), *(e.module for e in algorithm.emas.values())]:
+            net.compile()
 
     def run(steps: int) -> dict[str, Any]:
         loop = LoopConfig(steps=steps, batch_size=cfg.batch, log_every=steps, threads=cfg.threads, grad_clip=clip,
                           precision=precision)
         return train(algorithm, sampler, loop, progress=False).summary
 
+    compile_s = None
+    if compiled:
+        try:
+            compile_s = float(run(cfg.warmup)["wall_s"])
+        except Exception as exc:  # inductor needs a C++ compiler and a platform it supports
+            raise ConfigError(f"torch.compile failed for {algo}/{mode} ({type(exc).__name__}: {exc}); measure "
+                              "without --compile") from exc
     warm = run(cfg.warmup)
     step_s = warm["wall_s"] / cfg.warmup
     steps = max(cfg.min_calls, math.ceil(cfg.target_s / step_s) if step_s > 0 else cfg.min_calls)
     rates = [float(run(steps)["steps_per_s"]) for _ in range(cfg.repeats)]
     med = statistics.median(rates)
 
-    with precision_context(precision):
-        flops = step_flops(algorithm, sampler.sample(), cfg.warmup + steps * cfg.repeats)
+    common: dict[str, Any] = {"algo": algo, "mode": mode}
+    size = {"hidden": cfg.hidden, "T": cfg.diffusion_steps, "batch": cfg.batch, "threads": cfg.threads,
+            "precision": precision, "compiled": compiled}
+    if not compiled:
+        with precision_context(precision):
+            flops = step_flops(algorithm, sampler.sample(), cfg.warmup + steps * cfg.repeats)
+    train_rec = Record("train", "train_steps_per_s", med, "steps/s", min=min(rates), max=max(rates),
+                       repeats=len(rates), steps_per_s=med,
+                       params={**size, "steps_per_repeat": steps, "gflop_per_step": flops / 1e9,
+                               "achieved_gflops": flops * med / 1e9}, **common)
+    if compiled:
+        train_rec.params["compile_s"] = compile_s
+        return [train_rec]
 
     params = {p.untyped_storage().data_ptr() for net in algorithm.modules.values() for p in net.parameters()}
     params |= {p.untyped_storage().data_ptr() for e in algorithm.emas.values() for p in e.module.parameters()}
@@ -451,14 +481,6 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
     with precision_context(precision), torch.autograd.graph.saved_tensors_hooks(tracker.pack, tracker.unpack):
         algorithm.update(sampler.sample(), cfg.warmup + steps * cfg.repeats + 1)
     rss_after = peak_rss_mb()
-
-    common: dict[str, Any] = {"algo": algo, "mode": mode}
-    size = {"hidden": cfg.hidden, "T": cfg.diffusion_steps, "batch": cfg.batch, "threads": cfg.threads,
-            "precision": precision}
-    train_rec = Record("train", "train_steps_per_s", med, "steps/s", min=min(rates), max=max(rates),
-                       repeats=len(rates), steps_per_s=med,
-                       params={**size, "steps_per_repeat": steps, "gflop_per_step": flops / 1e9,
-                               "achieved_gflops": flops * med / 1e9}, **common)
     mem = {"isolated": cfg.isolate, "precision": precision}
     return [
         train_rec,
@@ -469,37 +491,45 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
     ]
 
 
-def _train_case_worker(algo: str, mode: str | None, config: dict[str, Any],
-                       precision: Precision) -> list[dict[str, Any]]:
+def _train_case_worker(algo: str, mode: str | None, config: dict[str, Any], precision: Precision,
+                       compiled: bool) -> list[dict[str, Any]]:
     """Entry point of an isolated case (a fresh spawned process): records as plain dicts."""
     cfg = SpeedConfig.model_validate(config)
-    return [asdict(r) for r in measure_train_case(algo, mode, cfg, precision=precision)]
+    return [asdict(r) for r in measure_train_case(algo, mode, cfg, precision=precision, compiled=compiled)]
 
 
 def measure_training(cfg: SpeedConfig, dataset: OfflineDataset, log: Callable[[str], None]) -> list[Record]:
     """Every selected case, one after the other; then each diffusion recipe's cost relative to its joint step."""
     records: list[Record] = []
-    precisions: tuple[Precision, ...] = ("fp32", "bf16") if cfg.bf16 else ("fp32",)
+    variants: list[tuple[Precision, bool]] = [("fp32", False)]
+    variants += [("bf16", False)] if cfg.bf16 else []
+    variants += [("fp32", True)] if cfg.compile else []
     for algo, mode in _train_cases(cfg):
-        for precision in precisions:
-            log(f"train {algo}{'/' + mode if mode else ''} {precision}")
+        for precision, compiled in variants:
+            log(f"train {algo}{'/' + mode if mode else ''} {_variant({'precision': precision, 'compiled': compiled})}")
             if cfg.isolate:
                 # One fresh process per case (never two at once): its own allocator and its own ru_maxrss.
                 with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
-                    job = pool.submit(_train_case_worker, algo, mode, cfg.model_dump(mode="json"), precision)
+                    job = pool.submit(_train_case_worker, algo, mode, cfg.model_dump(mode="json"), precision,
+                                      compiled)
                     records.extend(Record(**r) for r in job.result())
             else:
-                records.extend(measure_train_case(algo, mode, cfg, dataset, precision))
+                records.extend(measure_train_case(algo, mode, cfg, dataset, precision, compiled))
     train = [r for r in records if r.metric == "train_steps_per_s"]
-    joint = {(r.algo, r.params["precision"]): r.value for r in train if r.mode == "joint"}
-    fp32 = {(r.algo, r.mode): r.value for r in train if r.params["precision"] == "fp32"}
+    joint = {(r.algo, _variant(r.params)): r.value for r in train if r.mode == "joint"}
+    fp32 = {(r.algo, r.mode): r.value for r in train if _variant(r.params) == "fp32"}
     for r in train:
-        base = joint.get((r.algo, r.params["precision"]))
+        base = joint.get((r.algo, _variant(r.params)))
         if base is not None:
             r.params["cost_vs_joint"] = base / r.value
-        if r.params["precision"] != "fp32":
+        if _variant(r.params) != "fp32":
             r.params["speedup_vs_fp32"] = r.value / fp32[(r.algo, r.mode)]
     return records
+
+
+def _variant(params: Mapping[str, Any]) -> str:
+    """How a training case ran, from its record's params: ``fp32``, ``bf16`` or ``fp32 compiled``."""
+    return f"{params['precision']} compiled" if params.get("compiled") else str(params["precision"])
 
 
 def _latency_policies(cfg: SpeedConfig) -> list[tuple[str, str, Callable[[Tensor], Tensor]]]:
@@ -681,15 +711,17 @@ def tables(report: SpeedReport) -> list[tuple[str, list[str], list[list[str]]]]:
         for r in tr:
             p = r.params
             share = p.get("share_of_limit")
-            key = (r.algo, r.mode, p["precision"])
-            rows.append([r.algo or "", r.mode or "", p["precision"], _fmt(r.value), spread(r),
-                         _fmt(p.get("cost_vs_joint")), _fmt(p.get("speedup_vs_fp32")), _fmt(p["gflop_per_step"]),
-                         _fmt(p["achieved_gflops"]), f"{100 * share:.0f}%" if share is not None else "",
-                         *(_fmt(mem.get((*key, m))) for m in ("state_mb", "activations_peak_mb", "rss_peak_mb",
-                                                              "rss_delta_mb"))])
+            key = (r.algo, r.mode, p["precision"]) if not p.get("compiled") else None  # compiled: no memory
+            rows.append([r.algo or "", r.mode or "", _variant(p), _fmt(r.value), spread(r),
+                         _fmt(p.get("cost_vs_joint")), _fmt(p.get("speedup_vs_fp32")), _fmt(p.get("compile_s")),
+                         _fmt(p["gflop_per_step"]), _fmt(p["achieved_gflops"]),
+                         f"{100 * share:.0f}%" if share is not None else "",
+                         *(_fmt(mem.get((*key, m))) if key else "" for m in ("state_mb", "activations_peak_mb",
+                                                                             "rss_peak_mb", "rss_delta_mb"))])
         out.append(("Training steps (modhub.training.loop.train)",
-                    ["algo", "mode", "precision", "steps/s", "min–max", "cost vs joint", "vs fp32", "GFLOP/step",
-                     "GFLOP/s", "share of limit", "state MiB", "activations MiB", "RSS peak MiB", "RSS Δ MiB"], rows))
+                    ["algo", "mode", "precision", "steps/s", "min–max", "cost vs joint", "vs fp32 eager", "compile s",
+                     "GFLOP/step", "GFLOP/s", "share of limit", "state MiB", "activations MiB", "RSS peak MiB",
+                     "RSS Δ MiB"], rows))
     lat = [r for r in recs if r.section == "latency"]
     if lat:
         out.append(("Action latency", ["algo", "rule", "batch", "ms", "min–max"],
@@ -731,7 +763,8 @@ def records_json(report: SpeedReport) -> list[dict[str, Any]]:
 
 def summary_line(records: Sequence[Record]) -> str | None:
     """One line for the terminal: the GFDT step cost relative to joint, per diffusion recipe."""
-    parts = [f"{r.algo} gfdt step = {r.params['cost_vs_joint']:.2f}× joint ({r.params['precision']})" for r in records
+    parts = [f"{r.algo} gfdt step = {r.params['cost_vs_joint']:.2f}× joint "
+             f"({_variant(r.params)})" for r in records
              if r.metric == "train_steps_per_s" and r.mode == "gfdt" and "cost_vs_joint" in r.params]
     return "; ".join(parts) or None
 

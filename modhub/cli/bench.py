@@ -24,6 +24,8 @@ def bench_speed(
     threads: Annotated[int, typer.Option("--threads", min=1, help="Torch intra-op threads.")] = 1,
     bf16: Annotated[bool, typer.Option("--bf16", help="Also measure every training case under CPU bf16 autocast "
                                                       "(fp32 master weights).")] = False,
+    compile_nets: Annotated[bool, typer.Option("--compile", help="Also measure every training case with its "
+                                               "networks torch.compile'd (inductor; needs a C++ compiler).")] = False,
     algo: Annotated[list[str] | None, typer.Option("--algo", help="Only these recipes (repeatable): dql, edp, idql, "
                                                                    "iql, td.", show_default=False)] = None,
     section: Annotated[list[str] | None, typer.Option("--section", help="Only these sections (repeatable): limit, "
@@ -51,8 +53,8 @@ def bench_speed(
         tables,
     )
 
-    overrides: dict[str, object] = {"threads": threads, "bf16": bf16, "algos": tuple(algo or ALGOS),
-                                    "sections": tuple(section or SECTIONS)}
+    overrides: dict[str, object] = {"threads": threads, "bf16": bf16, "compile": compile_nets,
+                                    "algos": tuple(algo or ALGOS), "sections": tuple(section or SECTIONS)}
     if isolate is not None:
         overrides["isolate"] = isolate
     cfg = SpeedConfig.quick_preset(**overrides) if quick else SpeedConfig.model_validate(overrides)
