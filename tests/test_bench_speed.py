@@ -138,6 +138,7 @@ def test_bf16_autocast_is_measured_beside_fp32() -> None:
 
 @pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
                     reason="torch.compile's inductor needs a C++ compiler")
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")  # torch's own import
 def test_compiled_networks_are_measured_beside_eager() -> None:
     cfg = SpeedConfig.quick_preset(hidden=8, algos=("iql",), sections=("train",), compile=True)
     report = run_speed(cfg)
