@@ -513,6 +513,9 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
     """
     if family not in FAMILIES:
         raise InvalidRef(f"unknown family {family!r}; expected one of {sorted(FAMILIES)}")
+    unknown = sorted(set(levels) - {"medium", "expert"})
+    if unknown:
+        raise ConfigError(f"only medium and expert are shipped policies, not {unknown}")
     run_dir = Path(run_dir)
     assets = Path(assets_dir or ASSETS_DIR)
     bench = Path(bench_dir or BENCH_DIR)
@@ -543,9 +546,6 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
         # the top level describes the run of the medium policy and the medium-replay buffer;
         # each policy entry also names its own run (an expert may come from a longer or forked one)
         recipe |= made
-    unknown = sorted(set(levels) - {"medium", "expert"})
-    if unknown:
-        raise ConfigError(f"only medium and expert are shipped policies, not {unknown}")
     # choose every level before writing any, so that a level that cannot be shipped leaves the assets as they were
     chosen: dict[str, tuple[Path, Measured]] = {}
     for level in levels:
