@@ -482,7 +482,7 @@ class BehaviourRun:
         _write_json(self.run_dir / "curve.json", curve)
 
     def snapshot_path(self, step: int) -> Path:
-        return self.run_dir / "snapshots" / f"actor-step{step:09d}.safetensors"
+        return snapshot_path(self.run_dir, step)
 
     def save_snapshot(self) -> Path:
         meta = {"env_id": self.config.env_id, "seed": str(self.config.seed), "step": str(self.progress.step),
@@ -563,8 +563,8 @@ class BehaviourRun:
         early stop, a shorter budget) they would be products of steps this run never took, and
         ``collect.ship`` could choose one of them.
         """
-        for snap in (self.run_dir / "snapshots").glob("actor-step*.safetensors"):
-            if int(snap.stem.removeprefix("actor-step")) > step:
+        for snap_step, snap in snapshot_steps(self.run_dir):
+            if snap_step > step:
                 snap.unlink()
         self._write_curve()
 
@@ -651,6 +651,21 @@ def train_to(run: BehaviourRun, steps: int, *, stop_sampled: float | None = None
     if reached():
         run.log(f"reached sampled return {stop_sampled} at step {run.progress.step}; stopping")
     return reached()
+
+
+_SNAPSHOT_PREFIX = "actor-step"
+
+
+def snapshot_path(run_dir: Path, step: int) -> Path:
+    """Where a run keeps its actor snapshot of ``step`` (with :func:`snapshot_steps`, the one place
+    that knows the file name)."""
+    return Path(run_dir) / "snapshots" / f"{_SNAPSHOT_PREFIX}{step:09d}.safetensors"
+
+
+def snapshot_steps(run_dir: Path) -> list[tuple[int, Path]]:
+    """Every actor snapshot a run holds, as (step, path), in step order."""
+    found = (Path(run_dir) / "snapshots").glob(f"{_SNAPSHOT_PREFIX}*.safetensors")
+    return sorted((int(p.stem.removeprefix(_SNAPSHOT_PREFIX)), p) for p in found)
 
 
 def latest_checkpoint(run_dir: Path) -> Path | None:

@@ -58,6 +58,8 @@ from modhub.training.behaviour import (
     library_versions,
     load_curve,
     plot_curve,
+    snapshot_path,
+    snapshot_steps,
 )
 
 FAMILIES: dict[str, str] = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
@@ -406,8 +408,7 @@ def measure_run(run_dir: Path, *, from_step: int = 0, episodes: int = 20, out: P
     run_dir = Path(run_dir)
     env_id = _env_id(run_dir)
     done: dict[str, dict[str, Any]] = json.loads(out.read_text()) if out is not None and out.exists() else {}
-    for path in sorted((run_dir / "snapshots").glob("actor-step*.safetensors")):
-        step = int(path.stem.removeprefix("actor-step"))
+    for step, path in snapshot_steps(run_dir):
         if step < from_step or str(step) in done:
             continue
         m = measure_snapshot(path, env_id, episodes)
@@ -475,7 +476,7 @@ def _env_id(run_dir: Path) -> str:
 
 
 def _snapshot(run_dir: Path, step: int) -> Path:
-    path = Path(run_dir) / "snapshots" / f"actor-step{step:09d}.safetensors"
+    path = snapshot_path(run_dir, step)
     if not path.exists():
         raise NotFound(f"snapshot {path} is missing")
     return path
