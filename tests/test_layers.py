@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 LAYERS: dict[str, int] = {
-    "errors": 0, "config": 0, "settings": 0,
+    "errors": 0, "config": 0, "settings": 0, "rng": 0,
     "data": 1, "nn": 1, "diffusion": 1,
     "guidance": 2,
     "artifacts": 3, "algos": 3, "eval": 3,

@@ -29,6 +29,7 @@ from modhub.nn.base import Network
 from modhub.nn.build import build_network
 from modhub.nn.denoisers import DQLDenoiserConfig, IDQLDenoiserConfig
 from modhub.nn.ema import EMA, EMAConfig
+from modhub.rng import Source
 
 DenoiserConfig = Annotated[DQLDenoiserConfig | IDQLDenoiserConfig, Field(discriminator="name")]
 
@@ -63,10 +64,11 @@ class DiffusionActor:
         self.ema = EMA(self.model, config.ema)
         self.optimizer = config.optim.build(self.model.parameters())
         self.scheduler: LRScheduler | None = config.optim.build_scheduler(self.optimizer)
+        self.rng: Source = None  # training noise: the global generator, or a members run's generators
 
     def bc_terms(self, obs: Tensor, act: Tensor) -> BCTerms:
         """One ε-loss sample with its intermediates (EDP reuses ``a_t``, ``t``, ``ε̂``)."""
-        return epsilon_loss_terms(self.model, self.schedule, act, obs, generator=None,
+        return epsilon_loss_terms(self.model, self.schedule, act, obs, generator=self.rng,
                                   reduction=self.config.bc_reduction)
 
     def sample(self, obs: Tensor, *, ema: bool, grad: bool = False, generator: torch.Generator | None = None,
@@ -74,16 +76,18 @@ class DiffusionActor:
         """Actions for ``(*batch, obs_dim)`` states from the online (``ema=False``) or EMA network.
 
         ``grad=True`` keeps the graph through every reverse step (DQL's Q-loss); the EMA network
-        has no gradients, so ``grad`` only makes sense with the online one.
+        has no gradients, so ``grad`` only makes sense with the online one. Without a ``generator``
+        the training noise source is used (:attr:`rng`).
         """
         model = self.ema.module if ema else self.model
         return run_sampler(sampler if sampler is not None else self.config.sampler, model, obs, self.schedule,
-                           act_dim=self.config.act_dim, generator=generator, grad=grad, hook=hook)
+                           act_dim=self.config.act_dim, generator=generator if generator is not None else self.rng,
+                           grad=grad, hook=hook)
 
     def step(self, loss: Tensor) -> None:
-        """Backward and one optimiser (and scheduler) step on the actor's loss."""
+        """Backward and one optimiser (and scheduler) step on the actor's loss (members: ``(S,)``, summed)."""
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.sum().backward()
         self.optimizer.step()
         if self.scheduler is not None:
             self.scheduler.step()

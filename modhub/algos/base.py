@@ -47,6 +47,7 @@ from modhub.guidance.critic import CriticLike, as_critic
 from modhub.guidance.losses import DQLQLossConfig, EDPQLossConfig, build_q_loss
 from modhub.nn.critics import TwinQ, TwinQConfig
 from modhub.nn.ema import EMA
+from modhub.rng import Source
 
 QLossConfig = DQLQLossConfig | EDPQLossConfig
 
@@ -185,6 +186,11 @@ class DiffusionRecipe(Parts):
         """``(B, obs_dim)`` normalised states → ``(B, act_dim)`` actions by the recipe's inference rule."""
         return self.policy().act(state_batch, generator)
 
+    def set_rng(self, source: Source) -> None:
+        """Training noise (the actor's ε-loss and samplers, the Q-loss's random head) from ``source``."""
+        super().set_rng(source)
+        self.actor.rng = source
+
 
 class GuidedDiffusion(DiffusionRecipe):
     """A diffusion actor plus the critic its mode prescribes, trained by ``L_BC + η_t·L_Q``.
@@ -229,9 +235,10 @@ class GuidedDiffusion(DiffusionRecipe):
         if self.guidance_loss.needs_chain:  # DQL: the actor's own sampler with gradients (= DQLQLoss.policy_action)
             a_pi = self.actor.sample(obs, ema=False, grad=True)
         else:  # EDP: â_0 from this step's BC terms
-            a_pi = self.guidance_loss.policy_action(self.actor.model, self.actor.schedule, obs, generator=None,
-                                                    act_dim=self.config.act_dim, bc_terms=terms)
-        return self.guidance_loss.loss_on(self._guide, obs, a_pi, generator=None, weight=1.0)
+            a_pi = self.guidance_loss.policy_action(self.actor.model, self.actor.schedule, obs,
+                                                    generator=self.actor.rng, act_dim=self.config.act_dim,
+                                                    bc_terms=terms)
+        return self.guidance_loss.loss_on(self._guide, obs, a_pi, generator=self.actor.rng, weight=1.0)
 
     def next_actions(self, next_obs: Tensor) -> Tensor:
         """``a' ~ π_EMA(·|s')`` for the TD target, without gradients (the full sampler)."""
@@ -243,21 +250,24 @@ class GuidedDiffusion(DiffusionRecipe):
             return 0.0
         return self.config.eta * self.config.warmup.scale(step)
 
-    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, float]:
-        """Critic TD step (joint/unfreeze only), then ``L_BC + η_t·L_Q`` on the actor."""
-        metrics: dict[str, float] = {}
+    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, Tensor | float]:
+        """Critic TD step (joint/unfreeze only), then ``L_BC + η_t·L_Q`` on the actor.
+
+        Metrics are detached tensors (the loop reads them all in one conversion), ``(S,)`` for members.
+        """
+        metrics: dict[str, Tensor | float] = {}
         if self.trainer is not None:
             metrics.update(self.trainer.update(batch, self.next_actions))
         obs = batch["obs"]
         terms = self.actor.bc_terms(obs, batch["act"])
         loss = terms.loss
-        metrics["bc_loss"] = terms.loss.item()
+        metrics["bc_loss"] = terms.loss.detach()
         eta = self.eta_at(step)
         if eta > 0.0:
             q_loss = self.q_loss(obs, terms)
             loss = loss + eta * q_loss
-            metrics["q_loss"] = q_loss.item()
+            metrics["q_loss"] = q_loss.detach()
             metrics["eta"] = eta
         self.actor.step(loss)
-        metrics["actor_loss"] = loss.item()
+        metrics["actor_loss"] = loss.detach()
         return metrics

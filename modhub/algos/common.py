@@ -22,6 +22,7 @@ decay 0.01, z-scored observations, rewards × 1000/(max − min episode return))
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from typing import Literal, TypeVar, get_args
 
@@ -35,6 +36,7 @@ from modhub.config import FrozenConfig
 from modhub.data.normstats import ObsConvention, RewardConvention
 from modhub.errors import ConfigError, ShapeMismatch
 from modhub.nn.ema import EMA
+from modhub.rng import Source
 
 Mode = Literal["joint", "gfdt", "unfreeze", "bc", "gai"]
 MODES: tuple[str, ...] = get_args(Mode)
@@ -121,15 +123,15 @@ def freeze(module: nn.Module) -> nn.Module:
     return module
 
 
-def flat(x: Tensor, name: str, batch: int) -> Tensor:
-    """``(B, 1)`` or ``(B,)`` → ``(B,)``.
+def flat(x: Tensor, name: str, batch: int | tuple[int, ...]) -> Tensor:
+    """``(*batch, 1)`` or ``(*batch,)`` → ``(*batch,)`` (``batch``: ``B``, or ``(S, B)`` for members).
 
-    Critics return ``(heads, B)``; a stray ``(B, 1)`` reward would broadcast the TD error to ``(B, B)``.
+    Critics return ``(heads, *batch)``; a stray ``(B, 1)`` reward would broadcast the TD error to ``(B, B)``.
     """
-    y = x.reshape(-1)
-    if y.shape[0] != batch:
-        raise ShapeMismatch(f"batch['{name}'] has {y.shape[0]} entries for a batch of {batch}")
-    return y
+    shape = (batch,) if isinstance(batch, int) else tuple(batch)
+    if x.numel() != math.prod(shape):
+        raise ShapeMismatch(f"batch['{name}'] has {x.numel()} entries for a batch of {math.prod(shape)}")
+    return x.reshape(shape)
 
 
 def check_dims(module: nn.Module, obs_dim: int, act_dim: int | None, what: str) -> None:
@@ -150,6 +152,9 @@ class Parts:
     (frozen once, listed in ``frozen``); the names are checkpoint keys, so the logic that files
     them exists once.
     """
+
+    #: Where this recipe's training noise comes from (:mod:`modhub.rng`): the global generator, or members'.
+    rng: Source = None
 
     def __init__(self) -> None:
         self.modules: dict[str, nn.Module] = {}
@@ -172,6 +177,10 @@ class Parts:
         """A given network that must not change: frozen once here, and listed so the loop checks it."""
         self.modules[name] = freeze(module)
         self.frozen = self.frozen | {name}
+
+    def set_rng(self, source: Source) -> None:
+        """Draw training noise from ``source`` (a members run's :class:`~modhub.rng.MemberGenerators`)."""
+        self.rng = source
 
     def adopt(self, other: Parts) -> None:
         """Take over every member of a sub-recipe (e.g. IDQL's IQL critic)."""

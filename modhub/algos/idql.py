@@ -126,11 +126,11 @@ class IDQL(DiffusionRecipe):
             out.update(self.iql.grad_clip)
         return out
 
-    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, float]:
+    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, Tensor]:
         """Actor BC step, then (joint/unfreeze) the IQL V and Q steps, in IDQL's order."""
         bc = self.actor.bc_terms(batch["obs"], batch["act"]).loss
         self.actor.step(bc)
-        metrics = {"bc_loss": bc.item()}
+        metrics = {"bc_loss": bc.detach()}
         if self.iql is not None:
             metrics.update(self.iql.update(batch, step))
         return metrics

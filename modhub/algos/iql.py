@@ -106,33 +106,33 @@ class IQL(Parts):
         out = {"critic": self.config.critic_optim.grad_clip, "value": self.config.value_optim.grad_clip}
         return {k: v for k, v in out.items() if v is not None}
 
-    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, float]:
-        """One V step then one Q step (skipped off the ``update_every`` grid)."""
+    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, Tensor]:
+        """One V step then one Q step (skipped off the ``update_every`` grid); means are per member."""
         if step % self.config.update_every:
             return {}
         cfg = self.config
         obs, act = batch["obs"], batch["act"]
-        n = obs.shape[0]
-        rew, not_done = flat(batch["rew"], "rew", n), flat(batch["not_done"], "not_done", n)
+        batch_shape = tuple(obs.shape[:-1])  # (B,), or (S, B) for members
+        rew, not_done = flat(batch["rew"], "rew", batch_shape), flat(batch["not_done"], "not_done", batch_shape)
 
         with torch.no_grad():
             q_target = self.critic_target.module.q_min(obs, act)
         v = self.value(obs)
-        value_loss = expectile_loss(q_target - v, cfg.expectile).mean()
+        value_loss = expectile_loss(q_target - v, cfg.expectile).mean(dim=-1)
         opt_v = self.optimizers["value"]
         opt_v.zero_grad(set_to_none=True)
-        value_loss.backward()
+        value_loss.sum().backward()
         opt_v.step()
 
         with torch.no_grad():
             td_target = rew + cfg.discount * not_done * self.value(batch["next_obs"])
         qs = self.critic(obs, act)
-        critic_loss = (qs - td_target).square().mean()
+        critic_loss = (qs - td_target).square().mean(dim=(0, -1))
         opt_q = self.optimizers["critic"]
         opt_q.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        critic_loss.sum().backward()
         opt_q.step()
         for sched in self.schedulers.values():
             sched.step()
-        return {"value_loss": value_loss.item(), "critic_loss": critic_loss.item(), "q": qs.mean().item(),
-                "v": v.mean().item()}
+        return {"value_loss": value_loss.detach(), "critic_loss": critic_loss.detach(),
+                "q": qs.detach().mean(dim=(0, -1)), "v": v.detach().mean(dim=-1)}

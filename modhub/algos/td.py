@@ -42,6 +42,7 @@ from modhub.errors import ConfigError, ShapeMismatch
 from modhub.nn.critics import TwinQ, TwinQConfig
 from modhub.nn.denoisers import DQLDenoiserConfig
 from modhub.nn.ema import EMA, EMAConfig
+from modhub.rng import Source
 
 NextActions = Callable[[Tensor], Tensor]
 
@@ -75,35 +76,37 @@ class CriticTrainer:
         """``r + γ(1 − d)·min_i Q'_i(s', a')`` (or the max-Q backup), no gradients."""
         cfg = self.config
         next_obs = batch["next_obs"]
-        n = next_obs.shape[0]
-        rew, not_done = flat(batch["rew"], "rew", n), flat(batch["not_done"], "not_done", n)
+        batch_shape = tuple(next_obs.shape[:-1])  # (B,), or (S, B) for members
+        n = batch_shape[-1]
+        rew, not_done = flat(batch["rew"], "rew", batch_shape), flat(batch["not_done"], "not_done", batch_shape)
         target = self.target.module
         with torch.no_grad():
             if cfg.max_q_backup:
                 k = cfg.backup_samples
-                rep = next_obs.repeat_interleave(k, dim=0)
+                rep = next_obs.repeat_interleave(k, dim=-2)
                 q = target(rep, _checked(next_actions(rep), rep, target.act_dim))
-                q_next = q.view(q.shape[0], n, k).amax(dim=-1).amin(dim=0)
+                q_next = q.unflatten(-1, (n, k)).amax(dim=-1).amin(dim=0)
             else:
                 q_next = target.q_min(next_obs, _checked(next_actions(next_obs), next_obs, target.act_dim))
             return rew + cfg.discount * not_done * q_next
 
-    def update(self, batch: Mapping[str, Tensor], next_actions: NextActions) -> dict[str, float]:
+    def update(self, batch: Mapping[str, Tensor], next_actions: NextActions) -> dict[str, Tensor]:
+        """One TD step; the loss sums the heads' batch MSEs (per member: ``qs`` is ``(heads, S, B)``)."""
         y = self.td_target(batch, next_actions)
         qs = self.critic(batch["obs"], batch["act"])
-        loss = (qs - y).square().mean(dim=-1).sum()
+        loss = (qs - y).square().mean(dim=-1).sum(dim=0)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.sum().backward()
         self.optimizer.step()
         if self.scheduler is not None:
             self.scheduler.step()
-        return {"critic_loss": loss.item(), "q": qs.mean().item(), "td_target": y.mean().item()}
+        return {"critic_loss": loss.detach(), "q": qs.detach().mean(dim=(0, -1)), "td_target": y.mean(dim=-1)}
 
 
 def _checked(actions: Tensor, obs: Tensor, act_dim: int) -> Tensor:
-    if tuple(actions.shape) != (obs.shape[0], act_dim):
-        raise ShapeMismatch(f"next-action policy returned {tuple(actions.shape)} for {obs.shape[0]} states; "
-                            f"expected ({obs.shape[0]}, {act_dim})")
+    if tuple(actions.shape) != (*obs.shape[:-1], act_dim):
+        raise ShapeMismatch(f"next-action policy returned {tuple(actions.shape)} for {tuple(obs.shape[:-1])} states; "
+                            f"expected {(*obs.shape[:-1], act_dim)}")
     return actions
 
 
@@ -175,11 +178,17 @@ class TD(Parts):
             out["actor"] = self.config.behaviour.optim.grad_clip
         return {k: v for k, v in out.items() if v is not None}
 
-    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, float]:
+    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, Tensor]:
         """Critic TD step, then (stage 1) one BC step of the behaviour actor; no differentiable sampling."""
         metrics = self.trainer.update(batch, self._next_actions)
         if self.actor is not None:
             bc = self.actor.bc_terms(batch["obs"], batch["act"]).loss
             self.actor.step(bc)
-            metrics["bc_loss"] = bc.item()
+            metrics["bc_loss"] = bc.detach()
         return metrics
+
+    def set_rng(self, source: Source) -> None:
+        """Stage 1: the behaviour actor's ε-loss and next-action sampler draw from ``source``."""
+        super().set_rng(source)
+        if self.actor is not None:
+            self.actor.rng = source

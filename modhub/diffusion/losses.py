@@ -18,12 +18,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import torch
 from torch import Tensor
 
+from modhub import rng
 from modhub.diffusion.schedules import NoiseSchedule
 from modhub.diffusion.types import Denoiser
 from modhub.errors import ConfigError, ShapeMismatch
+from modhub.rng import Source
 
 
 @dataclass(frozen=True)
@@ -43,16 +44,20 @@ def epsilon_loss_terms(
     action: Tensor,
     state: Tensor,
     *,
-    generator: torch.Generator | None,
+    generator: Source,
     weights: Tensor | None = None,
     reduction: Literal["mean", "sum_actions"] = "mean",
 ) -> BCTerms:
-    """One Monte-Carlo sample of the ε-prediction loss, with its intermediates (see module doc)."""
+    """One Monte-Carlo sample of the ε-prediction loss, with its intermediates (see module doc).
+
+    With :class:`~modhub.rng.MemberGenerators` the tensors carry a leading member axis and the
+    loss is one value per member (``(S,)``), each member's batch mean.
+    """
     if action.dim() < 2:
         raise ShapeMismatch(f"epsilon loss: actions must be (batch..., act_dim); got {tuple(action.shape)}")
     batch = tuple(action.shape[:-1])
     t = schedule.sample_steps(batch, generator=generator, device=action.device)
-    noise = torch.randn(action.shape, generator=generator, device=action.device, dtype=action.dtype)
+    noise = rng.randn(action.shape, generator, device=action.device, dtype=action.dtype)
     a_t = schedule.q_sample(action, t, noise)
     eps_hat = model(a_t, schedule.model_time(t), state)
     if eps_hat.shape != noise.shape:
@@ -68,7 +73,7 @@ def epsilon_loss_terms(
         if tuple(weights.shape) != batch:
             raise ShapeMismatch(f"epsilon loss weights must have the batch shape {batch}; got {tuple(weights.shape)}")
         per_sample = per_sample * weights
-    return BCTerms(loss=per_sample.mean(), t=t, noise=noise, a_t=a_t, eps_hat=eps_hat)
+    return BCTerms(loss=rng.batch_mean(per_sample, generator), t=t, noise=noise, a_t=a_t, eps_hat=eps_hat)
 
 
 def epsilon_loss(
@@ -77,7 +82,7 @@ def epsilon_loss(
     action: Tensor,
     state: Tensor,
     *,
-    generator: torch.Generator | None,
+    generator: Source,
     weights: Tensor | None = None,
     reduction: Literal["mean", "sum_actions"] = "mean",
 ) -> Tensor:

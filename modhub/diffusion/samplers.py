@@ -37,10 +37,12 @@ import torch
 from pydantic import Field, TypeAdapter, ValidationError
 from torch import Tensor
 
+from modhub import rng
 from modhub.config import FrozenConfig
 from modhub.diffusion.schedules import NoiseSchedule
 from modhub.diffusion.types import Denoiser, DenoiseStep, StepHook
 from modhub.errors import ConfigError, ShapeMismatch
+from modhub.rng import Source
 
 
 class DDPMConfig(FrozenConfig):
@@ -118,13 +120,16 @@ def _resolve_act_dim(model: Denoiser, act_dim: int | None, x_init: Tensor | None
     raise ConfigError("sampler: pass act_dim= (the denoiser has no act_dim attribute and no x_init was given)")
 
 
-def _flatten(state: Tensor, act_dim: int, x_init: Tensor | None) -> tuple[Tensor, tuple[int, ...]]:
-    if state.dim() < 2:
-        raise ShapeMismatch(f"sampler: state must be (batch..., obs_dim); got {tuple(state.shape)}")
+def _flatten(state: Tensor, act_dim: int, x_init: Tensor | None,
+             members: tuple[int, ...] = ()) -> tuple[Tensor, tuple[int, ...]]:
+    """``(*members, *batch, obs_dim)`` → ``(*members, n, obs_dim)``: the member axis is kept, the batch flattened."""
+    if state.dim() < 2 + len(members) or tuple(state.shape[:len(members)]) != members:
+        raise ShapeMismatch(f"sampler: state must be ({'members, ' if members else ''}batch..., obs_dim); "
+                            f"got {tuple(state.shape)}")
     batch = tuple(state.shape[:-1])
     if x_init is not None and tuple(x_init.shape) != (*batch, act_dim):
         raise ShapeMismatch(f"sampler: x_init must have shape {(*batch, act_dim)}; got {tuple(x_init.shape)}")
-    return state.reshape(-1, state.shape[-1]), batch
+    return state.reshape(*members, -1, state.shape[-1]), batch
 
 
 def _clamp(x: Tensor, bound: float | None) -> Tensor:
@@ -142,7 +147,7 @@ def sample(
     schedule: NoiseSchedule,
     *,
     act_dim: int | None = None,
-    generator: torch.Generator | None,
+    generator: Source,
     grad: bool = False,
     config: DDPMConfig | None = None,
     hook: StepHook | None = None,
@@ -159,17 +164,18 @@ def sample(
     """
     cfg = config or DDPMConfig()
     act_dim = _resolve_act_dim(model, act_dim, x_init)
-    flat_state, batch = _flatten(state, act_dim, x_init)
-    n, dev, dtype = flat_state.shape[0], flat_state.device, flat_state.dtype
+    members = rng.lead(generator)
+    flat_state, batch = _flatten(state, act_dim, x_init, members)
+    n, dev, dtype = flat_state.shape[-2], flat_state.device, flat_state.dtype
     T = schedule.steps
     ctx = nullcontext() if grad else torch.no_grad()
     with ctx:
-        x = torch.randn((n, act_dim), generator=generator, device=dev, dtype=dtype) if x_init is None else (
-            x_init.reshape(n, act_dim).to(dtype))
+        x = rng.randn((*members, n, act_dim), generator, device=dev, dtype=dtype) if x_init is None else (
+            x_init.reshape(*members, n, act_dim).to(dtype))
         if cfg.init_scale != 1.0:
             x = x * cfg.init_scale
         # One draw for all noisy steps (i = T-1 .. 1): fewer calls, same stream for the same seed.
-        noise = torch.randn((T - 1, n, act_dim), generator=generator, device=dev, dtype=dtype) if T > 1 else None
+        noise = rng.randn((*members, T - 1, n, act_dim), generator, device=dev, dtype=dtype) if T > 1 else None
         times = _times(schedule, dev)
         if cfg.variance == "posterior":
             sigmas = [math.exp(0.5 * lv) for lv in schedule.posterior_log_variance_f]
@@ -185,7 +191,7 @@ def sample(
                 mean = hook(DenoiseStep(index=i, x_t=x, x0_hat=x0, mean=mean, state=flat_state, schedule=schedule,
                                         final=k == len(order) - 1))
             if i > 0 and noise is not None and cfg.noise_scale > 0:
-                x = mean + (sigmas[i] * cfg.noise_scale) * noise[T - 1 - i]
+                x = mean + (sigmas[i] * cfg.noise_scale) * noise[..., T - 1 - i, :, :]
             else:
                 x = mean
             x = _clamp(x, cfg.clip_sample)
@@ -231,15 +237,16 @@ def _few_step(
     schedule: NoiseSchedule,
     *,
     act_dim: int | None = None,
-    generator: torch.Generator | None,
+    generator: Source,
     grad: bool,
     config: DDIMConfig | DPMSolverConfig,
     hook: StepHook | None,
     x_init: Tensor | None,
 ) -> Tensor:
     act_dim = _resolve_act_dim(model, act_dim, x_init)
-    flat_state, batch = _flatten(state, act_dim, x_init)
-    n, dev, dtype = flat_state.shape[0], flat_state.device, flat_state.dtype
+    members = rng.lead(generator)
+    flat_state, batch = _flatten(state, act_dim, x_init, members)
+    n, dev, dtype = flat_state.shape[-2], flat_state.device, flat_state.dtype
     idx = solver_indices(schedule, config.steps, config.spacing)
     ab = schedule.alpha_bars_f
     alpha = [math.sqrt(ab[i]) for i in idx]
@@ -247,8 +254,8 @@ def _few_step(
     lam = [math.log(a) - math.log(s) for a, s in zip(alpha, sigma, strict=True)]
     ctx = nullcontext() if grad else torch.no_grad()
     with ctx:
-        x = torch.randn((n, act_dim), generator=generator, device=dev, dtype=dtype) if x_init is None else (
-            x_init.reshape(n, act_dim).to(dtype))
+        x = rng.randn((*members, n, act_dim), generator, device=dev, dtype=dtype) if x_init is None else (
+            x_init.reshape(*members, n, act_dim).to(dtype))
         if config.init_scale != 1.0:
             x = x * config.init_scale
         prev_x0: Tensor | None = None
@@ -280,7 +287,7 @@ def _few_step(
 
 
 def sample_ddim(model: Denoiser, state: Tensor, schedule: NoiseSchedule, *, act_dim: int | None = None,
-                generator: torch.Generator | None, grad: bool = False, config: DDIMConfig | None = None,
+                generator: Source, grad: bool = False, config: DDIMConfig | None = None,
                 hook: StepHook | None = None, x_init: Tensor | None = None) -> Tensor:
     """Deterministic DDIM (η = 0) in ``config.steps`` denoiser calls; only ``x_T`` is random."""
     return _few_step("ddim", model, state, schedule, act_dim=act_dim, generator=generator, grad=grad,
@@ -288,7 +295,7 @@ def sample_ddim(model: Denoiser, state: Tensor, schedule: NoiseSchedule, *, act_
 
 
 def sample_dpm_solver(model: Denoiser, state: Tensor, schedule: NoiseSchedule, *, act_dim: int | None = None,
-                      generator: torch.Generator | None, grad: bool = False, config: DPMSolverConfig | None = None,
+                      generator: Source, grad: bool = False, config: DPMSolverConfig | None = None,
                       hook: StepHook | None = None, x_init: Tensor | None = None) -> Tensor:
     """DPM-Solver++(2M) in ``config.steps`` denoiser calls; only ``x_T`` is random."""
     return _few_step("dpm_solver_2m", model, state, schedule, act_dim=act_dim, generator=generator, grad=grad,
@@ -296,7 +303,7 @@ def sample_dpm_solver(model: Denoiser, state: Tensor, schedule: NoiseSchedule, *
 
 
 def run_sampler(config: Any, model: Denoiser, state: Tensor, schedule: NoiseSchedule, *, act_dim: int | None = None,
-                generator: torch.Generator | None, grad: bool = False, hook: StepHook | None = None,
+                generator: Source, grad: bool = False, hook: StepHook | None = None,
                 x_init: Tensor | None = None) -> Tensor:
     """Dispatch on a stored sampler config (``name``: ``ddpm``, ``ddim``, ``dpm_solver_2m``)."""
     cfg = parse_sampler_config(config)

@@ -41,8 +41,10 @@ import torch
 from pydantic import Field, TypeAdapter, ValidationError, model_validator
 from torch import Tensor
 
+from modhub import rng
 from modhub.config import FrozenConfig
 from modhub.errors import ConfigError, ShapeMismatch
+from modhub.rng import Source
 
 
 class _ScheduleBase(FrozenConfig):
@@ -211,10 +213,10 @@ class NoiseSchedule:
             return i + 1
         return i.to(torch.float32) * (1000.0 / self.steps)
 
-    def sample_steps(self, batch_shape: tuple[int, ...], *, generator: torch.Generator | None,
+    def sample_steps(self, batch_shape: tuple[int, ...], *, generator: Source,
                      device: torch.device | str | None = None) -> Tensor:
-        """``t ~ U{0..T−1}`` per sample (the ε-loss's timestep distribution)."""
-        return torch.randint(0, self.steps, batch_shape, generator=generator, device=device or self.betas.device)
+        """``t ~ U{0..T−1}`` per sample (the ε-loss's timestep distribution; members: see :mod:`modhub.rng`)."""
+        return rng.randint(0, self.steps, batch_shape, generator, device=device or self.betas.device)
 
     def _at(self, table: Tensor, t: Tensor, like: Tensor) -> Tensor:
         """``table[t]`` shaped to broadcast against ``like`` (``(*batch, act_dim)``)."""

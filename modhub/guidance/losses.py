@@ -33,6 +33,7 @@ import torch
 from pydantic import Field, TypeAdapter, ValidationError
 from torch import Tensor
 
+from modhub import rng
 from modhub.config import FrozenConfig
 from modhub.diffusion.losses import BCTerms, one_step_action
 from modhub.diffusion.samplers import DDPMConfig, SamplerConfig, run_sampler
@@ -40,6 +41,7 @@ from modhub.diffusion.schedules import NoiseSchedule
 from modhub.diffusion.types import Denoiser
 from modhub.errors import ConfigError
 from modhub.guidance.critic import Q_GRAD, CriticLike
+from modhub.rng import MemberGenerators, Source
 
 Denominator = Literal["same", "other"]
 
@@ -49,14 +51,25 @@ def _random_head(n: int, generator: torch.Generator | None) -> int:
 
 
 def normalised_q_loss(qs: Tensor, *, denominator: Denominator, normalise: bool = True,
-                      generator: torch.Generator | None) -> Tensor:
+                      generator: Source) -> Tensor:
     """``−Q_i.mean() / |Q_j|.mean().detach()`` for ensemble values ``qs (n_heads, *batch)``, unweighted.
 
     ``i`` is a random head; ``j = i`` (``"same"``: EDP, TD3+BC's λ = α/E|Q|) or the next head
     (``"other"``: DQL's twin ordering, ``j = (i + 1) mod n``). The denominator is detached, so the
     gradient is that of ``−Q_i`` rescaled: the loss is free of the critic's reward scale.
+    Members (:class:`~modhub.rng.MemberGenerators`, ``qs (n_heads, S, *batch)``): each member draws
+    its own head and has its own normaliser; the result is ``(S,)``.
     """
     n = qs.shape[0]
+    if isinstance(generator, MemberGenerators):
+        heads = [_random_head(n, g) for g in generator.generators]
+        i_idx = torch.tensor(heads, device=qs.device)
+        j_idx = i_idx if denominator == "same" else (i_idx + 1) % n
+        rows = torch.arange(generator.size, device=qs.device)
+        loss = -rng.batch_mean(qs[i_idx, rows], generator)
+        if normalise:
+            loss = loss / rng.batch_mean(qs[j_idx, rows].abs(), generator).detach()
+        return loss
     i = _random_head(n, generator)
     j = i if denominator == "same" else (i + 1) % n
     loss = -qs[i].mean()
@@ -107,11 +120,11 @@ class _NormalisedQLoss(ABC):
 
     @abstractmethod
     def policy_action(self, model: Denoiser, schedule: NoiseSchedule, state: Tensor, *,
-                      generator: torch.Generator | None, act_dim: int | None = None,
+                      generator: Source, act_dim: int | None = None,
                       bc_terms: BCTerms | None = None) -> Tensor:
         """The differentiable policy action the Q-loss is taken at."""
 
-    def loss_on(self, critic: CriticLike, state: Tensor, action: Tensor, *, generator: torch.Generator | None,
+    def loss_on(self, critic: CriticLike, state: Tensor, action: Tensor, *, generator: Source,
                 weight: float | None = None) -> Tensor:
         """The weighted Q-loss at a given (differentiable) action; ``weight`` overrides η/α (warm-up)."""
         loss = normalised_q_loss(critic.q(state, action), denominator=self.denominator,
@@ -119,7 +132,7 @@ class _NormalisedQLoss(ABC):
         return (self.weight if weight is None else weight) * loss
 
     def __call__(self, model: Denoiser, schedule: NoiseSchedule, critic: CriticLike, state: Tensor, *,
-                 generator: torch.Generator | None, act_dim: int | None = None, bc_terms: BCTerms | None = None,
+                 generator: Source, act_dim: int | None = None, bc_terms: BCTerms | None = None,
                  weight: float | None = None) -> Tensor:
         w = self.weight if weight is None else weight
         if w == 0:
@@ -147,7 +160,7 @@ class DQLQLoss(_NormalisedQLoss):
         return self.config.eta > 0
 
     def policy_action(self, model: Denoiser, schedule: NoiseSchedule, state: Tensor, *,
-                      generator: torch.Generator | None, act_dim: int | None = None,
+                      generator: Source, act_dim: int | None = None,
                       bc_terms: BCTerms | None = None) -> Tensor:
         """``a_π ~ π_θ(·|s)`` with the graph through every denoising step."""
         return run_sampler(self.config.sampler, model, state, schedule, act_dim=act_dim, generator=generator,
@@ -172,7 +185,7 @@ class EDPQLoss(_NormalisedQLoss):
         return False
 
     def policy_action(self, model: Denoiser, schedule: NoiseSchedule, state: Tensor, *,
-                      generator: torch.Generator | None, act_dim: int | None = None,
+                      generator: Source, act_dim: int | None = None,
                       bc_terms: BCTerms | None = None) -> Tensor:
         """``â_0`` from the BC loss's terms (pass them: EDP reuses that denoiser call)."""
         if bc_terms is None:

@@ -144,9 +144,14 @@ class TrainResult:
     summary: dict[str, Any]
     checkpoint: Path | None = None
     metrics_path: Path | None = None
+    members: list[TrainResult] | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return _json_safe({"steps": self.steps, "history": self.history, "evals": self.evals, "summary": self.summary})
+        out: dict[str, Any] = {"steps": self.steps, "history": self.history, "evals": self.evals,
+                               "summary": self.summary}
+        if self.members is not None:
+            out["members"] = [m.to_json() for m in self.members]
+        return _json_safe(out)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -242,10 +247,19 @@ class _Window:
 
 
 class _Clipper:
-    """Per-optimiser gradient clipping installed as ``Optimizer`` pre-step hooks."""
+    """Per-optimiser gradient clipping installed as ``Optimizer`` pre-step hooks.
 
-    def __init__(self, optimizers: Mapping[str, Optimizer], clip: float | dict[str, float] | None) -> None:
-        self.norms: dict[str, float] = {}
+    Members (``members=S``): every parameter has a leading member axis, each member's norm is its
+    own and is clipped on its own; a member with a non-finite norm (or one already stopped, in
+    ``stopped``) has its gradients zeroed and is reported in ``bad`` instead of stopping the run.
+    """
+
+    def __init__(self, optimizers: Mapping[str, Optimizer], clip: float | dict[str, float] | None,
+                 members: int | None = None) -> None:
+        self.norms: dict[str, Any] = {}
+        self.members = members
+        self.stopped: set[int] = set()
+        self.bad: dict[int, tuple[str, float]] = {}
         self._handles: list[Any] = []
         if clip is None:
             return
@@ -262,11 +276,36 @@ class _Clipper:
             params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
             if not params:
                 return
+            if self.members is not None:
+                self._clip_members(name, params, limit)
+                return
             norm = float(torch.nn.utils.clip_grad_norm_(params, limit, foreach=True))
             if not math.isfinite(norm):
                 raise _NonFiniteGrad(name, norm)
             self.norms[f"grad_norm/{name}"] = norm
         return hook
+
+    def _clip_members(self, name: str, params: list[nn.Parameter], limit: float) -> None:
+        """``clip_grad_norm_`` per member: the same coefficient rule, ``limit/(norm + 1e-6)`` capped at 1."""
+        grads = [p.grad for p in params]
+        assert self.members is not None
+        per_tensor = torch.stack([torch.linalg.vector_norm(g.reshape(self.members, -1), dim=1)
+                                  for g in grads])  # type: ignore[union-attr]
+        norms = torch.linalg.vector_norm(per_tensor, dim=0)
+        coef = (limit / (norms + 1e-6)).clamp(max=1.0)
+        finite = torch.isfinite(norms)
+        values = norms.tolist()
+        for m, ok in enumerate(finite.tolist()):
+            if not ok and m not in self.stopped:
+                self.bad[m] = (name, values[m])
+        if self.stopped or not bool(finite.all()):
+            keep = finite.clone()
+            for m in self.stopped:
+                keep[m] = False
+            coef = torch.where(keep, coef, torch.zeros_like(coef))
+        for g in grads:
+            g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))  # type: ignore[union-attr]
+        self.norms[f"grad_norm/{name}"] = norms
 
     def remove(self) -> None:
         for h in self._handles:
@@ -355,11 +394,18 @@ def train(
         module.train()
     frozen_digests = {n: module_digest(m) for n, m in frozen.items()}
     stateful = hasattr(algorithm, "extra_state") and hasattr(algorithm, "load_extra_state")
+    members: int | None = getattr(algorithm, "members", None)
+    if members is not None and hooks:
+        raise ConfigError("evaluation hooks are not supported in a members run; evaluate each member's artifact")
+    rows_n = members or 1
 
     ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
-    history: list[dict[str, float]] = []
+    histories: list[list[dict[str, float]]] = [[] for _ in range(rows_n)]
+    history = histories[0]
     evals: list[dict[str, float]] = []
-    window = _Window()
+    windows = [_Window() for _ in range(rows_n)]
+    window = windows[0]
+    stopped: dict[int, dict[str, Any]] = {}  # members run: member -> the step and metric that stopped it
     start = 0
     resumed_from: int | None = None
     last_ckpt = latest_checkpoint(ckpt_dir) if ckpt_dir is not None else None
@@ -389,9 +435,19 @@ def train(
         sampler.load_state_dict(loop["sampler"])
         if stateful and loop.get("algorithm") is not None:
             algorithm.load_extra_state(loop["algorithm"])  # type: ignore[attr-defined]
-        history = list(loop["history"])
         evals = list(loop["evals"])
-        window.load(loop["window"])
+        if members is None:
+            history = histories[0] = list(loop["history"])
+            window.load(loop["window"])
+        else:
+            saved = loop.get("members")
+            if not isinstance(saved, dict) or len(saved.get("histories", ())) != members:
+                raise ConfigError(f"cannot resume {last_ckpt}: it was not written by a run of {members} members")
+            histories = [list(h) for h in saved["histories"]]
+            history = histories[0]
+            for w, st in zip(windows, saved["windows"], strict=True):
+                w.load(st)
+            stopped = {int(k): dict(v) for k, v in saved["stopped"].items()}
         restore_rng_state(ck.rng_state)
         start = resumed_from = ck.step
     else:
@@ -399,7 +455,11 @@ def train(
 
     def save(done: int) -> Path:
         assert ckpt_dir is not None
-        _check_finite_params(trainable, done)
+        if members is None:
+            _check_finite_params(trainable, done)
+        else:
+            for m in _nonfinite_members(trainable, members):
+                stopped.setdefault(m, {"step": done - 1, "metric": "parameters", "value": None})
         _check_frozen(frozen, frozen_digests, done)
         loop_state = {
             "config": config.model_dump(mode="json"),
@@ -410,6 +470,9 @@ def train(
             "sampler": dict(sampler.state_dict()),
             "algorithm": algorithm.extra_state() if stateful else None,  # type: ignore[attr-defined]
         }
+        if members is not None:
+            loop_state["members"] = {"histories": histories, "windows": [w.state() for w in windows],
+                                     "stopped": {str(k): v for k, v in stopped.items()}}
         path = save_checkpoint(ckpt_dir, done, modules=trainable, optimizers=optimizers, schedulers=schedulers,
                                emas=emas, extra_state={"loop": loop_state}, keep=config.keep_checkpoints)
         write_metrics(done)
@@ -440,11 +503,14 @@ def train(
             return
         payload = {"steps": done, "history": history, "evals": evals,
                    "summary": summary(done, time.perf_counter() - t_start, work_s, aside_s)}
+        if members is not None:
+            payload["members"] = [{"history": h, "diverged": stopped.get(m)} for m, h in enumerate(histories)]
         if diverged is not None:
             payload["diverged"] = diverged
         write_json_atomic(metrics_path, _json_safe(payload))
 
-    clipper = _Clipper(optimizers, config.grad_clip)
+    clipper = _Clipper(optimizers, config.grad_clip, members)
+    clipper.stopped = set(stopped)
     threshold = config.explode_threshold
     log_every, steps = config.log_every, config.steps
     ckpt_every = config.ckpt_every if ckpt_dir is not None else None
@@ -469,23 +535,51 @@ def train(
             for ema in emas.values():
                 ema.update(step)
             t2 = perf()
-            metrics = {k: float(v) for k, v in raw.items()}
-            for k, v in metrics.items():
-                if not math.isfinite(v) or (threshold is not None and "loss" in k and abs(v) > threshold):
-                    why = "is not finite" if not math.isfinite(v) else f"exceeds explode_threshold={threshold:g}"
-                    write_metrics(done, _json_safe({"step": step, "metric": k, "value": v}))
-                    raise TrainingDiverged(f"training diverged at step {step}: {k} = {v:.6g} {why}; "
-                                           f"{_last_good(ckpt_dir)}")
+            rows = _rows(raw, rows_n)
             if clipper.norms:
-                metrics.update(clipper.norms)
+                norm_rows = _rows(clipper.norms, rows_n)
                 clipper.norms = {}
-            window.add(metrics, t2 - t0, t1 - t0)
+            else:
+                norm_rows = None
+            if members is None:
+                metrics = rows[0]
+                for k, v in metrics.items():
+                    if not math.isfinite(v) or (threshold is not None and "loss" in k and abs(v) > threshold):
+                        why = "is not finite" if not math.isfinite(v) else f"exceeds explode_threshold={threshold:g}"
+                        write_metrics(done, _json_safe({"step": step, "metric": k, "value": v}))
+                        raise TrainingDiverged(f"training diverged at step {step}: {k} = {v:.6g} {why}; "
+                                               f"{_last_good(ckpt_dir)}")
+                if norm_rows is not None:
+                    metrics.update(norm_rows[0])
+                window.add(metrics, t2 - t0, t1 - t0)
+            else:
+                for m, (opt_name, norm) in clipper.bad.items():
+                    stopped.setdefault(m, {"step": step, "metric": f"grad_norm/{opt_name}", "value": norm})
+                clipper.bad = {}
+                for m, metrics in enumerate(rows):
+                    if m in stopped:
+                        continue
+                    bad = _bad_metric(metrics, threshold)
+                    if bad is not None:
+                        stopped[m] = {"step": step, "metric": bad[0], "value": bad[1]}
+                        continue
+                    if norm_rows is not None:
+                        metrics.update(norm_rows[m])
+                    windows[m].add(metrics, t2 - t0, t1 - t0)
+                clipper.stopped = set(stopped)
+                if len(stopped) == members:
+                    write_metrics(done, _json_safe({"members": stopped}))
+                    first = min(stopped.values(), key=lambda r: r["step"])
+                    raise TrainingDiverged(f"training diverged: every member stopped (first at step {first['step']}: "
+                                           f"{first['metric']} = {first['value']}); {_last_good(ckpt_dir)}")
             work_s += t2 - t0
             done = step + 1
             last = done == steps
             if done % log_every == 0 or last:
-                history.append(window.flush(done))
-                bar.log(done, history[-1])
+                for m, (hist, win) in enumerate(zip(histories, windows, strict=True)):
+                    if m not in stopped:
+                        hist.append(win.flush(done))
+                bar.log(done, history[-1] if history else {})
             else:
                 bar.advance(done)
             if hooks and ((eval_every is not None and done % eval_every == 0) or last):
@@ -508,8 +602,54 @@ def train(
     wall = time.perf_counter() - t_start
     if metrics_path is not None and start == steps:
         write_metrics(done)  # already finished: refresh the file, nothing ran
-    return TrainResult(steps=done, history=history, evals=evals, summary=summary(done, wall, work_s, aside_s),
-                       checkpoint=last_ckpt, metrics_path=metrics_path)
+    overall = summary(done, wall, work_s, aside_s)
+    member_results = None
+    if members is not None:
+        member_results = [
+            TrainResult(steps=done if m not in stopped else int(stopped[m]["step"]), history=h, evals=[],
+                        summary={**overall, "member": m, "diverged": stopped.get(m)}, checkpoint=last_ckpt,
+                        metrics_path=metrics_path)
+            for m, h in enumerate(histories)]
+    return TrainResult(steps=done, history=history, evals=evals, summary=overall,
+                       checkpoint=last_ckpt, metrics_path=metrics_path, members=member_results)
+
+
+def _rows(raw: Mapping[str, Any], n: int) -> list[dict[str, float]]:
+    """An update's metrics as ``n`` rows of floats (one per member), read in one conversion.
+
+    Tensors (0-dim for one run, ``(S,)`` for members) are stacked and read with a single
+    ``tolist`` instead of one ``.item()`` each; plain floats are shared by every row.
+    """
+    tensor_keys = [k for k, v in raw.items() if isinstance(v, Tensor)]
+    values: dict[str, list[float]] = {}
+    if tensor_keys:
+        parts = []
+        for k in tensor_keys:
+            v = raw[k].detach().reshape(-1).to(torch.float32)
+            if v.numel() == 1 and n > 1:
+                v = v.expand(n)
+            if v.numel() != n:
+                raise ConfigError(f"metric {k!r} has {raw[k].numel()} values for {n} member(s)")
+            parts.append(v)
+        values = dict(zip(tensor_keys, torch.stack(parts).tolist(), strict=True))
+    return [{k: values[k][m] if k in values else float(v) for k, v in raw.items()} for m in range(n)]
+
+
+def _bad_metric(metrics: Mapping[str, float], threshold: float | None) -> tuple[str, float] | None:
+    """The first metric that stops a run: non-finite, or a loss above ``threshold``."""
+    for k, v in metrics.items():
+        if not math.isfinite(v) or (threshold is not None and "loss" in k and abs(v) > threshold):
+            return k, v
+    return None
+
+
+def _nonfinite_members(modules: Mapping[str, nn.Module], members: int) -> list[int]:
+    """Members with a non-finite parameter (every stacked tensor has the member axis first)."""
+    ok = torch.ones(members, dtype=torch.bool)
+    for module in modules.values():
+        for p in module.parameters():
+            ok &= torch.isfinite(p.detach().reshape(members, -1)).all(dim=1)
+    return [m for m, good in enumerate(ok.tolist()) if not good]
 
 
 def _last_good(ckpt_dir: Path | None) -> str:
