@@ -16,6 +16,7 @@ of batches depends on ``(dataset, seed, batch_size)`` alone, and :meth:`BatchSam
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator, Mapping
 from typing import Any
 
@@ -112,3 +113,51 @@ class BatchSampler:
             raise ConfigError("sampler state: 'generator' must be a uint8 tensor from torch.Generator.get_state()")
         self._generator.set_state(gen.clone())
         self.batches_drawn = int(state.get("batches_drawn", 0))
+
+
+class MemberBatchSampler:
+    """One batch stream per member, each exactly the single-seed :class:`BatchSampler` of its seed, stacked.
+
+    A members run (``modhub.algos.members``) trains S seeds at once: member ``m`` must see the
+    batches the single run with seed ``seeds[m]`` sees. The dataset is packed once and shared;
+    each member has its own seeded generator. Batches are ``(S, B, ·)`` views of one gather.
+    """
+
+    def __init__(self, dataset: OfflineDataset, batch_size: int, *, seeds: list[int] | tuple[int, ...],
+                 normstats: NormStats | None = None, device: str | torch.device = "cpu") -> None:
+        if not seeds:
+            raise ConfigError("member sampler: at least one seed is needed")
+        first = BatchSampler(dataset, batch_size, seed=seeds[0], normstats=normstats, device=device)
+        self.samplers = [first]
+        for seed in seeds[1:]:
+            if not isinstance(seed, int) or seed < 0:
+                raise ConfigError(f"sampler: seed must be a non-negative integer, got {seed!r}")
+            other = copy.copy(first)  # shares the packed tensor
+            other.seed = seed
+            other._generator = torch.Generator(device="cpu")
+            other._generator.manual_seed(seed)
+            other.batches_drawn = 0
+            self.samplers.append(other)
+        self.batch_size = batch_size
+        self.seeds = tuple(seeds)
+
+    def sample(self) -> dict[str, torch.Tensor]:
+        """``(S, B, ·)`` batches: member ``m``'s rows are its own sampler's draw."""
+        first = self.samplers[0]
+        idx = torch.cat([torch.randint(0, s.size, (s.batch_size,), generator=s._generator) for s in self.samplers])
+        for s in self.samplers:
+            s.batches_drawn += 1
+        if first._device.type != "cpu":
+            idx = idx.to(first._device)
+        rows = torch.index_select(first._packed, 0, idx).view(len(self.samplers), self.batch_size, -1)
+        return dict(zip(BATCH_KEYS, torch.split(rows, first._widths, dim=-1), strict=True))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"seeds": list(self.seeds), "members": [s.state_dict() for s in self.samplers]}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if list(state.get("seeds", ())) != list(self.seeds):
+            raise ConfigError(f"member sampler state: seeds {state.get('seeds')!r} in the checkpoint but "
+                              f"{list(self.seeds)} here")
+        for s, st in zip(self.samplers, state["members"], strict=True):
+            s.load_state_dict(st)

@@ -1,0 +1,147 @@
+"""Members (issue 12): S seeds trained as one stacked model reproduce S single-seed runs.
+
+Every case builds each member exactly as the single-seed run builds itself (``seed_everything``
+then the recipe), trains the single runs and the stacked run through the one loop, and compares
+every logged metric of every step: within 1e-4 relative (the stacked matmuls and LayerNorms
+reduce in another order, so bitwise equality is not expected).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from modhub.algos.common import OptimConfig
+from modhub.algos.dql import DQL, DQLConfig
+from modhub.algos.edp import EDP, EDPConfig
+from modhub.algos.idql import IDQL, IDQLConfig
+from modhub.algos.iql import IQL, IQLConfig
+from modhub.algos.members import Members
+from modhub.algos.td import TD, TDConfig
+from modhub.config import seed_everything
+from modhub.data.sampler import BatchSampler, MemberBatchSampler
+from modhub.data.synthetic import toy_dataset
+from modhub.errors import ConfigError
+from modhub.nn.critics import TwinQ, TwinQConfig
+from modhub.nn.members import member_state_dict
+from modhub.training.loop import LoopConfig, train
+
+OBS, ACT, WIDTH, BATCH, STEPS = 3, 2, 32, 32, 50
+SEEDS = (0, 1, 2)
+DATA = toy_dataset(8, obs_dim=OBS, act_dim=ACT, max_len=30, seed=3)
+
+
+def _frozen_critic() -> TwinQ:
+    torch.manual_seed(123)
+    return TwinQ(TwinQConfig.dql(OBS, ACT).model_copy(update={"hidden": (WIDTH,) * 3}))
+
+
+CRITIC = _frozen_critic()
+CLIP = OptimConfig(grad_clip=0.5)
+
+BUILDERS: dict[str, Callable[[], Any]] = {
+    "dql-joint": lambda: DQL(DQLConfig.create(OBS, ACT, hidden=WIDTH, grad_clip=0.5)),
+    "dql-gfdt": lambda: DQL(DQLConfig.create(OBS, ACT, mode="gfdt", hidden=WIDTH), critic=CRITIC),
+    "edp-joint": lambda: EDP(EDPConfig.create(OBS, ACT, hidden=WIDTH, steps=5)),
+    "edp-gfdt": lambda: EDP(EDPConfig.create(OBS, ACT, mode="gfdt", hidden=WIDTH, steps=5), critic=CRITIC),
+    "idql": lambda: IDQL(IDQLConfig.create(OBS, ACT, hidden=WIDTH, total_steps=STEPS)),
+    "iql": lambda: IQL(IQLConfig.create(OBS, ACT, hidden=WIDTH)),
+    "td": lambda: TD(TDConfig.create(OBS, ACT, hidden=WIDTH)),
+}
+
+
+def _loop(algo: Any, seed: int, **kw: Any) -> LoopConfig:
+    clip = dict(getattr(algo, "grad_clip", {}) or {}) or None
+    return LoopConfig(steps=STEPS, batch_size=BATCH, seed=seed, log_every=1, grad_clip=clip, **kw)
+
+
+def _single(build: Callable[[], Any], seed: int) -> tuple[Any, Any]:
+    seed_everything(seed)
+    algo = build()
+    res = train(algo, BatchSampler(DATA, BATCH, seed=seed), _loop(algo, seed))
+    return algo, res
+
+
+def _members(build: Callable[[], Any], seeds: tuple[int, ...] = SEEDS) -> Members:
+    recipes = []
+    for s in seeds:
+        seed_everything(s)
+        recipes.append(build())
+    return Members(recipes, seeds)
+
+
+def _close(a: float, b: float, rel: float = 1e-4) -> bool:
+    return abs(a - b) <= rel * max(abs(a), abs(b), 1e-3)
+
+
+@pytest.mark.parametrize("case", sorted(BUILDERS))
+def test_members_match_single_seed_runs(case: str) -> None:
+    build = BUILDERS[case]
+    members = _members(build)
+    res = train(members, MemberBatchSampler(DATA, BATCH, seeds=list(SEEDS)), _loop(members, SEEDS[0]))
+    assert res.members is not None and len(res.members) == len(SEEDS)
+    for m, seed in enumerate(SEEDS):
+        single, ref = _single(build, seed)
+        got = res.members[m].history
+        assert len(got) == len(ref.history) == STEPS
+        for step, (g, r) in enumerate(zip(got, ref.history, strict=True)):
+            keys = [k for k in r if not k.startswith(("time/", "mem/")) and k != "step"]
+            assert keys and set(keys) <= set(g)
+            bad = {k: (g[k], r[k]) for k in keys if not _close(g[k], r[k])}
+            assert not bad, f"{case} member {m} (seed {seed}) step {step}: {bad}"
+        # the member's weights leave as the single run's (same names, shapes, dtypes; values within tolerance)
+        out = members.member(m)
+        for name, module in single.modules.items():
+            want = module.state_dict()
+            have = out.modules[name].state_dict()
+            assert list(have) == list(want)
+            for k, v in want.items():
+                assert have[k].shape == v.shape and have[k].dtype == v.dtype
+                torch.testing.assert_close(have[k], v, rtol=1e-3, atol=1e-4)
+
+
+def test_member_slices_are_the_single_shapes_and_seeds_must_differ() -> None:
+    members = _members(BUILDERS["dql-joint"], (4, 5))
+    seed_everything(4)
+    single = BUILDERS["dql-joint"]()
+    stacked = members.modules["actor"].state_dict()
+    assert {k: tuple(v.shape[1:]) for k, v in stacked.items()} == \
+        {k: tuple(v.shape) for k, v in single.modules["actor"].state_dict().items()}
+    # before any step member 0 is exactly the seed-4 initialisation
+    for k, v in member_state_dict(members.modules["actor"], 0).items():
+        assert torch.equal(v, single.modules["actor"].state_dict()[k])
+    with pytest.raises(ConfigError, match="seeds must differ"):
+        _members(BUILDERS["iql"], (1, 1))
+
+
+def test_one_member_diverging_stops_only_that_member() -> None:
+    members = _members(BUILDERS["iql"], (0, 1))
+    with torch.no_grad():  # poison member 1's value network: its loss is NaN from the first step
+        members.modules["value"].net[-1].weight[1].fill_(float("nan"))
+    res = train(members, MemberBatchSampler(DATA, BATCH, seeds=[0, 1]), _loop(members, 0, ckpt_every=None))
+    assert res.members is not None
+    assert res.members[0].summary["diverged"] is None and len(res.members[0].history) == STEPS
+    stop = res.members[1].summary["diverged"]
+    assert stop is not None and stop["step"] == 0 and "loss" in stop["metric"]
+    assert res.members[1].history == []
+
+
+def test_members_resume_exactly(tmp_path: Path) -> None:
+    build = BUILDERS["dql-joint"]
+
+    def run(steps: int, ckpt: Path) -> Members:
+        members = _members(build, (0, 1))
+        cfg = _loop(members, 0, ckpt_every=10).model_copy(update={"steps": steps})
+        train(members, MemberBatchSampler(DATA, BATCH, seeds=[0, 1]), cfg, checkpoint_dir=ckpt)
+        return members
+
+    whole = run(30, tmp_path / "whole")
+    run(20, tmp_path / "cut")  # interrupted after 20 steps (checkpoint at 20)
+    resumed = run(30, tmp_path / "cut")
+    for name, module in whole.modules.items():
+        for k, v in module.state_dict().items():
+            assert torch.equal(v, resumed.modules[name].state_dict()[k]), f"{name}.{k} differs after resume"
