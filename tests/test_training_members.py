@@ -145,3 +145,66 @@ def test_members_resume_exactly(tmp_path: Path) -> None:
     for name, module in whole.modules.items():
         for k, v in module.state_dict().items():
             assert torch.equal(v, resumed.modules[name].state_dict()[k]), f"{name}.{k} differs after resume"
+
+
+# ---------------------------------------------------------------------------------------------- artifacts
+def _dataset_artifact(tmp: Path) -> Any:
+    from modhub.artifacts import read_artifact, write_artifact
+    from modhub.artifacts.codecs import dataset_to_artifact
+
+    tensors, manifest = dataset_to_artifact(DATA)
+    write_artifact(tmp / "data.safetensors", tensors, manifest)
+    return read_artifact(tmp / "data.safetensors")
+
+
+def _same_layout(member: Any, single: Any) -> None:
+    """Same tensor names, shapes and dtypes, same manifest fields; values within float tolerance."""
+    from modhub.artifacts import read_artifact
+
+    a, b = read_artifact(member.path, expected_sha256=member.sha256), read_artifact(single.path)
+    assert {k: (tuple(v.shape), v.dtype) for k, v in a.tensors.items()} == \
+        {k: (tuple(v.shape), v.dtype) for k, v in b.tensors.items()}
+    for k, v in b.tensors.items():
+        torch.testing.assert_close(a.tensors[k], v, rtol=1e-3, atol=1e-4)
+    ma, mb = a.manifest.model_dump(mode="json"), b.manifest.model_dump(mode="json")
+    assert set(ma) == set(mb) and ma["seed"] == mb["seed"] and ma["architecture"] == mb["architecture"]
+    assert ma["training"] == mb["training"]
+    assert set(ma["details"]) - set(mb["details"]) == {"members"}
+    assert [p.relation for p in member.lineage] == [p.relation for p in single.lineage]
+
+
+def test_member_artifacts_are_single_seed_artifacts(tmp_path: Path) -> None:
+    from modhub.training.run import (
+        member_dir,
+        train_diffusion,
+        train_diffusion_members,
+        train_guidance,
+        train_guidance_members,
+    )
+
+    data = _dataset_artifact(tmp_path)
+    tiny: dict[str, Any] = {"hidden": 8, "batch_size": 16, "steps": 4, "ckpt_every": 2}
+    g = train_guidance_members(data, algo="iql", seeds=[2, 5], out_dir=tmp_path / "g", **tiny)
+    assert [x.path.parent for x in g] == [member_dir(tmp_path / "g", s) for s in (2, 5)]
+    assert [x.manifest.seed for x in g] == [2, 5]
+    assert g[0].manifest.details["members"]["seeds"] == [2, 5]
+    assert g[0].manifest.details["members"]["run"] == g[1].manifest.details["members"]["run"]
+    _same_layout(g[1], train_guidance(data, algo="iql", seed=5, out_dir=tmp_path / "g5", **tiny))
+
+    d = train_diffusion_members(data, algo="dql", mode="joint", seeds=[0, 3], out_dir=tmp_path / "d", **tiny)
+    assert [[x.role for x in member] for member in d] == [["diffusion", "critic"]] * 2
+    single = train_diffusion(data, algo="dql", mode="joint", seed=3, out_dir=tmp_path / "d3", **tiny)
+    for got, want in zip(d[1], single, strict=True):
+        _same_layout(got, want)
+    # a member's diffusion names its own critic, by sha256
+    assert d[1][0].lineage[-1].sha256 == d[1][1].sha256
+    # the same call again resumes the finished run and rewrites the same weights (timings in the manifest differ)
+    from modhub.artifacts import read_artifact
+
+    first = [read_artifact(x.path).tensors for m in d for x in m]
+    again = train_diffusion_members(data, algo="dql", mode="joint", seeds=[0, 3], out_dir=tmp_path / "d", **tiny)
+    for t0, x in zip(first, [x for m in again for x in m], strict=True):
+        t1 = read_artifact(x.path).tensors
+        assert all(torch.equal(t0[k], t1[k]) for k in t0)
+    with pytest.raises(ConfigError, match="seeds must differ"):
+        train_diffusion_members(data, algo="dql", mode="joint", seeds=[1, 1], out_dir=tmp_path / "x", **tiny)

@@ -51,6 +51,9 @@ DatasetRef = Annotated[str, typer.Option("--dataset", metavar="REF", help="The d
                                          show_default=False)]
 Steps = Annotated[int, typer.Option("--steps", min=1, help="Gradient steps.", show_default=False)]
 Seed = Annotated[int, typer.Option("--seed", min=0, help="Seed (network init, batches, noise).")]
+SeedList = Annotated[str | None, typer.Option("--seeds", metavar="S,S,...", help="Train these seeds as one stacked "
+                                              "model in one process (one stored version per seed; overrides "
+                                              "--seed).", show_default=False)]
 Name = Annotated[str | None, typer.Option("--name", help="Artifact name (default: derived from dataset, algo, mode).",
                                           show_default=False)]
 BatchSize = Annotated[int, typer.Option("--batch-size", min=1, help="Batch size.")]
@@ -86,6 +89,19 @@ def parse_sets(items: list[str] | None) -> dict[str, Any]:
     return out
 
 
+def parse_seeds(text: str | None) -> list[int] | None:
+    """``"0,1,2"`` -> ``[0, 1, 2]``; ``None`` when not given. Seeds are non-negative integers, all different."""
+    if text is None:
+        return None
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"--seeds expects comma-separated integers (e.g. --seeds 0,1,2), got {text!r}") from None
+    if not seeds or any(x < 0 for x in seeds) or len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--seeds needs distinct non-negative integers (e.g. --seeds 0,1,2), got {text!r}")
+    return seeds
+
+
 def _render(versions: list[Any], as_json: bool) -> None:
     if as_json:
         emit_json({"ref": versions[0].ref, "refs": [v.ref for v in versions],
@@ -115,6 +131,7 @@ def train_guidance(
                                                "BC behaviour actor (or of --policy).", show_default=False)],
     steps: Steps,
     seed: Seed = 0,
+    seeds: SeedList = None,
     name: Name = None,
     policy: Annotated[str | None, typer.Option("--policy", metavar="REF", help="td only: the diffusion policy whose "
                                                "critic to learn.", show_default=False)] = None,
@@ -130,11 +147,19 @@ def train_guidance(
     home: Home = None,
 ) -> None:
     """Train a guidance module (critic) on a hub dataset and store it as guidance/NAME."""
+    seed_list = parse_seeds(seeds)
     with hub(home) as h:
-        v = h.train_guidance(dataset, algo=algo.value, steps=steps, seed=seed, name=name, policy_ref=policy,
-                             alias=alias, keep_run=keep_run,
-                             **_common(batch_size, hidden, conventions, sets, progress, precision))
-    _render([v], as_json)
+        if seed_list is not None:
+            if policy is not None:
+                raise ConfigError("--seeds trains IQL or stage-1 TD critics; a TD critic of --policy takes one --seed")
+            versions = h.train_guidance_members(dataset, algo=algo.value, steps=steps, seeds=seed_list, name=name,
+                                                alias=alias, keep_run=keep_run,
+                                                **_common(batch_size, hidden, conventions, sets, progress, precision))
+        else:
+            versions = [h.train_guidance(dataset, algo=algo.value, steps=steps, seed=seed, name=name,
+                                         policy_ref=policy, alias=alias, keep_run=keep_run,
+                                         **_common(batch_size, hidden, conventions, sets, progress, precision))]
+    _render(versions, as_json)
 
 
 @command(name="train-diffusion")
@@ -148,6 +173,7 @@ def train_diffusion(
     guidance: Annotated[str | None, typer.Option("--guidance", metavar="REF", help="Pretrained guidance (gfdt, "
                                                  "unfreeze, gai).", show_default=False)] = None,
     seed: Seed = 0,
+    seeds: SeedList = None,
     force: Annotated[bool, typer.Option("--force", help="Train even when the guidance/dataset alignment check "
                                         "FAILs (recorded as forced).")] = False,
     name: Name = None,
@@ -168,7 +194,7 @@ def train_diffusion(
     with hub(home) as h:
         versions = h.train_diffusion(dataset, algo=algo.value, mode=mode.value, steps=steps, seed=seed,
                                      guidance_ref=guidance, name=name, force=force, alias=alias, keep_run=keep_run,
-                                     diffusion_steps=diffusion_steps, warmup_steps=warmup,
+                                     diffusion_steps=diffusion_steps, warmup_steps=warmup, seeds=parse_seeds(seeds),
                                      **_common(batch_size, hidden, conventions, sets, progress, precision))
     _render(versions, as_json)
 
@@ -179,6 +205,7 @@ def train_joint(
     dataset: DatasetRef,
     steps: Steps,
     seed: Seed = 0,
+    seeds: SeedList = None,
     name: Name = None,
     diffusion_steps: DiffusionSteps = None,
     warmup: Warmup = 0,
@@ -197,5 +224,6 @@ def train_joint(
     with hub(home) as h:
         versions = h.train(dataset, algo=algo.value, steps=steps, seed=seed, name=name, alias=alias,
                            keep_run=keep_run, diffusion_steps=diffusion_steps, warmup_steps=warmup,
+                           seeds=parse_seeds(seeds),
                            **_common(batch_size, hidden, conventions, sets, progress, precision))
     _render(versions, as_json)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -132,6 +132,28 @@ class TrainingHubMixin(_Base):
             shutil.rmtree(run_dir, ignore_errors=True)
 
     # ------------------------------------------------------------------ guidance
+    def train_guidance_members(self, dataset_ref: str | Ref, *, algo: str, steps: int, seeds: Sequence[int],
+                               name: str | None = None, alias: str | None = None, keep_run: bool = False,
+                               **options: Any) -> list[ArtifactVersion]:
+        """S seeds of :meth:`train_guidance` trained as one stacked model; one pushed version per member, in seed order.
+
+        Each member is an ordinary ``guidance/NAME`` version (its own seed, lineage and manifest,
+        ``details.members`` naming the members run); ``alias`` ends on the last member pushed.
+        """
+        from modhub.training.run import check_seeds, train_guidance_members
+
+        seeds = check_seeds(seeds)
+        dv, dart = self._load_kind(dataset_ref, "dataset", "the dataset")
+        name = validate_name(name or f"{dv.name}-{algo}")
+        run = {"entry": "guidance-members", "dataset": dv.sha256, "algo": algo, "steps": steps, "seeds": list(seeds),
+               "options": _run_options(options)}
+        run_dir = self._run_dir("guidance", name, run)
+        outs = train_guidance_members(dart, algo=algo, steps=steps, seeds=seeds, seed=seeds[0], out_dir=run_dir,
+                                      **options)
+        versions = self._publish(outs, {"guidance": name}, {"dataset": dv}, alias)
+        self._finish(run_dir, keep_run)
+        return versions
+
     def train_guidance(self, dataset_ref: str | Ref, *, algo: str, steps: int, seed: int = 0,
                        name: str | None = None, policy_ref: str | Ref | None = None, alias: str | None = None,
                        keep_run: bool = False, **options: Any) -> ArtifactVersion:
@@ -185,7 +207,8 @@ class TrainingHubMixin(_Base):
 
     def train_diffusion(self, dataset_ref: str | Ref, *, algo: str, mode: str, steps: int, seed: int = 0,
                         guidance_ref: str | Ref | None = None, name: str | None = None, force: bool = False,
-                        alias: str | None = None, keep_run: bool = False, **options: Any) -> list[ArtifactVersion]:
+                        alias: str | None = None, keep_run: bool = False, seeds: Sequence[int] | None = None,
+                        **options: Any) -> list[ArtifactVersion]:
         """Train a diffusion policy on a hub dataset; push it (and a critic it trained) with lineage.
 
         Returns the diffusion version first, then (``joint``, ``unfreeze``) the critic, pushed as
@@ -193,9 +216,11 @@ class TrainingHubMixin(_Base):
         ``guidance_ref`` (``gfdt``, ``unfreeze``, ``gai``) the pairing is checked first and a FAIL
         raises :class:`~modhub.errors.IncompatibleComposition` unless ``force``; the diffusion
         model's ``guided_by`` edge names that exact guidance version with ``frozen``.
-        ``options`` go to :func:`modhub.training.run.train_diffusion`.
+        ``options`` go to :func:`modhub.training.run.train_diffusion`. ``seeds`` trains those seeds
+        as one stacked model (:func:`modhub.training.run.train_diffusion_members`) and returns every
+        member's versions, member by member in seed order (diffusion, then its critic).
         """
-        from modhub.training.run import train_diffusion
+        from modhub.training.run import check_seeds, train_diffusion, train_diffusion_members
 
         dv, dart = self._load_kind(dataset_ref, "dataset", "the dataset")
         name = validate_name(name or f"{dv.name}-{algo}-{mode}")
@@ -210,9 +235,18 @@ class TrainingHubMixin(_Base):
         run = {"entry": "diffusion", "dataset": dv.sha256, "algo": algo, "mode": mode, "steps": steps, "seed": seed,
                "guidance": parents["guidance"].sha256 if guidance is not None else None, "force": force,
                "options": _run_options(options)}
+        if seeds is not None:
+            seeds = check_seeds(seeds)
+            run.update(entry="diffusion-members", seed=None, seeds=list(seeds))
         run_dir = self._run_dir("diffusion", name, run)
-        outs = train_diffusion(dart, algo=algo, mode=mode, steps=steps, seed=seed, guidance=guidance,
-                               alignment=report, force=force, out_dir=run_dir, **options)
+        if seeds is not None:
+            per_member = train_diffusion_members(dart, algo=algo, mode=mode, steps=steps, seeds=seeds, seed=seeds[0],
+                                                 guidance=guidance, alignment=report, force=force, out_dir=run_dir,
+                                                 **options)
+            outs = [o for member in per_member for o in member]
+        else:
+            outs = train_diffusion(dart, algo=algo, mode=mode, steps=steps, seed=seed, guidance=guidance,
+                                   alignment=report, force=force, out_dir=run_dir, **options)
         versions = self._publish(outs, {"diffusion": name, "critic": critic_name}, parents, alias)
         self._finish(run_dir, keep_run)
         return versions

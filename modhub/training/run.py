@@ -60,6 +60,7 @@ from modhub.algos.dql import DQL, DQLConfig
 from modhub.algos.edp import EDP, EDPConfig
 from modhub.algos.idql import IDQL, IDQLConfig
 from modhub.algos.iql import IQL, IQLConfig
+from modhub.algos.members import Members
 from modhub.algos.policy import InferenceConfig
 from modhub.algos.td import TD, TDConfig
 from modhub.artifacts.codecs import (
@@ -77,7 +78,7 @@ from modhub.artifacts.manifest import Manifest
 from modhub.config import FrozenConfig, canonical_digest, code_version, seed_everything
 from modhub.data.dataset import OfflineDataset
 from modhub.data.normstats import NormStats
-from modhub.data.sampler import BatchSampler
+from modhub.data.sampler import BatchSampler, MemberBatchSampler
 from modhub.data.sketch import DatasetSketch
 from modhub.diffusion.samplers import parse_sampler_config, run_sampler
 from modhub.diffusion.schedules import make_schedule
@@ -317,14 +318,57 @@ def _base_manifest(kind: str, algo: str, data: TrainingData, stats: NormStats, o
 
 def _run_loop(algorithm: Any, data: TrainingData, stats: NormStats, opts: RunOptions, out_dir: Path,
               run: Mapping[str, Any], *, progress: bool | None, resume: bool, description: str,
-              hooks: Sequence[EvalHook] = ()) -> TrainResult:
+              hooks: Sequence[EvalHook] = (), seeds: Sequence[int] | None = None) -> TrainResult:
     _check_run_dir(out_dir, run)
-    sampler = BatchSampler(data.dataset, opts.batch_size, seed=opts.seed, normstats=stats)
+    sampler: BatchSampler | MemberBatchSampler
+    if seeds is not None:
+        sampler = MemberBatchSampler(data.dataset, opts.batch_size, seeds=list(seeds), normstats=stats)
+    else:
+        sampler = BatchSampler(data.dataset, opts.batch_size, seed=opts.seed, normstats=stats)
     loop = opts.loop()
     if getattr(algorithm, "grad_clip", None):
         loop = loop.model_copy(update={"grad_clip": dict(algorithm.grad_clip)})
     return train(algorithm, sampler, loop, checkpoint_dir=out_dir / "checkpoints", resume=resume, progress=progress,
                  description=description, hooks=hooks)
+
+
+def check_seeds(seeds: Sequence[int]) -> tuple[int, ...]:
+    """A members run's seeds: at least one, non-negative, all different."""
+    out = tuple(int(s) for s in seeds)
+    if not out:
+        raise ConfigError("--seeds needs at least one seed")
+    if any(s < 0 for s in out):
+        raise ConfigError(f"seeds must be non-negative, got {list(out)}")
+    if len(set(out)) != len(out):
+        raise ConfigError(f"seeds must differ, got {list(out)}")
+    return out
+
+
+def member_dir(out_dir: Path, seed: int) -> Path:
+    """Where member ``seed`` of a members run writes its artifacts."""
+    return out_dir / "members" / f"seed-{seed}"
+
+
+def _members_record(run: Mapping[str, Any], seeds: Sequence[int], seed: int) -> dict[str, Any]:
+    """What a member's manifest says about the run it came from (``details.members``)."""
+    return {"run": canonical_digest(dict(run))[:16], "seeds": list(seeds), "seed": seed, "stacked": True}
+
+
+def _each_member(members: Members, result: TrainResult, seeds: Sequence[int], opts: RunOptions,
+                 out: Path) -> list[tuple[Any, TrainResult, RunOptions, Path, int]]:
+    """The members that finished, each as (single-seed recipe, its result, its options, its folder, seed).
+
+    A member that diverged writes nothing (as its single-seed run would not); the run's
+    ``metrics.json`` says where it stopped. Every member diverging was already an error in the loop.
+    """
+    assert result.members is not None
+    out_list = []
+    for m, seed in enumerate(seeds):
+        res = result.members[m]
+        if res.summary.get("diverged") is not None:
+            continue
+        out_list.append((members.member(m), res, opts.model_copy(update={"seed": seed}), member_dir(out, seed), seed))
+    return out_list
 
 
 class EvalOptions(FrozenConfig):
@@ -409,7 +453,28 @@ def _policy_next_actions(policy: Artifact, critic_stats: NormStats, act_dim: int
     return next_actions
 
 
-def train_guidance(
+def train_guidance(dataset: OfflineDataset | Artifact | TrainingData, **kwargs: Any) -> TrainedArtifact:
+    """Train an in-sample IQL critic or a TD critic; write ``out_dir/guidance.safetensors``.
+
+    The arguments are :func:`_train_guidance`'s (``algo``, ``steps``, ``out_dir``, ``seed``, ...).
+    """
+    if kwargs.get("seeds") is not None:
+        raise ConfigError("train_guidance trains one seed; use train_guidance_members for --seeds")
+    return _train_guidance(dataset, **kwargs)[0]
+
+
+def train_guidance_members(dataset: OfflineDataset | Artifact | TrainingData, *, seeds: Sequence[int],
+                           **kwargs: Any) -> list[TrainedArtifact]:
+    """S seeds of one guidance run trained as one stacked model (:mod:`modhub.algos.members`).
+
+    Member ``seed`` is written to ``out_dir/members/seed-<seed>/guidance.safetensors``, an artifact
+    of the same tensors, shapes and manifest schema as the single-seed run's, with ``seed`` its own
+    and ``details.members`` naming the run; a member that diverged writes nothing.
+    """
+    return _train_guidance(dataset, seeds=check_seeds(seeds), **kwargs)
+
+
+def _train_guidance(
     dataset: OfflineDataset | Artifact | TrainingData,
     *,
     algo: GuidanceAlgo,
@@ -427,7 +492,8 @@ def train_guidance(
     precision: Precision = "fp32",
     progress: bool | None = False,
     resume: bool = True,
-) -> TrainedArtifact:
+    seeds: Sequence[int] | None = None,
+) -> list[TrainedArtifact]:
     """Train an in-sample IQL critic or a TD critic; write ``out_dir/guidance.safetensors``.
 
     ``td`` without ``policy`` is the paper's stage 1 (a BC diffusion actor trains alongside and
@@ -450,19 +516,39 @@ def train_guidance(
         config = apply_overrides(TDConfig.create(obs_dim, act_dim, conventions=conventions, stage1=policy is None,
                                                  hidden=hidden), overrides)
     stats = data.normstats(config.data)
-    seed_everything(seed)  # network initialisation is part of the seeded run
-    algorithm: IQL | TD
-    if isinstance(config, IQLConfig):
-        algorithm = IQL(config)
-    else:
-        next_actions = _policy_next_actions(policy, stats, act_dim) if policy is not None else None
-        algorithm = TD(config, policy=next_actions)
+    next_actions = _policy_next_actions(policy, stats, act_dim) if policy is not None else None
+
+    def build(s: int) -> IQL | TD:
+        seed_everything(s)  # network initialisation is part of the seeded run
+        if isinstance(config, IQLConfig):
+            return IQL(config)
+        return TD(config, policy=next_actions)
+
     out = Path(out_dir)
     run = {"entry": "train_guidance", "algo": algo, "recipe": config.model_dump(mode="json"),
            "options": opts.identity(), "dataset": data.dataset.digest(), "normstats": stats.digest(),
            "policy": policy.sha256 if policy is not None else None}
+    if seeds is not None:
+        run["seeds"] = list(check_seeds(seeds))
+        if policy is not None:
+            raise ConfigError("a members run (--seeds) trains stage-1 TD and IQL critics; a TD critic of a given "
+                              "policy is trained one seed at a time")
+        members = Members([build(s) for s in run["seeds"]], run["seeds"])
+        result = _run_loop(members, data, stats, opts, out, run, progress=progress, resume=resume,
+                           description=f"{algo} guidance x{members.members}", seeds=run["seeds"])
+        return [_guidance_outputs(algo, config, one, data, stats, o, res, d, policy,
+                                  {"members": _members_record(run, run["seeds"], sd)})
+                for one, res, o, d, sd in _each_member(members, result, run["seeds"], opts, out)]
+    algorithm = build(seed)
     result = _run_loop(algorithm, data, stats, opts, out, run, progress=progress, resume=resume,
                        description=f"{algo} guidance")
+    return [_guidance_outputs(algo, config, algorithm, data, stats, opts, result, out, policy, {})]
+
+
+def _guidance_outputs(algo: str, config: IQLConfig | TDConfig, algorithm: Any, data: TrainingData, stats: NormStats,
+                      opts: RunOptions, result: TrainResult, out: Path, policy: Artifact | None,
+                      extra: dict[str, Any]) -> TrainedArtifact:
+    """The guidance artifact of one trained (single-seed or member) critic recipe."""
     source = "stage1_bc_actor" if algo == "td" and policy is None else ("policy" if policy is not None else None)
     training = {"recipe": config.model_dump(mode="json"), "loop": opts.loop().model_dump(mode="json"),
                 "conventions": config.conventions, "normaliser": _frame_record(stats),
@@ -473,9 +559,10 @@ def train_guidance(
     if policy is not None:
         lineage.append(Parent("composed_of", "policy", policy.sha256, {"role": "td_next_actions"}))
     value = algorithm.value if isinstance(algorithm, IQL) else None
+    out.mkdir(parents=True, exist_ok=True)
     return _guidance_artifact(role="guidance", algo=algo, critic=algorithm.critic, value=value, data=data,
                               stats=stats, opts=opts, result=result, training=training,
-                              details={"role": "guidance"}, out_dir=out, lineage=lineage)
+                              details={"role": "guidance", **extra}, out_dir=out, lineage=lineage)
 
 
 # ---------------------------------------------------------------------------------------------- diffusion
@@ -555,7 +642,25 @@ def _alignment_record(alignment: AlignmentReport | None, force: bool, guidance: 
     return {"verdict": verdict, "forced": bool(force and verdict == "FAIL"), "summary": summary}
 
 
-def train_diffusion(
+def train_diffusion(dataset: OfflineDataset | Artifact | TrainingData, **kwargs: Any) -> list[TrainedArtifact]:
+    """Train a DQL/EDP/IDQL diffusion policy in ``mode``; the arguments are :func:`_train_diffusion`'s."""
+    if kwargs.get("seeds") is not None:
+        raise ConfigError("train_diffusion trains one seed; use train_diffusion_members for --seeds")
+    return _train_diffusion(dataset, **kwargs)[0]
+
+
+def train_diffusion_members(dataset: OfflineDataset | Artifact | TrainingData, *, seeds: Sequence[int],
+                            **kwargs: Any) -> list[list[TrainedArtifact]]:
+    """S seeds of one diffusion run trained as one stacked model; per member, its outputs (diffusion first).
+
+    Member ``seed`` writes to ``out_dir/members/seed-<seed>/`` what the single-seed run writes to
+    ``out_dir`` (byte-compatible artifacts, ``seed`` its own, ``details.members`` naming the run);
+    a member that diverged writes nothing. Periodic evaluation is not offered in a members run.
+    """
+    return _train_diffusion(dataset, seeds=check_seeds(seeds), **kwargs)
+
+
+def _train_diffusion(
     dataset: OfflineDataset | Artifact | TrainingData,
     *,
     algo: DiffusionAlgo,
@@ -582,8 +687,9 @@ def train_diffusion(
     eval_episodes: int = 5,
     eval_seed: int = 10_000,
     eval_envs: int = 5,
-) -> list[TrainedArtifact]:
-    """Train a DQL/EDP/IDQL diffusion policy in ``mode``; returns the diffusion artifact first.
+    seeds: Sequence[int] | None = None,
+) -> list[list[TrainedArtifact]]:
+    """Train a DQL/EDP/IDQL diffusion policy in ``mode``; per member (one list for one seed), diffusion first.
 
     ``joint`` and ``unfreeze`` also return the critic they trained (role ``critic``), so it can be
     swapped or reused; ``gfdt``/``unfreeze``/``gai`` need ``guidance`` (a verified guidance
@@ -626,25 +732,68 @@ def train_diffusion(
                                diffusion_steps=diffusion_steps, total_steps=steps, critic=critic, value=value,
                                data=data_conv, warmup_steps=warmup_steps, overrides=overrides)
     stats = frame if frame is not None else data.normstats(config.data)
-    seed_everything(seed)  # network initialisation is part of the seeded run
-    if isinstance(config, IDQLConfig):
-        algorithm: DQL | EDP | IDQL = IDQL(config, critic=critic,
-                                           value=value if mode == "unfreeze" else None)
-    elif isinstance(config, EDPConfig):
-        algorithm = EDP(config, critic=critic)
-    else:
-        algorithm = DQL(config, critic=critic)
-    frozen_digest = module_digest(critic) if critic is not None and "critic" in algorithm.frozen else None
+
+    def build(s: int) -> DQL | EDP | IDQL:
+        seed_everything(s)  # network initialisation is part of the seeded run
+        if isinstance(config, IDQLConfig):
+            return IDQL(config, critic=critic, value=value if mode == "unfreeze" else None)
+        if isinstance(config, EDPConfig):
+            return EDP(config, critic=critic)
+        return DQL(config, critic=critic)
+
+    frozen_digest = module_digest(critic) if critic is not None and mode in ("gfdt", "gai") else None
     out = Path(out_dir)
     run = {"entry": "train_diffusion", "algo": algo, "mode": mode, "recipe": config.model_dump(mode="json"),
            "options": opts.identity(), "dataset": data.dataset.digest(), "normstats": stats.digest(),
            "guidance": guidance.sha256 if guidance is not None else None, "force": force,
            **({"eval": ev.model_dump(mode="json")} if ev is not None else {})}
     hooks = [_eval_hook(data.dataset.env_id, stats, ev)] if ev is not None else []
+    _write_outputs = _diffusion_writer(algo=algo, mode=mode, config=config, data=data, stats=stats, guidance=guidance,
+                                       checked=checked, frozen_digest=frozen_digest, ev=ev, warmup_steps=warmup_steps)
+
+    def check_frozen() -> None:
+        if frozen_digest is not None and module_digest(critic) != frozen_digest:  # the loop checks too; say it here
+            raise ConfigError(f"the frozen guidance changed during {algo} {mode} training; this is a modhub bug")
+
+    if seeds is not None:
+        if ev is not None:
+            raise ConfigError("a members run (--seeds) has no periodic evaluation; evaluate each member's artifact")
+        run["seeds"] = list(check_seeds(seeds))
+        members = Members([build(s) for s in run["seeds"]], run["seeds"])
+        result = _run_loop(members, data, stats, opts, out, run, progress=progress, resume=resume,
+                           description=f"{algo} {mode} x{members.members}", seeds=run["seeds"])
+        check_frozen()
+        return [_write_outputs(one, res, o, d, {"members": _members_record(run, run["seeds"], sd)})
+                for one, res, o, d, sd in _each_member(members, result, run["seeds"], opts, out)]
+    algorithm = build(seed)
     result = _run_loop(algorithm, data, stats, opts, out, run, progress=progress, resume=resume,
                        description=f"{algo} {mode}", hooks=hooks)
-    if frozen_digest is not None and module_digest(critic) != frozen_digest:  # the loop checks too; say it here
-        raise ConfigError(f"the frozen guidance changed during {algo} {mode} training; this is a modhub bug")
+    check_frozen()
+    return [_write_outputs(algorithm, result, opts, out, {})]
+
+
+def _diffusion_writer(*, algo: str, mode: str, config: DQLConfig | EDPConfig | IDQLConfig, data: TrainingData,
+                      stats: NormStats, guidance: Artifact | None, checked: dict[str, Any] | None,
+                      frozen_digest: str | None, ev: EvalOptions | None,
+                      warmup_steps: int) -> Callable[..., list[TrainedArtifact]]:
+    """The function that writes one trained recipe's outputs (critic first, then diffusion); see its body."""
+
+    def write(algorithm: DQL | EDP | IDQL, result: TrainResult, opts: RunOptions, out: Path,
+              extra: dict[str, Any]) -> list[TrainedArtifact]:
+        out.mkdir(parents=True, exist_ok=True)
+        return _diffusion_outputs(algorithm, result, opts, out, extra, algo=algo, mode=mode, config=config, data=data,
+                                  stats=stats, guidance=guidance, checked=checked, frozen_digest=frozen_digest,
+                                  ev=ev, warmup_steps=warmup_steps)
+
+    return write
+
+
+def _diffusion_outputs(algorithm: DQL | EDP | IDQL, result: TrainResult, opts: RunOptions, out: Path,
+                       extra: dict[str, Any], *, algo: str, mode: str, config: DQLConfig | EDPConfig | IDQLConfig,
+                       data: TrainingData, stats: NormStats, guidance: Artifact | None,
+                       checked: dict[str, Any] | None, frozen_digest: str | None, ev: EvalOptions | None,
+                       warmup_steps: int) -> list[TrainedArtifact]:
+    """A diffusion run's artifacts for one trained recipe: the critic it trained (joint, unfreeze), then the model."""
 
     # the critic the run trained (joint, unfreeze): its own artifact, written first
     outputs: list[TrainedArtifact] = []
@@ -669,7 +818,7 @@ def train_diffusion(
         critic_art = _guidance_artifact(
             role="critic", algo="iql" if algo == "idql" else "td", critic=trained_critic, value=trained_value,
             data=data, stats=stats, opts=opts, result=result, training=base_training,
-            details={"role": "critic", "trained_with": f"{algo} {mode}"}, out_dir=out, lineage=lineage)
+            details={"role": "critic", "trained_with": f"{algo} {mode}", **extra}, out_dir=out, lineage=lineage)
         outputs.append(critic_art)
 
     # the diffusion model
@@ -680,7 +829,7 @@ def train_diffusion(
         denoiser, schedule=config.actor.schedule.model_dump(mode="json"), sampler=sampler.model_dump(mode="json"),
         inference=guidance_inference(inf), normstats=stats, sketch=data.sketch)
     details: dict[str, Any] = {**parts, "role": "diffusion", "denoiser_weights": inf.actor_network,
-                               "curve": _curve(result.history)}
+                               "curve": _curve(result.history), **extra}
     if ev is not None:
         details["evals"] = {**ev.model_dump(mode="json"), "policy": "recipe act()", "points": result.evals}
     if guidance is not None:
@@ -710,8 +859,12 @@ __all__ = [
     "TrainedArtifact",
     "TrainingData",
     "apply_overrides",
+    "check_seeds",
     "guidance_inference",
+    "member_dir",
     "short_budget_ema",
     "train_diffusion",
+    "train_diffusion_members",
     "train_guidance",
+    "train_guidance_members",
 ]
