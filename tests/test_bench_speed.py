@@ -169,3 +169,25 @@ def test_isolated_case_runs_in_a_fresh_process() -> None:
     recs = records_json(run_speed(cfg))
     _check_records(recs)
     assert all(r["params"]["isolated"] for r in recs if r["section"] == "memory")
+
+
+def test_members_section_reports_member_steps_and_the_ratio() -> None:
+    from modhub.bench.speed import render_markdown
+
+    cfg = SpeedConfig.quick_preset(hidden=8, algos=("iql", "dql"), modes=("gfdt",), sections=("limit", "members"),
+                                   members=(1, 3))
+    report = run_speed(cfg)
+    recs = report.find("members", "member_steps_per_s")
+    assert {(r.algo, r.mode, r.params["members"]) for r in recs} == {("iql", None, 1), ("iql", None, 3),
+                                                                      ("dql", "gfdt", 1), ("dql", "gfdt", 3)}
+    for r in recs:
+        assert r.value == pytest.approx(r.params["members"] * r.params["stacked_steps_per_s"])
+        assert r.params["ratio_vs_single"] > 0 and r.params["share_of_limit"] > 0
+        if r.params["members"] == 1:
+            assert r.params["ratio_vs_single"] == pytest.approx(1.0)
+    three = next(r for r in recs if r.algo == "iql" and r.params["members"] == 3)
+    one = next(r for r in recs if r.algo == "iql" and r.params["members"] == 1)
+    assert three.params["gflop_per_step"] == pytest.approx(3 * one.params["gflop_per_step"], rel=1e-6)
+    assert "Members: S seeds as one stacked model" in render_markdown(report, "modhub bench speed")
+    with pytest.raises(ConfigError, match="members sizes"):
+        SpeedConfig(members=(1, 1))

@@ -47,6 +47,13 @@ class Members:
         if len(configs) != 1:
             raise ConfigError("members: every recipe must have the same config (they may differ only in seed)")
         base = recipes[0]
+        for name in base.frozen:  # one frozen guidance guides every member: it must be the same one
+            ref = base.modules[name].state_dict()
+            for r in recipes[1:]:
+                other = r.modules[name].state_dict()
+                if list(other) != list(ref) or any(not torch.equal(other[k], v) for k, v in ref.items()):
+                    raise ConfigError(f"members: frozen module {name!r} differs between members; a members run "
+                                      "shares one frozen guidance (train members with different guidance apart)")
         # Member 0's single-seed container: the base itself is stacked in place below.
         self._singles: list[Parts] = [copy.deepcopy(base), *recipes[1:]]
         self.seeds = tuple(int(s) for s in seeds)

@@ -34,6 +34,13 @@ T = 5, batch 256, Hopper dimensions obs 11 / act 3, one torch thread unless told
   it above the process after imports and data). With ``isolate`` (the default outside
   ``quick``) every training case runs in a fresh process, so the RSS figures are that case's
   own; in-process, a delta is only how much the case raised the shared high-water mark.
+- ``members`` (issue 12): for DQL and EDP joint and GFDT, IDQL, IQL and stage-1 TD, S seeds
+  trained as one stacked model (:class:`modhub.algos.members.Members`) at each size in
+  ``members`` (S = 1 is one ordinary single-seed run), all in one process with one thread, the
+  sizes' repeats interleaved so that drift in the machine's load hits them alike.
+  ``member_steps_per_s`` is S × stacked steps/s; ``ratio_vs_single`` divides it by the
+  single-seed run's steps/s (per core: the same thread count); the FLOPs and the share of the
+  matmul rate are counted as for ``train``.
 - ``latency``: one ``act`` call per recipe's inference rule at batch 1 and 256, the composer's
   gradient shift (:class:`modhub.compose.policy.ComposedPolicy`), and IDQL's candidate selection
   with N = 16/64/256 at batch 1.
@@ -67,13 +74,18 @@ from modhub.data import BatchSampler, OfflineDataset
 from modhub.errors import ConfigError, ModhubError
 from modhub.training.loop import Precision
 
-Section = Literal["limit", "sampling", "train", "latency", "eval"]
-SECTIONS: tuple[str, ...] = ("limit", "sampling", "train", "latency", "eval")
+Section = Literal["limit", "sampling", "train", "members", "latency", "eval"]
+SECTIONS: tuple[str, ...] = ("limit", "sampling", "train", "members", "latency", "eval")
 ALGOS: tuple[str, ...] = ("dql", "edp", "idql", "iql", "td")
 #: Every training case: (algo, mode). ``td``'s modes are the two sources of next actions.
 TRAIN_CASES: tuple[tuple[str, str | None], ...] = (
     *((a, m) for a in ("dql", "edp", "idql") for m in ("joint", "gfdt", "unfreeze", "bc")),
     ("iql", None), ("td", "stage1"), ("td", "policy"),
+)
+#: The members cases (issue 12): S seeds as one stacked model against one single-seed run.
+MEMBER_CASES: tuple[tuple[str, str | None], ...] = (
+    ("dql", "joint"), ("dql", "gfdt"), ("edp", "joint"), ("edp", "gfdt"), ("idql", "joint"), ("iql", None),
+    ("td", "stage1"),
 )
 #: The matmul shape a training step is made of: (rows, in, out) = (batch, hidden, hidden).
 STEP_SHAPE = "step"
@@ -105,6 +117,8 @@ class SpeedConfig(FrozenConfig):
     isolate: bool = Field(True, description="each training case in a fresh process (per-case peak RSS)")
     bf16: bool = Field(False, description="also measure every training case under bf16 autocast (fp32 master weights)")
     compile: bool = Field(False, description="also measure every training case with torch.compile'd networks (fp32)")
+    members: tuple[int, ...] = Field((1, 3, 8), description="members section: stack sizes S (1 = one single-seed "
+                                                             "run, no stacking), measured in one process")
 
     @classmethod
     def quick_preset(cls, **overrides: Any) -> SpeedConfig:
@@ -115,6 +129,8 @@ class SpeedConfig(FrozenConfig):
         return cls.model_validate({**base, **overrides})
 
     def model_post_init(self, _: Any) -> None:
+        if not self.members or any(s < 1 for s in self.members) or len(set(self.members)) != len(self.members):
+            raise ConfigError(f"members sizes must be distinct positive integers, got {list(self.members)}")
         for name, allowed, given in (("section", SECTIONS, self.sections), ("algo", ALGOS, self.algos)):
             bad = sorted(set(given) - set(allowed))
             if bad:
@@ -498,6 +514,100 @@ def _train_case_worker(algo: str, mode: str | None, config: dict[str, Any], prec
     return [asdict(r) for r in measure_train_case(algo, mode, cfg, precision=precision, compiled=compiled)]
 
 
+def build_members(algo: str, mode: str | None, cfg: SpeedConfig, size: int) -> Any:
+    """``size`` recipes of one case stacked as members (seeds 0..size-1); ``size = 1``: the plain recipe."""
+    from modhub.algos.members import Members
+    from modhub.config import seed_everything
+
+    if size == 1:
+        seed_everything(0)
+        return build_algorithm(algo, mode, cfg)
+    recipes = []
+    given = None
+    for seed in range(size):
+        seed_everything(seed)
+        recipe = build_algorithm(algo, mode, cfg)
+        if "critic" in recipe.frozen:  # every member is guided by one frozen critic, as a members run is
+            given = given if given is not None else recipe.modules["critic"]
+            recipe.modules["critic"] = given
+        recipes.append(recipe)
+    return Members(recipes, list(range(size)))
+
+
+def measure_members_case(algo: str, mode: str | None, cfg: SpeedConfig,
+                         dataset: OfflineDataset | None = None) -> list[Record]:
+    """Member-steps/s of each stack size in ``cfg.members``, one process, repeats interleaved across sizes."""
+    from modhub.data.sampler import MemberBatchSampler
+    from modhub.training.loop import LoopConfig, train
+
+    set_threads(cfg.threads)
+    if dataset is None:
+        dataset = hopper_shaped_dataset(cfg.dataset_size, cfg.obs_dim, cfg.act_dim)
+    _import_recipes()
+    runs: dict[int, tuple[Any, Any]] = {}
+    for size in cfg.members:
+        algorithm = build_members(algo, mode, cfg, size)
+        sampler = BatchSampler(dataset, cfg.batch, seed=0) if size == 1 else \
+            MemberBatchSampler(dataset, cfg.batch, seeds=list(range(size)))
+        runs[size] = (algorithm, sampler)
+
+    def run(size: int, steps: int) -> float:
+        algorithm, sampler = runs[size]
+        clip = dict(getattr(algorithm, "grad_clip", {}) or {}) or None
+        loop = LoopConfig(steps=steps, batch_size=cfg.batch, log_every=steps, threads=cfg.threads, grad_clip=clip)
+        return float(train(algorithm, sampler, loop, progress=False).summary["steps_per_s"])
+
+    steps: dict[int, int] = {}
+    for size in cfg.members:
+        warm = run(size, cfg.warmup)
+        steps[size] = max(cfg.min_calls, math.ceil(cfg.target_s * warm) if warm > 0 else cfg.min_calls)
+    rates: dict[int, list[float]] = {size: [] for size in cfg.members}
+    for _ in range(cfg.repeats):
+        for size in cfg.members:
+            rates[size].append(run(size, steps[size]))
+    single = statistics.median(rates[1]) if 1 in rates else None
+    out = []
+    for size in cfg.members:
+        algorithm, sampler = runs[size]
+        flops = step_flops(algorithm, sampler.sample(), cfg.warmup + steps[size] * cfg.repeats)
+        med = statistics.median(rates[size])
+        member_rates = [size * r for r in rates[size]]
+        params: dict[str, Any] = {
+            "members": size, "hidden": cfg.hidden, "T": cfg.diffusion_steps, "batch": cfg.batch,
+            "threads": cfg.threads, "precision": "fp32", "compiled": False, "steps_per_repeat": steps[size],
+            "stacked_steps_per_s": med, "gflop_per_step": flops / 1e9, "achieved_gflops": flops * med / 1e9,
+            "member_of": "bench.speed.members"}
+        if single is not None:
+            params["ratio_vs_single"] = size * med / single
+        out.append(Record("members", "member_steps_per_s", size * med, "member-steps/s", algo=algo, mode=mode,
+                          min=min(member_rates), max=max(member_rates), repeats=len(member_rates),
+                          steps_per_s=med, params=params))
+    return out
+
+
+def _members_case_worker(algo: str, mode: str | None, config: dict[str, Any]) -> list[dict[str, Any]]:
+    """Entry point of an isolated members case (a fresh spawned process)."""
+    cfg = SpeedConfig.model_validate(config)
+    return [asdict(r) for r in measure_members_case(algo, mode, cfg)]
+
+
+def measure_members(cfg: SpeedConfig, dataset: OfflineDataset, log: Callable[[str], None]) -> list[Record]:
+    """Every selected members case, each in its own process when ``isolate`` (all its sizes in that one)."""
+    records: list[Record] = []
+    for algo, mode in MEMBER_CASES:
+        if algo not in cfg.algos or (cfg.modes is not None and mode is not None and mode not in cfg.modes
+                                     and mode != "stage1"):
+            continue
+        log(f"members {algo}{'/' + mode if mode else ''} S={','.join(map(str, cfg.members))}")
+        if cfg.isolate:
+            with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+                job = pool.submit(_members_case_worker, algo, mode, cfg.model_dump(mode="json"))
+                records.extend(Record(**r) for r in job.result())
+        else:
+            records.extend(measure_members_case(algo, mode, cfg, dataset))
+    return records
+
+
 def measure_training(cfg: SpeedConfig, dataset: OfflineDataset, log: Callable[[str], None]) -> list[Record]:
     """Every selected case, one after the other; then each diffusion recipe's cost relative to its joint step."""
     records: list[Record] = []
@@ -650,6 +760,8 @@ def run_speed(config: SpeedConfig | None = None, *, log: Callable[[str], None] |
             records += measure_sampling(cfg, dataset)
         if "train" in cfg.sections:
             records += measure_training(cfg, dataset, say)
+        if "members" in cfg.sections:
+            records += measure_members(cfg, dataset, say)
         if "latency" in cfg.sections:
             say("latency")
             records += measure_latency(cfg)
@@ -671,7 +783,7 @@ def _add_limit_shares(records: Sequence[Record]) -> None:
     limit = {r.params["dtype"]: r.value for r in records
              if r.metric == "matmul_gflops" and r.params.get("shape") == STEP_SHAPE}
     for r in records:
-        if r.metric == "train_steps_per_s" and r.params["precision"] in limit:
+        if r.metric in ("train_steps_per_s", "member_steps_per_s") and r.params["precision"] in limit:
             r.params["share_of_limit"] = r.params["achieved_gflops"] / limit[r.params["precision"]]
 
 
@@ -722,6 +834,18 @@ def tables(report: SpeedReport) -> list[tuple[str, list[str], list[list[str]]]]:
                     ["algo", "mode", "precision", "steps/s", "min–max", "cost vs joint", "vs fp32 eager", "compile s",
                      "GFLOP/step", "GFLOP/s", "share of limit", "state MiB", "activations MiB", "RSS peak MiB",
                      "RSS Δ MiB"], rows))
+    mem_recs = [r for r in recs if r.metric == "member_steps_per_s"]
+    if mem_recs:
+        rows = []
+        for r in mem_recs:
+            p = r.params
+            share = p.get("share_of_limit")
+            rows.append([r.algo or "", r.mode or "", str(p["members"]), _fmt(r.value), spread(r),
+                         _fmt(p["stacked_steps_per_s"]), _fmt(p.get("ratio_vs_single")), _fmt(p["gflop_per_step"]),
+                         _fmt(p["achieved_gflops"]), f"{100 * share:.0f}%" if share is not None else ""])
+        out.append(("Members: S seeds as one stacked model (one process, one thread)",
+                    ["algo", "mode", "S", "member-steps/s", "min–max", "stacked steps/s", "ratio vs single",
+                     "GFLOP/step", "GFLOP/s", "share of limit"], rows))
     lat = [r for r in recs if r.section == "latency"]
     if lat:
         out.append(("Action latency", ["algo", "rule", "batch", "ms", "min–max"],
@@ -770,7 +894,8 @@ def summary_line(records: Sequence[Record]) -> str | None:
 
 
 __all__ = [
-    "ALGOS", "SECTIONS", "TRAIN_CASES", "Record", "SavedTensorTracker", "SpeedConfig", "SpeedReport", "Timing",
-    "build_algorithm", "hopper_shaped_dataset", "machine_info", "measure_train_case", "records_json",
-    "render_markdown", "run_speed", "state_bytes", "step_flops", "summary_line", "tables", "time_calls",
+    "ALGOS", "MEMBER_CASES", "SECTIONS", "TRAIN_CASES", "Record", "SavedTensorTracker", "SpeedConfig", "SpeedReport",
+    "Timing", "build_algorithm", "build_members", "hopper_shaped_dataset", "machine_info", "measure_members_case",
+    "measure_train_case", "records_json", "render_markdown", "run_speed", "state_bytes", "step_flops", "summary_line",
+    "tables", "time_calls",
 ]

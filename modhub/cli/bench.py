@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.table import Table
 
 from modhub.cli.app import Home, Json, command, console, emit_json, group
+from modhub.errors import ConfigError
 
 bench_app = group("bench", "Benchmarks: speed of every recipe, step, policy and rollout on this machine.")
 
@@ -29,7 +30,10 @@ def bench_speed(
     algo: Annotated[list[str] | None, typer.Option("--algo", help="Only these recipes (repeatable): dql, edp, idql, "
                                                                    "iql, td.", show_default=False)] = None,
     section: Annotated[list[str] | None, typer.Option("--section", help="Only these sections (repeatable): limit, "
-                                                      "sampling, train, latency, eval.", show_default=False)] = None,
+                                                      "sampling, train, members, latency, eval.",
+                                                      show_default=False)] = None,
+    members: Annotated[str, typer.Option("--members", metavar="S,S,...", help="Members section: stack sizes, "
+                                         "1 = one single-seed run (the baseline of the ratio).")] = "1,3,8",
     isolate: Annotated[bool | None, typer.Option(
         "--isolate/--no-isolate", help="Each training case in a fresh process (default: on, off with --quick).",
         show_default=False)] = None,
@@ -53,8 +57,14 @@ def bench_speed(
         tables,
     )
 
+    try:
+        sizes = tuple(int(x) for x in members.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(f"--members expects comma-separated integers (e.g. --members 1,3,8), got {members!r}") \
+            from None
     overrides: dict[str, object] = {"threads": threads, "bf16": bf16, "compile": compile_nets,
-                                    "algos": tuple(algo or ALGOS), "sections": tuple(section or SECTIONS)}
+                                    "algos": tuple(algo or ALGOS), "sections": tuple(section or SECTIONS),
+                                    "members": sizes}
     if isolate is not None:
         overrides["isolate"] = isolate
     cfg = SpeedConfig.quick_preset(**overrides) if quick else SpeedConfig.model_validate(overrides)
