@@ -110,6 +110,31 @@ def test_task_keys_stable_distinct_and_shared() -> None:
         seen.add(key)
 
 
+def test_members_group_the_seeds_of_a_cell_into_one_task() -> None:
+    base = _config(seeds=[0, 1, 2], algos={"dql": ["joint", "gfdt"]}, train={**TINY_TRAIN, "eval_every": None})
+    plain, grouped = sw.plan(sw.parse_config(base)), sw.plan(sw.parse_config({**base, "members": True}))
+    assert plain.count("members") == 0
+    # one members task for the joint cells and one for the pretrained guidance (gfdt needs a per-seed guidance)
+    members = [t for t in grouped.tasks.values() if t.kind == "members"]
+    assert sorted(t.spec["of"] for t in members) == ["diffusion", "guidance"]
+    assert all(t.spec["seeds"] == [0, 1, 2] and "seed" not in t.spec for t in members)
+    by_kind = {t.spec["of"]: t.key for t in members}
+    joint = [t for t in grouped.tasks.values() if t.kind == "diffusion" and t.spec["mode"] == "joint"]
+    gfdt = [t for t in grouped.tasks.values() if t.kind == "diffusion" and t.spec["mode"] == "gfdt"]
+    assert len(joint) == len(gfdt) == 3
+    assert all(t.deps["members"] == by_kind["diffusion"] for t in joint)
+    assert all("members" not in t.deps for t in gfdt)
+    guidance = [t for t in grouped.tasks.values() if t.kind == "guidance"]
+    assert all(t.deps["members"] == by_kind["guidance"] for t in guidance)
+    order = [t.kind for t in grouped.tasks.values()]
+    assert order.index("members") < order.index("guidance")  # dependencies first
+    # grouping is opt-in: without it every key is what it was
+    assert set(plain.tasks) == set(sw.plan(sw.parse_config({**base, "members": False})).tasks)
+    # a learning curve needs periodic evaluation, which a members run has not: those cells stay apart
+    curve = sw.plan(sw.parse_config({**base, "members": True, "train": TINY_TRAIN}))
+    assert [t.spec["of"] for t in curve.tasks.values() if t.kind == "members"] == ["guidance"]
+
+
 def test_guidance_only_datasets_guide_every_grid_dataset() -> None:
     p = sw.plan(sw.parse_config(_config(datasets=["medium", "medium-replay"], algos={"dql": ["gfdt"]},
                                         cross={"guidance_datasets": ["expert", "random"]})))
@@ -195,6 +220,25 @@ def test_rerun_skips_and_guidance_is_trained_once(_isolated_home: Path) -> None:
     third = sw.run_sweep(p, home=_isolated_home)
     assert third.ran["diffusion"] == 1 and third.ran["guidance"] == 0
     assert sw.read_record(_isolated_home, e_key) is not None
+
+
+def test_members_sweep_trains_every_seed_in_one_task(_isolated_home: Path) -> None:
+    _gym()
+    cfg = _config(seeds=[0, 1], algos={"dql": ["joint"]}, members=True, train={**TINY_TRAIN, "eval_every": None})
+    p = sw.plan(sw.parse_config(cfg))
+    rep = sw.run_sweep(p, home=_isolated_home)
+    assert rep.ok, rep.failed
+    assert rep.ran == {"dataset": 1, "guidance": 0, "diffusion": 2, "eval": 2, "members": 1}
+    with Hub(home=_isolated_home) as hub:
+        seeds = []
+        for cell, ev, diff in sw.cell_results(p, _isolated_home):
+            assert ev is not None and diff is not None and diff["critic"] is not None
+            m = hub.show(diff["ref"]).version.manifest
+            assert m.seed == cell.seed and m.details["members"]["seeds"] == [0, 1]
+            seeds.append(m.seed)
+        assert seeds == [0, 1]
+    again = sw.run_sweep(p, home=_isolated_home)
+    assert again.skipped == again.planned
 
 
 def test_interrupted_sweep_resumes(_isolated_home: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -70,7 +70,7 @@ Level = Literal["random", "medium", "medium-replay", "expert", "medium-expert"]
 DiffAlgo = Literal["dql", "edp", "idql"]
 TrainMode = Literal["joint", "gfdt", "unfreeze", "bc", "gai"]
 Backend = Literal["local", "ray"]
-TASK_KINDS: tuple[str, ...] = ("dataset", "guidance", "diffusion", "eval")
+TASK_KINDS: tuple[str, ...] = ("dataset", "members", "guidance", "diffusion", "eval")
 SWEEPS_DIR = "sweeps"
 #: modes whose diffusion training starts from (or attaches) a pretrained guidance
 _NEEDS_GUIDANCE = frozenset({"gfdt", "unfreeze", "gai"})
@@ -184,6 +184,9 @@ class SweepConfig(FrozenConfig):
     eval: EvalSpec = Field(default_factory=EvalSpec)
     swaps: list[SwapSpec] = Field(default_factory=list)
     cross: CrossSpec | None = None
+    members: bool = Field(False, description="train the cells that differ only in seed as one stacked members run "
+                                             "(one task, one process; issue 12); guidance-free diffusion modes and "
+                                             "pretrained guidance only, and not with train.eval_every")
 
     @model_validator(mode="before")
     @classmethod
@@ -328,18 +331,28 @@ def plan(config: SweepConfig) -> Plan:
         return t.key
 
     g_spec, t_spec, e_spec = config.guidance, config.train, config.eval
+    stack_seeds = config.members and len(config.seeds) > 1
     cells: list[Cell] = []
     for env in config.envs:
         ds_keys = {lvl: add(Task.make("dataset", {"name": _dataset_name(env, lvl), "size": config.dataset_size,
                                                   "seed": config.dataset_seed}, {}, _dataset_name(env, lvl)))
                    for lvl in [*config.datasets, *(config.cross.guidance_datasets if config.cross else [])]}
 
+        def grouped(of: str, spec: Mapping[str, Any], deps: dict[str, str], label: str) -> dict[str, str]:
+            """``deps`` plus the members task that trains every seed of ``spec`` at once (when the sweep groups)."""
+            if not stack_seeds:
+                return deps
+            group = {"of": of, **{k: v for k, v in spec.items() if k != "seed"}, "seeds": list(config.seeds)}
+            key = add(Task.make("members", group, deps, f"{label} s{','.join(map(str, config.seeds))}"))
+            return {**deps, "members": key}
+
         def guidance_key(level: str, recipe: str, seed: int, _env: str = env,
                          _ds: Mapping[str, str] = ds_keys) -> str:
             spec = {"algo": recipe, "steps": g_spec.steps, "seed": seed, "batch_size": g_spec.batch_size,
                     "hidden": g_spec.hidden, "conventions": g_spec.conventions}
-            return add(Task.make("guidance", spec, {"dataset": _ds[level]},
-                                 f"{_dataset_name(_env, level)} {recipe} s{seed}"))
+            label = f"{_dataset_name(_env, level)} {recipe}"
+            return add(Task.make("guidance", spec, grouped("guidance", spec, {"dataset": _ds[level]}, label),
+                                 f"{label} s{seed}"))
 
         def diffusion_key(level: str, algo: str, mode: str, seed: int, guidance_level: str | None = None,
                           _env: str = env, _ds: Mapping[str, str] = ds_keys) -> str:
@@ -354,6 +367,8 @@ def plan(config: SweepConfig) -> Plan:
             label = f"{_dataset_name(_env, level)} {algo} {mode} s{seed}"
             if guidance_level is not None and guidance_level != level:
                 label += f" (guidance from {guidance_level})"
+            if mode not in _NEEDS_GUIDANCE and t_spec.eval_every is None:
+                deps = grouped("diffusion", spec, deps, f"{_dataset_name(_env, level)} {algo} {mode}")
             return add(Task.make("diffusion", spec, deps, label))
 
         def eval_key(diff: str, label: str, guidance: tuple[str, str] | None = None,
@@ -428,7 +443,8 @@ def _write_record(home: str | os.PathLike[str], task: Task, result: Mapping[str,
 
 
 def _refs_of(result: Mapping[str, Any]) -> list[str]:
-    return [v for k, v in result.items() if k in ("ref", "critic") and isinstance(v, str)]
+    refs = [v for k, v in result.items() if k in ("ref", "critic") and isinstance(v, str)]
+    return refs + [v for v in result.get("refs", ()) if isinstance(v, str)]  # a members task names every member
 
 
 def finished(hub: Any, key: str) -> dict[str, Any] | None:
@@ -478,7 +494,45 @@ def _run_dataset(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) ->
     return {"ref": v.pinned_ref, "name": v.name}
 
 
+def _member_result(task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """A grouped task's result: its seed's entry in the members task's record."""
+    found = deps["members"]["members"].get(str(task.spec["seed"]))
+    if found is None:
+        raise ConfigError(f"{task.label}: the members run stored nothing for seed {task.spec['seed']} "
+                          "(that member diverged; see the run's metrics.json)")
+    return dict(found)
+
+
+def _run_members(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Every seed of one guidance or diffusion task as one stacked members run; results by seed."""
+    s = dict(task.spec)
+    of, seeds = s.pop("of"), s.pop("seeds")
+    ds = deps["dataset"]
+    results: dict[str, dict[str, Any]] = {}
+    if of == "guidance":
+        versions = hub.train_guidance_members(ds["ref"], algo=s["algo"], steps=s["steps"], seeds=seeds,
+                                              name=f"{ds['name']}-{s['algo']}-m-{task.key[:8]}",
+                                              batch_size=s["batch_size"], hidden=s["hidden"],
+                                              conventions=s["conventions"])
+        for v in versions:
+            results[str(v.manifest.seed)] = {"ref": v.pinned_ref, "dataset": ds["ref"],
+                                             "metrics": dict(v.manifest.metrics)}
+    else:
+        out = hub.train_diffusion(ds["ref"], algo=s["algo"], mode=s["mode"], steps=s["steps"], seeds=seeds,
+                                  name=f"{ds['name']}-{s['algo']}-{s['mode']}-m-{task.key[:8]}",
+                                  **_diffusion_options(s))
+        by_seed: dict[int, list[Any]] = {}
+        for v in out:
+            by_seed.setdefault(int(v.manifest.seed), []).append(v)
+        for seed, versions in by_seed.items():
+            results[str(seed)] = _diffusion_result(versions, ds, None, None)
+    refs = [r["ref"] for r in results.values()] + [r["critic"] for r in results.values() if r.get("critic")]
+    return {"members": results, "refs": refs}
+
+
 def _run_guidance(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    if "members" in deps:
+        return _member_result(task, deps)
     s = task.spec
     ds = deps["dataset"]
     v = hub.train_guidance(ds["ref"], algo=s["algo"], steps=s["steps"], seed=s["seed"],
@@ -487,10 +541,8 @@ def _run_guidance(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -
     return {"ref": v.pinned_ref, "dataset": ds["ref"], "metrics": dict(v.manifest.metrics)}
 
 
-def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    s = task.spec
-    ds = deps["dataset"]
-    guidance = deps.get("guidance")
+def _diffusion_options(s: Mapping[str, Any]) -> dict[str, Any]:
+    """``Hub.train_diffusion`` keyword options of a diffusion task's spec."""
     options: dict[str, Any] = {"batch_size": s["batch_size"], "hidden": s["hidden"],
                                "diffusion_steps": s["diffusion_steps"], "conventions": s["conventions"],
                                "warmup_steps": s["warmup"]}
@@ -501,12 +553,12 @@ def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) 
     if s.get("overrides"):
         options["overrides"] = s["overrides"]
     options["precision"] = s.get("precision", "fp32")
-    alignment = None
-    if guidance is not None:
-        alignment = _alignment(hub.check_training_alignment(guidance["ref"], ds["ref"]))
-    out = hub.train_diffusion(ds["ref"], algo=s["algo"], mode=s["mode"], steps=s["steps"], seed=s["seed"],
-                              guidance_ref=guidance["ref"] if guidance else None, force=s["force"],
-                              name=f"{ds['name']}-{s['algo']}-{s['mode']}-s{s['seed']}-{task.key[:8]}", **options)
+    return options
+
+
+def _diffusion_result(out: Sequence[Any], ds: Mapping[str, Any], guidance: Mapping[str, Any] | None,
+                      alignment: dict[str, Any] | None) -> dict[str, Any]:
+    """A diffusion task's record from its pushed versions (diffusion first, then a critic it trained)."""
     diffusion = out[0]
     details = diffusion.manifest.details
     evals = details.get("evals") or {}
@@ -514,6 +566,22 @@ def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) 
             "dataset": ds["ref"], "guidance": guidance["ref"] if guidance else None, "alignment": alignment,
             "evals": list(evals.get("points") or []), "metrics": dict(diffusion.manifest.metrics),
             "inference": details.get("inference")}
+
+
+def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    if "members" in deps:
+        return _member_result(task, deps)
+    s = task.spec
+    ds = deps["dataset"]
+    guidance = deps.get("guidance")
+    options = _diffusion_options(s)
+    alignment = None
+    if guidance is not None:
+        alignment = _alignment(hub.check_training_alignment(guidance["ref"], ds["ref"]))
+    out = hub.train_diffusion(ds["ref"], algo=s["algo"], mode=s["mode"], steps=s["steps"], seed=s["seed"],
+                              guidance_ref=guidance["ref"] if guidance else None, force=s["force"],
+                              name=f"{ds['name']}-{s['algo']}-{s['mode']}-s{s['seed']}-{task.key[:8]}", **options)
+    return _diffusion_result(out, ds, guidance, alignment)
 
 
 def _run_eval(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
@@ -547,7 +615,8 @@ def _run_eval(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> di
 
 
 RUNNERS: dict[str, Callable[[Any, Task, Mapping[str, Mapping[str, Any]]], dict[str, Any]]] = {
-    "dataset": _run_dataset, "guidance": _run_guidance, "diffusion": _run_diffusion, "eval": _run_eval}
+    "dataset": _run_dataset, "members": _run_members, "guidance": _run_guidance, "diffusion": _run_diffusion,
+    "eval": _run_eval}
 
 
 def execute_task(home: str, db_url: str | None, task_json: Mapping[str, Any],
@@ -711,7 +780,8 @@ class SweepReport:
     name: str
     planned: int
     skipped: int = 0
-    ran: dict[str, int] = field(default_factory=lambda: dict.fromkeys(TASK_KINDS, 0))
+    ran: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
+        (k for k in TASK_KINDS if k != "members"), 0))  # a members task is counted once one has run
     failed: dict[str, str] = field(default_factory=dict)
     blocked: list[str] = field(default_factory=list)
     results: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -799,7 +869,7 @@ def run_sweep(config: SweepConfig | Plan, *, home: str | os.PathLike[str] | None
                 task = p.tasks[key]
                 if status == "ok":
                     results[key] = value
-                    report.ran[task.kind] += 1
+                    report.ran[task.kind] = report.ran.get(task.kind, 0) + 1
                     say(f"done  {task.kind}: {task.label}")
                 else:
                     bad.add(key)
