@@ -130,9 +130,6 @@ def test_members_group_the_seeds_of_a_cell_into_one_task() -> None:
     assert order.index("members") < order.index("guidance")  # dependencies first
     # grouping is opt-in: without it every key is what it was
     assert set(plain.tasks) == set(sw.plan(sw.parse_config({**base, "members": False})).tasks)
-    # a learning curve needs periodic evaluation, which a members run has not: those cells stay apart
-    curve = sw.plan(sw.parse_config({**base, "members": True, "train": TINY_TRAIN}))
-    assert [t.spec["of"] for t in curve.tasks.values() if t.kind == "members"] == ["guidance"]
 
 
 def test_guidance_only_datasets_guide_every_grid_dataset() -> None:
@@ -224,7 +221,7 @@ def test_rerun_skips_and_guidance_is_trained_once(_isolated_home: Path) -> None:
 
 def test_members_sweep_trains_every_seed_in_one_task(_isolated_home: Path) -> None:
     _gym()
-    cfg = _config(seeds=[0, 1], algos={"dql": ["joint"]}, members=True, train={**TINY_TRAIN, "eval_every": None})
+    cfg = _config(seeds=[0, 1], algos={"dql": ["joint"]}, members=True)
     p = sw.plan(sw.parse_config(cfg))
     rep = sw.run_sweep(p, home=_isolated_home)
     assert rep.ok, rep.failed
@@ -235,6 +232,7 @@ def test_members_sweep_trains_every_seed_in_one_task(_isolated_home: Path) -> No
             assert ev is not None and diff is not None and diff["critic"] is not None
             m = hub.show(diff["ref"]).version.manifest
             assert m.seed == cell.seed and m.details["members"]["seeds"] == [0, 1]
+            assert [pt["step"] for pt in diff["evals"]] == [2, 4]  # each member's own learning curve
             seeds.append(m.seed)
         assert seeds == [0, 1]
     again = sw.run_sweep(p, home=_isolated_home)

@@ -81,6 +81,8 @@ class PaperPreset(FrozenConfig):
     cross: bool = True
     cross_guidance_datasets: tuple[str, ...] = ()  # levels made only to pretrain cross-dataset guidance
     train_overrides: dict[str, Any] = Field(default_factory=dict)  # recipe keys for every diffusion run
+    members: bool = Field(False, description="train the seeds of a cell as one stacked members run (the sweep's "
+                                             "members; changes the task keys, so a campaign under way keeps it off)")
 
 
 #: a 100-step EMA window for budgets of a few thousand steps (see the module docstring)
@@ -126,6 +128,7 @@ def sweep_config(preset: PaperPreset) -> SweepConfig:
                    "diffusion": {"algo": "dql", "mode": "joint"}}],
         **({"cross": {"algo": "dql", "mode": "gfdt", "guidance_datasets": list(preset.cross_guidance_datasets)}}
            if preset.cross and len(preset.datasets) + len(preset.cross_guidance_datasets) > 1 else {}),
+        **({"members": True} if preset.members else {}),
     }, source=f"paper preset {preset.name}")
 
 

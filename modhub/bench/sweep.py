@@ -185,8 +185,8 @@ class SweepConfig(FrozenConfig):
     swaps: list[SwapSpec] = Field(default_factory=list)
     cross: CrossSpec | None = None
     members: bool = Field(False, description="train the cells that differ only in seed as one stacked members run "
-                                             "(one task, one process; issue 12); guidance-free diffusion modes and "
-                                             "pretrained guidance only, and not with train.eval_every")
+                                             "(one task, one process; issue 12): pretrained guidance and the "
+                                             "diffusion modes without one (a per-seed guidance cannot be shared)")
 
     @model_validator(mode="before")
     @classmethod
@@ -367,7 +367,7 @@ def plan(config: SweepConfig) -> Plan:
             label = f"{_dataset_name(_env, level)} {algo} {mode} s{seed}"
             if guidance_level is not None and guidance_level != level:
                 label += f" (guidance from {guidance_level})"
-            if mode not in _NEEDS_GUIDANCE and t_spec.eval_every is None:
+            if mode not in _NEEDS_GUIDANCE:
                 deps = grouped("diffusion", spec, deps, f"{_dataset_name(_env, level)} {algo} {mode}")
             return add(Task.make("diffusion", spec, deps, label))
 

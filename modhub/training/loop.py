@@ -395,14 +395,15 @@ def train(
     frozen_digests = {n: module_digest(m) for n, m in frozen.items()}
     stateful = hasattr(algorithm, "extra_state") and hasattr(algorithm, "load_extra_state")
     members: int | None = getattr(algorithm, "members", None)
-    if members is not None and hooks:
-        raise ConfigError("evaluation hooks are not supported in a members run; evaluate each member's artifact")
+    if members is not None and hooks and not hasattr(algorithm, "member"):
+        raise ConfigError("evaluation hooks in a members run need algorithm.member(index) (modhub.algos.members)")
     rows_n = members or 1
 
     ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
     histories: list[list[dict[str, float]]] = [[] for _ in range(rows_n)]
     history = histories[0]
     evals: list[dict[str, float]] = []
+    member_evals: list[list[dict[str, float]]] = [[] for _ in range(rows_n)]
     windows = [_Window() for _ in range(rows_n)]
     window = windows[0]
     stopped: dict[int, dict[str, Any]] = {}  # members run: member -> the step and metric that stopped it
@@ -444,6 +445,7 @@ def train(
             if not isinstance(saved, dict) or len(saved.get("histories", ())) != members:
                 raise ConfigError(f"cannot resume {last_ckpt}: it was not written by a run of {members} members")
             histories = [list(h) for h in saved["histories"]]
+            member_evals = [list(e) for e in saved.get("evals", [[] for _ in range(members)])]
             history = histories[0]
             for w, st in zip(windows, saved["windows"], strict=True):
                 w.load(st)
@@ -471,7 +473,8 @@ def train(
             "algorithm": algorithm.extra_state() if stateful else None,  # type: ignore[attr-defined]
         }
         if members is not None:
-            loop_state["members"] = {"histories": histories, "windows": [w.state() for w in windows],
+            loop_state["members"] = {"histories": histories, "evals": member_evals,
+                                     "windows": [w.state() for w in windows],
                                      "stopped": {str(k): v for k, v in stopped.items()}}
         path = save_checkpoint(ckpt_dir, done, modules=trainable, optimizers=optimizers, schedulers=schedulers,
                                emas=emas, extra_state={"loop": loop_state}, keep=config.keep_checkpoints)
@@ -504,7 +507,8 @@ def train(
         payload = {"steps": done, "history": history, "evals": evals,
                    "summary": summary(done, time.perf_counter() - t_start, work_s, aside_s)}
         if members is not None:
-            payload["members"] = [{"history": h, "diverged": stopped.get(m)} for m, h in enumerate(histories)]
+            payload["members"] = [{"history": h, "evals": member_evals[m], "diverged": stopped.get(m)}
+                                  for m, h in enumerate(histories)]
         if diverged is not None:
             payload["diverged"] = diverged
         write_json_atomic(metrics_path, _json_safe(payload))
@@ -584,11 +588,22 @@ def train(
                 bar.advance(done)
             if hooks and ((eval_every is not None and done % eval_every == 0) or last):
                 ta = perf()
-                rec: dict[str, float] = {"step": done}
-                with _isolated(algorithm.modules):
-                    for hook in hooks:
-                        rec.update({k: float(v) for k, v in hook(done, algorithm).items()})
-                evals.append(rec)
+                if members is None:
+                    rec: dict[str, float] = {"step": done}
+                    with _isolated(algorithm.modules):
+                        for hook in hooks:
+                            rec.update({k: float(v) for k, v in hook(done, algorithm).items()})
+                    evals.append(rec)
+                else:  # each running member evaluated as its own single-seed recipe
+                    for m in range(members):
+                        if m in stopped:
+                            continue
+                        rec = {"step": done}
+                        with _isolated(algorithm.modules):
+                            one = algorithm.member(m)  # type: ignore[attr-defined]
+                            for hook in hooks:
+                                rec.update({k: float(v) for k, v in hook(done, one).items()})
+                        member_evals[m].append(rec)
                 aside_s += perf() - ta
             if ckpt_dir is not None and ((ckpt_every is not None and done % ckpt_every == 0) or last):
                 ta = perf()
@@ -606,7 +621,7 @@ def train(
     member_results = None
     if members is not None:
         member_results = [
-            TrainResult(steps=done if m not in stopped else int(stopped[m]["step"]), history=h, evals=[],
+            TrainResult(steps=done if m not in stopped else int(stopped[m]["step"]), history=h, evals=member_evals[m],
                         summary={**overall, "member": m, "diverged": stopped.get(m)}, checkpoint=last_ckpt,
                         metrics_path=metrics_path)
             for m, h in enumerate(histories)]

@@ -655,7 +655,8 @@ def train_diffusion_members(dataset: OfflineDataset | Artifact | TrainingData, *
 
     Member ``seed`` writes to ``out_dir/members/seed-<seed>/`` what the single-seed run writes to
     ``out_dir`` (byte-compatible artifacts, ``seed`` its own, ``details.members`` naming the run);
-    a member that diverged writes nothing. Periodic evaluation is not offered in a members run.
+    a member that diverged writes nothing. Periodic evaluation (``eval_every``) evaluates each
+    member as its own single-seed recipe, with the single run's episode and noise seeds.
     """
     return _train_diffusion(dataset, seeds=check_seeds(seeds), **kwargs)
 
@@ -756,12 +757,10 @@ def _train_diffusion(
             raise ConfigError(f"the frozen guidance changed during {algo} {mode} training; this is a modhub bug")
 
     if seeds is not None:
-        if ev is not None:
-            raise ConfigError("a members run (--seeds) has no periodic evaluation; evaluate each member's artifact")
         run["seeds"] = list(check_seeds(seeds))
         members = Members([build(s) for s in run["seeds"]], run["seeds"])
         result = _run_loop(members, data, stats, opts, out, run, progress=progress, resume=resume,
-                           description=f"{algo} {mode} x{members.members}", seeds=run["seeds"])
+                           description=f"{algo} {mode} x{members.members}", seeds=run["seeds"], hooks=hooks)
         check_frozen()
         return [_write_outputs(one, res, o, d, {"members": _members_record(run, run["seeds"], sd)})
                 for one, res, o, d, sd in _each_member(members, result, run["seeds"], opts, out)]
