@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import shutil
@@ -191,3 +192,15 @@ def test_members_section_reports_member_steps_and_the_ratio() -> None:
     assert "Members: S seeds as one stacked model" in render_markdown(report, "modhub bench speed")
     with pytest.raises(ConfigError, match="members sizes"):
         SpeedConfig(members=(1, 1))
+
+
+def test_profile_section_lists_the_top_operators_of_the_dql_steps() -> None:
+    cfg = SpeedConfig.quick_preset(hidden=8, algos=("dql",), sections=("profile",), profile_steps=2, profile_top=5)
+    recs = run_speed(cfg).find("profile", "op_self_ms_per_step")
+    assert {(r.algo, r.mode) for r in recs} == {("dql", "joint"), ("dql", "gfdt")}
+    for mode in ("joint", "gfdt"):
+        rows = [r for r in recs if r.mode == mode]
+        assert [r.params["rank"] for r in rows] == [1, 2, 3, 4, 5]
+        assert all(a.value >= b.value for a, b in itertools.pairwise(rows))
+        assert 0 < sum(r.params["share_of_step"] for r in rows) <= 1.0 + 1e-9
+    assert any(r.params["op"] in ("aten::addmm", "aten::mm") for r in recs)  # the matmuls are there

@@ -34,6 +34,10 @@ T = 5, batch 256, Hopper dimensions obs 11 / act 3, one torch thread unless told
   it above the process after imports and data). With ``isolate`` (the default outside
   ``quick``) every training case runs in a fresh process, so the RSS figures are that case's
   own; in-process, a delta is only how much the case raised the shared high-water mark.
+- ``profile`` (issue 12): the single-seed DQL joint and GFDT steps under ``torch.profiler`` (CPU,
+  ``profile_steps`` steps through the loop after warm-up): the ``profile_top`` operators by self
+  CPU time, each with its milliseconds and calls per step and its share of the step's self time,
+  so the table says what stands between the step and the matmul rate.
 - ``members`` (issue 12): for DQL and EDP joint and GFDT, IDQL, IQL and stage-1 TD, S seeds
   trained as one stacked model (:class:`modhub.algos.members.Members`) at each size in
   ``members`` (S = 1 is one ordinary single-seed run), all in one process with one thread, the
@@ -74,8 +78,10 @@ from modhub.data import BatchSampler, OfflineDataset
 from modhub.errors import ConfigError, ModhubError
 from modhub.training.loop import Precision
 
-Section = Literal["limit", "sampling", "train", "members", "latency", "eval"]
-SECTIONS: tuple[str, ...] = ("limit", "sampling", "train", "members", "latency", "eval")
+Section = Literal["limit", "sampling", "train", "profile", "members", "latency", "eval"]
+SECTIONS: tuple[str, ...] = ("limit", "sampling", "train", "profile", "members", "latency", "eval")
+#: The single steps whose operators ``profile`` lists (issue 12, section 2).
+PROFILE_CASES: tuple[tuple[str, str], ...] = (("dql", "joint"), ("dql", "gfdt"))
 ALGOS: tuple[str, ...] = ("dql", "edp", "idql", "iql", "td")
 #: Every training case: (algo, mode). ``td``'s modes are the two sources of next actions.
 TRAIN_CASES: tuple[tuple[str, str | None], ...] = (
@@ -117,6 +123,8 @@ class SpeedConfig(FrozenConfig):
     isolate: bool = Field(True, description="each training case in a fresh process (per-case peak RSS)")
     bf16: bool = Field(False, description="also measure every training case under bf16 autocast (fp32 master weights)")
     compile: bool = Field(False, description="also measure every training case with torch.compile'd networks (fp32)")
+    profile_steps: int = Field(10, ge=1, description="profile section: steps recorded by torch.profiler")
+    profile_top: int = Field(12, ge=1, description="profile section: operators listed per case")
     members: tuple[int, ...] = Field((1, 3, 8), description="members section: stack sizes S (1 = one single-seed "
                                                              "run, no stacking), measured in one process")
 
@@ -585,6 +593,41 @@ def measure_members_case(algo: str, mode: str | None, cfg: SpeedConfig,
     return out
 
 
+def measure_profile(cfg: SpeedConfig, dataset: OfflineDataset) -> list[Record]:
+    """The top operators (self CPU time) of the single-seed DQL joint and GFDT steps, per step."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from modhub.training.loop import LoopConfig, train
+
+    set_threads(cfg.threads)
+    _import_recipes()
+    out: list[Record] = []
+    for algo, mode in PROFILE_CASES:
+        if algo not in cfg.algos or (cfg.modes is not None and mode not in cfg.modes):
+            continue
+        algorithm = build_algorithm(algo, mode, cfg)
+        sampler = BatchSampler(dataset, cfg.batch, seed=0)
+        clip = getattr(algorithm, "grad_clip", None) or None
+
+        def run(steps: int, _a: Any = algorithm, _s: Any = sampler, _c: Any = clip) -> None:
+            train(_a, _s, LoopConfig(steps=steps, batch_size=cfg.batch, log_every=steps, threads=cfg.threads,
+                                     grad_clip=_c), progress=False)
+
+        run(cfg.warmup)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            run(cfg.profile_steps)
+        events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
+        total = sum(e.self_cpu_time_total for e in events)
+        events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
+        for rank, e in enumerate(events[:cfg.profile_top], start=1):
+            out.append(Record("profile", "op_self_ms_per_step", e.self_cpu_time_total / 1e3 / cfg.profile_steps,
+                              "ms", algo=algo, mode=mode,
+                              params={"op": e.key, "rank": rank, "calls_per_step": e.count / cfg.profile_steps,
+                                      "share_of_step": e.self_cpu_time_total / total if total else 0.0,
+                                      "steps": cfg.profile_steps, "threads": cfg.threads}))
+    return out
+
+
 def _members_case_worker(algo: str, mode: str | None, config: dict[str, Any]) -> list[dict[str, Any]]:
     """Entry point of an isolated members case (a fresh spawned process)."""
     cfg = SpeedConfig.model_validate(config)
@@ -760,6 +803,9 @@ def run_speed(config: SpeedConfig | None = None, *, log: Callable[[str], None] |
             records += measure_sampling(cfg, dataset)
         if "train" in cfg.sections:
             records += measure_training(cfg, dataset, say)
+        if "profile" in cfg.sections:
+            say("profile: dql joint and gfdt single steps")
+            records += measure_profile(cfg, dataset)
         if "members" in cfg.sections:
             records += measure_members(cfg, dataset, say)
         if "latency" in cfg.sections:
@@ -834,6 +880,12 @@ def tables(report: SpeedReport) -> list[tuple[str, list[str], list[list[str]]]]:
                     ["algo", "mode", "precision", "steps/s", "min–max", "cost vs joint", "vs fp32 eager", "compile s",
                      "GFLOP/step", "GFLOP/s", "share of limit", "state MiB", "activations MiB", "RSS peak MiB",
                      "RSS Δ MiB"], rows))
+    prof = [r for r in recs if r.metric == "op_self_ms_per_step"]
+    if prof:
+        out.append(("Profile of the single step (torch.profiler, self CPU time per step)",
+                    ["algo", "mode", "rank", "operator", "ms/step", "calls/step", "share of step"],
+                    [[r.algo or "", r.mode or "", str(r.params["rank"]), str(r.params["op"]), _fmt(r.value),
+                      _fmt(r.params["calls_per_step"]), f"{100 * r.params['share_of_step']:.1f}%"] for r in prof]))
     mem_recs = [r for r in recs if r.metric == "member_steps_per_s"]
     if mem_recs:
         rows = []
@@ -894,8 +946,8 @@ def summary_line(records: Sequence[Record]) -> str | None:
 
 
 __all__ = [
-    "ALGOS", "MEMBER_CASES", "SECTIONS", "TRAIN_CASES", "Record", "SavedTensorTracker", "SpeedConfig", "SpeedReport",
-    "Timing", "build_algorithm", "build_members", "hopper_shaped_dataset", "machine_info", "measure_members_case",
-    "measure_train_case", "records_json", "render_markdown", "run_speed", "state_bytes", "step_flops", "summary_line",
-    "tables", "time_calls",
+    "ALGOS", "MEMBER_CASES", "PROFILE_CASES", "SECTIONS", "TRAIN_CASES", "Record", "SavedTensorTracker",
+    "SpeedConfig", "SpeedReport", "Timing", "build_algorithm", "build_members", "hopper_shaped_dataset",
+    "machine_info", "measure_members_case", "measure_train_case", "records_json", "render_markdown", "run_speed",
+    "state_bytes", "step_flops", "summary_line", "tables", "time_calls",
 ]

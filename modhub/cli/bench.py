@@ -30,7 +30,7 @@ def bench_speed(
     algo: Annotated[list[str] | None, typer.Option("--algo", help="Only these recipes (repeatable): dql, edp, idql, "
                                                                    "iql, td.", show_default=False)] = None,
     section: Annotated[list[str] | None, typer.Option("--section", help="Only these sections (repeatable): limit, "
-                                                      "sampling, train, members, latency, eval.",
+                                                      "sampling, train, profile, members, latency, eval.",
                                                       show_default=False)] = None,
     members: Annotated[str, typer.Option("--members", metavar="S,S,...", help="Members section: stack sizes, "
                                          "1 = one single-seed run (the baseline of the ratio).")] = "1,3,8",
