@@ -80,10 +80,19 @@ def dataset_to_artifact(dataset: OfflineDataset, sketch: DatasetSketch | None = 
 
 
 def dataset_from_artifact(artifact: Artifact) -> OfflineDataset:
-    """The dataset stored in a verified ``dataset`` artifact (digest re-checked)."""
+    """The dataset stored in a verified ``dataset`` artifact (digest re-checked).
+
+    The dataset adopts the artifact's decoded arrays as read-only views instead of copying them
+    (a 1M-transition dataset is 106 MB; a training run's peak memory held it twice): the
+    artifact's tensors are the dataset from here on and must not be modified in place.
+    """
     source = f"dataset artifact {artifact.sha256[:12]}"
     meta = _details(artifact.manifest, "dataset", source)
-    ds = OfflineDataset.from_tensors(as_numpy(unprefixed(DATA_PREFIX, artifact.tensors)), meta)
+    arrays = as_numpy(unprefixed(DATA_PREFIX, artifact.tensors))
+    for arr in arrays.values():
+        if isinstance(arr, np.ndarray) and arr.flags.c_contiguous:
+            arr.setflags(write=False)
+    ds = OfflineDataset.from_tensors(arrays, meta)
     if artifact.manifest.dataset_digest not in (None, ds.digest()):
         raise ArtifactCorrupt(f"{source}: manifest dataset_digest {artifact.manifest.dataset_digest} does not match "
                               f"the stored arrays ({ds.digest()})")

@@ -206,23 +206,39 @@ def read_stream_header_hashed(f: IO[bytes], size: int, source: str) -> tuple[Hea
     return header, h.hexdigest(), size
 
 
-def read_file_bytes(path: Path, source: str | None = None) -> tuple[bytes, str]:
-    """The whole file and its sha256, read once (the hash covers exactly the bytes we parse)."""
+def read_file_bytes(path: Path, source: str | None = None) -> tuple[bytearray, str]:
+    """The whole file and its sha256, read once (the hash covers exactly the bytes we parse).
+
+    A ``bytearray`` filled in place: the decoded arrays are views of it (writable, no second
+    copy), so loading a 100 MB dataset artifact holds 100 MB, not twice that at its peak.
+    """
     try:
-        data = path.read_bytes()
+        with path.open("rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            data = bytearray(size)
+            got = f.readinto(data)
     except FileNotFoundError:
         raise ArtifactCorrupt(f"{source or path} does not exist") from None
+    if got != size:
+        raise ArtifactCorrupt(f"{source or path} is {got} bytes long, {size} were expected (changed while read)")
     return data, hashlib.sha256(data).hexdigest()
 
 
-def decode_numpy(data: bytes, header: Header) -> dict[str, np.ndarray]:
-    """Slice validated bytes into writable NumPy arrays (BF16 comes back as int16 bits)."""
+def decode_numpy(data: bytes | bytearray, header: Header) -> dict[str, np.ndarray]:
+    """Slice validated bytes into writable NumPy arrays (BF16 comes back as int16 bits).
+
+    From a ``bytearray`` (what :func:`read_file_bytes` returns) the arrays are views sharing it;
+    from immutable ``bytes`` they are copies.
+    """
     out: dict[str, np.ndarray] = {}
     base = header.data_start
+    shared = isinstance(data, bytearray)
     for name, t in header.tensors.items():
         dt = _DTYPES[t.dtype]
         count = (t.end - t.begin) // dt.itemsize
-        arr = np.frombuffer(data, dtype=dt, count=count, offset=base + t.begin).reshape(t.shape).copy()
+        arr = np.frombuffer(data, dtype=dt, count=count, offset=base + t.begin).reshape(t.shape)
+        if not shared:
+            arr = arr.copy()
         out[name] = arr.astype(dt.newbyteorder("="), copy=False)
     return out
 

@@ -116,8 +116,8 @@ class NormStats:
                               f"{', '.join(get_args(ObsConvention))}")
         if not (np.isfinite(std_floor) and std_floor > 0):
             raise ConfigError(f"normstats: std_floor must be a positive number, got {std_floor}")
-        o = dataset.observations.astype(np.float64)
         if obs == "zscore":
+            o = dataset.observations.astype(np.float64)  # only here: a float64 copy of 1M states is 88 MB
             mean = o.mean(axis=0)
             std = np.maximum(o.std(axis=0), std_floor)
         else:
@@ -149,6 +149,17 @@ class NormStats:
 
     def normalize_reward(self, reward: ArrayT) -> ArrayT:
         return reward * self.reward_scale + self.reward_shift
+
+    def normalize_obs_into(self, obs: np.ndarray, out: np.ndarray) -> None:
+        """:meth:`normalize_obs` of a NumPy array written into ``out`` (the same float32 operations, no temporary)."""
+        mean, std = self._like(obs, self.obs_mean, "obs"), self._like(obs, self.obs_std, "obs")
+        np.subtract(obs, mean, out=out)
+        np.divide(out, std, out=out)
+
+    def normalize_reward_into(self, reward: np.ndarray, out: np.ndarray) -> None:
+        """:meth:`normalize_reward` of a NumPy array written into ``out`` (the same arithmetic, no temporary)."""
+        np.multiply(reward, self.reward_scale, out=out)
+        np.add(out, self.reward_shift, out=out)
 
     def denormalize_reward(self, reward: ArrayT) -> ArrayT:
         return (reward - self.reward_shift) / self.reward_scale

@@ -53,20 +53,28 @@ class BatchSampler:
         self.size = len(dataset)
         self.dataset_digest = dataset.digest()
         self.normstats_digest = normstats.digest() if normstats is not None else None
-        obs, next_obs = dataset.observations, dataset.next_observations
-        rew = dataset.rewards
-        if normstats is not None:
-            if (normstats.obs_dim, normstats.act_dim) != (dataset.obs_dim, dataset.act_dim):
-                raise ShapeMismatch(f"sampler: normstats dims ({normstats.obs_dim}, {normstats.act_dim}) differ from "
-                                    f"dataset ({dataset.obs_dim}, {dataset.act_dim})")
-            obs, next_obs = normstats.normalize_obs(obs), normstats.normalize_obs(next_obs)
-            rew = normstats.normalize_reward(rew)
+        if normstats is not None and (normstats.obs_dim, normstats.act_dim) != (dataset.obs_dim, dataset.act_dim):
+            raise ShapeMismatch(f"sampler: normstats dims ({normstats.obs_dim}, {normstats.act_dim}) differ from "
+                                f"dataset ({dataset.obs_dim}, {dataset.act_dim})")
         self._device = torch.device(device)
-        columns = [obs, dataset.actions, rew.reshape(-1, 1), next_obs,
-                   (~dataset.terminals).astype(np.float32).reshape(-1, 1)]
-        self._widths = [int(c.shape[1]) for c in columns]
-        packed = np.concatenate([np.asarray(c, dtype=np.float32) for c in columns], axis=1)
-        self._packed = torch.from_numpy(np.ascontiguousarray(packed)).to(self._device)
+        self._widths = [dataset.obs_dim, dataset.act_dim, 1, dataset.obs_dim, 1]
+        # Filled column by column into one preallocated array, normalised in place: the peak memory is
+        # the dataset plus this one copy (no normalised or concatenated temporaries).
+        packed = np.empty((self.size, sum(self._widths)), dtype=np.float32)
+        o, a = dataset.obs_dim, dataset.act_dim
+        obs_col, act_col, rew_col = packed[:, :o], packed[:, o:o + a], packed[:, o + a]
+        next_col, done_col = packed[:, o + a + 1:2 * o + a + 1], packed[:, 2 * o + a + 1]
+        act_col[:] = dataset.actions
+        np.logical_not(dataset.terminals, out=done_col)
+        if normstats is not None:
+            normstats.normalize_obs_into(dataset.observations, obs_col)
+            normstats.normalize_obs_into(dataset.next_observations, next_col)
+            normstats.normalize_reward_into(dataset.rewards.reshape(-1), rew_col)
+        else:
+            obs_col[:] = dataset.observations
+            next_col[:] = dataset.next_observations
+            rew_col[:] = dataset.rewards.reshape(-1)
+        self._packed = torch.from_numpy(packed).to(self._device)
         # The generator lives on the CPU: its state is portable and device-independent.
         self._generator = torch.Generator(device="cpu")
         self._generator.manual_seed(seed)
