@@ -136,9 +136,24 @@ def _clamp(x: Tensor, bound: float | None) -> Tensor:
     return x if bound is None else x.clamp(-bound, bound)
 
 
+def _cached(schedule: NoiseSchedule, key: tuple[Any, ...], build: Any) -> Any:
+    """A constant derived from ``schedule`` alone, built on first use and kept on the schedule.
+
+    Why: the samplers run every training step (DQL's chain, every TD target); the model times,
+    the per-step noise scales and a few-step solver's index grid and coefficients (a Python loop
+    over all T indices for EDP's 1000-step schedule) depend only on the schedule and the
+    sampler's settings, so recomputing them per call is pure overhead. Same values as before.
+    """
+    cache: dict[tuple[Any, ...], Any] = schedule.__dict__.setdefault("_sampler_constants", {})
+    if key not in cache:
+        cache[key] = build()
+    return cache[key]
+
+
 def _times(schedule: NoiseSchedule, device: torch.device) -> list[Tensor]:
-    """The (scalar) model time of every index, built once per call."""
-    return [schedule.model_time(torch.tensor(i, device=device)) for i in range(schedule.steps)]
+    """The (scalar) model time of every index (cached per schedule and device)."""
+    return _cached(schedule, ("times", str(device)),  # type: ignore[no-any-return]
+                   lambda: [schedule.model_time(torch.tensor(i, device=device)) for i in range(schedule.steps)])
 
 
 def sample(
@@ -177,10 +192,9 @@ def sample(
         # One draw for all noisy steps (i = T-1 .. 1): fewer calls, same stream for the same seed.
         noise = rng.randn((*members, T - 1, n, act_dim), generator, device=dev, dtype=dtype) if T > 1 else None
         times = _times(schedule, dev)
-        if cfg.variance == "posterior":
-            sigmas = [math.exp(0.5 * lv) for lv in schedule.posterior_log_variance_f]
-        else:
-            sigmas = [math.sqrt(b) for b in schedule.betas_f]
+        sigmas = _cached(schedule, ("sigmas", cfg.variance), lambda: (
+            [math.exp(0.5 * lv) for lv in schedule.posterior_log_variance_f] if cfg.variance == "posterior"
+            else [math.sqrt(b) for b in schedule.betas_f]))
         order = list(range(T - 1, -1, -1)) + [0] * cfg.repeat_last
         for k, i in enumerate(order):
             eps = model(x, times[i], flat_state)
@@ -247,11 +261,15 @@ def _few_step(
     members = rng.lead(generator)
     flat_state, batch = _flatten(state, act_dim, x_init, members)
     n, dev, dtype = flat_state.shape[-2], flat_state.device, flat_state.dtype
-    idx = solver_indices(schedule, config.steps, config.spacing)
-    ab = schedule.alpha_bars_f
-    alpha = [math.sqrt(ab[i]) for i in idx]
-    sigma = [math.sqrt(1.0 - ab[i]) for i in idx]
-    lam = [math.log(a) - math.log(s) for a, s in zip(alpha, sigma, strict=True)]
+    def grid() -> tuple[list[int], list[float], list[float], list[float]]:
+        idx = solver_indices(schedule, config.steps, config.spacing)
+        ab = schedule.alpha_bars_f
+        alpha = [math.sqrt(ab[i]) for i in idx]
+        sigma = [math.sqrt(1.0 - ab[i]) for i in idx]
+        lam = [math.log(a) - math.log(s) for a, s in zip(alpha, sigma, strict=True)]
+        return idx, alpha, sigma, lam
+
+    idx, alpha, sigma, lam = _cached(schedule, ("solver", config.steps, config.spacing), grid)
     ctx = nullcontext() if grad else torch.no_grad()
     with ctx:
         x = rng.randn((*members, n, act_dim), generator, device=dev, dtype=dtype) if x_init is None else (
@@ -259,9 +277,9 @@ def _few_step(
         if config.init_scale != 1.0:
             x = x * config.init_scale
         prev_x0: Tensor | None = None
+        times = _times(schedule, dev)
         for k, i in enumerate(idx):
-            t = schedule.model_time(torch.tensor(i, device=dev))
-            eps = model(x, t, flat_state)
+            eps = model(x, times[i], flat_state)
             x0 = _clamp((x - sigma[k] * eps) / alpha[k], config.clip_x0)
             final = k == len(idx) - 1
             if final:
