@@ -157,3 +157,24 @@ def test_hub_api_links_a_stored_normstats_and_keeps_runs_on_request(tmp_path: Pa
         assert edges == {("trained_on", dv.ref), ("normalized_with", nv.ref)}
         (run_dir,) = (tmp_path / "runs").iterdir()
         assert (run_dir / "guidance.safetensors").exists() and (run_dir / "checkpoints").is_dir()
+
+
+def test_seeds_train_one_stacked_run_and_store_one_version_per_seed(hub_home: Path) -> None:
+    code, out, err = _run(hub_home, "train", "--dataset", "toy", "--algo", "dql", "--name", "toy-m",
+                          "--seeds", "4,6", *TINY)
+    assert code == 0, err
+    refs = out.strip().splitlines()[-1].split()
+    assert refs == ["diffusion/toy-m:v1", "guidance/toy-m-critic:v1", "diffusion/toy-m:v2", "guidance/toy-m-critic:v2"]
+    with Hub(home=hub_home) as h:
+        for diffusion, critic, seed in (("diffusion/toy-m:v1", "guidance/toy-m-critic:v1", 4),
+                                        ("diffusion/toy-m:v2", "guidance/toy-m-critic:v2", 6)):
+            m = h.load(diffusion).manifest
+            assert m.seed == seed and m.details["members"]["seeds"] == [4, 6]
+            assert h.load(critic).manifest.seed == seed
+    assert ("guided_by", "guidance/toy-m-critic:v2") in _edges(hub_home, "diffusion/toy-m:v2")
+    code, out, err = _run(hub_home, "train-guidance", "--dataset", "toy", "--algo", "iql", "--name", "toy-iql-m",
+                          "--seeds", "0,1", *TINY)
+    assert code == 0, err
+    assert out.strip().splitlines()[-1] == "guidance/toy-iql-m:v1 guidance/toy-iql-m:v2"
+    code, _, err = _run(hub_home, "train", "--dataset", "toy", "--algo", "dql", "--seeds", "1,1", *TINY)
+    assert code != 0 and "distinct" in err

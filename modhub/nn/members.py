@@ -8,9 +8,9 @@ and one EMA over the stacked tensors *are* S independent ones.
 
 How the member axis is computed: a member-batched linear layer on ``torch.baddbmm``
 (:class:`MemberLinear`), not ``torch.func.stack_module_state`` + ``vmap(functional_call)``.
-Measured on this machine (1 thread, DQL's 3×256 Mish denoiser, batch 256, forward + backward,
-interleaved A/B in one process, medians): S = 8: baddbmm 1.00, vmap 1.07-1.15 (slower); S = 3
-about level. ``vmap`` lowers ``F.linear`` to the same batched matmul, so it can at best tie; it
+Measured on the (loaded, 2-core) development machine: 1 thread, a 3×256 Mish MLP (DQL's
+denoiser trunk), batch 256, forward + backward, the two interleaved in one process, medians of 5:
+vmap took 1.03× (S = 1), 1.05× (S = 3) and 1.16× (S = 8) the time of baddbmm. ``vmap`` lowers ``F.linear`` to the same batched matmul, so it can at best tie; it
 costs per-call functorch dispatch, needs the recipes rewritten as pure functions of their
 parameters (``torch.func.grad`` around every loss, the optimiser outside), and its random ops
 cannot draw from one generator per member. Stacked modules keep ordinary autograd, optimisers,

@@ -23,6 +23,16 @@ EMAs, frozen names, ``update(batch, step)``); this loop owns everything around i
 - **Frozen modules** (``algorithm.frozen``) are set to eval mode with gradients off once, must
   not appear in any optimiser, are not checkpointed (their weights come from the hub) and their
   sha256 is re-checked at every checkpoint, at the end and on resume.
+- **Members** (``algorithm.members = S``, :class:`modhub.algos.members.Members`): S seeds trained as
+  one stacked model. ``update`` returns ``(S,)`` tensors; every member has its own log windows,
+  history and evaluations (each member evaluated as its own single-seed recipe), its own
+  gradient-norm clipping, and its own divergence guard: a member with a non-finite or exploding
+  metric (or gradient norm) stops alone, its gradients are zeroed from then on, and it appears in
+  ``TrainResult.members[m].summary["diverged"]``; only when every member has stopped does the run
+  raise :class:`TrainingDiverged`. Checkpoints hold the stacked tensors, the members' generator
+  states and every member's records, so a resume is exact (tested bitwise).
+- **Metrics** are returned by recipes as detached tensors and read in one conversion per step
+  (one ``tolist`` instead of one ``.item()`` per metric).
 - **Records.** Metrics are averaged over each ``log_every`` window into ``history``; evaluation
   hooks' metrics go to ``evals``; ``time/step_ms`` (sampling + update + EMA), ``time/sample_ms``
   and the peak resident memory are recorded per window. Peak memory is ``ru_maxrss`` (the
