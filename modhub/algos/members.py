@@ -47,6 +47,10 @@ class Members:
         if len(configs) != 1:
             raise ConfigError("members: every recipe must have the same config (they may differ only in seed)")
         base = recipes[0]
+        for name, module in base.modules.items():
+            if name not in base.frozen and any(r.modules[name] is module for r in recipes[1:]):
+                raise ConfigError(f"members: trained module {name!r} is one object shared by several members; "
+                                  "give each member its own copy (e.g. of a pretrained critic it continues training)")
         for name in base.frozen:  # one frozen guidance guides every member: it must be the same one
             ref = base.modules[name].state_dict()
             for r in recipes[1:]:

@@ -10,12 +10,13 @@ How the member axis is computed: a member-batched linear layer on ``torch.baddbm
 (:class:`MemberLinear`), not ``torch.func.stack_module_state`` + ``vmap(functional_call)``.
 Measured on the (loaded, 2-core) development machine: 1 thread, a 3×256 Mish MLP (DQL's
 denoiser trunk), batch 256, forward + backward, the two interleaved in one process, medians of 5:
-vmap took 1.03× (S = 1), 1.05× (S = 3) and 1.16× (S = 8) the time of baddbmm. ``vmap`` lowers ``F.linear`` to the same batched matmul, so it can at best tie; it
-costs per-call functorch dispatch, needs the recipes rewritten as pure functions of their
-parameters (``torch.func.grad`` around every loss, the optimiser outside), and its random ops
-cannot draw from one generator per member. Stacked modules keep ordinary autograd, optimisers,
+vmap took 1.03× (S = 1), 1.05× (S = 3) and 1.16× (S = 8) the time of baddbmm. ``vmap`` lowers
+``F.linear`` to the same batched matmul, so it can at best tie; it costs per-call functorch
+dispatch, needs the recipes rewritten as pure functions of their parameters (``torch.func.grad``
+around every loss, the optimiser outside), and its random ops cannot draw from one generator per
+member. Stacked modules keep ordinary autograd, optimisers,
 schedulers, EMA and state-dict names (``heads.0.0.weight``) with a leading ``S``: a member's slice
-is byte-for-byte the single-seed tensor (:func:`member_state_dict`).
+has the single-seed tensor's name, shape and dtype (:func:`member_state_dict`).
 
 Members are built in place (:func:`stack_members`): the first member's module keeps its identity
 (so every reference a recipe holds, its EMA's source, its critic adapter, stays valid) and its

@@ -43,6 +43,7 @@ Decisions (recorded in every manifest's ``training``/``details``):
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -736,11 +737,14 @@ def _train_diffusion(
 
     def build(s: int) -> DQL | EDP | IDQL:
         seed_everything(s)  # network initialisation is part of the seeded run
+        # unfreeze trains the given critic: each member (and each call) continues its own copy of it
+        given, given_v = (copy.deepcopy(critic), copy.deepcopy(value)) if mode == "unfreeze" and seeds is not None \
+            else (critic, value)
         if isinstance(config, IDQLConfig):
-            return IDQL(config, critic=critic, value=value if mode == "unfreeze" else None)
+            return IDQL(config, critic=given, value=given_v if mode == "unfreeze" else None)
         if isinstance(config, EDPConfig):
-            return EDP(config, critic=critic)
-        return DQL(config, critic=critic)
+            return EDP(config, critic=given)
+        return DQL(config, critic=given)
 
     frozen_digest = module_digest(critic) if critic is not None and mode in ("gfdt", "gai") else None
     out = Path(out_dir)
