@@ -1,4 +1,4 @@
-"""D4RL-style dataset recipes (modhub.training.collect): structure, seeds, exact medium-replay, shipping."""
+"""D4RL-style dataset recipes (modhub.behaviour.collect): structure, seeds, exact medium-replay, shipping."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import pytest
 
 pytest.importorskip("gymnasium")
 
+from modhub.behaviour import collect
+from modhub.behaviour.trainer import BehaviourConfig, BehaviourRun, latest_checkpoint
 from modhub.data.scores import normalized_score
 from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, NotFound
-from modhub.training import collect
-from modhub.training.behaviour import BehaviourConfig, BehaviourRun, latest_checkpoint
 
 pytestmark = pytest.mark.gym
 
@@ -126,7 +126,7 @@ def test_medium_and_medium_expert(shipped: dict[str, Path]) -> None:
 def test_an_expert_from_a_forked_run_records_both_runs(shipped: dict[str, Path], tmp_path: Path) -> None:
     import shutil
 
-    from modhub.training.behaviour import fork_run
+    from modhub.behaviour.trainer import fork_run
 
     runs, assets, bench = tmp_path / "runs", tmp_path / "assets", tmp_path / "bench"
     shutil.copytree(shipped["run"], runs / "run", ignore=shutil.ignore_patterns("LOCK"))

@@ -177,8 +177,8 @@ def _fake_assets(root: Path, levels: tuple[str, ...]) -> Path:
     """A tiny untrained SAC actor shipped as hopper's medium/expert policies (recipe as collect writes it)."""
     import torch
 
-    from modhub.algos.sac import ActorConfig, TanhGaussianActor
-    from modhub.training import collect
+    from modhub.behaviour import collect
+    from modhub.behaviour.sac import ActorConfig, TanhGaussianActor
 
     root.mkdir()
     torch.manual_seed(0)
@@ -205,7 +205,7 @@ def test_make_medium_expert_links_both_sac_policies(hub: Hub, tmp_path: Path) ->
     m = pol.manifest
     assert m.algo == "sac" and m.details["role"] == "behaviour" and m.details["level"] == "expert"
     assert m.seed == 7 and m.metrics["sampled_return_mean"] == 11.0 and m.architecture is not None
-    from modhub.algos.sac import ActorConfig, TanhGaussianActor, load_actor
+    from modhub.behaviour.sac import ActorConfig, TanhGaussianActor, load_actor
 
     rebuilt = TanhGaussianActor(ActorConfig.model_validate(m.architecture.config))
     rebuilt.load_state_dict(pol.tensors)  # the artifact alone rebuilds the actor

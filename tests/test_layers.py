@@ -17,7 +17,7 @@ LAYERS: dict[str, int] = {
     "data": 1, "nn": 1, "diffusion": 1,
     "guidance": 2,
     "artifacts": 3, "algos": 3, "eval": 3,
-    "registry": 4, "compose": 4, "training": 4,
+    "registry": 4, "compose": 4, "training": 4, "behaviour": 4,
     "hub": 5,
     "bench": 6,
     "cli": 7,

@@ -1,4 +1,4 @@
-"""SAC (modhub.algos.sac) and its online loop with exact resume (modhub.training.behaviour)."""
+"""SAC (modhub.behaviour.sac) and its online loop with exact resume (modhub.behaviour.trainer)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from modhub.algos.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor, load_actor, read_actor_metadata
+from modhub.behaviour.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor, load_actor, read_actor_metadata
 from modhub.errors import ArtifactCorrupt, ConfigError, NotFound
 
 
@@ -139,7 +139,7 @@ gym = pytest.importorskip("gymnasium")
 
 
 def _small_run_config(**kw: object) -> object:
-    from modhub.training.behaviour import BehaviourConfig
+    from modhub.behaviour.trainer import BehaviourConfig
 
     base: dict[str, object] = dict(env_id="Hopper-v5", seed=3, hidden=(32, 32), start_steps=100, batch_size=32,
                                    eval_every=200, eval_episodes=2, snapshot_every=200, log_every=100)
@@ -149,7 +149,7 @@ def _small_run_config(**kw: object) -> object:
 
 @pytest.mark.gym
 def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
-    from modhub.training.behaviour import BehaviourRun, latest_checkpoint
+    from modhub.behaviour.trainer import BehaviourRun, latest_checkpoint
 
     cfg = _small_run_config()
     logs: list[str] = []
@@ -193,7 +193,7 @@ def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
 
 @pytest.mark.gym
 def test_checkpoints_keep_last_two_and_ignore_incomplete(tmp_path: Path) -> None:
-    from modhub.training.behaviour import BehaviourRun, latest_checkpoint
+    from modhub.behaviour.trainer import BehaviourRun, latest_checkpoint
 
     run = BehaviourRun.open(tmp_path / "r", _small_run_config(checkpoint_every=100), log=lambda s: None)
     run.train(450)
@@ -212,7 +212,7 @@ def test_checkpoints_keep_last_two_and_ignore_incomplete(tmp_path: Path) -> None
 
 @pytest.mark.gym
 def test_open_refuses_a_different_config(tmp_path: Path) -> None:
-    from modhub.training.behaviour import BehaviourRun
+    from modhub.behaviour.trainer import BehaviourRun
 
     BehaviourRun.open(tmp_path / "r", _small_run_config(), log=lambda s: None).close()
     with pytest.raises(ConfigError, match="different config"):
@@ -223,7 +223,7 @@ def test_open_refuses_a_different_config(tmp_path: Path) -> None:
 
 @pytest.mark.gym
 def test_suite_moves_to_the_next_seed_when_one_stalls(tmp_path: Path) -> None:
-    from modhub.training.behaviour import SuitePlan, run_suite
+    from modhub.behaviour.trainer import SuitePlan, run_suite
 
     small = tuple(dict(hidden=(16,), start_steps=50, batch_size=16, eval_every=100, eval_episodes=1,
                        snapshot_every=100, log_every=10_000).items())
@@ -244,7 +244,7 @@ def test_suite_moves_to_the_next_seed_when_one_stalls(tmp_path: Path) -> None:
 
 @pytest.mark.gym
 def test_suite_stops_once_the_sampled_target_is_reached(tmp_path: Path) -> None:
-    from modhub.training.behaviour import SuitePlan, run_suite
+    from modhub.behaviour.trainer import SuitePlan, run_suite
 
     small = tuple(dict(hidden=(16,), start_steps=50, batch_size=16, eval_every=100, eval_episodes=1,
                        snapshot_every=100, log_every=10_000).items())
@@ -262,7 +262,7 @@ def test_suite_stops_once_the_sampled_target_is_reached(tmp_path: Path) -> None:
 def test_resume_forgets_what_a_killed_process_wrote_past_the_checkpoint(tmp_path: Path) -> None:
     import shutil
 
-    from modhub.training.behaviour import BehaviourRun
+    from modhub.behaviour.trainer import BehaviourRun
 
     run = BehaviourRun.open(tmp_path / "r", _small_run_config(checkpoint_every=10_000), log=lambda s: None)
     run.train(300)  # ends with a checkpoint
@@ -279,7 +279,7 @@ def test_resume_forgets_what_a_killed_process_wrote_past_the_checkpoint(tmp_path
 
 @pytest.mark.gym
 def test_fork_continues_the_parent_with_new_hyperparameters(tmp_path: Path) -> None:
-    from modhub.training.behaviour import BehaviourRun, fork_run, main, parse_changes
+    from modhub.behaviour.trainer import BehaviourRun, fork_run, main, parse_changes
 
     quiet = dict(log=lambda s: None)
     parent = BehaviourRun.open(tmp_path / "p", _small_run_config(), **quiet)

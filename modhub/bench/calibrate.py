@@ -2,7 +2,7 @@
 
 The composer's coverage, MMD and Fréchet thresholds (:class:`modhub.compose.checks.Thresholds`)
 must separate "trained on the distribution this policy acts in" from "trained elsewhere". This
-module measures every ordered pair of D4RL-style datasets made by :mod:`modhub.training.collect`
+module measures every ordered pair of D4RL-style datasets made by :mod:`modhub.behaviour.collect`
 (same recipe with two seeds: *aligned*; different levels: *shifted*), from their sketches exactly
 as the composer sees them, and writes the table with the thresholds' verdict on each pair to
 ``bench/results/calibration.md``. The defaults in ``Thresholds`` are read off that table
@@ -68,11 +68,11 @@ def calibrate(names: Sequence[str], *, size: int = 20_000, seeds: Sequence[int] 
               thresholds: Thresholds | None = None, progress: Callable[[str], None] | None = None) -> Calibration:
     """Measure all ordered pairs among ``names`` × ``seeds`` (datasets without a shipped policy are skipped).
 
-    ``make(name, size, seed)`` defaults to :func:`modhub.training.collect.make_dataset`.
+    ``make(name, size, seed)`` defaults to :func:`modhub.behaviour.collect.make_dataset`.
     Medium-replay is one fixed buffer whatever the seed, so it appears once.
     """
     if make is None:
-        from modhub.training.collect import make_dataset
+        from modhub.behaviour.collect import make_dataset
 
         def make(name: str, n: int, seed: int) -> OfflineDataset:
             return make_dataset(name, size=n, seed=seed)

@@ -29,8 +29,8 @@ def bench_calibrate(
     reads and writes no hub (--home is accepted like on every command).
     """
     del home
+    from modhub.behaviour.collect import LEVELS
     from modhub.bench.calibrate import calibrate, write_calibration
-    from modhub.training.collect import LEVELS
 
     chosen = names or [f"hopper-{level}" for level in LEVELS]
     cal = calibrate(chosen, size=size, progress=lambda msg: console.print(f"[dim]{msg}[/dim]"))

@@ -1,6 +1,6 @@
 """Datasets through the hub: register, load, make (D4RL recipes), import files, summarise.
 
-Why in the hub: :mod:`modhub.data` knows datasets and files, :mod:`modhub.training.collect` knows
+Why in the hub: :mod:`modhub.data` knows datasets and files, :mod:`modhub.behaviour.collect` knows
 how to roll out behaviour policies, the registry knows versions; none knows the others. This
 mixin joins them with one rule for every way a dataset arrives (made, imported, handed in):
 
@@ -154,7 +154,7 @@ def made_dataset_name(name: str, size: int | None, seed: int) -> str:
     A 2000-transition quick set is not a revision of the 1M one, so it must not become
     ``hopper-medium:latest``; the defaults (D4RL size, seed 0) keep the plain name.
     """
-    from modhub.training.collect import DEFAULT_SIZE
+    from modhub.behaviour.collect import DEFAULT_SIZE
 
     out = name
     if size is not None and size != DEFAULT_SIZE:
@@ -200,7 +200,7 @@ class DataHubMixin(_Base):
         rows (with the ``computed_from`` edge between them) are written in one transaction, so a
         failure never leaves a dataset without its normstats. With
         ``behaviour`` (default), a behaviour policy recorded in the metadata by
-        :mod:`modhub.training.collect` is registered as a ``policy`` artifact and linked with
+        :mod:`modhub.behaviour.collect` is registered as a ``policy`` artifact and linked with
         ``generated_by``; its file is looked up in ``assets_dir`` (default: the shipped assets).
         Identical content returns the existing versions (``existed``), missing edges added.
         """
@@ -254,7 +254,7 @@ class DataHubMixin(_Base):
         dataset; medium-replay links the medium policy (``via: sac-replay-buffer``),
         medium-expert both of its parts. A missing shipped policy is refused before any rollout.
         """
-        from modhub.training import collect
+        from modhub.behaviour import collect
 
         collect.parse_name(name)
         target = made_dataset_name(name, size, seed)
@@ -346,7 +346,7 @@ class DataHubMixin(_Base):
 
 
 def _family(dataset: OfflineDataset) -> str:
-    from modhub.training.collect import parse_name
+    from modhub.behaviour.collect import parse_name
 
     name = dataset.metadata.get("name")
     if not isinstance(name, str):
@@ -357,13 +357,13 @@ def _family(dataset: OfflineDataset) -> str:
 def _sac_behaviour_source(ident: Mapping[str, Any], family: str,
                           assets: Path | None) -> tuple[dict[str, Any], Manifest]:
     """Tensors and manifest of a shipped SAC actor as a ``policy`` artifact (its file re-hashed first)."""
-    from modhub.algos.sac import ACTOR_FORMAT, ActorConfig
-    from modhub.training.collect import ASSETS_DIR, load_recipe
+    from modhub.behaviour.collect import ASSETS_DIR, load_recipe
+    from modhub.behaviour.sac import ACTOR_FORMAT, ActorConfig
 
     root = assets or ASSETS_DIR
     path = root / str(ident.get("file"))
     if not path.is_file():
-        raise NotFound(f"behaviour policy file {path} is missing; ship it with `python -m modhub.training.collect "
+        raise NotFound(f"behaviour policy file {path} is missing; ship it with `python -m modhub.behaviour.collect "
                        f"ship {family} RUN_DIR`")
     tensors, meta, _ = read_safetensors(path, expected_sha256=str(ident.get("sha256")),
                                         source=f"behaviour policy {path}")
@@ -394,7 +394,7 @@ def _sac_behaviour_source(ident: Mapping[str, Any], family: str,
 
 def _require_shipped(name: str, assets: Path | None) -> None:
     """Refuse, before any rollout, a name whose shipped behaviour policy (or replay actions) is missing."""
-    from modhub.training.collect import ASSETS_DIR, FAMILIES, load_recipe, parse_name
+    from modhub.behaviour.collect import ASSETS_DIR, FAMILIES, load_recipe, parse_name
 
     family, level = parse_name(name)
     needs = {"random": [], "medium": ["medium"], "expert": ["expert"], "medium-expert": ["medium", "expert"],
@@ -402,8 +402,8 @@ def _require_shipped(name: str, assets: Path | None) -> None:
     if not needs:
         return
     root = assets or ASSETS_DIR
-    how = (f"train {family}'s behaviour policies with `python -m modhub.training.behaviour train --env "
-           f"{FAMILIES[family]}` (or `... suite` for all three) and ship them with `python -m modhub.training.collect "
+    how = (f"train {family}'s behaviour policies with `python -m modhub.behaviour.trainer train --env "
+           f"{FAMILIES[family]}` (or `... suite` for all three) and ship them with `python -m modhub.behaviour.collect "
            f"ship {family} RUN_DIR`; {family}-random needs no policy")
     try:
         recipe = load_recipe(family, assets)

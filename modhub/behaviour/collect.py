@@ -14,7 +14,7 @@ Only policy rollouts happen on a user's machine: the actors ship in ``modhub/ass
 (~280 KB each) with a JSON recipe per environment saying how they were made. Medium-replay is
 not a rollout of one policy; rather than committing the buffer (tens of MB) the repo ships only
 its *actions* and episode lengths: every training episode was reset with a seed derived from the
-run seed and the episode index (:func:`modhub.training.behaviour.episode_seed`) and MuJoCo is
+run seed and the episode index (:func:`modhub.behaviour.trainer.episode_seed`) and MuJoCo is
 deterministic, so replaying the actions re-derives observations, rewards and episode ends exactly.
 The recipe stores the digest of the original buffer, and a replay that does not reproduce it
 (another MuJoCo build) is an error, not a silently different dataset.
@@ -42,14 +42,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from modhub.algos.sac import TanhGaussianActor, load_actor, read_actor_metadata
-from modhub.config import file_sha256
-from modhub.data.dataset import OfflineDataset, concat
-from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, NotFound
-from modhub.eval.envs import EnvSpec, env_spec, make_env
-from modhub.eval.policy import RandomPolicy, TorchPolicy
-from modhub.eval.rollout import Transitions, collect_transitions, run_episodes
-from modhub.training.behaviour import (
+from modhub.behaviour.sac import TanhGaussianActor, load_actor, read_actor_metadata
+from modhub.behaviour.trainer import (
     BehaviourConfig,
     ReplayBuffer,
     derived_seed,
@@ -61,6 +55,12 @@ from modhub.training.behaviour import (
     snapshot_path,
     snapshot_steps,
 )
+from modhub.config import file_sha256
+from modhub.data.dataset import OfflineDataset, concat
+from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, NotFound
+from modhub.eval.envs import EnvSpec, env_spec, make_env
+from modhub.eval.policy import RandomPolicy, TorchPolicy
+from modhub.eval.rollout import Transitions, collect_transitions, run_episodes
 
 FAMILIES: dict[str, str] = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 LEVELS: tuple[str, ...] = ("random", "medium", "medium-replay", "expert", "medium-expert")
@@ -139,7 +139,7 @@ def load_recipe(family: str, assets_dir: Path | None = None) -> dict[str, Any]:
     path = Path(assets_dir or ASSETS_DIR) / f"{family}.json"
     if not path.exists():
         raise NotFound(f"no behaviour policies are shipped for {family!r} yet ({path} is missing); train them with "
-                       "`python -m modhub.training.behaviour suite` and ship with `python -m modhub.training.collect "
+                       "`python -m modhub.behaviour.trainer suite` and ship with `python -m modhub.behaviour.collect "
                        f"ship {family}`")
     recipe = json.loads(path.read_text())
     if recipe.get("format") != RECIPE_FORMAT:
@@ -592,9 +592,9 @@ def _run_provenance(family: str, run_dir: Path, cfg: BehaviourConfig, state: dic
                     levels: Sequence[str], measured: Path | None, measured_from: int, episodes: int) -> dict[str, Any]:
     """How the run in ``run_dir`` was made: the commands that remake it, its config, cost and library versions."""
     steps = _remake_commands(cfg, run_dir, int(state["step"]))
-    ship_cmd = f"python -m modhub.training.collect ship {family} {run_dir} --levels {','.join(levels)}"
+    ship_cmd = f"python -m modhub.behaviour.collect ship {family} {run_dir} --levels {','.join(levels)}"
     if measured is not None:
-        steps.append(f"python -m modhub.training.collect measure {run_dir} --from-step {measured_from} "
+        steps.append(f"python -m modhub.behaviour.collect measure {run_dir} --from-step {measured_from} "
                      f"--episodes {episodes} --out {measured}")
         ship_cmd += f" --measured {measured}"
     steps.append(ship_cmd)
@@ -611,7 +611,7 @@ def _run_provenance(family: str, run_dir: Path, cfg: BehaviourConfig, state: dic
 
 def _remake_commands(cfg: BehaviourConfig, run_dir: Path, steps: int) -> list[str]:
     """The commands that remake ``run_dir`` at ``steps``: its ancestors' first (forks of forks included)."""
-    behaviour = "python -m modhub.training.behaviour"
+    behaviour = "python -m modhub.behaviour.trainer"
     if cfg.parent is None:
         return [f"{behaviour} train --env {cfg.env_id} --seed {cfg.seed} --steps {steps}"]
     parent_dir = run_dir.parent / cfg.parent.run
@@ -623,7 +623,7 @@ def _remake_commands(cfg: BehaviourConfig, run_dir: Path, steps: int) -> list[st
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m modhub.training.collect")
+    parser = argparse.ArgumentParser(prog="python -m modhub.behaviour.collect")
     sub = parser.add_subparsers(dest="cmd", required=True)
     p_ship = sub.add_parser("ship", help="choose medium/expert snapshots of a run and write them into the assets")
     p_ship.add_argument("family", choices=sorted(FAMILIES))

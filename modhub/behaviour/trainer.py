@@ -21,11 +21,11 @@ resume, train to M" gives exactly the same run as "train to M".
 
 Command line (one core, one process)::
 
-    OMP_NUM_THREADS=1 python -m modhub.training.behaviour suite            # resume whatever is unfinished
-    OMP_NUM_THREADS=1 python -m modhub.training.behaviour train --env Hopper-v5 --seed 0 --steps 300000
+    OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer suite            # resume whatever is unfinished
+    OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --env Hopper-v5 --seed 0 --steps 300000
     # continue a run's latest checkpoint with learned α, in a run of its own (see fork_run)
-    python -m modhub.training.behaviour fork RUNS/W-seed0 RUNS/W-seed0-autoalpha --set auto_alpha=true
-    OMP_NUM_THREADS=1 python -m modhub.training.behaviour train --run-dir RUNS/W-seed0-autoalpha --steps 1000000
+    python -m modhub.behaviour.trainer fork RUNS/W-seed0 RUNS/W-seed0-autoalpha --set auto_alpha=true
+    OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --run-dir RUNS/W-seed0-autoalpha --steps 1000000
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ import torch
 from pydantic import Field
 from safetensors.torch import load_file, save_file
 
-from modhub.algos.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor
+from modhub.behaviour.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor
 from modhub.config import FrozenConfig, code_version, file_sha256, set_threads
 from modhub.errors import ArtifactCorrupt, ConfigError, MissingDependency, NotFound
 from modhub.eval.envs import make_env
@@ -808,7 +808,7 @@ def run_suite(root: Path = DEFAULT_RUNS_ROOT, plans: Sequence[SuitePlan] = SUITE
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m modhub.training.behaviour", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m modhub.behaviour.trainer", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
     p_suite = sub.add_parser("suite", help="train Hopper, HalfCheetah, Walker2d in turn, resuming what is unfinished")
     p_suite.add_argument("--root", type=Path, default=DEFAULT_RUNS_ROOT)
