@@ -23,6 +23,9 @@ Command line (one core, one process)::
 
     OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer suite            # resume whatever is unfinished
     OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --env Hopper-v5 --seed 0 --steps 300000
+    # the goal-reaching ant behind the AntMaze datasets (modhub.eval.antgoal), with a sparser evaluation
+    OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --env ModhubAntGoal-v0 --seed 0 --steps 1000000 \
+        --set eval_every=10000
     # continue a run's latest checkpoint with learned α, in a run of its own (see fork_run)
     python -m modhub.behaviour.trainer fork RUNS/W-seed0 RUNS/W-seed0-autoalpha --set auto_alpha=true
     OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --run-dir RUNS/W-seed0-autoalpha --steps 1000000
@@ -822,6 +825,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_train.add_argument("--stop-sampled", type=float, default=None,
                          help="stop once an evaluation's sampled-action return reaches this")
     p_train.add_argument("--root", type=Path, default=DEFAULT_RUNS_ROOT)
+    p_train.add_argument("--set", dest="changes", action="append", default=[], metavar="FIELD=JSON",
+                         help="a config field other than its default for a new --env run (e.g. eval_every=10000); "
+                              "give the same ones to resume it; repeatable")
     p_fork = sub.add_parser("fork", help="continue a run's latest checkpoint in a new run with other hyperparameters")
     p_fork.add_argument("parent", type=Path)
     p_fork.add_argument("child", type=Path)
@@ -838,10 +844,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if (args.env is None) == (args.run_dir is None):
             parser.error("train needs exactly one of --env and --run-dir")
         if args.run_dir is not None:
+            if args.changes:
+                parser.error("--set only applies to --env runs (a --run-dir run keeps its own config; fork it instead)")
             run = BehaviourRun.open(args.run_dir)
         else:
+            changes = parse_changes(args.changes)
+            unknown = sorted(set(changes) - set(BehaviourConfig.model_fields) | (set(changes) & {"env_id", "seed"}))
+            if unknown:
+                raise ConfigError(f"--set cannot set {unknown} (env and seed have their own options)")
             run = BehaviourRun.open(run_dir_for(args.root, args.env, args.seed),
-                                    BehaviourConfig(env_id=args.env, seed=args.seed))
+                                    BehaviourConfig(env_id=args.env, seed=args.seed, **changes))
         train_to(run, args.steps, stop_sampled=args.stop_sampled)
         run.close()
     elif args.cmd == "fork":

@@ -69,6 +69,7 @@ def make_env(env_id: str, *, render_mode: str | None = None, **kwargs: Any) -> A
     gymnasium default, including the TimeLimit wrapper (1000 steps for the locomotion tasks), stays.
     """
     gym = import_gymnasium()
+    _register_for(gym, env_id)
     try:
         return gym.make(env_id, render_mode=render_mode, disable_env_checker=True, **kwargs)
     except (gym.error.DependencyNotInstalled, ImportError) as exc:
@@ -77,6 +78,24 @@ def make_env(env_id: str, *, render_mode: str | None = None, **kwargs: Any) -> A
         raise ConfigError(f"unknown gymnasium environment {env_id!r}: {exc}") from exc
     except TypeError as exc:
         raise ConfigError(f"bad keyword arguments for {env_id!r} {sorted(kwargs)}: {exc}") from exc
+
+
+ROBOTICS_INSTALL_HINT = "pip install 'modhub[gym]'  (adds gymnasium-robotics==1.4.2 for AntMaze and Adroit)"
+_ROBOTICS_PREFIXES = ("AntMaze_", "PointMaze_", "AdroitHand")
+
+
+def _register_for(gym: Any, env_id: str) -> None:
+    """Register what ``env_id`` needs: modhub's own envs, or gymnasium-robotics' (AntMaze, Adroit)."""
+    from modhub.eval.antgoal import register_modhub_envs
+
+    register_modhub_envs(gym)
+    if env_id.startswith(_ROBOTICS_PREFIXES):
+        try:
+            robotics = importlib.import_module("gymnasium_robotics")
+        except ImportError as exc:
+            raise MissingDependency(f"{env_id} needs gymnasium-robotics ({exc}); install it with: "
+                                    f"{ROBOTICS_INSTALL_HINT}") from exc
+        gym.register_envs(robotics)
 
 
 def _install_hint(env_id: str) -> str:

@@ -1,0 +1,125 @@
+"""The goal-reaching Ant that AntMaze data is made with: Ant-v5 walking to a relative (x, y) target.
+
+D4RL made its AntMaze datasets (and Minari remade them) by driving a goal-reaching SAC ant with a
+waypoint planner over the maze grid: the ant policy only ever sees its own body state and the
+vector from its torso to the *next waypoint*, and was trained in an open arena on random targets.
+This is that arena, written for modhub (it is not Minari's ``GoalReachAnt``):
+
+- physics: gymnasium's Ant-v5 (the same ``ant.xml``, frame skip 5 and contact model that
+  ``AntMaze_*-v5`` builds its ant from), contact forces left out of the observation;
+- observation (29): ``qpos[2:15]`` (13) + ``qvel`` (14), exactly ``AntMaze_*-v5``'s 27-dimensional
+  ``observation`` with ``include_cfrc_ext_in_observation=False``, then ``target - torso_xy`` (2).
+  In a maze the last two entries are ``waypoint - achieved_goal``, so the policy runs unchanged;
+- reward: Ant-v5's terms with the forward velocity replaced by the speed *towards the target*
+  (``(d_before - d_after) / dt``), plus ``goal_bonus`` each time the torso comes within
+  ``goal_radius``; then a new target is drawn around the torso. Following a chain of waypoints
+  whose target jumps whenever one is reached is what the planner asks of the policy, so the
+  training episodes practise exactly that;
+- targets: uniform direction, distance uniform in ``[min_distance, max_distance]`` from the torso
+  (an adjacent maze cell's centre is 0-6.3 m away from anywhere in the current cell at the
+  maze's 4 m scale); episodes end when the ant is unhealthy (Ant-v5's rule: it flipped or
+  jumped) or after 1000 steps.
+
+Registered with gymnasium as :data:`ANT_GOAL_ID` by :func:`register_modhub_envs` (done by
+:func:`modhub.eval.envs.make_env`), so the behaviour trainer trains it like any MuJoCo task.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+#: the gymnasium id; bump the version whenever the observation, reward or target rule changes,
+#: because a trained policy (and a resumed run) is only valid for the environment it learned in.
+ANT_GOAL_ID = "ModhubAntGoal-v0"
+ANT_GOAL_MAX_STEPS = 1000
+
+
+def _ant_goal_env_class() -> type:
+    """Build the env class on demand: gymnasium and MuJoCo are an optional extra."""
+    import gymnasium as gym
+    from gymnasium.envs.mujoco.ant_v5 import AntEnv
+
+    class AntGoalEnv(gym.Env):
+        """Ant-v5 rewarded for walking to a target that moves on each time it is reached."""
+
+        metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array", "depth_array"], "render_fps": 20}
+
+        def __init__(self, *, min_distance: float = 1.0, max_distance: float = 6.0, goal_radius: float = 0.5,
+                     goal_bonus: float = 10.0, render_mode: str | None = None) -> None:
+            if not 0 <= min_distance <= max_distance or goal_radius <= 0:
+                raise ValueError(f"need 0 <= min_distance ({min_distance}) <= max_distance ({max_distance}) "
+                                 f"and goal_radius > 0 ({goal_radius})")
+            self.ant = AntEnv(exclude_current_positions_from_observation=False,
+                              include_cfrc_ext_in_observation=False, render_mode=render_mode)
+            self.min_distance, self.max_distance = float(min_distance), float(max_distance)
+            self.goal_radius, self.goal_bonus = float(goal_radius), float(goal_bonus)
+            self.render_mode = render_mode
+            self.action_space = self.ant.action_space
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(29,), dtype=np.float64)
+            self.target = np.zeros(2)
+            self.goals_reached = 0
+
+        def _draw_target(self, xy: np.ndarray) -> np.ndarray:
+            angle = self.np_random.uniform(0.0, 2 * np.pi)
+            dist = self.np_random.uniform(self.min_distance, self.max_distance)
+            return xy + dist * np.array([np.cos(angle), np.sin(angle)])
+
+        def _obs(self, ant_obs: np.ndarray) -> np.ndarray:
+            return np.concatenate([ant_obs[2:], self.target - ant_obs[:2]])
+
+        def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+            super().reset(seed=seed)
+            # one seed drives both streams: the ant's reset noise and the targets
+            ant_obs, info = self.ant.reset(seed=None if seed is None else int(self.np_random.integers(2**31)))
+            self.target = self._draw_target(ant_obs[:2])
+            self.goals_reached = 0
+            return self._obs(ant_obs), info | {"goals_reached": 0, "success": False}
+
+        def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+            before = float(np.linalg.norm(self.target - self.ant.data.qpos[:2]))
+            ant_obs, _, terminated, truncated, info = self.ant.step(action)
+            after = float(np.linalg.norm(self.target - ant_obs[:2]))
+            reward = ((before - after) / self.ant.dt + info["reward_survive"] + info["reward_ctrl"]
+                      + info["reward_contact"])
+            success = after <= self.goal_radius
+            if success:
+                reward += self.goal_bonus
+                self.goals_reached += 1
+                self.target = self._draw_target(ant_obs[:2])
+            info = info | {"goals_reached": self.goals_reached, "success": success, "distance": after}
+            return self._obs(ant_obs), float(reward), bool(terminated), bool(truncated), info
+
+        def render(self) -> Any:
+            return self.ant.render()
+
+        def close(self) -> None:
+            self.ant.close()
+
+        @property
+        def unwrapped_ant(self) -> Any:
+            return self.ant
+
+        # MuJoCo handles for EnvSpec.from_env / video helpers
+        @property
+        def model(self) -> Any:
+            return self.ant.model
+
+        @property
+        def data(self) -> Any:
+            return self.ant.data
+
+    return AntGoalEnv
+
+
+def make_ant_goal_env(**kwargs: Any) -> Any:
+    """Entry point for gymnasium's registry (see :func:`register_modhub_envs`)."""
+    return _ant_goal_env_class()(**kwargs)
+
+
+def register_modhub_envs(gym: Any) -> None:
+    """Register modhub's own environments with gymnasium once (idempotent)."""
+    if ANT_GOAL_ID not in gym.envs.registry:
+        gym.register(id=ANT_GOAL_ID, entry_point="modhub.eval.antgoal:make_ant_goal_env",
+                     max_episode_steps=ANT_GOAL_MAX_STEPS)
