@@ -613,7 +613,10 @@ def _remake_commands(cfg: BehaviourConfig, run_dir: Path, steps: int) -> list[st
     """The commands that remake ``run_dir`` at ``steps``: its ancestors' first (forks of forks included)."""
     behaviour = "python -m modhub.behaviour.trainer"
     if cfg.parent is None:
-        return [f"{behaviour} train --env {cfg.env_id} --seed {cfg.seed} --steps {steps}"]
+        default = BehaviourConfig(env_id=cfg.env_id, seed=cfg.seed).model_dump(mode="json")
+        sets = "".join(f" --set {k}={json.dumps(v)}" for k, v in sorted(cfg.model_dump(mode="json").items())
+                       if v != default[k])
+        return [f"{behaviour} train --env {cfg.env_id} --seed {cfg.seed} --steps {steps}{sets}"]
     parent_dir = run_dir.parent / cfg.parent.run
     mine, theirs = cfg.model_dump(mode="json", exclude={"parent"}), cfg.parent.config.model_dump(mode="json")
     changed = " ".join(f"--set {k}={json.dumps(v)}" for k, v in sorted(mine.items()) if v != theirs[k])

@@ -47,6 +47,16 @@ import numpy as np
 
 from modhub.config import file_sha256
 from modhub.data.dataset import OfflineDataset, check_finite
+from modhub.data.domains import (
+    ADROIT_ENVS,
+    D4RL_GOAL_RADIUS,
+    adroit_task,
+    antmaze_task,
+    d4rl_actions_to_v5,
+    d4rl_to_v5,
+    d4rl_xy_to_v5,
+    flatten_antmaze_obs,
+)
 from modhub.errors import DatasetFormatError, NotFound
 
 ImportMode = Literal["qlearning", "full"]
@@ -252,8 +262,48 @@ def load_d4rl_hdf5(path: str | Path, *, env_id: str | None = None, mode: ImportM
     p = _require_file(path)
     flat = _read_hdf5_flat(p)
     source = {"format": "d4rl-hdf5", "file": p.name, "sha256": file_sha256(p)}
-    return _from_flat(flat, source=source, env_id=env_id or _default_env_id(p), mode=mode,
-                      max_episode_steps=max_episode_steps)
+    name = env_id or _default_env_id(p)
+    task = antmaze_task(name)
+    if task is not None and max_episode_steps == D4RL_MAX_EPISODE_STEPS:
+        max_episode_steps = task.max_episode_steps  # only used by files without timeouts (v0)
+    ds = _from_flat(flat, source=source, env_id=name, mode=mode, max_episode_steps=max_episode_steps)
+    return _onto_modhub_env(ds, name, flat)
+
+
+def _onto_modhub_env(ds: OfflineDataset, name: str, flat: Mapping[str, np.ndarray]) -> OfflineDataset:
+    """A D4RL AntMaze/Adroit dataset moved onto modhub's environment and frame (others unchanged).
+
+    AntMaze (``antmaze-*-v0/v2``): observations and actions reflected into gymnasium-robotics' v5
+    maze (:func:`modhub.data.domains.d4rl_to_v5`), the environment set to the maze's evaluation id;
+    the rewards and terminals stay as stored (D4RL's 0.5 m goal radius, recorded). Adroit
+    (``pen-human-v1`` ...): the same layouts as gymnasium-robotics' ``AdroitHand*-v1``, so only
+    the environment id changes.
+    """
+    task = antmaze_task(name)
+    if task is not None:
+        if ds.obs_dim != 29 or ds.act_dim != 8:
+            raise DatasetFormatError(f"{name}: D4RL AntMaze data have 29-dim observations and 8-dim actions, got "
+                                     f"{ds.obs_dim} and {ds.act_dim}")
+        meta = dict(ds.metadata) | _antmaze_meta(task, "d4rl-v2 (reflected y->-y and shifted into v5's frame)")
+        meta["goal_radius"] = D4RL_GOAL_RADIUS
+        if "infos/goal" in flat:
+            goals = np.unique(np.round(np.asarray(flat["infos/goal"], np.float64), 3), axis=0)
+            meta["goals_v5"] = d4rl_xy_to_v5(task.maze, goals)[:64].round(3).tolist()
+        return ds.replace(observations=d4rl_to_v5(task.maze, ds.observations).astype(np.float32),
+                          next_observations=d4rl_to_v5(task.maze, ds.next_observations).astype(np.float32),
+                          actions=d4rl_actions_to_v5(ds.actions).astype(np.float32),
+                          env_id=task.eval_env_id, metadata=meta)
+    adroit = adroit_task(name)
+    if adroit is not None:
+        env = ADROIT_ENVS[adroit[0]]
+        return ds.replace(env_id=env, metadata=dict(ds.metadata) | {"domain": "adroit", "dataset": name,
+                                                                     "family": adroit[0], "level": adroit[1]})
+    return ds
+
+
+def _antmaze_meta(task: Any, frame: str) -> dict[str, Any]:
+    return {"domain": "antmaze", "dataset": task.name, "maze": task.maze, "schedule": task.schedule,
+            "frame": f"modhub AntMaze 29-vector in v5 coordinates, from {frame}"}
 
 
 # ---------------------------------------------------------------------------------------------- npz
@@ -302,6 +352,9 @@ def _minari_paths(path: Path) -> tuple[Path, Path]:
     raise DatasetFormatError(f"{path}: not a Minari dataset (no data/metadata.json or metadata.json found)")
 
 
+_ANTMAZE_KEYS = frozenset({"achieved_goal", "desired_goal", "observation"})
+
+
 def _space_type(meta: Mapping[str, Any], key: str) -> None:
     space = meta.get(key)
     if space is None:
@@ -312,6 +365,8 @@ def _space_type(meta: Mapping[str, Any], key: str) -> None:
         except json.JSONDecodeError as exc:
             raise DatasetFormatError(f"metadata.json {key}: not valid JSON ({exc})") from exc
     kind = space.get("type") if isinstance(space, dict) else None
+    if kind == "Dict" and key == "observation_space" and set(space.get("subspaces") or {}) == _ANTMAZE_KEYS:
+        return  # AntMaze's goal dict: flattened into the 29-vector frame by the episode reader
     if kind != "Box":
         raise DatasetFormatError(f"metadata.json {key}: type {kind!r} is not supported; modhub imports flat Box "
                                  "observation and action spaces only")
@@ -364,7 +419,8 @@ def load_minari(path: str | Path, *, env_id: str | None = None) -> OfflineDatase
     if not h5_path.is_file():
         raise DatasetFormatError(f"{h5_path}: missing (metadata.json says data_format 'hdf5')")
 
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next_obs", "act", "rew", "term", "trunc")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next_obs", "act", "rew", "term", "trunc",
+                                                           "dict_obs")}
     episodes_cut = 0
     try:
         with h5py.File(h5_path, "r") as f:
@@ -389,11 +445,28 @@ def load_minari(path: str | Path, *, env_id: str | None = None) -> OfflineDatase
     source: dict[str, Any] = {"format": "minari-hdf5", "file": h5_path.name, "sha256": file_sha256(h5_path),
                               "episodes": len(numbered), "rows": total_steps, "episodes_cut": episodes_cut}
     source["metadata"] = {k: _jsonable(meta[k]) for k in _MINARI_META_KEYS if k in meta}
+    metadata: dict[str, Any] = {"source": source}
+    dataset_id = str(meta.get("dataset_id") or "")
+    task = antmaze_task(dataset_id) or (antmaze_task(env_id) if env_id else None)
+    if parts["dict_obs"] and task is None:
+        raise DatasetFormatError(f"metadata.json dataset_id {dataset_id!r}: goal-dict observations are only read for "
+                                 "D4RL/antmaze/* datasets (pass env_id='antmaze-<maze>-<kind>')")
+    if task is not None:
+        if not parts["dict_obs"]:
+            raise DatasetFormatError(f"{dataset_id}: AntMaze episodes must store observations as the goal dict "
+                                     "(observation, achieved_goal, desired_goal)")
+        metadata |= _antmaze_meta(task, "Minari's goal dict (achieved_goal ++ observation[:27])")
+        metadata["goal_radius"] = 0.45
+        env_id = task.eval_env_id
+    elif env_id is None and adroit_task(dataset_id) is not None:
+        family, level = adroit_task(dataset_id)  # type: ignore[misc]
+        metadata |= {"domain": "adroit", "dataset": dataset_id, "family": family, "level": level}
+        env_id = ADROIT_ENVS[family]
     return OfflineDataset(
         observations=np.concatenate(parts["obs"]), actions=np.concatenate(parts["act"]),
         rewards=np.concatenate(parts["rew"]), next_observations=np.concatenate(parts["next_obs"]),
         terminals=np.concatenate(parts["term"]), timeouts=trunc, env_id=env_id or _minari_env_id(meta),
-        metadata={"source": source})
+        metadata=metadata)
 
 
 def _read_minari_episode(group: Any, name: str, parts: dict[str, list[np.ndarray]]) -> bool:
@@ -403,9 +476,14 @@ def _read_minari_episode(group: Any, name: str, parts: dict[str, list[np.ndarray
     for key in ("observations", "actions", "rewards", "terminations", "truncations"):
         if key not in group:
             raise DatasetFormatError(f"{name}/{key}: missing")
-        if not isinstance(group[key], h5py.Dataset):
-            raise DatasetFormatError(f"{name}/{key}: is a group (Dict/Tuple space); only flat Box spaces are supported")
-    obs = _float_array(f"{name}/observations", group["observations"][()], 2)
+        if not isinstance(group[key], h5py.Dataset) and not (key == "observations" and _is_goal_dict(group[key])):
+            raise DatasetFormatError(f"{name}/{key}: is a group (Dict/Tuple space); only flat Box spaces and "
+                                     "AntMaze's goal dict are supported")
+    if isinstance(group["observations"], h5py.Group):
+        obs = _antmaze_episode_obs(group, name)
+        parts["dict_obs"].append(np.ones(1))
+    else:
+        obs = _float_array(f"{name}/observations", group["observations"][()], 2)
     act = _float_array(f"{name}/actions", group["actions"][()], 2)
     rew = _float_array(f"{name}/rewards", group["rewards"][()], 1)
     term = _flag_array(f"{name}/terminations", group["terminations"][()])
@@ -434,6 +512,39 @@ def _read_minari_episode(group: Any, name: str, parts: dict[str, list[np.ndarray
     parts["term"].append(term)
     parts["trunc"].append(trunc)
     return cut
+
+
+def _is_goal_dict(node: Any) -> bool:
+    return isinstance(node, h5py.Group) and set(node.keys()) >= _ANTMAZE_KEYS
+
+
+def _antmaze_episode_obs(group: Any, name: str) -> np.ndarray:
+    """An AntMaze episode's goal-dict observations as 29-vectors, checked against ``infos/qpos``/``qvel``.
+
+    Minari's generator stored ``infos/qpos = achieved_goal ++ observation[:13]`` and
+    ``infos/qvel = observation[13:27]``; a file where they disagree with the flattened observation
+    is not in the layout this frame assumes, and is refused.
+    """
+    node = group["observations"]
+    ag = _float_array(f"{name}/observations/achieved_goal", node["achieved_goal"][()], 2)
+    ob = _float_array(f"{name}/observations/observation", node["observation"][()], 2)
+    if len(ag) != len(ob):
+        raise DatasetFormatError(f"{name}/observations: achieved_goal has {len(ag)} rows, observation {len(ob)}")
+    if ob.shape[1] < 27 or ag.shape[1] != 2:
+        raise DatasetFormatError(f"{name}/observations: expected achieved_goal (T+1, 2) and observation (T+1, >=27), "
+                                 f"got {ag.shape} and {ob.shape}")
+    obs = flatten_antmaze_obs(ag, ob).astype(np.float32)
+    infos = group.get("infos")
+    if isinstance(infos, h5py.Group):
+        for key, sl in (("qpos", slice(0, 15)), ("qvel", slice(15, 29))):
+            if key in infos:
+                ref = np.asarray(infos[key][()], dtype=np.float64)
+                rows = min(len(ref), len(obs))
+                if ref.shape[1:] != (sl.stop - sl.start,) or not np.allclose(ref[:rows], obs[:rows, sl], atol=1e-5):
+                    raise DatasetFormatError(f"{name}/infos/{key}: does not equal the flattened observation's "
+                                             f"entries {sl.start}:{sl.stop} (achieved_goal ++ observation): not "
+                                             "Minari's AntMaze layout")
+    return obs
 
 
 # ---------------------------------------------------------------------------------------------- detection

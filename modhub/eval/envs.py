@@ -81,7 +81,7 @@ def make_env(env_id: str, *, render_mode: str | None = None, **kwargs: Any) -> A
 
 
 ROBOTICS_INSTALL_HINT = "pip install 'modhub[gym]'  (adds gymnasium-robotics==1.4.2 for AntMaze and Adroit)"
-_ROBOTICS_PREFIXES = ("AntMaze_", "PointMaze_", "AdroitHand")
+_ROBOTICS_PREFIXES = ("AntMaze_", "PointMaze_", "AdroitHand", "D4RLAntMaze_")
 
 
 def _register_for(gym: Any, env_id: str) -> None:
@@ -96,6 +96,9 @@ def _register_for(gym: Any, env_id: str) -> None:
             raise MissingDependency(f"{env_id} needs gymnasium-robotics ({exc}); install it with: "
                                     f"{ROBOTICS_INSTALL_HINT}") from exc
         gym.register_envs(robotics)
+        from modhub.eval.antmaze import register_antmaze_envs
+
+        register_antmaze_envs(gym)
 
 
 def _install_hint(env_id: str) -> str:

@@ -255,15 +255,33 @@ class DataHubMixin(_Base):
         medium-expert both of its parts. A missing shipped policy is refused before any rollout.
         """
         from modhub.behaviour import collect
+        from modhub.data.domains import ANTMAZE_TASKS, adroit_task
 
+        assets = Path(assets_dir) if assets_dir is not None else None
+        if name in ANTMAZE_TASKS:
+            return self._make_antmaze(name, size, seed, progress=progress, assets=assets, alias=alias)
+        if adroit_task(name) is not None:
+            raise NotFound(adroit_make_message(name))
         collect.parse_name(name)
         target = made_dataset_name(name, size, seed)
         validate_name(target)
-        assets = Path(assets_dir) if assets_dir is not None else None
         _require_shipped(name, assets)
         dataset = collect.make_dataset(name, size, seed, num_envs=num_envs, progress=progress, assets_dir=assets)
         # Wall times would make the same data hash differently on every run (no dedup, a new version each time).
         dataset = dataset.replace(metadata={k: v for k, v in dataset.metadata.items() if k not in _VOLATILE_METADATA})
+        return self.add_dataset(dataset, target, alias=alias, assets_dir=assets)
+
+    def _make_antmaze(self, name: str, size: int | None, seed: int, *, progress: bool, assets: Path | None,
+                      alias: str | None) -> ArtifactVersion:
+        """``antmaze-*``: the shipped goal-reaching ant driven by the maze planner (modhub.behaviour.antmaze)."""
+        from modhub.behaviour import antmaze
+        from modhub.behaviour.collect import ASSETS_DIR
+
+        target = made_dataset_name(name, size, seed)
+        validate_name(target)
+        if not ((assets or ASSETS_DIR) / f"{antmaze.FAMILY}.json").exists():
+            raise NotFound(antmaze.missing_policy_message(name))
+        dataset = antmaze.make_dataset(name, size, seed, assets_dir=assets, progress=progress)
         return self.add_dataset(dataset, target, alias=alias, assets_dir=assets)
 
     # ------------------------------------------------------------------ reading
@@ -345,9 +363,26 @@ class DataHubMixin(_Base):
                             "behaviour=False and give its lineage yourself")
 
 
+def adroit_make_message(name: str) -> str:
+    """Why ``data make`` cannot make an Adroit dataset, and the file to import instead (one line)."""
+    from modhub.data.domains import ADROIT_ENVS, adroit_task
+
+    task = adroit_task(name)
+    assert task is not None
+    family, level = task
+    how = {"human": "human teleoperation demonstrations", "cloned": "a policy cloned from the human demonstrations",
+           "expert": "D4RL's expert policy, trained with the demonstrations (DAPG)"}[level]
+    return (f"{name} cannot be made here: D4RL's {family}-{level} data come from {how}, which modhub does not have; "
+            f"download D4RL's {family}-{level}-v1.hdf5 (or Minari's D4RL/{family}/{level}-v2 folder) and run "
+            f"`modhub data import {family}-{level}-v1.hdf5` (environment {ADROIT_ENVS[family]})")
+
+
 def _family(dataset: OfflineDataset) -> str:
     from modhub.behaviour.collect import parse_name
 
+    family = dataset.metadata.get("behaviour_family")
+    if isinstance(family, str):
+        return family  # a recipe outside the 15 locomotion names (antmaze-*: the goal-reaching ant)
     name = dataset.metadata.get("name")
     if not isinstance(name, str):
         raise ManifestError("a collected dataset's metadata must record its recipe name (metadata.name)")

@@ -1,0 +1,339 @@
+"""D4RL's AntMaze datasets, remade here: a goal-reaching SAC ant driven through the maze by a planner.
+
+The recipe of D4RL (and of Minari's re-creation), on gymnasium-robotics' v5 mazes:
+
+1. a goal-reaching ant policy, trained online in an open arena on random relative targets
+   (:mod:`modhub.eval.antgoal`, ``python -m modhub.behaviour.trainer train --env ModhubAntGoal-v0``),
+   shipped as ``modhub/assets/behaviour/antgoal.safetensors`` with its recipe ``antgoal.json``
+   (``python -m modhub.behaviour.antmaze ship RUN_DIR``);
+2. a waypoint planner (:class:`~modhub.eval.antmaze.WaypointController`, Q-iteration on the cell
+   graph) gives it the next target point each step; its deterministic action plus Gaussian noise
+   σ = 0.2, clipped to [-1, 1], is what the ant does (D4RL's ``--noisy`` collection);
+3. the data-collection env keeps the goal when it is reached (``continuing_task=True,
+   reset_target=False``); each episode runs to the time limit (700 / 1000 steps). Starts and
+   goals per episode: ``umaze`` D4RL's fixed start and goal cells; ``diverse`` a random start and a
+   random other goal cell, anywhere in the maze; ``play`` a random pair from the hand-picked
+   :data:`~modhub.data.domains.PLAY_PAIRS`;
+4. rewards are sparse (1 while the torso is within v5's 0.45 m of the goal, else 0) and
+   ``terminals`` are set where the reward is 1, as D4RL's relabelled v2 files store them
+   (``timeouts`` at each episode's last step).
+
+The observation is modhub's AntMaze frame (:mod:`modhub.data.domains`); the dataset's environment is
+the maze's evaluation id (``D4RLAntMaze_*-v5``), where policies trained on it are scored. What
+differs from D4RL's v2 files is listed in the dataset's ``metadata.differences_from_d4rl_v2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from modhub.behaviour.collect import ASSETS_DIR, BENCH_DIR, RECIPE_FORMAT, _remake_commands, load_recipe
+from modhub.behaviour.sac import TanhGaussianActor, load_actor
+from modhub.behaviour.trainer import BehaviourConfig, derived_seed, latest_checkpoint, library_versions, snapshot_steps
+from modhub.config import file_sha256
+from modhub.data.dataset import OfflineDataset
+from modhub.data.domains import (
+    ANTMAZE_TASKS,
+    EVAL_GOAL_CELL,
+    PLAY_PAIRS,
+    START_CELL,
+    V5_GOAL_RADIUS,
+    AntMazeTask,
+    open_cells,
+)
+from modhub.errors import ConfigError, InvalidRef, NotFound
+from modhub.eval.antgoal import ANT_GOAL_ID
+from modhub.eval.antmaze import (
+    MazePlanner,
+    WaypointController,
+    collection_kwargs,
+    make_collection_env,
+    policy_observation,
+)
+from modhub.eval.envs import env_spec
+
+FAMILY = "antgoal"  # the recipe file and asset prefix of the goal-reaching policy
+POLICY_LEVEL = "goal-reaching"
+ACTION_NOISE = 0.2
+DEFAULT_SIZE = 1_000_000
+TRAIN_COMMAND = ("OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --env ModhubAntGoal-v0 --seed 0 "
+                 "--steps 1000000 --set eval_every=10000")
+_EPISODE_STREAM, _SCHEDULE_STREAM, _NOISE_STREAM = 21, 22, 23
+
+#: v2 vs v5 (reference/environments.md §3.2): what a dataset made here keeps or changes
+DIFFERENCES_FROM_D4RL_V2: dict[str, str] = {
+    "observation": "kept: D4RL's 29-vector qpos[:15]++qvel[:14], but in v5 coordinates (origin at the maze centre, "
+                   "rows along -y): a D4RL state maps here by a reflection y->-y plus a shift "
+                   "(modhub.data.domains.d4rl_to_v5)",
+    "goal_radius": "changed: rewards and terminals use v5's 0.45 m (D4RL relabelled at 0.5 m)",
+    "reward": "kept: sparse, 1 inside the goal radius else 0 (IQL's r-1 is an algorithm setting, not the data's)",
+    "terminals": "kept: True where the reward is 1 (D4RL v2's relabelled files); timeouts at each episode's last step",
+    "episodes": "changed: 700/1000-step episodes end with a timeout row (D4RL's generator wrote 1001 rows, no "
+                "timeouts column in v0)",
+    "start_goal_noise": "changed: v5 jitters start and goal by up to ±1 m per axis (D4RL: start ±0.1, goal exact)",
+    "simulator": "changed: MuJoCo 4.0.1 via gymnasium-robotics 1.4.2 (D4RL: mujoco-py, MuJoCo 2.0)",
+    "behaviour_policy": "changed: modhub's own goal-reaching SAC ant (modhub.eval.antgoal), not D4RL's",
+}
+
+
+def parse_name(name: str) -> AntMazeTask:
+    task = ANTMAZE_TASKS.get(name)
+    if task is None:
+        raise InvalidRef(f"unknown AntMaze dataset {name!r}; expected one of: {', '.join(ANTMAZE_TASKS)}")
+    return task
+
+
+def missing_policy_message(name: str) -> str:
+    """The one-line error of ``data make antmaze-*`` before the goal-reaching policy ships."""
+    return (f"{name} is made by driving modhub's goal-reaching ant policy through the maze, and that policy is not "
+            f"shipped yet (modhub/assets/behaviour/{FAMILY}.json is missing): train it with `{TRAIN_COMMAND}` "
+            f"(CPU-hours), ship it with `python -m modhub.behaviour.antmaze ship RUN_DIR`, or import D4RL's "
+            f"{name}-v2.hdf5 / Minari's D4RL/antmaze/{name.removeprefix('antmaze-')}-v1 with `modhub data import`")
+
+
+def goal_policy(assets_dir: Path | None = None) -> tuple[TanhGaussianActor, dict[str, Any]]:
+    """The shipped goal-reaching actor and its recipe entry (sha256 checked), or :class:`NotFound`."""
+    root = Path(assets_dir or ASSETS_DIR)
+    if not (root / f"{FAMILY}.json").exists():
+        raise NotFound(missing_policy_message("antmaze-*"))
+    recipe = load_recipe(FAMILY, root)
+    entry = recipe.get("policies", {}).get(POLICY_LEVEL)
+    if entry is None:
+        raise NotFound(f"{root / (FAMILY + '.json')} ships no {POLICY_LEVEL!r} policy")
+    path = root / entry["file"]
+    if not path.is_file():
+        raise NotFound(f"shipped policy file {path} is missing")
+    if file_sha256(path) != entry["sha256"]:
+        from modhub.errors import ArtifactCorrupt
+
+        raise ArtifactCorrupt(f"{path}: sha256 differs from the one recorded in {FAMILY}.json")
+    return load_actor(path), entry
+
+
+# ---- episodes ------------------------------------------------------------------------------------
+
+
+def episode_cells(task: AntMazeTask, rng: np.random.Generator) -> tuple[tuple[int, int], tuple[int, int]]:
+    """(start cell, goal cell) of one collection episode under the task's schedule."""
+    if task.schedule == "fixed":
+        return START_CELL, EVAL_GOAL_CELL[task.maze]
+    if task.schedule == "play":
+        pairs = PLAY_PAIRS[task.maze]
+        return pairs[int(rng.integers(len(pairs)))]
+    cells = open_cells(task.maze)
+    i, j = rng.choice(len(cells), size=2, replace=False)
+    return cells[int(i)], cells[int(j)]
+
+
+@dataclass
+class Episode:
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_observations: np.ndarray
+    start_cell: tuple[int, int]
+    goal_cell: tuple[int, int]
+    goal_xy: np.ndarray
+
+    @property
+    def reached(self) -> bool:
+        return bool(self.rewards.max() > 0)
+
+
+def run_episode(actor: TanhGaussianActor, env: Any, planner: MazePlanner, task: AntMazeTask, seed: int, *,
+                noise: float = ACTION_NOISE, max_steps: int | None = None,
+                cells: tuple[tuple[int, int], tuple[int, int]] | None = None) -> Episode:
+    """One planner-driven episode in a collection env, seeded by ``seed`` (reset, cells, jitter, noise)."""
+    sched_rng = np.random.default_rng((seed, _SCHEDULE_STREAM))
+    noise_rng = np.random.default_rng((seed, _NOISE_STREAM))
+    start, goal = cells if cells is not None else episode_cells(task, sched_rng)
+    obs, _ = env.reset(seed=seed, options={"reset_cell": np.array(start), "goal_cell": np.array(goal)})
+    goal_xy = env.unwrapped.goal.copy()
+    ctrl = WaypointController(planner, goal_xy, sched_rng)
+    rows: dict[str, list[np.ndarray]] = {"o": [], "a": [], "r": [], "n": []}
+    limit = max_steps or task.max_episode_steps
+    for _ in range(limit):
+        target = ctrl.target(obs[:2])
+        with torch.no_grad():
+            x = torch.as_tensor(policy_observation(obs, target), dtype=torch.float32)
+            act = actor.deterministic(x).numpy().astype(np.float64)
+        if noise > 0:
+            act = act + noise * noise_rng.standard_normal(act.shape)
+        act = np.clip(act, -1.0, 1.0).astype(np.float32)
+        next_obs, rew, term, trunc, _ = env.step(act)
+        rows["o"].append(obs)
+        rows["a"].append(act)
+        rows["r"].append(np.float32(rew))
+        rows["n"].append(next_obs)
+        obs = next_obs
+        if term or trunc:
+            break
+    return Episode(np.asarray(rows["o"], np.float32), np.asarray(rows["a"], np.float32),
+                   np.asarray(rows["r"], np.float32), np.asarray(rows["n"], np.float32), start, goal, goal_xy)
+
+
+def make_dataset(name: str, size: int | None = None, seed: int = 0, *, assets_dir: Path | None = None,
+                 actor: TanhGaussianActor | None = None, noise: float = ACTION_NOISE,
+                 progress: bool = False) -> OfflineDataset:
+    """Make ``antmaze-*`` (1M transitions by default) with the shipped goal-reaching policy.
+
+    ``actor`` replaces the shipped policy (tests, or a policy not shipped yet); the metadata then
+    says so. Episode ``k`` is seeded by ``derived_seed(seed, k)``: the data is reproducible from
+    ``(name, size, seed)`` and the policy.
+    """
+    task = parse_name(name)
+    size = DEFAULT_SIZE if size is None else size
+    if size < 1:
+        raise ConfigError(f"size must be a positive number of transitions, got {size}")
+    if actor is None:
+        actor, entry = goal_policy(assets_dir)
+        identity: dict[str, Any] = {"kind": "sac-actor", "name": f"{FAMILY}-{POLICY_LEVEL}-behaviour",
+                                    "file": entry["file"], "sha256": entry["sha256"], "train_env_id": ANT_GOAL_ID,
+                                    "train_seed": entry["run"]["train"]["seed"], "train_run": entry["run"]["run"],
+                                    "train_step": entry["step"], "actions": f"deterministic + N(0, {noise}^2), clipped",
+                                    "measured_returns": entry.get("measured")}
+    else:
+        identity = {"kind": "given-actor", "actions": f"deterministic + N(0, {noise}^2), clipped"}
+    env = make_collection_env(task.maze)
+    planner = MazePlanner(task.maze)
+    parts: list[Episode] = []
+    total, k = 0, 0
+    while total < size:
+        ep = run_episode(actor, env, planner, task, derived_seed(seed, _EPISODE_STREAM, k), noise=noise)
+        parts.append(ep)
+        total += len(ep.actions)
+        k += 1
+        if progress and k % 50 == 0:
+            print(f"{name}: {total}/{size} transitions, {k} episodes", flush=True)
+    env.close()
+    n_last = len(parts[-1].actions) - (total - size)
+    timeouts = [np.zeros(len(p.actions), np.bool_) for p in parts]
+    for t in timeouts[:-1]:
+        t[-1] = True
+    cut = n_last < len(parts[-1].actions)
+    if not cut:
+        timeouts[-1][-1] = True
+    obs, act, rew, nxt = (np.concatenate([getattr(p, f) for p in parts])[:size]
+                          for f in ("observations", "actions", "rewards", "next_observations"))
+    term = rew > 0
+    tmo = np.concatenate(timeouts)[:size] & ~term
+    reached = [p.reached for p in parts]
+    meta = {
+        "name": name, "recipe": "d4rl-antmaze", "seed": seed, "size": size, "domain": "antmaze", "maze": task.maze,
+        "schedule": task.schedule, "env": env_spec(task.eval_env_id).model_dump(mode="json"),
+        "collection_env": collection_kwargs(task.maze), "action_noise": noise, "goal_radius": V5_GOAL_RADIUS,
+        "behaviour_policy": identity, "behaviour_family": FAMILY, "versions": library_versions(),
+        "episodes": len(parts), "last_episode_cut": cut,
+        "goal_reached_rate": float(np.mean(reached)),
+        "episode_cells": [[list(p.start_cell), list(p.goal_cell)] for p in parts],
+        "episode_goals": [[round(float(x), 4) for x in p.goal_xy] for p in parts],
+        "differences_from_d4rl_v2": DIFFERENCES_FROM_D4RL_V2,
+    }
+    return OfflineDataset(observations=obs, actions=act, rewards=rew, next_observations=nxt, terminals=term,
+                          timeouts=tmo, env_id=task.eval_env_id, metadata=meta)
+
+
+# ---- measuring and shipping the goal-reaching policy ----------------------------------------------
+
+
+def success_rate(actor: TanhGaussianActor, maze: str, episodes: int, seed: int = 0, *,
+                 noise: float = ACTION_NOISE) -> float:
+    """Share of planner-driven episodes from D4RL's start that reach D4RL's evaluation goal."""
+    task = AntMazeTask(f"eval-{maze}", maze, "fixed")
+    env = make_collection_env(maze)
+    planner = MazePlanner(maze)
+    hits = [run_episode(actor, env, planner, task, derived_seed(seed, 31, i), noise=noise).reached
+            for i in range(episodes)]
+    env.close()
+    return float(np.mean(hits))
+
+
+def ship(run_dir: str | Path, *, step: int | None = None, tries: int = 4, episodes: int = 10,
+         mazes: Sequence[str] = ("umaze", "medium"), assets_dir: str | Path | None = None,
+         bench_dir: str | Path | None = None, log: Any = print) -> dict[str, Any]:
+    """Measure the last ``tries`` snapshots (or ``step``) by maze success with noise σ 0.2; ship the best.
+
+    Writes ``antgoal.safetensors`` and ``antgoal.json`` (recipe: remake commands, config, versions,
+    measured success per maze) into the assets and the run's curve CSV into ``bench/behaviour/``.
+    """
+    run_dir = Path(run_dir)
+    cfg = BehaviourConfig.model_validate_json((run_dir / "config.json").read_text())
+    if cfg.env_id != ANT_GOAL_ID:
+        raise ConfigError(f"{run_dir} trained {cfg.env_id}, not {ANT_GOAL_ID}")
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is None:
+        raise NotFound(f"{run_dir} has no checkpoint")
+    state = json.loads((ckpt / "state.json").read_text())
+    snaps = {s: p for s, p in snapshot_steps(run_dir) if s <= int(state["step"])}
+    if not snaps:
+        raise NotFound(f"{run_dir} has no snapshot at or before its last checkpoint")
+    candidates = [step] if step is not None else sorted(snaps)[-tries:]
+    best: tuple[float, int, dict[str, float]] | None = None
+    for s in candidates:
+        if s not in snaps:
+            raise NotFound(f"{run_dir} has no snapshot of step {s}")
+        actor = load_actor(snaps[s])
+        rates = {m: success_rate(actor, m, episodes) for m in mazes}
+        log(f"step {s}: success with noise {ACTION_NOISE}: {rates}")
+        score = float(np.mean(list(rates.values())))
+        if best is None or score > best[0]:
+            best = (score, s, rates)
+    assert best is not None
+    _, chosen, rates = best
+    assets, bench = Path(assets_dir or ASSETS_DIR), Path(bench_dir or BENCH_DIR)
+    assets.mkdir(parents=True, exist_ok=True)
+    dest = assets / f"{FAMILY}.safetensors"
+    load_actor(snaps[chosen]).save(dest, {"env_id": cfg.env_id, "seed": str(cfg.seed), "step": str(chosen),
+                                         "level": POLICY_LEVEL, "family": FAMILY})
+    steps = _remake_commands(cfg, run_dir, int(state["step"]))
+    steps.append(f"python -m modhub.behaviour.antmaze ship {run_dir} --step {chosen} --episodes {episodes}")
+    run = {"run": run_dir.name, "command": "  &&  ".join(steps),
+           "train": cfg.model_dump(mode="json") | {"steps_trained": state["step"], "episodes": state["episode"],
+                                                  "updates": state["timing"]["updates"],
+                                                  "wall_s": state["timing"]["wall_s"]},
+           "sac": json.loads((run_dir / "sac_config.json").read_text()), "versions": state["versions"]}
+    recipe = {"format": RECIPE_FORMAT, "env_id": cfg.env_id, **run,
+              "policies": {POLICY_LEVEL: {"file": dest.name, "sha256": file_sha256(dest), "step": chosen,
+                                          "measured": {"success_rate": rates, "episodes": episodes,
+                                                       "action_noise": ACTION_NOISE}, "run": run}}}
+    (assets / f"{FAMILY}.json").write_text(json.dumps(recipe, indent=2, sort_keys=True) + "\n")
+    bench.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(run_dir / "curve.csv", bench / f"{run_dir.name}.csv")
+    log(f"shipped {dest.name} (step {chosen}, success {rates})")
+    return recipe
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m modhub.behaviour.antmaze", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p_ship = sub.add_parser("ship", help="measure the run's last snapshots in the mazes and ship the best")
+    p_ship.add_argument("run_dir", type=Path)
+    p_ship.add_argument("--step", type=int, default=None)
+    p_ship.add_argument("--tries", type=int, default=4)
+    p_ship.add_argument("--episodes", type=int, default=10)
+    p_rate = sub.add_parser("success", help="planner-driven success rate of one snapshot per maze")
+    p_rate.add_argument("actor", type=Path)
+    p_rate.add_argument("--episodes", type=int, default=10)
+    p_rate.add_argument("--maze", action="append", default=None)
+    args = parser.parse_args(argv)
+    if args.cmd == "ship":
+        ship(args.run_dir, step=args.step, tries=args.tries, episodes=args.episodes)
+    else:
+        actor = load_actor(args.actor)
+        for maze in args.maze or ["umaze", "medium", "large"]:
+            print(maze, success_rate(actor, maze, args.episodes))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
