@@ -42,7 +42,8 @@ def _print_created(info: Any, existed: bool, as_json: bool) -> None:
 @command(data_app, name="make")
 def make(
     name: Annotated[str, typer.Argument(metavar="NAME", help=f"hopper, halfcheetah or walker2d, then -{_LEVELS} "
-                                        "(e.g. hopper-medium).")],
+                                        "(e.g. hopper-medium); or antmaze-umaze, antmaze-umaze-diverse, "
+                                        "antmaze-{medium,large}-{play,diverse}.")],
     size: Annotated[int | None, typer.Option("--size", min=1, help="Transitions (default 1M like D4RL; "
                                              "medium-replay: the whole buffer). A non-default size is "
                                              "stored as NAME-nSIZE.", show_default=False)] = None,
@@ -52,7 +53,11 @@ def make(
     as_json: Json = False,
     home: Home = None,
 ) -> None:
-    """Roll out the shipped behaviour policy of NAME and register the dataset (with its policy and normstats)."""
+    """Roll out the shipped behaviour policy of NAME and register the dataset (with its policy and normstats).
+
+    AntMaze data are the shipped goal-reaching ant driven by a maze planner; Adroit data cannot be
+    made here (they come from human demonstrations): import D4RL's or Minari's files instead.
+    """
     from modhub.hub.data import dataset_summary
 
     with hub(home) as h:

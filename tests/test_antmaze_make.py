@@ -1,0 +1,86 @@
+"""`data make antmaze-*` (modhub.behaviour.antmaze) through the hub, and the domains that cannot be made."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from modhub import Hub
+from modhub.errors import NotFound
+
+
+@pytest.fixture
+def hub(tmp_path: Path) -> Iterator[Hub]:
+    """A SQLite hub (the registry backends are covered by tests/test_hub_data.py)."""
+    h = Hub(home=tmp_path / "home")
+    yield h
+    h.close()
+
+
+needs_robotics = pytest.mark.skipif(importlib.util.find_spec("gymnasium_robotics") is None,
+                                    reason="needs gymnasium-robotics (pip install 'modhub[gym]')")
+
+
+def test_antmaze_without_the_shipped_policy_names_the_training_command_and_import(hub: Hub, tmp_path: Path) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(NotFound) as err:
+        hub.make_dataset("antmaze-medium-play", assets_dir=empty)
+    msg = str(err.value)
+    assert "python -m modhub.behaviour.trainer train --env ModhubAntGoal-v0" in msg
+    assert "modhub data import" in msg and "antmaze-medium-play-v2.hdf5" in msg and "\n" not in msg
+    assert hub.ls() == []
+
+
+@pytest.mark.parametrize("name", ["pen-human", "door-cloned", "relocate-expert", "hammer-human"])
+def test_adroit_make_is_one_line_naming_import_and_the_file(hub: Hub, name: str) -> None:
+    family, level = name.split("-")
+    with pytest.raises(NotFound, match=rf"cannot be made here.*{family}-{level}-v1\.hdf5.*modhub data import") as err:
+        hub.make_dataset(name)
+    assert "\n" not in str(err.value)
+
+
+def _fake_antgoal_assets(root: Path) -> Path:
+    """An untrained goal-reaching actor shipped with a recipe in the format `antmaze ship` writes."""
+    import torch
+
+    from modhub.behaviour import antmaze, collect
+    from modhub.behaviour.sac import ActorConfig, TanhGaussianActor
+
+    root.mkdir()
+    torch.manual_seed(0)
+    actor = TanhGaussianActor(ActorConfig(obs_dim=29, act_dim=8, hidden=(16,), action_low=(-1.0,) * 8,
+                                          action_high=(1.0,) * 8))
+    path = root / f"{antmaze.FAMILY}.safetensors"
+    actor.save(path, {"level": antmaze.POLICY_LEVEL, "family": antmaze.FAMILY, "step": "100"})
+    run = {"run": "ModhubAntGoal-v0-seed0", "command": "test", "train": {"seed": 0}, "sac": {}, "versions": {}}
+    recipe = {"format": collect.RECIPE_FORMAT, "env_id": "ModhubAntGoal-v0", **run,
+              "policies": {antmaze.POLICY_LEVEL: {"file": path.name, "sha256": collect.file_sha256(path), "step": 100,
+                                                  "measured": {"success_rate": {"umaze": 0.0}}, "run": run}}}
+    (root / f"{antmaze.FAMILY}.json").write_text(json.dumps(recipe))
+    return root
+
+
+@pytest.mark.gym
+@needs_robotics
+def test_antmaze_make_registers_data_in_the_eval_env_with_its_policy(hub: Hub, tmp_path: Path) -> None:
+    assets = _fake_antgoal_assets(tmp_path / "assets")
+    v = hub.make_dataset("antmaze-umaze", size=300, assets_dir=assets)
+    assert v.ref == "dataset/antmaze-umaze-n300:v1"
+    ds = hub.load_dataset(v.ref)
+    md = ds.metadata
+    assert ds.env_id == "D4RLAntMaze_UMaze-v5" and ds.obs_dim == 29 and len(ds) == 300
+    assert md["collection_env"]["continuing_task"] is True and md["collection_env"]["reset_target"] is False
+    assert md["episode_cells"] == [[[1, 1], [3, 1]]] and md["last_episode_cut"] is True
+    assert md["action_noise"] == 0.2 and "goal_radius" in md["differences_from_d4rl_v2"]
+    assert np.array_equal(ds.terminals, ds.rewards > 0) and not ds.timeouts.any()  # 300 < 700: one cut episode
+    assert float(np.abs(ds.actions).max()) <= 1.0
+    edges = [(e.relation, e.parent_ref) for e in hub.show(v.ref).parents]
+    assert edges == [("generated_by", "policy/antgoal-goal-reaching-behaviour:v1")]
+    again = hub.make_dataset("antmaze-umaze", size=300, assets_dir=assets)
+    assert again.existed  # reproducible from (name, size, seed) and the policy
