@@ -125,3 +125,18 @@ def test_report_is_json_round_trippable(halves: tuple[OfflineDataset, OfflineDat
     again = type(report).model_validate_json(report.model_dump_json())
     assert again == report
     assert again.verdict is Status.FAIL
+
+
+def test_cross_domain_pairs_are_refused_with_the_reason(halves: tuple[OfflineDataset, OfflineDataset]) -> None:
+    a, _ = halves
+    report = _run(a, a, g_kw={"env_id": "D4RLAntMaze_UMaze-v5"}, d_kw={"env_id": "Hopper-v5"})
+    env = report.check("env")
+    assert env.status is Status.FAIL and env.threshold == "same domain"
+    assert "antmaze domain" in env.reason and "from locomotion" in env.reason
+    assert "observation layouts and reward conventions differ" in env.reason
+    assert _run(a, a, g_kw={"env_id": "AdroitHandPen-v1"}, d_kw={"env_id": "D4RLAntMaze_UMaze-v5"}).check(
+        "env").threshold == "same domain"
+    maze = _run(a, a, g_kw={"env_id": "D4RLAntMaze_UMaze-v5"}, d_kw={"env_id": "D4RLAntMaze_Medium-v5"}).check("env")
+    assert maze.status is Status.FAIL and maze.threshold == "same family"  # another maze: same domain, other task
+    same = _run(a, a, g_kw={"env_id": "D4RLAntMaze_Large-v5"}, d_kw={"env_id": "D4RLAntMaze_Large-v5"}).check("env")
+    assert same.status is Status.PASS

@@ -34,6 +34,7 @@ from pydantic import Field
 
 from modhub.compose.distances import coverage, frechet_from_moments, mmd_rbf
 from modhub.config import FrozenConfig
+from modhub.data.domains import domain_of
 from modhub.data.normstats import NormStats
 from modhub.data.sketch import DatasetSketch
 from modhub.errors import ShapeMismatch
@@ -152,6 +153,13 @@ class CompatReport(FrozenConfig):
         return head if not bad else head + " — " + "; ".join(f"{c.name}: {c.reason}" for c in bad)
 
 
+#: What a domain's observations and rewards are, for the cross-domain refusal's reason.
+DOMAIN_CONVENTIONS: dict[str, str] = {
+    "locomotion": "MuJoCo body coordinates without x position, dense per-step reward",
+    "antmaze": "29-dim maze frame with torso x, y first, sparse goal reward (IQL-style r - 1 in training)",
+    "adroit": "hand, object and target coordinates, shaped reward normalised per dataset",
+}
+
 _ENV_RE = re.compile(r"^(?P<family>.+?)(?:-v(?P<version>\d+))?$")
 
 
@@ -180,7 +188,14 @@ def _hard_checks(g: ComponentFacts, d: ComponentFacts, requires: frozenset[str],
         out.append(Check(name="action_bounds", status=Status.FAIL, value=None, threshold="equal",
                          reason="action bounds cannot be compared: dimensions differ or bounds are missing"))
     (gf, gver), (df, dver) = parse_env_id(g.env_id), parse_env_id(d.env_id)
-    if gf != df:
+    gdom, ddom = domain_of(g.env_id), domain_of(d.env_id)
+    if gdom != ddom:
+        out.append(Check(name="env", status=Status.FAIL, value=f"{g.env_id} ({gdom}) vs {d.env_id} ({ddom})",
+                         threshold="same domain",
+                         reason=f"guidance comes from the {gdom} domain ({DOMAIN_CONVENTIONS[gdom]}), the diffusion "
+                                f"model from {ddom} ({DOMAIN_CONVENTIONS[ddom]}): observation layouts and reward "
+                                "conventions differ, so its Q-values mean nothing there"))
+    elif gf != df:
         out.append(Check(name="env", status=Status.FAIL, value=f"{g.env_id} vs {d.env_id}", threshold="same family",
                          reason=f"guidance was trained in {g.env_id}, diffusion model in {d.env_id}"))
     elif gver != dver:
