@@ -313,6 +313,54 @@ def ship(run_dir: str | Path, *, step: int | None = None, tries: int = 4, episod
     return recipe
 
 
+def plot_trajectories(ds: OfflineDataset, out_png: str | Path, *, max_episodes: int = 60) -> Path:
+    """The torso's path of up to ``max_episodes`` episodes over the maze's walls, goals marked; a PNG.
+
+    Green: episodes that reached their goal, red: the others; the title gives the dataset's
+    goal-reaching rate. Why: a rate alone does not show whether the ant follows the corridors.
+    """
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        from modhub.errors import MissingDependency
+
+        raise MissingDependency("plotting needs matplotlib: pip install 'modhub[plot]'") from exc
+    from modhub.data.domains import MAZE_SCALE, cell_to_xy, maze_grid
+
+    maze = str(ds.metadata["maze"])
+    grid = maze_grid(maze)
+    fig, ax = plt.subplots(figsize=(0.6 * grid.shape[1] + 1, 0.6 * grid.shape[0] + 1))
+    for (i, j), wall in np.ndenumerate(grid):
+        if wall:
+            x, y = cell_to_xy(maze, (i, j))
+            ax.add_patch(plt.Rectangle((x - MAZE_SCALE / 2, y - MAZE_SCALE / 2), MAZE_SCALE, MAZE_SCALE,
+                                       color="0.35"))
+    ends = np.flatnonzero(ds.timeouts | np.r_[np.zeros(len(ds) - 1, bool), True])
+    starts = np.r_[0, ends[:-1] + 1]
+    goals = ds.metadata.get("episode_goals") or []
+    for k, (a, b) in enumerate(zip(starts[:max_episodes], ends[:max_episodes], strict=False)):
+        xy = ds.observations[a: b + 1, :2]
+        hit = bool(ds.rewards[a: b + 1].max() > 0)
+        ax.plot(xy[:, 0], xy[:, 1], lw=0.6, alpha=0.7, color="tab:green" if hit else "tab:red")
+        if k < len(goals):
+            ax.plot(*goals[k], marker="*", ms=7, color="gold", mec="k", mew=0.4)
+    ax.set_aspect("equal")
+    ax.set_xlim(-grid.shape[1] * MAZE_SCALE / 2, grid.shape[1] * MAZE_SCALE / 2)
+    ax.set_ylim(-grid.shape[0] * MAZE_SCALE / 2, grid.shape[0] * MAZE_SCALE / 2)
+    rate = ds.metadata.get("goal_reached_rate")
+    ax.set_title(f"{ds.metadata.get('name')}: goal reached in {100 * float(rate or 0):.0f}% of "
+                 f"{ds.metadata.get('episodes')} episodes", fontsize=9)
+    fig.tight_layout()
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m modhub.behaviour.antmaze", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -325,9 +373,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_rate.add_argument("actor", type=Path)
     p_rate.add_argument("--episodes", type=int, default=10)
     p_rate.add_argument("--maze", action="append", default=None)
+    p_make = sub.add_parser("make", help="make a dataset with the shipped policy; write its trajectory PNG "
+                                         "and goal-reaching rate (the hub's `data make` registers it)")
+    p_make.add_argument("name", choices=sorted(ANTMAZE_TASKS))
+    p_make.add_argument("--size", type=int, default=None)
+    p_make.add_argument("--seed", type=int, default=0)
+    p_make.add_argument("--png", type=Path, default=None, help="default: bench/behaviour/NAME.png")
     args = parser.parse_args(argv)
     if args.cmd == "ship":
         ship(args.run_dir, step=args.step, tries=args.tries, episodes=args.episodes)
+    elif args.cmd == "make":
+        ds = make_dataset(args.name, args.size, args.seed, progress=True)
+        png = plot_trajectories(ds, args.png or BENCH_DIR / f"{args.name}.png")
+        summary = {"name": args.name, "size": len(ds), "episodes": ds.metadata["episodes"],
+                   "goal_reached_rate": ds.metadata["goal_reached_rate"], "png": str(png)}
+        (png.with_suffix(".json")).write_text(json.dumps(summary, indent=1) + "\n")
+        print(json.dumps(summary))
     else:
         actor = load_actor(args.actor)
         for maze in args.maze or ["umaze", "medium", "large"]:
