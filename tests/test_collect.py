@@ -150,7 +150,10 @@ def test_an_expert_from_a_forked_run_records_both_runs(shipped: dict[str, Path],
     assert train["parent"]["config"]["parent"]["run"] == "run"
     # the command remakes the whole chain: the root run, each fork with only what it changed, each extension
     cmd = expert["run"]["command"].split("  &&  ")
-    assert cmd[0].endswith(f"train --env Hopper-v5 --seed 5 --steps {forked_at}")
+    # the root run's non-default fields, each one shell word, so that the command remakes this run
+    assert cmd[0].endswith(f"train --env Hopper-v5 --seed 5 --steps {forked_at} --set batch_size=32 "
+                           "--set eval_episodes=2 --set eval_every=200 --set hidden=[32,32] --set log_every=10000 "
+                           "--set snapshot_every=200 --set start_steps=100")
     assert cmd[1].endswith(f"{runs / 'run'} {runs / 'run-auto'} --set auto_alpha=true")
     assert cmd[2].endswith(f"train --run-dir {runs / 'run-auto'} --steps {forked_again}")
     assert cmd[3].endswith(f"{runs / 'run-auto'} {runs / 'run-lr'} --set actor_lr=0.0003")

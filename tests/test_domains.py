@@ -241,3 +241,13 @@ def test_adroit_files_map_onto_gymnasium_robotics_ids(tmp_path: Path) -> None:
     root = _write_minari(tmp_path / "expert-v2", "D4RL/pen/expert-v2", [ep], {"type": "Box", "shape": [45]})
     ms = load_minari(root)
     assert ms.env_id == "AdroitHandPen-v1" and ms.metadata["level"] == "expert" and len(ms) == n
+
+
+@pytest.mark.gym
+@needs_robotics
+def test_adroit_envs_have_d4rls_dimensions() -> None:
+    from modhub.eval.envs import env_spec
+
+    dims = {family: (s.obs_dim, s.act_dim) for family, s in
+            ((f, env_spec(eid)) for f, eid in dm.ADROIT_ENVS.items())}
+    assert dims == {"pen": (45, 24), "door": (39, 28), "hammer": (46, 26), "relocate": (39, 30)}  # D4RL's v1 layouts

@@ -614,12 +614,14 @@ def _remake_commands(cfg: BehaviourConfig, run_dir: Path, steps: int) -> list[st
     behaviour = "python -m modhub.behaviour.trainer"
     if cfg.parent is None:
         default = BehaviourConfig(env_id=cfg.env_id, seed=cfg.seed).model_dump(mode="json")
-        sets = "".join(f" --set {k}={json.dumps(v)}" for k, v in sorted(cfg.model_dump(mode="json").items())
-                       if v != default[k])
+        # compact JSON: a value must stay one shell word (hidden=[32,32])
+        sets = "".join(f" --set {k}={json.dumps(v, separators=(',', ':'))}"
+                       for k, v in sorted(cfg.model_dump(mode="json").items()) if v != default[k])
         return [f"{behaviour} train --env {cfg.env_id} --seed {cfg.seed} --steps {steps}{sets}"]
     parent_dir = run_dir.parent / cfg.parent.run
     mine, theirs = cfg.model_dump(mode="json", exclude={"parent"}), cfg.parent.config.model_dump(mode="json")
-    changed = " ".join(f"--set {k}={json.dumps(v)}" for k, v in sorted(mine.items()) if v != theirs[k])
+    changed = " ".join(f"--set {k}={json.dumps(v, separators=(',', ':'))}" for k, v in sorted(mine.items())
+                       if v != theirs[k])
     return [*_remake_commands(cfg.parent.config, parent_dir, cfg.parent.step),
             f"{behaviour} fork {parent_dir} {run_dir} {changed}",
             f"{behaviour} train --run-dir {run_dir} --steps {steps}"]
