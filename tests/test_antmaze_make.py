@@ -84,3 +84,35 @@ def test_antmaze_make_registers_data_in_the_eval_env_with_its_policy(hub: Hub, t
     assert edges == [("generated_by", "policy/antgoal-goal-reaching-behaviour:v1")]
     again = hub.make_dataset("antmaze-umaze", size=300, assets_dir=assets)
     assert again.existed  # reproducible from (name, size, seed) and the policy
+
+
+@pytest.mark.slow
+@pytest.mark.gym
+@needs_robotics
+def test_an_imported_d4rl_antmaze_file_trains_and_evaluates_in_the_same_frame(hub: Hub, tmp_path: Path) -> None:
+    """Import a D4RL-layout umaze file, train IQL guidance and a GFDT DQL policy, score it in D4RLAntMaze_UMaze-v5."""
+    import h5py
+
+    from modhub.data import domains as dm
+
+    rng = np.random.default_rng(0)
+    n = 400
+    obs = np.zeros((n, 29), np.float32)
+    obs[:, 2], obs[:, 3] = 0.75, 1.0  # standing torso, identity quaternion, near D4RL's origin
+    obs[:, :2] = rng.uniform(-0.5, 0.5, (n, 2))
+    path = tmp_path / "antmaze-umaze-v2.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"] = obs
+        f["actions"] = rng.uniform(-1, 1, (n, 8)).astype(np.float32)
+        f["rewards"] = np.zeros(n, np.float32)
+        f["terminals"] = np.zeros(n, np.float32)
+        f["timeouts"] = np.r_[np.zeros(n - 1, bool), True]
+    data = hub.import_dataset(path)
+    ds = hub.load_dataset(data.ref)
+    assert ds.env_id == "D4RLAntMaze_UMaze-v5"
+    assert dm.xy_to_cell("umaze", ds.observations[0, :2]) == dm.START_CELL  # reflected into v5's start cell
+    iql = hub.train_guidance(data.ref, algo="iql", steps=3, hidden=16)
+    (diff,) = hub.train_diffusion(data.ref, algo="dql", mode="gfdt", guidance_ref=iql.ref, steps=3, hidden=16)
+    record = hub.evaluate(diff.ref, episodes=1, num_envs=1)
+    assert record.env_id == "D4RLAntMaze_UMaze-v5"
+    assert record.normalized_score in (0.0, 100.0)  # success rate x 100
