@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -73,3 +74,34 @@ def test_training_command_starts_checkpoints_and_resumes_exactly(tmp_path: Path)
               "--root", str(tmp_path / "split")])
     with pytest.raises(ConfigError, match="cannot set"):
         main([*base, "--steps", "900", "--root", str(tmp_path / "x"), "--set", "seed=3"])
+
+
+@pytest.mark.skipif(importlib.util.find_spec("gymnasium_robotics") is None, reason="needs gymnasium-robotics")
+def test_ship_measures_in_the_maze_and_writes_a_loadable_recipe(tmp_path: Path) -> None:
+    """`antmaze ship` on a tiny run: the shipped actor and recipe are what `data make antmaze-*` loads."""
+    import json
+
+    from modhub.behaviour import antmaze
+    from modhub.behaviour.trainer import main, parse_changes
+
+    small = ["--set", "hidden=[16,16]", "--set", "start_steps=100", "--set", "batch_size=16",
+             "--set", "eval_every=300", "--set", "eval_episodes=1", "--set", "snapshot_every=150",
+             "--set", "log_every=10000"]
+    main(["train", "--env", "ModhubAntGoal-v0", "--seed", "1", *small, "--steps", "300", "--root", str(tmp_path)])
+    run = tmp_path / "ModhubAntGoal-v0-seed1"
+    logs: list[str] = []
+    recipe = antmaze.ship(run, tries=1, episodes=1, mazes=("umaze",), assets_dir=tmp_path / "assets",
+                          bench_dir=tmp_path / "bench", log=logs.append)
+    entry = recipe["policies"][antmaze.POLICY_LEVEL]
+    assert entry["step"] == 300 and set(entry["measured"]["success_rate"]) == {"umaze"}  # the last snapshot
+    assert len(logs) == 2 and (tmp_path / "bench" / f"{run.name}.csv").exists()
+    actor, loaded = antmaze.goal_policy(tmp_path / "assets")
+    assert loaded["sha256"] == entry["sha256"] and actor.config.hidden == (16, 16)
+    stored = json.loads((tmp_path / "assets" / "antgoal.json").read_text())
+    train_cmd = stored["command"].split("  &&  ")[0].split()
+    assert train_cmd[:7] == ["python", "-m", "modhub.behaviour.trainer", "train", "--env", "ModhubAntGoal-v0",
+                             "--seed"]
+    sets = [train_cmd[i + 1] for i, a in enumerate(train_cmd) if a == "--set"]
+    assert parse_changes(sets)["hidden"] == [16, 16]  # the recorded command remakes this run's config
+    ds = antmaze.make_dataset("antmaze-umaze", size=50, assets_dir=tmp_path / "assets")
+    assert ds.metadata["behaviour_policy"]["sha256"] == entry["sha256"] and len(ds) == 50
