@@ -8,7 +8,6 @@ reduce in another order, so bitwise equality is not expected).
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -50,7 +49,7 @@ BUILDERS: dict[str, Callable[[], Any]] = {
     "edp-joint": lambda: EDP(EDPConfig.create(OBS, ACT, hidden=WIDTH, steps=5)),
     "edp-gfdt": lambda: EDP(EDPConfig.create(OBS, ACT, mode="gfdt", hidden=WIDTH, steps=5), critic=CRITIC),
     "dql-unfreeze": lambda: DQL(DQLConfig.create(OBS, ACT, mode="unfreeze", hidden=WIDTH),
-                                critic=copy.deepcopy(CRITIC)),
+                                critic=_frozen_critic()),  # a fresh pretrained critic per member: it trains on
     "idql": lambda: IDQL(IDQLConfig.create(OBS, ACT, hidden=WIDTH, total_steps=STEPS)),
     "iql": lambda: IQL(IQLConfig.create(OBS, ACT, hidden=WIDTH)),
     "td": lambda: TD(TDConfig.create(OBS, ACT, hidden=WIDTH)),
@@ -119,7 +118,7 @@ def test_member_slices_are_the_single_shapes_and_seeds_must_differ() -> None:
         assert torch.equal(v, single.modules["actor"].state_dict()[k])
     with pytest.raises(ConfigError, match="seeds must differ"):
         _members(BUILDERS["iql"], (1, 1))
-    shared = copy.deepcopy(CRITIC)
+    shared = _frozen_critic()
     with pytest.raises(ConfigError, match="shared by several members"):
         Members([DQL(DQLConfig.create(OBS, ACT, mode="unfreeze", hidden=WIDTH), critic=shared) for _ in range(2)],
                 [0, 1])
