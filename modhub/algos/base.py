@@ -62,6 +62,7 @@ class DiffusionRecipeConfig(FrozenConfig):
     critic: TwinQConfig | None = Field(None, description="architecture of the critic used (given or trained)")
     inference: InferenceConfig = Field(default_factory=InferenceConfig)
     data: DataConventions = Field(default_factory=DataConventions)
+    batch_size: int = Field(256, ge=1, description="the reference's batch size; the run's unless it gives one")
 
     @model_validator(mode="after")
     def _critic_matches_mode(self) -> DiffusionRecipeConfig:
@@ -85,6 +86,8 @@ class GuidedConfig(DiffusionRecipeConfig):
 
     critic_training: CriticTrainConfig | None = Field(None, description="joint/unfreeze only")
     eta: float = Field(1.0, ge=0.0)
+    task: str | None = Field(None, description="the D4RL task whose published row was applied "
+                                                "(modhub.algos.tasks); None: no row (defaults)")
     warmup: WarmupConfig = Field(default_factory=WarmupConfig)
 
     @model_validator(mode="after")
@@ -106,7 +109,7 @@ G = TypeVar("G", bound=GuidedConfig)
 
 def assemble(cls: type[G], obs_dim: int, act_dim: int, *, mode: Mode, conventions: Conventions,
              actor: ActorConfig, eta: float, data: DataConventions, critic: TwinQConfig, training: CriticTrainConfig,
-             inference: InferenceConfig, overrides: Mapping[str, object]) -> G:
+             inference: InferenceConfig, task: str | None, overrides: Mapping[str, object]) -> G:
     """The end of every Q-guided recipe's ``create``: drop what the mode has no use for, apply overrides.
 
     ``bc`` has no critic (and one unselected sample); only ``joint``/``unfreeze`` train theirs.
@@ -114,7 +117,7 @@ def assemble(cls: type[G], obs_dim: int, act_dim: int, *, mode: Mode, convention
     fields: dict[str, Any] = {"obs_dim": obs_dim, "act_dim": act_dim, "mode": mode, "conventions": conventions,
                               "actor": actor, "eta": eta, "data": data, "critic": critic,
                               "critic_training": training if mode in CRITIC_TRAINING_MODES else None,
-                              "inference": inference}
+                              "inference": inference, "task": task}
     if mode == "bc":
         fields.update(critic=None, inference=inference.without_critic())
     return cls.model_validate({**fields, **overrides})

@@ -39,6 +39,8 @@ from modhub.nn.ema import EMA
 Mode = Literal["joint", "gfdt", "unfreeze", "bc", "gai"]
 MODES: tuple[str, ...] = get_args(Mode)
 Conventions = Literal["original", "cleandiffuser"]
+#: learning-rate schedule of a recipe's optimisers: the references' constant rate, or cosine to 0 over the run
+LRSchedule = Literal["constant", "cosine"]
 #: Modes whose training step uses a critic (the others train the diffusion model by BC alone).
 GUIDED_TRAINING_MODES: frozenset[str] = frozenset({"joint", "gfdt", "unfreeze"})
 #: Modes that start from a given, pretrained critic.
@@ -85,6 +87,21 @@ class OptimConfig(FrozenConfig):
             return None
         assert self.decay_steps is not None
         return CosineAnnealingLR(optimizer, T_max=self.decay_steps, eta_min=self.min_lr)
+
+
+def lr_schedule_fields(schedule: LRSchedule, total_steps: int | None) -> tuple[LRSchedule, int | None]:
+    """``(schedule, decay_steps)`` of an :class:`OptimConfig` for a recipe's ``lr_schedule`` choice.
+
+    Constant is the reference (DQL and EDP): a schedule that decays over the run makes a learning
+    curve's shape depend on its budget. Cosine needs the run's length and says so.
+    """
+    if schedule == "constant":
+        return "constant", None
+    if schedule != "cosine":
+        raise ConfigError(f"unknown lr schedule {schedule!r}; choose constant or cosine")
+    if total_steps is None:
+        raise ConfigError("lr_schedule='cosine' anneals over the run: give total_steps")
+    return "cosine", total_steps
 
 
 class DataConventions(FrozenConfig):

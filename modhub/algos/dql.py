@@ -11,16 +11,31 @@ Actor loss: ``L_BC + η·L_Q``, ``L_Q = −Q_i(s, a_π).mean() / |Q_j(s, a_π)|.
 gradients through all T denoiser calls*. η = 1 (locomotion). Critic (joint/unfreeze): the TD
 step of :mod:`modhub.algos.td` with next actions from the EMA actor. Actor EMA 0.995 every 5 steps
 from step 1000 (weights held before), critic target Polyak 0.005 every step, Adam 3e-4, T = 5 VP
-schedule, per-task gradient clipping recorded as ``actor.optim.grad_clip`` (hopper-medium 9).
-Inference: 50 candidates from the online actor, one drawn from softmax(min Q_target). The
+schedule. Inference: 50 candidates from the online actor, one drawn from softmax(min Q_target). The
 Q-loss is :class:`modhub.guidance.losses.DQLQLoss` through the actor's own sampler; selection
 and the gradient shift are :mod:`modhub.guidance.inference`'s (see :mod:`modhub.algos.policy`).
+
+Published settings per task (``create(task=...)``, ``main.py``'s ``hyperparameters``, the table in
+:mod:`modhub.algos.tasks`): the global gradient-norm limit ``gn`` on actor *and* critic
+(``actor.optim.grad_clip``, ``critic_training.optim.grad_clip``: hopper-medium 9, walker2d-medium 1,
+halfcheetah-medium 9, medium-replay 4 / 4 / 2, medium-expert 5 / 5 / 7), η (1.0 on every locomotion
+task), the actor's lr (3e-4 on locomotion; the critic's is 3e-4 everywhere) and the max-Q backup
+(off on locomotion). ``task`` records the row applied; a task without a row (expert, random) gets no
+clipping, as neither reference has one for it.
+
+Learning rate: constant, the reference behaviour. ``main.py``'s ``--lr_decay`` flag is off by
+default; with it (the README's commands), ``CosineAnnealingLR(T_max=num_epochs=2000)`` is stepped
+once per ``agent.train`` call, i.e. once per ``eval_freq`` = 50 epochs of 1000 steps = every 50k
+steps, so over its 2M steps the scheduler takes 40 of its 2000 steps and the rate ends at
+(1 + cos(π·40/2000))/2 = 99.9 % of 3e-4: effectively constant. ``lr_schedule="cosine"`` (anneal to 0
+over the run, per step) is kept as an option.
 
 Modes: see :mod:`modhub.algos.base`. ``gfdt``: BC + η·L_Q through the frozen critic only.
 
 Deviations (all recorded in the config):
-- The original steps a cosine LR decay once per 1000-step epoch over the run; here a cosine
-  schedule is per step when ``total_steps`` is given to :meth:`DQLConfig.create`, else constant.
+- The optional cosine schedule is stepped every step over the whole run (the original's flag
+  decays by 0.1 % over 2M steps; that is what the constant default reproduces).
+- The final checkpoint is the artifact (the original reports its best evaluation, ``--ms online``).
 - The random head order uses torch's generator (the original: ``np.random.uniform() > 0.5``).
 - ``cleandiffuser``: CD's LayerNorm critic and swapped target rule, AdamW wd 0.01 on the actor,
   positional(64) time embedding, softmax temperature and x_T scale 0.5 of CD's inference (CD
@@ -36,8 +51,9 @@ from typing import Literal
 
 from modhub.algos.actor import ActorConfig
 from modhub.algos.base import GuidedConfig, GuidedDiffusion, assemble
-from modhub.algos.common import Conventions, DataConventions, Mode, OptimConfig, widen
+from modhub.algos.common import Conventions, DataConventions, LRSchedule, Mode, OptimConfig, lr_schedule_fields, widen
 from modhub.algos.policy import InferenceConfig
+from modhub.algos.tasks import dql_task
 from modhub.algos.td import CriticTrainConfig
 from modhub.diffusion.samplers import DDPMConfig
 from modhub.diffusion.schedules import VPScheduleConfig
@@ -53,21 +69,32 @@ class DQLConfig(GuidedConfig):
     @classmethod
     def create(cls, obs_dim: int, act_dim: int, *, mode: Mode = "joint", conventions: Conventions = "original",
                hidden: int | None = None, steps: int = 5, total_steps: int | None = None,
-               grad_clip: float | None = None, **overrides: object) -> DQLConfig:
-        """Reference settings; ``hidden`` sets every width, ``steps`` is T, overrides win."""
+               grad_clip: float | None = None, task: str | None = None, lr_schedule: LRSchedule = "constant",
+               **overrides: object) -> DQLConfig:
+        """Reference settings; ``hidden`` sets every width, ``steps`` is T, overrides win.
+
+        ``task`` (a D4RL name, :func:`modhub.algos.tasks.task_name`) applies DQL ``main.py``'s row for it
+        (``original`` conventions only; CleanDiffuser has no per-task table): gradient clipping on actor and
+        critic, η, the actor's lr and the max-Q backup. ``grad_clip`` given explicitly wins over the row.
+        ``lr_schedule="cosine"`` anneals both networks to 0 over ``total_steps`` (an option; the reference
+        is constant, see the module docstring).
+        """
+        row = dql_task(task) if conventions == "original" else None
+        clip = grad_clip if grad_clip is not None else (row.grad_clip if row else None)
+        sched, decay = lr_schedule_fields(lr_schedule, total_steps)
         if conventions == "original":
             denoiser = DQLDenoiserConfig.original(obs_dim, act_dim)
             critic = TwinQConfig.dql(obs_dim, act_dim)
-            actor_optim = OptimConfig(schedule="cosine" if total_steps else "constant", decay_steps=total_steps,
-                                      grad_clip=grad_clip)
-            training = CriticTrainConfig(optim=OptimConfig(schedule="cosine" if total_steps else "constant",
-                                                           decay_steps=total_steps, grad_clip=grad_clip))
+            actor_optim = OptimConfig(lr=row.lr if row else 3e-4, schedule=sched, decay_steps=decay, grad_clip=clip)
+            # DQL's critic optimiser is Adam 3e-4 on every task (ql_diffusion.py); only the actor's lr is per task
+            training = CriticTrainConfig(optim=OptimConfig(schedule=sched, decay_steps=decay, grad_clip=clip),
+                                         max_q_backup=row.max_q_backup if row else False)
             sampler, data = DDPMConfig.dql(), DataConventions()
             inference = InferenceConfig(candidates=50, selection="softmax", q_network="target", actor_network="online")
         else:
             denoiser = DQLDenoiserConfig.cleandiffuser(obs_dim, act_dim)
             critic = TwinQConfig.cleandiffuser_dql(obs_dim, act_dim)
-            actor_optim = OptimConfig.cleandiffuser(decay_steps=total_steps).model_copy(update={"grad_clip": grad_clip})
+            actor_optim = OptimConfig.cleandiffuser(decay_steps=total_steps).model_copy(update={"grad_clip": clip})
             training = CriticTrainConfig.cleandiffuser(
                 optim=OptimConfig(schedule="cosine" if total_steps else "constant", decay_steps=total_steps))
             sampler, data = DDPMConfig.cleandiffuser(init_scale=1.0), DataConventions.cleandiffuser()
@@ -75,8 +102,9 @@ class DQLConfig(GuidedConfig):
                                         actor_network="ema", sampler=DDPMConfig.cleandiffuser(init_scale=0.5))
         actor = ActorConfig(denoiser=widen(denoiser, hidden), schedule=VPScheduleConfig(steps=steps),
                             sampler=sampler, optim=actor_optim, ema=EMAConfig.dql_actor())
-        return assemble(cls, obs_dim, act_dim, mode=mode, conventions=conventions, actor=actor, eta=1.0, data=data,
-                        critic=widen(critic, hidden), training=training, inference=inference, overrides=overrides)
+        return assemble(cls, obs_dim, act_dim, mode=mode, conventions=conventions, actor=actor,
+                        eta=row.eta if row else 1.0, data=data, critic=widen(critic, hidden), training=training,
+                        inference=inference, task=task if row else None, overrides=overrides)
 
     def q_loss(self) -> DQLQLossConfig:
         """DQL's loss through the actor's own chain (the sampler ``act`` uses, with gradients)."""

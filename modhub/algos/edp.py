@@ -13,8 +13,20 @@ actor never runs the chain (:class:`modhub.guidance.losses.EDPQLoss`). The criti
 (joint/unfreeze) still draws ``a'`` from the EMA policy through the full sampler: the
 approximation removes the chain only from the actor's gradient. Defaults: 1000-step linear
 schedule (improved-diffusion rescaling), DPM-Solver++(2M)
-with 15 steps for TD targets and inference, DQL-shaped 3×256 Mish networks, AdamW wd 0, per-task
-gradient clipping as ``grad_clip``; inference: 50 candidates, categorical over logits = min Q.
+with 15 steps for TD targets and inference, DQL-shaped 3×256 Mish networks, AdamW wd 0, constant
+learning rate 3e-4 (``lr_decay`` is off in EDP's default config; ``lr_schedule="cosine"`` is an
+option here); inference: 50 candidates, categorical over logits = min Q.
+
+Published settings per task (``create(task=..., env_id=...)``, :mod:`modhub.algos.tasks`):
+
+- Gradient clipping: ``trainer.py`` sets ``max_grad_norm = hyperparameters[env]['gn']`` from
+  ``hps.py`` (DQL's table: hopper-medium 9, walker2d-medium 1, ...) for the policy and each critic;
+  recorded as ``actor.optim.grad_clip`` and ``critic_training.optim.grad_clip``. Tasks without a row
+  (expert, random) are unclipped.
+- Rewards: raw on locomotion (``reward_scale`` 1, bias 0); ``trainer.py`` min-max scales them to
+  [−1, 1] only for Kitchen and Adroit (``data.reward = "minmax"`` there). Shifting locomotion rewards
+  would remove or reverse the alive bonus (47 % / 97 % of the shipped hopper / walker2d medium
+  policies' shifted returns are negative), so the joint critic would prefer ending episodes.
 
 Deviations:
 - ``create(steps=T)`` with a short chain (the benchmark's T = 5) switches to the VP schedule: the
@@ -23,7 +35,8 @@ Deviations:
 - The actor EMA follows DQL's schedule (0.995 every 5 steps from step 1000), on which EDP builds.
 - ``cleandiffuser``: CD trains EDP with DQL's cross-head form at η = 1
   (``EDPQLossConfig(denominator="other")``).
-- Rewards: EDP min-max scales them to [−1, 1] (``DataConventions(reward="minmax")``, the default here).
+- EDP clips each critic head's gradient norm separately (one optax chain per head); here the twin
+  critic's global norm is clipped at the same limit. AntMaze's reward shift ``(r − 0.5)·4`` is not offered.
 """
 
 from __future__ import annotations
@@ -32,8 +45,9 @@ from typing import Literal
 
 from modhub.algos.actor import ActorConfig
 from modhub.algos.base import GuidedConfig, GuidedDiffusion, assemble
-from modhub.algos.common import Conventions, DataConventions, Mode, OptimConfig, widen
+from modhub.algos.common import Conventions, DataConventions, LRSchedule, Mode, OptimConfig, lr_schedule_fields, widen
 from modhub.algos.policy import InferenceConfig
+from modhub.algos.tasks import dql_task, edp_reward
 from modhub.algos.td import CriticTrainConfig
 from modhub.diffusion.samplers import DPMSolverConfig
 from modhub.diffusion.schedules import LinearScheduleConfig, VPScheduleConfig
@@ -49,26 +63,36 @@ class EDPConfig(GuidedConfig):
     @classmethod
     def create(cls, obs_dim: int, act_dim: int, *, mode: Mode = "joint", conventions: Conventions = "original",
                hidden: int | None = None, steps: int | None = None, solver_steps: int = 15,
-               total_steps: int | None = None, grad_clip: float | None = None, **overrides: object) -> EDPConfig:
-        """Reference settings; ``steps=None`` keeps EDP's 1000-step linear schedule, an int uses VP with T = steps."""
+               total_steps: int | None = None, grad_clip: float | None = None, task: str | None = None,
+               env_id: str = "", lr_schedule: LRSchedule = "constant", **overrides: object) -> EDPConfig:
+        """Reference settings; ``steps=None`` keeps EDP's 1000-step linear schedule, an int uses VP with T = steps.
+
+        ``task`` (a D4RL name) applies ``hps.py``'s gradient-norm limit to the actor and the critic
+        (``original`` only), and with ``env_id`` picks ``trainer.py``'s reward transform by domain: raw on
+        locomotion, min-max to [−1, 1] on Kitchen and Adroit (:func:`modhub.algos.tasks.edp_reward`).
+        EDP reads only ``gn`` from the shared table (its α = 2 and lr 3e-4 are fixed).
+        """
         schedule = (LinearScheduleConfig(steps=1000, rescale=True) if steps is None else VPScheduleConfig(steps=steps))
         solver = DPMSolverConfig(steps=min(solver_steps, schedule.steps))
-        sched = "cosine" if total_steps else "constant"
+        row = dql_task(task) if conventions == "original" else None
+        clip = grad_clip if grad_clip is not None else (row.grad_clip if row else None)
+        sched, decay = lr_schedule_fields(lr_schedule, total_steps)
         if conventions == "original":
             denoiser = DQLDenoiserConfig.original(obs_dim, act_dim)
             critic = TwinQConfig.dql(obs_dim, act_dim)
-            actor_optim = OptimConfig(kind="adamw", weight_decay=0.0, schedule=sched, decay_steps=total_steps,
-                                      grad_clip=grad_clip)
+            actor_optim = OptimConfig(kind="adamw", weight_decay=0.0, schedule=sched, decay_steps=decay,
+                                      grad_clip=clip)
             training = CriticTrainConfig(optim=OptimConfig(kind="adamw", weight_decay=0.0, schedule=sched,
-                                                           decay_steps=total_steps, grad_clip=grad_clip))
-            data = DataConventions(reward="minmax")
+                                                           decay_steps=decay, grad_clip=clip))
+            data = DataConventions(reward=edp_reward(task, env_id))
             inference = InferenceConfig(candidates=50, selection="softmax", temperature=1.0, q_network="target",
                                         actor_network="online")
         else:
+            cd_sched = "cosine" if total_steps else "constant"
             denoiser = DQLDenoiserConfig.cleandiffuser(obs_dim, act_dim)
             critic = TwinQConfig.cleandiffuser_dql(obs_dim, act_dim)
             actor_optim = OptimConfig.cleandiffuser(decay_steps=total_steps)
-            training = CriticTrainConfig.cleandiffuser(optim=OptimConfig(schedule=sched, decay_steps=total_steps))
+            training = CriticTrainConfig.cleandiffuser(optim=OptimConfig(schedule=cd_sched, decay_steps=total_steps))
             data = DataConventions.cleandiffuser()
             inference = InferenceConfig(candidates=50, selection="softmax", temperature=300.0, q_network="target",
                                         actor_network="ema")
@@ -76,7 +100,7 @@ class EDPConfig(GuidedConfig):
                             ema=EMAConfig.dql_actor())
         return assemble(cls, obs_dim, act_dim, mode=mode, conventions=conventions, actor=actor,
                         eta=2.0 if conventions == "original" else 1.0, data=data, critic=widen(critic, hidden),
-                        training=training, inference=inference, overrides=overrides)
+                        training=training, inference=inference, task=task if row else None, overrides=overrides)
 
     def q_loss(self) -> EDPQLossConfig:
         """EDP's loss on â_0 clipped to ±1; CleanDiffuser's EDP normalises by the other head, as DQL."""

@@ -16,11 +16,18 @@ IQL critic used for selection (training is BC only); ``unfreeze`` continues trai
 critic (and value); ``bc`` has no critic (one sample); ``gai`` as ``gfdt`` with the critic attached
 for inference only (its training is the same BC).
 
-Deviations: PyTorch default initialisation; the sampler's ``clip_sampler`` and β-variance follow
-IDQL (``DDPMConfig.idql``); ``cleandiffuser``: CD's LayerNorm-Mish critics, AdamW wd 0.01, the
-swapped target rule every 2 steps, Q/V every second step; CD's selection softmax((Q − V)·w) is
-run as softmax(Q·w): ``V(s)`` is one constant over a state's candidates, so the draw is the same
-(``modhub.guidance.inference.CandidateSelection``) and no V is needed at inference.
+Data and batch (IDQL's launcher): rewards × 1000 / (max − min episode return) (``data.reward =
+"return_range"``, over the dataset's complete episodes) and batch 512 (``batch_size``, the run's
+batch unless one is given). Greedy argmax selection is scale-invariant, but the critic's learning
+(its targets' scale against Adam's step and the expectile loss) is not. In ``gfdt``/``gai`` the run
+trains in the given guidance's frame instead (:mod:`modhub.training.run`).
+
+Deviations: the budget is the run's ``steps`` (IDQL: 3M); PyTorch default initialisation; the
+sampler's ``clip_sampler`` and β-variance follow IDQL (``DDPMConfig.idql``); ``cleandiffuser``: CD's
+LayerNorm-Mish critics, AdamW wd 0.01, the swapped target rule every 2 steps, Q/V every second step;
+CD's selection softmax((Q − V)·w) is run as softmax(Q·w): ``V(s)`` is one constant over a state's
+candidates, so the draw is the same (``modhub.guidance.inference.CandidateSelection``) and no V is
+needed at inference.
 
 The actor, the checks on a given critic and ``act`` are :class:`modhub.algos.base.DiffusionRecipe`'s,
 shared with DQL and EDP.
@@ -36,7 +43,7 @@ from torch import Tensor
 
 from modhub.algos.actor import ActorConfig
 from modhub.algos.base import DiffusionRecipe, DiffusionRecipeConfig
-from modhub.algos.common import CRITIC_TRAINING_MODES, Conventions, Mode, OptimConfig
+from modhub.algos.common import CRITIC_TRAINING_MODES, Conventions, DataConventions, Mode, OptimConfig
 from modhub.algos.iql import IQL, IQLConfig
 from modhub.algos.policy import InferenceConfig
 from modhub.diffusion.samplers import DDPMConfig
@@ -45,6 +52,11 @@ from modhub.errors import ConfigError
 from modhub.nn.critics import TwinQ, VNetwork
 from modhub.nn.denoisers import IDQLDenoiserConfig
 from modhub.nn.ema import EMAConfig
+
+#: IDQL's launcher (philippe-eecs/IDQL @7582571, reference/algorithms.md): batch 512, and D4RL locomotion
+#: rewards scaled by 1000 / (max − min episode return)
+IDQL_BATCH = 512
+IDQL_DATA = DataConventions(reward="return_range")
 
 
 class IDQLConfig(DiffusionRecipeConfig):
@@ -70,7 +82,8 @@ class IDQLConfig(DiffusionRecipeConfig):
                candidates: int = 64, **overrides: object) -> IDQLConfig:
         """Reference settings (``candidates`` ∈ {16, 64, 256} in the paper); overrides win."""
         sched = "cosine" if total_steps else "constant"
-        iql = IQLConfig.create(obs_dim, act_dim, conventions=conventions, hidden=hidden)
+        iql = IQLConfig.create(obs_dim, act_dim, conventions=conventions, hidden=hidden,
+                               **({"data": IDQL_DATA} if conventions == "original" else {}))
         if conventions == "original":
             denoiser = IDQLDenoiserConfig.original(obs_dim, act_dim)
             optim = OptimConfig(kind="adamw", weight_decay=1e-4, schedule=sched, decay_steps=total_steps)
@@ -88,7 +101,8 @@ class IDQLConfig(DiffusionRecipeConfig):
         actor = ActorConfig(denoiser=denoiser, schedule=VPScheduleConfig(steps=steps), sampler=DDPMConfig.idql(),
                             bc_reduction="sum_actions", optim=optim, ema=ema)
         fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "mode": mode, "conventions": conventions,
-                                     "actor": actor, "data": iql.data, "inference": inference}
+                                     "actor": actor, "data": iql.data, "inference": inference,
+                                     "batch_size": IDQL_BATCH if conventions == "original" else 256}
         if mode == "bc":
             fields["inference"] = inference.without_critic()
         else:

@@ -21,6 +21,10 @@ Two flavours of :class:`TD` (``TDConfig.behaviour``):
   by running joint DQL at η = 0, which still back-propagates 0·Q through the T-step chain; here
   that pass does not exist (decision 9), about twice as fast (algorithms.md).
 
+Backups (``TDConfig.create(backup=...)``, ``modhub train-guidance --algo td --backup``): ``policy``
+(default, DQL's ``max_q_backup=False`` on locomotion) or ``max-q``, the stage-1 target the GFDT
+paper's Algorithm 1 writes (max over a'), recorded as ``training.max_q_backup``.
+
 Deviations: none in the update; PyTorch default initialisation; ``cleandiffuser`` conventions
 switch to CD's LayerNorm critic, swapped target rule every 5 steps and AdamW wd 0.01.
 """
@@ -44,6 +48,10 @@ from modhub.nn.denoisers import DQLDenoiserConfig
 from modhub.nn.ema import EMA, EMAConfig
 
 NextActions = Callable[[Tensor], Tensor]
+#: named TD backups: ``policy`` = ``min_i Q'_i(s', a')`` at one ``a' ~ π`` (DQL's default); ``max-q`` = the
+#: paper's Algorithm 1 (max over sampled a', DQL's ``max_q_backup``: 10 samples, max per head, then min)
+Backup = Literal["policy", "max-q"]
+BACKUPS: tuple[str, ...] = ("policy", "max-q")
 
 
 class CriticTrainConfig(FrozenConfig):
@@ -121,8 +129,14 @@ class TDConfig(FrozenConfig):
 
     @classmethod
     def create(cls, obs_dim: int, act_dim: int, *, conventions: Conventions = "original", stage1: bool = True,
-               hidden: int | None = None, **overrides: object) -> TDConfig:
-        """DQL-style settings; ``stage1`` adds the BC DQL actor (the paper's behaviour critic)."""
+               hidden: int | None = None, backup: Backup = "policy", **overrides: object) -> TDConfig:
+        """DQL-style settings; ``stage1`` adds the BC DQL actor (the paper's behaviour critic).
+
+        ``backup="max-q"`` is the named preset for the paper's Algorithm 1 stage-1 target (max over a'):
+        ``training.max_q_backup = True`` with DQL's 10 samples.
+        """
+        if backup not in BACKUPS:
+            raise ConfigError(f"unknown TD backup {backup!r}; choose one of {', '.join(BACKUPS)}")
         if conventions == "original":
             critic = TwinQConfig.dql(obs_dim, act_dim)
             training, data = CriticTrainConfig(), DataConventions()
@@ -133,6 +147,8 @@ class TDConfig(FrozenConfig):
             training, data = CriticTrainConfig.cleandiffuser(), DataConventions.cleandiffuser()
             denoiser = DQLDenoiserConfig.cleandiffuser(obs_dim, act_dim)
             actor_optim = OptimConfig.cleandiffuser()
+        if backup == "max-q":
+            training = training.model_copy(update={"max_q_backup": True})
         behaviour = ActorConfig(denoiser=widen(denoiser, hidden), optim=actor_optim) if stage1 else None
         fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "conventions": conventions,
                                      "critic": widen(critic, hidden), "training": training, "behaviour": behaviour,

@@ -184,6 +184,10 @@ SAMPLER_KEY = "sampler"  # diffusion: the default sampler config (DDPM, DDIM, DP
 INFERENCE_KEY = "inference"  # diffusion: the algorithm's own inference-guidance config
 CAPABILITIES_KEY = "capabilities"  # guidance: what the critic offers (q, q_grad, v)
 Q_STATS_KEY = "q_stats"  # guidance: Q statistics on its own training data
+#: diffusion: ``{"sha256": <its own critic artifact>, "network": "q" | "q_target"}``, the critic weights its
+#: recipe's act() ranked candidates with (so a rebuilt policy uses the same ones)
+SELECTION_CRITIC_KEY = "selection_critic"
+TARGET_MODULE = "q_target"  # guidance: the target network of a critic trained by TD (joint/unfreeze runs)
 
 
 def diffusion_artifact_parts(denoiser: nn.Module, *, schedule: Mapping[str, Any], sampler: Mapping[str, Any],
@@ -197,9 +201,12 @@ def diffusion_artifact_parts(denoiser: nn.Module, *, schedule: Mapping[str, Any]
 
 def guidance_artifact_parts(q: nn.Module, v: nn.Module | None = None, *, normstats: NormStats,
                             sketch: DatasetSketch | None, q_stats: Mapping[str, Any] | None,
-                            differentiable: bool = True) -> tuple[dict[str, Any], Architecture, dict[str, Any]]:
-    """Tensors, architecture and details of a ``guidance`` artifact (``q/`` and optionally ``v/``)."""
+                            differentiable: bool = True,
+                            target: nn.Module | None = None) -> tuple[dict[str, Any], Architecture, dict[str, Any]]:
+    """Tensors, architecture and details of a ``guidance`` artifact (``q/``, optionally ``v/`` and ``q_target/``)."""
     modules: dict[str, nn.Module] = {"q": q} if v is None else {"q": q, "v": v}
+    if target is not None:
+        modules[TARGET_MODULE] = target
     tensors, arch, details = component_tensors(modules, normstats=normstats, sketch=sketch)
     caps = ["q", *(["q_grad"] if differentiable else []), *(["v"] if v is not None else [])]
     details.update({CAPABILITIES_KEY: sorted(caps), Q_STATS_KEY: dict(q_stats) if q_stats is not None else None})

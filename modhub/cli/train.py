@@ -42,6 +42,11 @@ class ConventionsOpt(StrEnum):
     cleandiffuser = "cleandiffuser"
 
 
+class BackupOpt(StrEnum):
+    policy = "policy"
+    max_q = "max-q"
+
+
 class PrecisionOpt(StrEnum):
     fp32 = "fp32"
     bf16 = "bf16"
@@ -54,6 +59,9 @@ Seed = Annotated[int, typer.Option("--seed", min=0, help="Seed (network init, ba
 Name = Annotated[str | None, typer.Option("--name", help="Artifact name (default: derived from dataset, algo, mode).",
                                           show_default=False)]
 BatchSize = Annotated[int, typer.Option("--batch-size", min=1, help="Batch size.")]
+DiffusionBatch = Annotated[int | None, typer.Option("--batch-size", min=1, help="Batch size (default: the "
+                                                    "algorithm's published one: 256, IDQL 512).",
+                                                    show_default=False)]
 DiffusionSteps = Annotated[int | None, typer.Option("--diffusion-steps", min=1, help="Denoising steps T (default: "
                                                    "the algorithm's).", show_default=False)]
 Warmup = Annotated[int, typer.Option("--warmup", min=0, help="Ramp the guidance weight η linearly from 0 over this "
@@ -102,7 +110,7 @@ def _render(versions: list[Any], as_json: bool) -> None:
     print(" ".join(v.ref for v in versions))
 
 
-def _common(batch_size: int, hidden: int | None, conventions: ConventionsOpt, sets: list[str] | None,
+def _common(batch_size: int | None, hidden: int | None, conventions: ConventionsOpt, sets: list[str] | None,
             progress: bool | None, precision: PrecisionOpt) -> dict[str, Any]:
     return {"batch_size": batch_size, "hidden": hidden, "conventions": conventions.value,
             "overrides": parse_sets(sets) or None, "progress": progress, "precision": precision.value}
@@ -118,6 +126,10 @@ def train_guidance(
     name: Name = None,
     policy: Annotated[str | None, typer.Option("--policy", metavar="REF", help="td only: the diffusion policy whose "
                                                "critic to learn.", show_default=False)] = None,
+    backup: Annotated[BackupOpt | None, typer.Option("--backup", help="td only: the TD target. policy: min of the "
+                                                     "twin Q at one a' ~ π (DQL's default); max-q: max over 10 "
+                                                     "sampled a' (the paper's Algorithm 1).",
+                                                     show_default=False)] = None,
     batch_size: BatchSize = 256,
     hidden: Hidden = None,
     conventions: Conventions = ConventionsOpt.original,
@@ -131,8 +143,9 @@ def train_guidance(
 ) -> None:
     """Train a guidance module (critic) on a hub dataset and store it as guidance/NAME."""
     with hub(home) as h:
+        extra = {"backup": backup.value} if backup is not None else {}
         v = h.train_guidance(dataset, algo=algo.value, steps=steps, seed=seed, name=name, policy_ref=policy,
-                             alias=alias, keep_run=keep_run,
+                             alias=alias, keep_run=keep_run, **extra,
                              **_common(batch_size, hidden, conventions, sets, progress, precision))
     _render([v], as_json)
 
@@ -153,7 +166,7 @@ def train_diffusion(
     name: Name = None,
     diffusion_steps: DiffusionSteps = None,
     warmup: Warmup = 0,
-    batch_size: BatchSize = 256,
+    batch_size: DiffusionBatch = None,
     hidden: Hidden = None,
     conventions: Conventions = ConventionsOpt.original,
     sets: Sets = None,
@@ -182,7 +195,7 @@ def train_joint(
     name: Name = None,
     diffusion_steps: DiffusionSteps = None,
     warmup: Warmup = 0,
-    batch_size: BatchSize = 256,
+    batch_size: DiffusionBatch = None,
     hidden: Hidden = None,
     conventions: Conventions = ConventionsOpt.original,
     sets: Sets = None,

@@ -32,6 +32,8 @@ from modhub.artifacts.codecs import (
     Q_STATS_KEY,
     SAMPLER_KEY,
     SCHEDULE_KEY,
+    SELECTION_CRITIC_KEY,
+    TARGET_MODULE,
     decode_modules,
     normstats_from_artifact,
     sketch_from_artifact,
@@ -164,17 +166,24 @@ def load_diffusion(art: Artifact) -> DiffusionParts:
                           normstats=normstats_from_artifact(art), act_dim=act_dim)
 
 
-def load_guidance(art: Artifact) -> GuidanceParts:
-    """The critic (twin Q, plus V when present) and normalisation of a guidance artifact."""
+def load_guidance(art: Artifact, network: Literal["q", "q_target"] = "q") -> GuidanceParts:
+    """The critic (twin Q, plus V when present) and normalisation of a guidance artifact.
+
+    ``network="q_target"`` takes the target network a joint/unfreeze run stored beside its online
+    critic (``q_target/``), the one its recipe's ``act()`` ranked candidates with.
+    """
     if art.manifest.kind != "guidance":
         raise ConfigError(f"expected a guidance artifact, got a {art.manifest.kind} artifact ({art.sha256[:12]})")
     arch = art.manifest.architecture
     names = tuple((arch.config.get("modules") or {}) if arch else ())
-    modules = decode_modules(art, tuple(n for n in ("q", "v") if n in names))
-    if "q" not in modules:
+    if network != "q" and network not in names:
+        raise ManifestError(f"guidance artifact {art.sha256[:12]} has no {network!r} module (it has "
+                            f"{sorted(names)}); only a critic trained by a joint/unfreeze run stores its target")
+    modules = decode_modules(art, tuple(n for n in (network, "v") if n in names))
+    if network not in modules:
         raise ManifestError(f"guidance artifact {art.sha256[:12]} has no 'q' module")
     caps = set(art.manifest.details.get(CAPABILITIES_KEY) or ["q", "q_grad"])
-    critic = Critic(modules["q"], modules.get("v"), differentiable="q_grad" in caps)
+    critic = Critic(modules[network], modules.get("v"), differentiable="q_grad" in caps)
     for p in critic.parameters():
         p.requires_grad_(False)
     return GuidanceParts(critic=critic.eval(), normstats=normstats_from_artifact(art))
@@ -214,12 +223,30 @@ class ComposedPolicy:
         return self.act_tensor(x).numpy()
 
 
+def selection_network(diffusion: Artifact, guidance: Artifact) -> Literal["q", "q_target"]:
+    """Which network of ``guidance`` to use with ``diffusion``: the one the diffusion's recipe ranked with.
+
+    A diffusion artifact names its own critic artifact and the network its ``act()`` used
+    (``details.selection_critic``: the target network for DQL/EDP/IDQL joint and unfreeze runs); any
+    other guidance is used through its online critic ``q``, the network it was trained and frozen as.
+    """
+    own = diffusion.manifest.details.get(SELECTION_CRITIC_KEY)
+    if isinstance(own, dict) and own.get("sha256") == guidance.sha256 and own.get("network") == TARGET_MODULE:
+        return TARGET_MODULE
+    return "q"
+
+
 def compose(diffusion: Artifact, guidance: Sequence[Artifact] = (), settings: ComposeSettings | None = None, *,
             seed: int = 0, native: bool = False) -> ComposedPolicy:
-    """Build the policy. ``native=True`` uses the diffusion model's own stored inference rule."""
+    """Build the policy. ``native=True`` uses the diffusion model's own stored inference rule.
+
+    Its own critic artifact is used through the network its recipe ranked with
+    (:func:`selection_network`), so the rebuilt policy acts as the recipe's ``act()`` did.
+    """
     settings = settings or ComposeSettings()
     parts = load_diffusion(diffusion)
-    critics = [FramedCritic(g.critic, g.normstats, parts.normstats) for g in map(load_guidance, guidance)]
+    critics = [FramedCritic(g.critic, g.normstats, parts.normstats)
+               for g in (load_guidance(art, selection_network(diffusion, art)) for art in guidance)]
     if native and parts.inference is not None:
         config: AnyInferenceConfig = parts.inference
     else:

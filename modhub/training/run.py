@@ -23,11 +23,15 @@ Decisions (recorded in every manifest's ``training``/``details``):
   critic only understands states in its frame; on the guidance's own dataset the two are the
   same statistics (same digest).
 - **Weights that leave.** A guidance artifact holds the *online* critic (``q/``, plus ``v/`` for
-  IQL), the network the gradient trained and the one GFDT freezes. A diffusion artifact holds
-  the denoiser the recipe's inference rule samples from (``InferenceConfig.actor_network``:
-  online for DQL/EDP, EMA for IDQL), its schedule and sampler, and its inference rule translated
-  to :mod:`modhub.guidance.inference` (the composer's vocabulary). Deviation: a recipe's own
-  ``act()`` ranks candidates by the *target* critic; rebuilt from artifacts, it is the online one.
+  IQL), the network the gradient trained and the one GFDT freezes. The critic a joint/unfreeze
+  run trained also holds its *target* network (``q_target/``, ``details.target_network``). A
+  diffusion artifact holds the denoiser the recipe's inference rule samples from
+  (``InferenceConfig.actor_network``: online for DQL/EDP, EMA for IDQL), its schedule and sampler,
+  its inference rule translated to :mod:`modhub.guidance.inference` (the composer's vocabulary),
+  and (``details.selection_critic``) which network of its own critic artifact its ``act()`` ranked
+  candidates with: ``q_target`` for DQL, EDP and IDQL with ``InferenceConfig.q_network="target"``
+  (the references' ``critic_target``), ``q`` otherwise. The composer uses exactly that network
+  for that critic artifact, so a policy rebuilt from artifacts acts as the recipe's ``act()`` does.
 - **Q statistics** (``details.q_stats``) are the min-over-heads Q on the guidance's own data
   sketch, mapped into its frame: the same estimator the composer applies to the other side's
   sketch (:func:`modhub.guidance.critic.q_on_sketch`), so the two are comparable. Their format is
@@ -61,10 +65,13 @@ from modhub.algos.edp import EDP, EDPConfig
 from modhub.algos.idql import IDQL, IDQLConfig
 from modhub.algos.iql import IQL, IQLConfig
 from modhub.algos.policy import InferenceConfig
-from modhub.algos.td import TD, TDConfig
+from modhub.algos.tasks import task_name
+from modhub.algos.td import TD, Backup, TDConfig
 from modhub.artifacts.codecs import (
     SAMPLER_KEY,
     SCHEDULE_KEY,
+    SELECTION_CRITIC_KEY,
+    TARGET_MODULE,
     dataset_from_artifact,
     decode_modules,
     diffusion_artifact_parts,
@@ -315,14 +322,20 @@ def _base_manifest(kind: str, algo: str, data: TrainingData, stats: NormStats, o
             "normstats_digest": stats.digest(), "code_version": code_version(), "seed": opts.seed}
 
 
+def _loop_config(algorithm: Any, opts: RunOptions) -> LoopConfig:
+    """The loop's settings: the run's options plus the recipe's per-optimiser clipping (recorded in manifests)."""
+    loop = opts.loop()
+    if getattr(algorithm, "grad_clip", None):
+        loop = loop.model_copy(update={"grad_clip": dict(algorithm.grad_clip)})
+    return loop
+
+
 def _run_loop(algorithm: Any, data: TrainingData, stats: NormStats, opts: RunOptions, out_dir: Path,
               run: Mapping[str, Any], *, progress: bool | None, resume: bool, description: str,
               hooks: Sequence[EvalHook] = ()) -> TrainResult:
     _check_run_dir(out_dir, run)
     sampler = BatchSampler(data.dataset, opts.batch_size, seed=opts.seed, normstats=stats)
-    loop = opts.loop()
-    if getattr(algorithm, "grad_clip", None):
-        loop = loop.model_copy(update={"grad_clip": dict(algorithm.grad_clip)})
+    loop = _loop_config(algorithm, opts)
     return train(algorithm, sampler, loop, checkpoint_dir=out_dir / "checkpoints", resume=resume, progress=progress,
                  description=description, hooks=hooks)
 
@@ -375,12 +388,16 @@ def _write(out_dir: Path, role: str, tensors: Mapping[str, Any], manifest: Manif
 
 def _guidance_artifact(*, role: str, algo: str, critic: TwinQ, value: VNetwork | None, data: TrainingData,
                        stats: NormStats, opts: RunOptions, result: TrainResult, training: dict[str, Any],
-                       details: dict[str, Any], out_dir: Path, lineage: Sequence[Parent]) -> TrainedArtifact:
+                       details: dict[str, Any], out_dir: Path, lineage: Sequence[Parent],
+                       target: TwinQ | None = None) -> TrainedArtifact:
     q_stats = _q_on_own_sketch(critic, stats, data.sketch)
-    tensors, arch, parts = guidance_artifact_parts(critic, value, normstats=stats, sketch=data.sketch, q_stats=q_stats)
+    tensors, arch, parts = guidance_artifact_parts(critic, value, normstats=stats, sketch=data.sketch, q_stats=q_stats,
+                                                   target=target)
     manifest = Manifest(**_base_manifest("guidance", algo, data, stats, opts), architecture=arch,
                         training=training, metrics=_metrics(result),
-                        details={**parts, **details, "q_network": "online", "curve": _curve(result.history)})
+                        details={**parts, **details, "q_network": "online",
+                                 **({"target_network": TARGET_MODULE} if target is not None else {}),
+                                 "curve": _curve(result.history)})
     return _write(out_dir, role, tensors, manifest, "guidance", lineage)
 
 
@@ -421,6 +438,7 @@ def train_guidance(
     hidden: int | None = None,
     overrides: Mapping[str, Any] | None = None,
     policy: Artifact | None = None,
+    backup: Backup | None = None,
     ckpt_every: int | None = DEFAULT_CKPT_EVERY,
     log_every: int = 100,
     threads: int | None = None,
@@ -432,13 +450,16 @@ def train_guidance(
 
     ``td`` without ``policy`` is the paper's stage 1 (a BC diffusion actor trains alongside and
     gives the next actions, with no pass through the chain); with ``policy`` (a diffusion
-    artifact) it is that policy's critic. ``overrides`` are config keys (dotted paths allowed)
-    applied to the recipe's reference settings.
+    artifact) it is that policy's critic. ``backup`` (td only) names the TD target: ``policy``
+    (default) or ``max-q`` (the paper's Algorithm 1). ``overrides`` are config keys (dotted paths
+    allowed) applied to the recipe's reference settings.
     """
     if algo not in GUIDANCE_ALGOS:
         raise ConfigError(f"unknown guidance algorithm {algo!r}; choose one of {', '.join(GUIDANCE_ALGOS)}")
     if algo == "iql" and policy is not None:
         raise ConfigError("IQL is an in-sample critic and needs no policy; a policy is for --algo td")
+    if algo == "iql" and backup is not None:
+        raise ConfigError(f"--backup {backup} is a TD target; IQL backs up its value network V(s'), use --algo td")
     data = TrainingData.of(dataset)
     opts = RunOptions(steps=steps, seed=seed, batch_size=batch_size, ckpt_every=ckpt_every, log_every=log_every,
                       threads=threads, precision=precision)
@@ -448,7 +469,7 @@ def train_guidance(
         config = apply_overrides(IQLConfig.create(obs_dim, act_dim, conventions=conventions, hidden=hidden), overrides)
     else:
         config = apply_overrides(TDConfig.create(obs_dim, act_dim, conventions=conventions, stage1=policy is None,
-                                                 hidden=hidden), overrides)
+                                                 hidden=hidden, backup=backup or "policy"), overrides)
     stats = data.normstats(config.data)
     seed_everything(seed)  # network initialisation is part of the seeded run
     algorithm: IQL | TD
@@ -464,7 +485,7 @@ def train_guidance(
     result = _run_loop(algorithm, data, stats, opts, out, run, progress=progress, resume=resume,
                        description=f"{algo} guidance")
     source = "stage1_bc_actor" if algo == "td" and policy is None else ("policy" if policy is not None else None)
-    training = {"recipe": config.model_dump(mode="json"), "loop": opts.loop().model_dump(mode="json"),
+    training = {"recipe": config.model_dump(mode="json"), "loop": _loop_config(algorithm, opts).model_dump(mode="json"),
                 "conventions": config.conventions, "normaliser": _frame_record(stats),
                 "critic_architecture": config.critic.model_dump(mode="json")}
     if source is not None:
@@ -505,18 +526,21 @@ def _guidance_modules(guidance: Artifact) -> tuple[TwinQ, VNetwork | None]:
 def _diffusion_config(algo: str, obs_dim: int, act_dim: int, *, mode: Mode, conventions: Conventions,
                       hidden: int | None, diffusion_steps: int | None, total_steps: int, critic: TwinQ | None,
                       value: VNetwork | None, data: DataConventions | None, warmup_steps: int,
+                      task: str | None, env_id: str, batch_size: int | None,
                       overrides: Mapping[str, Any] | None) -> DQLConfig | EDPConfig | IDQLConfig:
     kw: dict[str, Any] = {"mode": mode, "conventions": conventions, "hidden": hidden, "total_steps": total_steps}
     if diffusion_steps is not None:
         kw["steps"] = diffusion_steps
     config: DQLConfig | EDPConfig | IDQLConfig
     if algo == "dql":
-        config = DQLConfig.create(obs_dim, act_dim, **kw)
+        config = DQLConfig.create(obs_dim, act_dim, task=task, **kw)
     elif algo == "edp":
-        config = EDPConfig.create(obs_dim, act_dim, **kw)
+        config = EDPConfig.create(obs_dim, act_dim, task=task, env_id=env_id, **kw)
     else:
         config = IDQLConfig.create(obs_dim, act_dim, **kw)
     update: dict[str, Any] = {}
+    if batch_size is not None:  # the run's batch, recorded as the recipe's
+        update["batch_size"] = batch_size
     if critic is not None:  # the recipe records the architecture of the critic it is given
         update["critic"] = critic.config.model_dump(mode="json")
     if data is not None:
@@ -564,7 +588,7 @@ def train_diffusion(
     out_dir: str | Path,
     guidance: Artifact | None = None,
     seed: int = 0,
-    batch_size: int = 256,
+    batch_size: int | None = None,
     conventions: Conventions = "original",
     hidden: int | None = None,
     diffusion_steps: int | None = None,
@@ -606,8 +630,6 @@ def train_diffusion(
     data = TrainingData.of(dataset)
     ev = EvalOptions(every=eval_every, episodes=eval_episodes, seed=eval_seed, num_envs=eval_envs) \
         if eval_every is not None else None
-    opts = RunOptions(steps=steps, seed=seed, batch_size=batch_size, ckpt_every=ckpt_every, log_every=log_every,
-                      threads=threads, eval_every=eval_every, precision=precision)
     obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
     critic: TwinQ | None = None
     value: VNetwork | None = None
@@ -624,7 +646,10 @@ def train_diffusion(
     data_conv = DataConventions(obs=frame.obs_convention, reward=frame.reward_convention) if frame else None
     config = _diffusion_config(algo, obs_dim, act_dim, mode=mode, conventions=conventions, hidden=hidden,
                                diffusion_steps=diffusion_steps, total_steps=steps, critic=critic, value=value,
-                               data=data_conv, warmup_steps=warmup_steps, overrides=overrides)
+                               data=data_conv, warmup_steps=warmup_steps, task=task_name(data.dataset.metadata),
+                               env_id=data.dataset.env_id, batch_size=batch_size, overrides=overrides)
+    opts = RunOptions(steps=steps, seed=seed, batch_size=config.batch_size, ckpt_every=ckpt_every,
+                      log_every=log_every, threads=threads, eval_every=eval_every, precision=precision)
     stats = frame if frame is not None else data.normstats(config.data)
     seed_everything(seed)  # network initialisation is part of the seeded run
     if isinstance(config, IDQLConfig):
@@ -654,7 +679,12 @@ def train_diffusion(
         trained_critic, trained_value = algorithm.iql.critic, algorithm.iql.value
     elif not isinstance(algorithm, IDQL) and algorithm.trainer is not None:
         trained_critic = algorithm.critic
-    base_training = {"recipe": config.model_dump(mode="json"), "loop": opts.loop().model_dump(mode="json"),
+    # the network act() ranks with: the target when the recipe trained one and its rule asks for it
+    selecting = algorithm.inference_critic()
+    own_target = algorithm._target_critic()
+    selects_target = own_target is not None and selecting is own_target
+    base_training = {"recipe": config.model_dump(mode="json"),
+                     "loop": _loop_config(algorithm, opts).model_dump(mode="json"),
                      "algo": algo, "mode": mode, "conventions": config.conventions, "normaliser": _frame_record(stats),
                      "critic_architecture": config.critic.model_dump(mode="json") if config.critic else None}
     if checked is not None:
@@ -669,7 +699,8 @@ def train_diffusion(
         critic_art = _guidance_artifact(
             role="critic", algo="iql" if algo == "idql" else "td", critic=trained_critic, value=trained_value,
             data=data, stats=stats, opts=opts, result=result, training=base_training,
-            details={"role": "critic", "trained_with": f"{algo} {mode}"}, out_dir=out, lineage=lineage)
+            details={"role": "critic", "trained_with": f"{algo} {mode}"}, out_dir=out, lineage=lineage,
+            target=own_target)
         outputs.append(critic_art)
 
     # the diffusion model
@@ -681,6 +712,9 @@ def train_diffusion(
         inference=guidance_inference(inf), normstats=stats, sketch=data.sketch)
     details: dict[str, Any] = {**parts, "role": "diffusion", "denoiser_weights": inf.actor_network,
                                "curve": _curve(result.history)}
+    if outputs and inf.needs_critic:  # which weights of its own critic artifact act() used (compose reads it)
+        details[SELECTION_CRITIC_KEY] = {"sha256": outputs[0].sha256,
+                                         "network": TARGET_MODULE if selects_target else "q"}
     if ev is not None:
         details["evals"] = {**ev.model_dump(mode="json"), "policy": "recipe act()", "points": result.evals}
     if guidance is not None:
