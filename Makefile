@@ -9,7 +9,7 @@ export OMP_NUM_THREADS ?= 1
 export MODHUB_THREADS ?= 1
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test test-fast lint reference clean-venv
+.PHONY: demo test test-slow-ci test-fast lint reference clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,9 +22,17 @@ demo: $(STAMP)
 	$(VENV)/bin/modhub quickstart
 
 # The full suite: SQLite always; PostgreSQL too (installed from Debian's packages if missing,
-# started on loopback for the run and stopped afterwards).
+# started on loopback for the run and stopped afterwards). Then the slow tests CI must still run
+# (issue 16): the stage-1 critic's learning test and the shipped behaviour policies' D4RL scores
+# (about 80 s of one core together; the rest of the slow set takes hours).
+SLOW_CI := tests/test_algos_critics.py tests/test_collect.py -k "stage1_behaviour_critic or score_like_d4rl"
+
 test: $(STAMP)
 	bash .ci/with-postgres.sh $(PY) -m pytest -q
+	$(MAKE) test-slow-ci
+
+test-slow-ci: $(STAMP)
+	$(PY) -m pytest -q -m slow $(SLOW_CI)
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -x
