@@ -104,3 +104,55 @@ def test_cli_rejects_unknown_preset(_isolated_home: Path) -> None:
 
     res = CliRunner().invoke(app, ["bench", "paper", "--preset", "huge", "--home", str(_isolated_home)])
     assert res.exit_code != 0 and "huge" in res.output
+
+
+def test_mid_preset_plan() -> None:
+    """Issue 16 part 2: the cells, the datasets in their run order, the published batch, the curve settings."""
+    from modhub.bench.sweep import plan
+
+    preset = pp.get_preset("mid")
+    assert (preset.steps, preset.guidance_steps, preset.hidden) == (300_000, 300_000, 256)
+    assert (preset.eval_every, preset.curve_episodes, preset.final_episodes) == (10_000, 10, 20)
+    assert preset.dataset_size is None and preset.seeds == (0, 1, 2) and "provisional" in preset.budget_note
+    cfg = pp.sweep_config(preset)
+    assert cfg.train.batch_size is None  # each recipe's own: 256, IDQL 512
+    p = plan(cfg)
+    order = ["hopper-medium", "hopper-medium-replay", "walker2d-medium", "walker2d-medium-replay",
+             "hopper-medium-expert"]
+    names = [t.spec["name"] for t in p.tasks.values() if t.kind == "dataset"]
+    assert names == order  # no walker2d-medium-expert; hopper-medium first
+    grid = {(c.dataset, c.algo, c.mode) for c in p.cells if c.kind == "grid" and c.seed == 0}
+    per_dataset = {("dql", "joint"), ("dql", "gfdt"), ("dql", "gfdt-iql"), ("dql", "bc"), ("dql", "unfreeze"),
+                   ("edp", "joint"), ("edp", "gfdt")}
+    assert grid == {(d, *am) for d in order for am in per_dataset} | {("hopper-medium", "idql", "joint")}
+    swaps = {(c.dataset, c.swap) for c in p.cells if c.kind == "swap"}
+    assert swaps == {("hopper-medium", "dgid"), ("hopper-medium", "igdd")}
+    assert all(c.seed in (0, 1, 2) for c in p.cells)
+    # GFDT with IQL guidance depends on an IQL guidance task, the TD one on the stage-1 critic
+    gfdt = {c.mode: p.tasks[c.diffusion_key] for c in p.cells if c.kind == "grid" and c.seed == 0
+            and c.dataset == "hopper-medium" and c.algo == "dql" and c.mode.startswith("gfdt")}
+    assert {p.tasks[t.deps["guidance"]].spec["algo"] for t in gfdt.values()} == {"td", "iql"}
+    # every cell of hopper-medium (grid, swaps) is scheduled before any task of another dataset's cells
+    keys = list(p.tasks)
+    first_other = min(keys.index(c.eval_key) for c in p.cells if c.dataset != "hopper-medium")
+    assert all(keys.index(c.eval_key) < first_other for c in p.cells
+               if c.dataset == "hopper-medium" and c.kind != "cross")
+    assert all(all(keys.index(d) < keys.index(k) for d in t.deps.values()) for k, t in p.tasks.items())
+    assert p.cells[-1].kind == "cross"  # section 5's cells run last
+    spec = p.tasks[gfdt["gfdt"].key].spec
+    assert (spec["eval_every"], spec["eval_episodes"], spec["batch_size"], spec["hidden"]) == (10_000, 10, None, 256)
+
+
+def test_mid_preset_table_has_the_iql_guidance_column() -> None:
+    cells = [_cell("grid", "A", s, 50.0 + s, mode=m) for m in ("joint", "gfdt", "gfdt-iql") for s in (0, 1)]
+    res = pp.Results(cells=cells, planned={("dql", "joint"), ("dql", "gfdt"), ("dql", "gfdt-iql")})
+    md, _ = pp.table_modes(res, "dql")
+    assert "GFDT (IQL guidance)" in md.splitlines()[0]
+    assert "GFDT (IQL guidance)" not in pp.table_modes(pp.Results(cells=cells), "dql")[0].splitlines()[0]
+
+
+def test_cli_accepts_the_mid_preset_name() -> None:
+    from modhub.cli import app
+
+    res = CliRunner().invoke(app, ["bench", "paper", "--help"])
+    assert res.exit_code == 0 and "mid" in res.output

@@ -18,7 +18,15 @@ Reporting rules (what is "honest" here):
   environment during training, with other episode seeds (10000, ...) than the final scores; they
   are measurements, never used to choose anything, and are labelled as such.
 
-Presets: ``small`` (Hopper, medium and medium-replay, 50k transitions, width 128, 3000 steps,
+Presets: ``mid`` (issue 16 part 2: Hopper and Walker2d, medium and medium-replay, plus
+hopper-medium-expert, D4RL-size datasets, width 256, the published settings of issue 16 part 1
+(per-task clipping, constant lr, EDP raw rewards, IDQL batch 512 and return-range rewards, each
+recipe's own batch), 3 seeds; cells DQL joint / GFDT (stage-1 TD guidance and IQL guidance) / BC /
+Unfreeze, EDP joint / GFDT, and IDQL joint with the DGID/IGDD swaps on hopper-medium only; curves
+every 10k steps over 10 episodes, final score over 20; the sweep runs hopper-medium's cells first,
+then hopper-medium-replay, walker2d-medium, walker2d-medium-replay, hopper-medium-expert, and the
+cross-dataset cells last. Its ``steps`` = 300k is provisional until the budget probe measures where
+the curve flattens); ``small`` (Hopper, medium and medium-replay, 50k transitions, width 128, 3000 steps,
 3 seeds; expert and random data made only to pretrain cross-dataset guidance: 84 diffusion
 training runs. Sized from the first run's measured task times, about 1.3 s of one core per
 diffusion step summed over the grid, to about an hour with ``--workers 2``); ``full`` (three
@@ -56,6 +64,8 @@ from modhub.training.run import short_budget_ema
 
 MODE_COLUMNS: tuple[tuple[str, str], ...] = (("joint", "Baseline (joint)"), ("gfdt", "GFDT"), ("gai", "GAI"),
                                              ("bc", "BC"), ("unfreeze", "Unfreeze"))
+#: columns of guided cells trained with another guidance recipe (``SweepConfig.extra_guided``), shown when planned
+EXTRA_COLUMNS: tuple[tuple[str, str], ...] = (("gfdt-iql", "GFDT (IQL guidance)"), ("gfdt-td", "GFDT (TD guidance)"))
 DROP = 0.10  # section 5: "score dropped by more than 10 %"
 REACH = 0.95  # Table 5: steps to reach 95 % of the baseline's final score
 
@@ -81,6 +91,15 @@ class PaperPreset(FrozenConfig):
     cross: bool = True
     cross_guidance_datasets: tuple[str, ...] = ()  # levels made only to pretrain cross-dataset guidance
     train_overrides: dict[str, Any] = Field(default_factory=dict)  # recipe keys for every diffusion run
+    train_batch_size: int | None = Field(None, description="diffusion runs' batch; None: batch_size, or with "
+                                                           "published_batch each recipe's own (IDQL 512)")
+    published_batch: bool = False
+    modes: dict[str, tuple[str, ...]] | None = Field(None, description="algo -> modes (None: DQL/EDP every "
+                                                                       "mode, IDQL joint)")
+    extra_guided: tuple[dict[str, str], ...] = ()  # SweepConfig.extra_guided entries
+    dataset_order: tuple[str, ...] | None = None  # SweepConfig.dataset_order: which datasets, in run order
+    only_on: dict[str, tuple[str, ...]] = Field(default_factory=dict)  # SweepConfig.only_on
+    budget_note: str = ""  # how the budget was chosen (printed beside every table)
 
 
 #: a 100-step EMA window for budgets of a few thousand steps (see the module docstring)
@@ -95,6 +114,21 @@ PRESETS: dict[str, PaperPreset] = {
                         datasets=("medium", "medium-replay", "medium-expert", "expert"), dataset_size=None,
                         seeds=(0, 1, 2), guidance_steps=1_000_000, steps=1_000_000, hidden=None, eval_every=20_000,
                         curve_episodes=10, final_episodes=10),
+    # Issue 16 part 2: Hopper and Walker2d at D4RL size, published settings (issue 16 part 1), width 256.
+    # Budget: 300k steps is PROVISIONAL until the budget probe (one DQL joint and one DQL GFDT seed on
+    # hopper-medium to 300k, curve every 10k) measures where the curve flattens (< +3 points over its
+    # last third); then set `steps` there and write the curve beside the choice.
+    "mid": PaperPreset(name="mid", envs=("hopper", "walker2d"), datasets=("medium", "medium-replay", "medium-expert"),
+                       dataset_size=None, seeds=(0, 1, 2), guidance_steps=300_000, steps=300_000, hidden=256,
+                       eval_every=10_000, curve_episodes=10, final_episodes=20, published_batch=True,
+                       modes={"dql": ("joint", "gfdt", "bc", "unfreeze"), "edp": ("joint", "gfdt"),
+                              "idql": ("joint",)},
+                       extra_guided=({"algo": "dql", "mode": "gfdt", "guidance": "iql"},),
+                       dataset_order=("hopper-medium", "hopper-medium-replay", "walker2d-medium",
+                                      "walker2d-medium-replay", "hopper-medium-expert"),
+                       only_on={"idql": ("hopper-medium",), "dgid": ("hopper-medium",), "igdd": ("hopper-medium",)},
+                       budget_note="Budget 300k steps: provisional, until the budget probe (DQL joint and GFDT, "
+                                   "hopper-medium, one seed, curve every 10k) shows where the curve flattens."),
     "micro": PaperPreset(name="micro", envs=("hopper",), datasets=("medium", "medium-replay"), dataset_size=400,
                          seeds=(0, 1), guidance_steps=4, steps=4, hidden=8, batch_size=16, eval_every=2,
                          curve_episodes=1, final_episodes=1, widths=(8, 16), width_target_s=0.0, width_repeats=1),
@@ -105,18 +139,27 @@ def get_preset(name: str) -> PaperPreset:
     try:
         return PRESETS[name]
     except KeyError:
-        raise ConfigError(f"unknown preset {name!r}; choose small or full") from None
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(sorted(PRESETS))}") from None
 
 
 def sweep_config(preset: PaperPreset) -> SweepConfig:
     """The sweep behind the tables: DQL and EDP in every mode, IDQL joint, the two swaps, the cross matrix."""
     modes = [m for m, _ in MODE_COLUMNS]
+    algos = ({a: list(ms) for a, ms in preset.modes.items()} if preset.modes is not None
+             else {"dql": modes, "edp": modes, "idql": ["joint"]})
+    train_batch = preset.train_batch_size or (None if preset.published_batch else preset.batch_size)
+    extra: dict[str, Any] = {}
+    if preset.extra_guided:
+        extra["extra_guided"] = [dict(x) for x in preset.extra_guided]
+    if preset.dataset_order is not None:
+        extra["dataset_order"] = list(preset.dataset_order)
+    if preset.only_on:
+        extra["only_on"] = {k: list(v) for k, v in preset.only_on.items()}
     return parse_config({
         "name": f"paper-{preset.name}", "envs": list(preset.envs), "datasets": list(preset.datasets),
-        "dataset_size": preset.dataset_size, "seeds": list(preset.seeds),
-        "algos": {"dql": modes, "edp": modes, "idql": ["joint"]},
+        "dataset_size": preset.dataset_size, "seeds": list(preset.seeds), "algos": algos, **extra,
         "guidance": {"steps": preset.guidance_steps, "hidden": preset.hidden, "batch_size": preset.batch_size},
-        "train": {"steps": preset.steps, "hidden": preset.hidden, "batch_size": preset.batch_size,
+        "train": {"steps": preset.steps, "hidden": preset.hidden, "batch_size": train_batch,
                   "eval_every": preset.eval_every, "eval_episodes": preset.curve_episodes,
                   "eval_envs": min(preset.curve_episodes, 5), "overrides": dict(preset.train_overrides)},
         "eval": {"episodes": preset.final_episodes, "num_envs": min(preset.final_episodes, 5)},
@@ -209,6 +252,11 @@ class Results:
 
     cells: list[tuple[Cell, dict[str, Any], dict[str, Any]]]
     missing: list[str] = field(default_factory=list)
+    planned: set[tuple[str, str]] = field(default_factory=set)  # (algo, mode) of every planned grid cell
+
+    def columns(self, algo: str) -> tuple[tuple[str, str], ...]:
+        """The mode columns of ``algo``'s table: every standard mode, plus planned extra-guidance cells."""
+        return MODE_COLUMNS + tuple(c for c in EXTRA_COLUMNS if (algo, c[0]) in self.planned)
 
     def grid(self, dataset: str, algo: str, mode: str) -> list[tuple[Cell, dict[str, Any], dict[str, Any]]]:
         return [c for c in self.cells if c[0].kind == "grid" and (c[0].dataset, c[0].algo, c[0].mode)
@@ -228,7 +276,7 @@ class Results:
 
 
 def collect(p: Plan, home: str | os.PathLike[str]) -> Results:
-    out = Results(cells=[])
+    out = Results(cells=[], planned={(c.algo, c.mode) for c in p.cells if c.kind == "grid"})
     for cell, ev, diff in cell_results(p, home):
         if ev is None or diff is None:
             out.missing.append(f"{cell.kind} {cell.dataset} {cell.algo} {cell.mode} s{cell.seed}")
@@ -278,12 +326,13 @@ def cells_table(p: Plan, home: str | os.PathLike[str]) -> str:
 
 def table_modes(res: Results, algo: str) -> tuple[str, list[str]]:
     """Tables 3/4: one row per dataset, a column per mode, the average row, and GFDT − baseline (paired)."""
-    header = ["dataset", *(label for _, label in MODE_COLUMNS), "GFDT − baseline (paired)"]
+    columns = res.columns(algo)
+    header = ["dataset", *(label for _, label in columns), "GFDT − baseline (paired)"]
     rows: list[list[str]] = []
-    per_mode: dict[str, list[dict[int, float]]] = {m: [] for m, _ in MODE_COLUMNS}
+    per_mode: dict[str, list[dict[int, float]]] = {m: [] for m, _ in columns}
     wins = comparable = 0
     for ds in res.datasets():
-        s = {m: res.scores(res.grid(ds, algo, m)) for m, _ in MODE_COLUMNS}
+        s = {m: res.scores(res.grid(ds, algo, m)) for m, _ in columns}
         for m in per_mode:
             if s[m]:
                 per_mode[m].append(s[m])
@@ -292,9 +341,9 @@ def table_modes(res: Results, algo: str) -> tuple[str, list[str]]:
         if diff is not None:
             comparable += 1
             wins += int(diff.mean > 1e-9)  # a tie (identical scores) is not a win
-        rows.append([ds, *(_fmt(SeedStat.of(s[m].values())) for m, _ in MODE_COLUMNS), _fmt(diff)])
+        rows.append([ds, *(_fmt(SeedStat.of(s[m].values())) for m, _ in columns), _fmt(diff)])
     avg = {m: _avg_over_datasets(v) for m, v in per_mode.items()}
-    rows.append(["**average**", *(_fmt(avg[m]) for m, _ in MODE_COLUMNS), ""])
+    rows.append(["**average**", *(_fmt(avg[m]) for m, _ in columns), ""])
     findings = [f"GFDT's mean is above the joint baseline's on {wins} of {comparable} datasets "
                 f"(paper, {algo.upper()}: GFDT above baseline on {'11/12' if algo == 'dql' else '8/12'} MuJoCo "
                 "datasets)."]
@@ -499,7 +548,7 @@ def figure2(res: Results, out: Path, command: str) -> list[Path]:
                                                           for c, _, _ in res.cells)]
         fig, axes = plt.subplots(1, len(algos), figsize=(5 * len(algos), 4), squeeze=False)
         for ax, algo in zip(axes[0], algos, strict=True):
-            for mode, label in MODE_COLUMNS:
+            for mode, label in res.columns(algo):
                 cells = res.grid(ds, algo, mode)
                 curves = [[(p["step"], p.get("eval/score")) for p in d["evals"]] for _, _, d in cells if d["evals"]]
                 if not curves:
@@ -570,6 +619,7 @@ def run_paper(preset: PaperPreset | str, *, out: str | os.PathLike[str] = "bench
             f"of {p_.final_episodes} evaluation episodes. Budget: {p_.steps} diffusion steps, {p_.guidance_steps} "
             f"guidance steps, width {p_.hidden or 'published'}, datasets of "
             f"{p_.dataset_size or 'D4RL-size'} transitions made by `Hub.make_dataset`."
+            + (f" {p_.budget_note}" if p_.budget_note else "")
             + (f" Recipe overrides for every diffusion run: {json.dumps(p_.train_overrides)} (the policy EMA "
                "window scaled to the budget; see `modhub/bench/paper.py`)." if p_.train_overrides else "")
             + "\n\n")

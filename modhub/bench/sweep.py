@@ -94,7 +94,7 @@ class TrainSpec(FrozenConfig):
     """How every diffusion model of the sweep is trained (``Hub.train_diffusion``)."""
 
     steps: int = Field(ge=1)
-    batch_size: int = Field(256, ge=1)
+    batch_size: int | None = Field(256, ge=1, description="None: each recipe's published batch (IDQL 512)")
     hidden: int | None = Field(None, ge=1)
     diffusion_steps: int | None = Field(None, ge=1)
     conventions: Literal["original", "cleandiffuser"] = "original"
@@ -168,6 +168,22 @@ class CrossSpec(FrozenConfig):
     guidance_datasets: list[Level] = Field(default_factory=list)
 
 
+class ExtraGuided(FrozenConfig):
+    """A guided cell trained with another guidance recipe than ``guidance.algo``'s (e.g. DQL GFDT with IQL guidance).
+
+    Its cell's mode reads ``<mode>-<guidance>`` (``gfdt-iql``) in tables; the diffusion task is the
+    ordinary ``mode`` run with that guidance.
+    """
+
+    algo: DiffAlgo
+    mode: Literal["gfdt", "unfreeze", "gai"] = "gfdt"
+    guidance: Literal["td", "iql"]
+
+    @property
+    def label(self) -> str:
+        return f"{self.mode}-{self.guidance}"
+
+
 class SweepConfig(FrozenConfig):
     """A sweep: envs × datasets × algos × modes × seeds, plus swaps and cross-dataset cells."""
 
@@ -184,6 +200,23 @@ class SweepConfig(FrozenConfig):
     eval: EvalSpec = Field(default_factory=EvalSpec)
     swaps: list[SwapSpec] = Field(default_factory=list)
     cross: CrossSpec | None = None
+    extra_guided: list[ExtraGuided] = Field(default_factory=list,
+                                            description="guided cells with another guidance recipe")
+    dataset_order: list[str] | None = Field(
+        None, description="dataset names (env-level) kept from envs × datasets, in the order their cells run: "
+                          "each dataset's cells (and what they need) are scheduled before the next one's; "
+                          "None keeps every pair, tasks grouped by kind")
+    only_on: dict[str, list[str]] = Field(
+        default_factory=dict, description="cells trained only on these datasets, keyed by algo (idql), "
+                                          "algo/mode (dql/unfreeze), algo/<mode>-<guidance> or a swap's name")
+
+    def kept(self, env: str, level: str) -> bool:
+        """Whether the dataset ``env-level`` is in the sweep (``dataset_order`` restricts the product)."""
+        return self.dataset_order is None or _dataset_name(env, level) in self.dataset_order
+
+    def on(self, dataset: str, *keys: str) -> bool:
+        """Whether a cell named by any of ``keys`` (algo, algo/mode, swap) is trained on ``dataset``."""
+        return all(dataset in self.only_on[k] for k in keys if k in self.only_on)
 
     @model_validator(mode="before")
     @classmethod
@@ -225,6 +258,23 @@ class SweepConfig(FrozenConfig):
             if s.guidance.mode is not None and s.guidance.mode not in ("joint", "unfreeze"):
                 raise ValueError(f"swap {s.name}: cell {s.guidance.algo}/{s.guidance.mode} trains no critic of its "
                                  "own (joint and unfreeze do); name a pretrained guidance with {algo = \"td\"}")
+        names = [_dataset_name(e, lv) for e in self.envs for lv in self.datasets]
+        if self.dataset_order is not None:
+            unknown = [d for d in self.dataset_order if d not in names]
+            if unknown or len(set(self.dataset_order)) != len(self.dataset_order) or not self.dataset_order:
+                raise ValueError(f"dataset_order {self.dataset_order} must list distinct datasets of envs × datasets "
+                                 f"({names}); unknown: {unknown}")
+        keys = {*self.algos, *(f"{a}/{m}" for a, ms in self.algos.items() for m in ms), *names,
+                *(s.name for s in self.swaps), *(f"{x.algo}/{x.label}" for x in self.extra_guided),
+                *(x.algo for x in self.extra_guided)}
+        for key, where in self.only_on.items():
+            if key not in keys:
+                raise ValueError(f"only_on names {key!r}, which is no algo, algo/mode or swap of this sweep")
+            if not set(where) <= set(names):
+                raise ValueError(f"only_on.{key} names datasets {sorted(set(where) - set(names))} the sweep lacks")
+        for x in self.extra_guided:
+            if x.guidance == self.guidance.algo.get(x.algo) and x.mode in self.algos.get(x.algo, []):
+                raise ValueError(f"extra_guided {x.algo}/{x.mode} with {x.guidance} is the grid's own cell")
         if self.cross is not None:
             if len(self.datasets) < 2 and not self.cross.pairs and not self.cross.guidance_datasets:
                 raise ValueError("cross-dataset cells need at least two datasets (or cross.guidance_datasets)")
@@ -330,9 +380,10 @@ def plan(config: SweepConfig) -> Plan:
     g_spec, t_spec, e_spec = config.guidance, config.train, config.eval
     cells: list[Cell] = []
     for env in config.envs:
+        levels = [lv for lv in config.datasets if config.kept(env, lv)]
         ds_keys = {lvl: add(Task.make("dataset", {"name": _dataset_name(env, lvl), "size": config.dataset_size,
                                                   "seed": config.dataset_seed}, {}, _dataset_name(env, lvl)))
-                   for lvl in [*config.datasets, *(config.cross.guidance_datasets if config.cross else [])]}
+                   for lvl in [*levels, *(config.cross.guidance_datasets if config.cross else [])]}
 
         def guidance_key(level: str, recipe: str, seed: int, _env: str = env,
                          _ds: Mapping[str, str] = ds_keys) -> str:
@@ -342,7 +393,7 @@ def plan(config: SweepConfig) -> Plan:
                                  f"{_dataset_name(_env, level)} {recipe} s{seed}"))
 
         def diffusion_key(level: str, algo: str, mode: str, seed: int, guidance_level: str | None = None,
-                          _env: str = env, _ds: Mapping[str, str] = ds_keys) -> str:
+                          recipe: str | None = None, _env: str = env, _ds: Mapping[str, str] = ds_keys) -> str:
             spec = {"algo": algo, "mode": mode, "seed": seed, **t_spec.model_dump(mode="json"),
                     "force": guidance_level is not None and guidance_level != level}
             for later, default in (("overrides", {}), ("precision", "fp32")):  # fields added after release:
@@ -350,8 +401,8 @@ def plan(config: SweepConfig) -> Plan:
                     del spec[later]
             deps = {"dataset": _ds[level]}
             if mode in _NEEDS_GUIDANCE:
-                deps["guidance"] = guidance_key(guidance_level or level, config.guidance.algo[algo], seed)
-            label = f"{_dataset_name(_env, level)} {algo} {mode} s{seed}"
+                deps["guidance"] = guidance_key(guidance_level or level, recipe or config.guidance.algo[algo], seed)
+            label = f"{_dataset_name(_env, level)} {algo} {mode}{f' ({recipe} guidance)' if recipe else ''} s{seed}"
             if guidance_level is not None and guidance_level != level:
                 label += f" (guidance from {guidance_level})"
             return add(Task.make("diffusion", spec, deps, label))
@@ -365,14 +416,25 @@ def plan(config: SweepConfig) -> Plan:
                 spec["guidance_output"] = guidance[1]
             return add(Task.make("eval", spec, deps, label))
 
-        for level in config.datasets:
+        for level in levels:
+            name = _dataset_name(env, level)
             for seed in config.seeds:
                 for algo, modes in config.algos.items():
                     for mode in modes:
+                        if not config.on(name, algo, f"{algo}/{mode}"):
+                            continue
                         d = diffusion_key(level, algo, mode, seed)
-                        e = eval_key(d, f"{_dataset_name(env, level)} {algo} {mode} s{seed}")
-                        cells.append(Cell("grid", env, _dataset_name(env, level), seed, algo, mode, e, d))
+                        e = eval_key(d, f"{name} {algo} {mode} s{seed}")
+                        cells.append(Cell("grid", env, name, seed, algo, mode, e, d))
+                for x in config.extra_guided:
+                    if not config.on(name, x.algo, f"{x.algo}/{x.label}"):
+                        continue
+                    d = diffusion_key(level, x.algo, x.mode, seed, recipe=x.guidance)
+                    e = eval_key(d, f"{name} {x.algo} {x.label} s{seed}")
+                    cells.append(Cell("grid", env, name, seed, x.algo, x.label, e, d))
                 for s in config.swaps:
+                    if not config.on(name, s.name):
+                        continue
                     assert s.diffusion.mode is not None
                     d = diffusion_key(level, s.diffusion.algo, s.diffusion.mode, seed)
                     if s.guidance.mode is None:
@@ -384,8 +446,7 @@ def plan(config: SweepConfig) -> Plan:
                                       s.diffusion.mode, e, d, swap=s.name))
         if config.cross is not None:
             c = config.cross
-            pairs = c.pairs or [(g, d) for g in [*config.datasets, *c.guidance_datasets] for d in config.datasets
-                                if g != d]
+            pairs = c.pairs or [(g, d) for g in [*levels, *c.guidance_datasets] for d in levels if g != d]
             for g_level, d_level in pairs:
                 for seed in config.seeds:
                     d = diffusion_key(d_level, c.algo, c.mode, seed, guidance_level=g_level)
@@ -393,9 +454,27 @@ def plan(config: SweepConfig) -> Plan:
                                     f"(guidance from {g_level})")
                     cells.append(Cell("cross", env, _dataset_name(env, d_level), seed, c.algo, c.mode, e, d,
                                       guidance_dataset=_dataset_name(env, g_level)))
-    order = {k: i for i, k in enumerate(TASK_KINDS)}
-    ordered = dict(sorted(tasks.items(), key=lambda kv: order[kv[1].kind]))  # stable: dependencies first
-    return Plan(config=config, tasks=ordered, cells=cells)
+    if config.dataset_order is None:
+        order = {k: i for i, k in enumerate(TASK_KINDS)}
+        ordered = dict(sorted(tasks.items(), key=lambda kv: order[kv[1].kind]))  # stable: dependencies first
+        return Plan(config=config, tasks=ordered, cells=cells)
+    # by dataset: every cell of the first dataset (grid, extra, swaps), then the next; cross cells last
+    rank = {d: i for i, d in enumerate(config.dataset_order)}
+    cells.sort(key=lambda c: (c.kind == "cross", rank[c.dataset]))
+    seq: dict[str, Task] = {}
+
+    def visit(key: str) -> None:  # dependencies first, each task once
+        if key in seq:
+            return
+        for dep in tasks[key].deps.values():
+            visit(dep)
+        seq[key] = tasks[key]
+
+    for cell in cells:
+        visit(cell.eval_key)
+    for key in tasks:  # tasks no cell reaches (none in a valid plan), kept so nothing is dropped
+        visit(key)
+    return Plan(config=config, tasks=seq, cells=cells)
 
 
 # ---------------------------------------------------------------------------------------------- records
