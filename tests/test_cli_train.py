@@ -157,3 +157,20 @@ def test_hub_api_links_a_stored_normstats_and_keeps_runs_on_request(tmp_path: Pa
         assert edges == {("trained_on", dv.ref), ("normalized_with", nv.ref)}
         (run_dir,) = (tmp_path / "runs").iterdir()
         assert (run_dir / "guidance.safetensors").exists() and (run_dir / "checkpoints").is_dir()
+
+
+def test_td_backup_preset_and_idql_batch_through_the_cli(hub_home: Path) -> None:
+    """``train-guidance --algo td --backup max-q`` records the max-Q target; IDQL's default batch is its 512."""
+    code, _, err = _run(hub_home, "train-guidance", "--dataset", "toy", "--algo", "td", "--backup", "max-q",
+                        "--name", "toy-td-maxq", *TINY)
+    assert code == 0, err
+    with Hub(home=hub_home) as h:
+        rec = h.load("guidance/toy-td-maxq:v1").manifest.training["recipe"]["training"]
+    assert rec["max_q_backup"] is True
+    code, _, err = _run(hub_home, "train-guidance", "--dataset", "toy", "--algo", "iql", "--backup", "max-q", *TINY)
+    assert code != 0 and "--backup max-q is a TD target" in err
+    code, _, err = _run(hub_home, "train", "--algo", "idql", "--dataset", "toy", "--name", "toy-idql-b",
+                        "--hidden", "8", "--steps", "2", "--diffusion-steps", "2")
+    assert code == 0, err
+    with Hub(home=hub_home) as h:
+        assert h.load("diffusion/toy-idql-b:v1").manifest.training["loop"]["batch_size"] == 512

@@ -76,6 +76,10 @@ PrecisionArg = Annotated[PrecisionOpt, typer.Option("--precision", help="bf16: C
                                                     "weights (faster matmuls on CPUs with AMX/AVX512-BF16).")]
 Alias = Annotated[str | None, typer.Option("--alias", help="Point this alias at the stored version.")]
 KeepRun = Annotated[bool, typer.Option("--keep-run", help="Keep the run folder (checkpoints) after pushing.")]
+EvalEvery = Annotated[int | None, typer.Option("--eval-every", min=1, help="Learning curve: roll the policy out "
+                                              "in the dataset's environment every N steps (and at the end); the "
+                                              "points go to the artifact's details.evals.", show_default=False)]
+EvalEpisodes = Annotated[int, typer.Option("--eval-episodes", min=1, help="Episodes per learning-curve point.")]
 Progress = Annotated[bool | None, typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr "
                                                "is a terminal).", show_default=False)]
 
@@ -108,6 +112,13 @@ def _render(versions: list[Any], as_json: bool) -> None:
         console.print(f"{state} {v.ref}  sha256 {v.sha256[:12]}  {human_size(v.size)}"
                       + (f"  {speed:.1f} steps/s" if speed else "") + (f"  {losses}" if losses else ""))
     print(" ".join(v.ref for v in versions))
+
+
+def _evals(eval_every: int | None, eval_episodes: int) -> dict[str, Any]:
+    """Curve options, passed only when asked for (so a run without a curve keeps its run folder)."""
+    if eval_every is None:
+        return {}
+    return {"eval_every": eval_every, "eval_episodes": eval_episodes, "eval_envs": min(eval_episodes, 5)}
 
 
 def _common(batch_size: int | None, hidden: int | None, conventions: ConventionsOpt, sets: list[str] | None,
@@ -171,6 +182,8 @@ def train_diffusion(
     conventions: Conventions = ConventionsOpt.original,
     sets: Sets = None,
     precision: PrecisionArg = PrecisionOpt.fp32,
+    eval_every: EvalEvery = None,
+    eval_episodes: EvalEpisodes = 5,
     alias: Alias = None,
     keep_run: KeepRun = False,
     progress: Progress = None,
@@ -182,6 +195,7 @@ def train_diffusion(
         versions = h.train_diffusion(dataset, algo=algo.value, mode=mode.value, steps=steps, seed=seed,
                                      guidance_ref=guidance, name=name, force=force, alias=alias, keep_run=keep_run,
                                      diffusion_steps=diffusion_steps, warmup_steps=warmup,
+                                     **_evals(eval_every, eval_episodes),
                                      **_common(batch_size, hidden, conventions, sets, progress, precision))
     _render(versions, as_json)
 
@@ -200,6 +214,8 @@ def train_joint(
     conventions: Conventions = ConventionsOpt.original,
     sets: Sets = None,
     precision: PrecisionArg = PrecisionOpt.fp32,
+    eval_every: EvalEvery = None,
+    eval_episodes: EvalEpisodes = 5,
     alias: Alias = None,
     keep_run: KeepRun = False,
     progress: Progress = None,
@@ -210,5 +226,6 @@ def train_joint(
     with hub(home) as h:
         versions = h.train(dataset, algo=algo.value, steps=steps, seed=seed, name=name, alias=alias,
                            keep_run=keep_run, diffusion_steps=diffusion_steps, warmup_steps=warmup,
+                           **_evals(eval_every, eval_episodes),
                            **_common(batch_size, hidden, conventions, sets, progress, precision))
     _render(versions, as_json)
