@@ -16,7 +16,8 @@ into registry edges.
 Decisions (recorded in every manifest's ``training``/``details``):
 
 - **Frame.** Batches are normalised by a :class:`NormStats` computed on the training data under
-  the recipe's data conventions (``raw`` for the original algorithms, ``zscore`` +
+  the recipe's data conventions (raw for DQL, EDP on locomotion, IQL and TD; rewards ×
+  1000/(max − min episode return) for IDQL; EDP min-max on Kitchen/Adroit; ``zscore`` +
   ``return_range`` for ``conventions="cleandiffuser"``). Modes that start from a given guidance
   (``gfdt``, ``unfreeze``, ``gai``) train in the *guidance's own* normalisation instead (its
   stored numbers, and the recipe's ``data`` is set to its conventions), because the frozen
@@ -40,6 +41,11 @@ Decisions (recorded in every manifest's ``training``/``details``):
   so not importable here); the caller runs it and passes the report as ``alignment=``. A FAIL
   verdict raises :class:`IncompatibleComposition` unless ``force=True``; a missing report is
   refused too unless forced. Either way the verdict and ``forced`` are recorded.
+- **Published settings per task.** The dataset's D4RL task name (``metadata["name"]`` or the
+  imported file's name, :func:`modhub.algos.tasks.task_name`) picks DQL ``main.py``'s row for DQL
+  and EDP (gradient clipping on actor and critic, recorded in ``training.loop.grad_clip`` and the
+  recipe) and EDP's reward transform; the batch is the recipe's (``batch_size``: IDQL 512) unless
+  the caller gives one.
 - **Resume.** ``out_dir/checkpoints`` holds the loop's checkpoints; calling again with the same
   ``out_dir`` and the same arguments resumes exactly (``out_dir/run.json`` pins the run's full
   configuration, so a different run never continues another's checkpoints).
@@ -613,7 +619,8 @@ def train_diffusion(
     swapped or reused; ``gfdt``/``unfreeze``/``gai`` need ``guidance`` (a verified guidance
     artifact) and an ``alignment`` report of it against this dataset (see the module docstring).
     ``diffusion_steps`` is T (each recipe's reference T when None); ``warmup_steps`` ramps η
-    linearly from 0 (DQL and EDP in the guided modes; off by default). ``eval_every`` rolls the recipe's
+    linearly from 0 (DQL and EDP in the guided modes; off by default). ``batch_size=None`` takes the
+    recipe's published batch (256; IDQL 512). ``eval_every`` rolls the recipe's
     policy out periodically (:class:`EvalOptions`); the points go to ``details.evals`` of the diffusion artifact.
     """
     if algo not in DIFFUSION_ALGOS:
