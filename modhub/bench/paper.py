@@ -129,7 +129,9 @@ PRESETS: dict[str, PaperPreset] = {
                        only_on={"idql": ("hopper-medium",), "dgid": ("hopper-medium",), "igdd": ("hopper-medium",)},
                        budget_note="Budget 300k steps: provisional, until the budget probe (DQL joint and GFDT, "
                                    "hopper-medium, one seed, curve every 10k) shows where the curve flattens."),
-    "micro": PaperPreset(name="micro", envs=("hopper",), datasets=("medium", "medium-replay"), dataset_size=400,
+    # micro's medium-replay needs several complete episodes with different returns: IDQL scales its rewards by
+    # 1000 / (max − min episode return), and 400 transitions of the replay buffer held one episode
+    "micro": PaperPreset(name="micro", envs=("hopper",), datasets=("medium", "medium-replay"), dataset_size=1000,
                          seeds=(0, 1), guidance_steps=4, steps=4, hidden=8, batch_size=16, eval_every=2,
                          curve_episodes=1, final_episodes=1, widths=(8, 16), width_target_s=0.0, width_repeats=1),
 }
