@@ -20,7 +20,7 @@ import torch
 from modhub.algos.dql import DQL, DQLConfig
 from modhub.algos.edp import EDP, EDPConfig
 from modhub.algos.idql import IDQL, IDQLConfig
-from modhub.algos.tasks import DQL_TASKS, domain_of, edp_reward, task_name
+from modhub.algos.tasks import DQL_TASKS, edp_reward, reward_domain, task_name
 from modhub.algos.td import TDConfig
 from modhub.artifacts import read_artifact
 from modhub.artifacts.codecs import decode_modules
@@ -59,9 +59,10 @@ def test_task_name_and_domain() -> None:
     assert task_name({"source": {"file": "walker2d-medium-v2.hdf5"}}) == "walker2d-medium"
     assert task_name({"source": {"file": "Hopper_Medium_Expert-v2.hdf5"}}) == "hopper-medium-expert"
     assert task_name({}) is None
-    assert domain_of("hopper-medium") == "locomotion" and domain_of(None, "Walker2d-v5") == "locomotion"
-    assert domain_of("kitchen-mixed") == "kitchen" and domain_of("pen-human") == "adroit"
-    assert domain_of("antmaze-umaze") == "antmaze" and domain_of(None, "Toy-v0") == "other"
+    assert reward_domain("hopper-medium") == "locomotion" and reward_domain(None, "Walker2d-v5") == "locomotion"
+    assert reward_domain("kitchen-mixed") == "kitchen" and reward_domain("pen-human") == "adroit"
+    assert reward_domain("antmaze-umaze") == "antmaze" and reward_domain(None, "AdroitHandDoor-v1") == "adroit"
+    assert reward_domain(None, "Toy-v0") == "locomotion" and edp_reward("antmaze-large-play") == "raw"
     assert edp_reward("hopper-medium") == "raw" and edp_reward(None, "Hopper-v5") == "raw"
     assert edp_reward("kitchen-partial") == "minmax" and edp_reward("door-cloned") == "minmax"
 

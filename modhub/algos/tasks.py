@@ -8,7 +8,9 @@ backup; EDP's ``trainer.py`` picks the reward transform by the task's *domain* (
 these trains differently from the published runs, so the recipes (:mod:`modhub.algos.dql`,
 :mod:`modhub.algos.edp`) read them from here by the dataset's task name, and record what they
 applied in their config (``task``, ``actor.optim.grad_clip``, ``critic_training.optim.grad_clip``,
-``eta``, ``data.reward``); every value can still be overridden (``--set``).
+``eta``, ``data.reward``); every value can still be overridden (``--set``). What is per *domain*
+rather than per task (AntMaze's reward shifts, IQL's expectile there) is
+:mod:`modhub.algos.domains`' table, and the domain itself :func:`modhub.data.domains.domain_of`.
 
 The task name is the D4RL name without its version suffix (``hopper-medium``,
 ``walker2d-medium-replay``, ``kitchen-mixed``): :func:`task_name` reads it from a made dataset's
@@ -45,11 +47,10 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
+from modhub.data.domains import domain_of
 from modhub.data.normstats import RewardConvention
-
-Domain = Literal["locomotion", "antmaze", "kitchen", "adroit", "other"]
 
 
 @dataclass(frozen=True)
@@ -86,8 +87,6 @@ DQL_TASKS: Mapping[str, TaskSettings] = {
     "kitchen-mixed": TaskSettings(10.0, eta=0.005),
 }
 
-_LOCOMOTION = ("hopper", "walker2d", "halfcheetah", "ant")
-_ADROIT = ("pen", "door", "hammer", "relocate")
 _VERSION = re.compile(r"-v\d+$")
 
 
@@ -105,19 +104,15 @@ def task_name(metadata: Mapping[str, Any]) -> str | None:
     return name or None
 
 
-def domain_of(task: str | None, env_id: str = "") -> Domain:
-    """The reference code's task domain, by task name, else by the environment id (``Hopper-v5``)."""
-    for key in (task or "", env_id.lower()):
-        head = key.split("-", 1)[0]
-        if head.startswith("antmaze"):
-            return "antmaze"
-        if head.startswith("kitchen") or "kitchen" in key:
-            return "kitchen"
-        if head in _ADROIT or any(key.startswith(f"adroithand{a}") for a in _ADROIT):
-            return "adroit"
-        if head in _LOCOMOTION:
-            return "locomotion"
-    return "other"
+def reward_domain(task: str | None, env_id: str = "") -> str:
+    """The domain EDP's reward rule reads: :func:`modhub.data.domains.domain_of` of the environment or the
+    task name (locomotion, antmaze, adroit), plus ``kitchen``, which EDP and DQL know and modhub does not make."""
+    if "kitchen" in (task or "") or "kitchen" in env_id.lower():
+        return "kitchen"
+    for key in (env_id, task or ""):
+        if key and domain_of(key) != "locomotion":
+            return domain_of(key)
+    return "locomotion"
 
 
 def dql_task(task: str | None) -> TaskSettings | None:
@@ -130,4 +125,4 @@ def edp_reward(task: str | None, env_id: str = "") -> RewardConvention:
 
     (AntMaze's ``(r − 0.5)·4`` is not a modhub convention; AntMaze gets raw rewards here.)
     """
-    return "minmax" if domain_of(task, env_id) in ("kitchen", "adroit") else "raw"
+    return "minmax" if reward_domain(task, env_id) in ("kitchen", "adroit") else "raw"
