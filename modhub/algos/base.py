@@ -182,8 +182,18 @@ class DiffusionRecipe(Parts):
                                critic if critic is not None else self.inference_critic(), act_dim=self.config.act_dim)
 
     def act(self, state_batch: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """``(B, obs_dim)`` normalised states → ``(B, act_dim)`` actions by the recipe's inference rule."""
-        return self.policy().act(state_batch, generator)
+        """``(B, obs_dim)`` normalised states → ``(B, act_dim)`` actions by the recipe's inference rule.
+
+        The policy object is built on the first call and reused while the rule and the networks it
+        runs stay the same objects (their weights may change: the prepared policy follows them).
+        """
+        inf = self.config.inference
+        model = self.actor.ema.module if inf.actor_network == "ema" else self.actor.model
+        key = (inf, id(model), id(self.inference_critic()))
+        cached: tuple[Any, DiffusionPolicy] | None = getattr(self, "_act_policy", None)
+        if cached is None or cached[0] != key:
+            cached = self._act_policy = (key, self.policy())
+        return cached[1].act(state_batch, generator)
 
 
 class GuidedDiffusion(DiffusionRecipe):

@@ -35,8 +35,9 @@ from torch import Tensor, nn
 from modhub.config import FrozenConfig
 from modhub.diffusion.samplers import SamplerConfig
 from modhub.diffusion.schedules import NoiseSchedule
-from modhub.errors import ConfigError, ShapeMismatch
+from modhub.errors import ConfigError
 from modhub.guidance.critic import CriticLike, as_critic
+from modhub.guidance.fast import Backend, PreparedPolicy
 from modhub.guidance.inference import (
     AnyInferenceConfig,
     GradientShiftConfig,
@@ -79,10 +80,15 @@ class InferenceConfig(FrozenConfig):
 
 
 class DiffusionPolicy:
-    """``act(states, generator)``: the recipe's denoiser, schedule and sampler driven by one guidance strategy."""
+    """``act(states, generator)``: the recipe's denoiser, schedule and sampler driven by one guidance strategy.
+
+    Built once and called many times: the strategy is bound to its networks by a
+    :class:`~modhub.guidance.fast.PreparedPolicy` (``backend``; actions identical to the generic
+    path for a fixed generator), so a call does no set-up of its own.
+    """
 
     def __init__(self, model: nn.Module, schedule: NoiseSchedule, sampler: SamplerChoice, inference: InferenceConfig,
-                 critic: nn.Module | CriticLike | None, *, act_dim: int) -> None:
+                 critic: nn.Module | CriticLike | None, *, act_dim: int, backend: Backend = "auto") -> None:
         if inference.needs_critic and critic is None:
             raise ConfigError("this inference rule selects or shifts by Q but no critic is attached; "
                               "give a guidance critic or use InferenceConfig.without_critic()")
@@ -94,12 +100,11 @@ class DiffusionPolicy:
         if self.strategy.requires:
             assert critic is not None  # needs_critic above
             self.critics = (as_critic(critic),)
+        self.prepared = PreparedPolicy(self.strategy, model, schedule, self.critics, sampler=self.sampler,
+                                       act_dim=act_dim, backend=backend)
 
     def act(self, state_batch: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """``(B, obs_dim)`` → ``(B, act_dim)``; the same generator state gives the same actions."""
-        if state_batch.dim() != 2:
-            raise ShapeMismatch(f"act: states must be (batch, obs_dim); got {tuple(state_batch.shape)}")
-        return self.strategy.act(self.model, state_batch, self.schedule, self.critics, generator=generator,
-                                 sampler=self.sampler, act_dim=self.act_dim)
+        return self.prepared.act(state_batch, generator)
 
     __call__ = act

@@ -45,6 +45,7 @@ from modhub.diffusion.samplers import DDPMConfig, parse_sampler_config
 from modhub.diffusion.schedules import NoiseSchedule, make_schedule
 from modhub.errors import ConfigError, ManifestError, ShapeMismatch
 from modhub.guidance.critic import Critic, CriticLike, q_on_sketch
+from modhub.guidance.fast import Backend, PreparedPolicy
 from modhub.guidance.inference import (
     AnyInferenceConfig,
     DoubleGuidanceConfig,
@@ -188,35 +189,41 @@ class ComposedPolicy:
     """
 
     def __init__(self, diffusion: DiffusionParts, strategy: InferenceStrategy, critics: Sequence[CriticLike], *,
-                 seed: int = 0, sampler: Any = None) -> None:
+                 seed: int = 0, sampler: Any = None, backend: Backend = "auto",
+                 device: torch.device | str | None = None) -> None:
         self.diffusion = diffusion
         self.strategy = strategy
         self.critics = list(critics)
         self.sampler = parse_sampler_config(sampler) if sampler is not None else diffusion.sampler
         self.generator = torch.Generator().manual_seed(seed)
-        strategy._check(self.critics)
+        if device is not None:  # the networks move; the generator stays on the CPU (same draws on any device)
+            diffusion.denoiser.to(device)
+            for c in self.critics:
+                if isinstance(c, torch.nn.Module):
+                    c.to(device)
+        # Bound once: every call reuses the prepared strategy (issue 12), actions as the generic path's.
+        self.prepared = PreparedPolicy(strategy, diffusion.denoiser, diffusion.schedule, self.critics,
+                                       sampler=self.sampler, act_dim=diffusion.act_dim, backend=backend)
 
     def reset(self, seed: int) -> None:
         self.generator.manual_seed(seed)
 
     def act_tensor(self, obs: Tensor) -> Tensor:
-        """Raw observations ``(B, obs_dim)`` -> actions ``(B, act_dim)``."""
+        """Raw observations ``(B, obs_dim)`` -> actions ``(B, act_dim)`` (on the networks' device)."""
         state = self.diffusion.normstats.normalize_obs(obs.to(torch.float32))
-        with torch.no_grad():
-            return self.strategy.act(self.diffusion.denoiser, state, self.diffusion.schedule, self.critics,
-                                     generator=self.generator, sampler=self.sampler, act_dim=self.diffusion.act_dim)
+        return self.prepared.act(state, self.generator)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
         if x.dim() != 2 or x.shape[1] != self.diffusion.normstats.obs_dim:
             raise ShapeMismatch(f"composed policy: observations must be (B, {self.diffusion.normstats.obs_dim}); "
                                 f"got {tuple(x.shape)}")
-        return self.act_tensor(x).numpy()
+        return self.act_tensor(x).cpu().numpy()
 
 
 def compose(diffusion: Artifact, guidance: Sequence[Artifact] = (), settings: ComposeSettings | None = None, *,
-            seed: int = 0, native: bool = False) -> ComposedPolicy:
-    """Build the policy. ``native=True`` uses the diffusion model's own stored inference rule."""
+            seed: int = 0, native: bool = False, device: torch.device | str | None = None) -> ComposedPolicy:
+    """Build the policy (``native=True``: the diffusion model's own stored rule; ``device``: where the networks run)."""
     settings = settings or ComposeSettings()
     parts = load_diffusion(diffusion)
     critics = [FramedCritic(g.critic, g.normstats, parts.normstats) for g in map(load_guidance, guidance)]
@@ -224,7 +231,8 @@ def compose(diffusion: Artifact, guidance: Sequence[Artifact] = (), settings: Co
         config: AnyInferenceConfig = parts.inference
     else:
         config = settings.inference_config(len(critics))
-    return ComposedPolicy(parts, build_inference(config), critics, seed=seed, sampler=settings.sampler)
+    return ComposedPolicy(parts, build_inference(config), critics, seed=seed, sampler=settings.sampler,
+                          device=device)
 
 
 def requirements(settings: ComposeSettings, n_guidance: int) -> list[frozenset[str]]:

@@ -30,6 +30,7 @@ The default fast sampler is DPM-Solver++(2M), as EDP and CleanDiffuser use.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from contextlib import nullcontext
 from typing import Annotated, Any, Literal
 
@@ -131,9 +132,67 @@ def _clamp(x: Tensor, bound: float | None) -> Tensor:
     return x if bound is None else x.clamp(-bound, bound)
 
 
-def _times(schedule: NoiseSchedule, device: torch.device) -> list[Tensor]:
-    """The (scalar) model time of every index, built once per call."""
-    return [schedule.model_time(torch.tensor(i, device=device)) for i in range(schedule.steps)]
+def model_times(schedule: NoiseSchedule, device: torch.device | str | None = None) -> list[Tensor]:
+    """The (scalar) model time of every index, each built exactly as the denoiser has always received it."""
+    dev = torch.device(device) if device is not None else schedule.betas.device
+    return [schedule.model_time(torch.tensor(i, device=dev)) for i in range(schedule.steps)]
+
+
+EpsFn = Callable[[Tensor, int], Tensor]
+"""``denoise(x, i) -> ε̂``: the denoiser at 0-based schedule index ``i`` (the state is bound in)."""
+
+AnySamplerConfig = DDPMConfig | DDIMConfig | DPMSolverConfig
+
+
+def draw_chain_noise(config: AnySamplerConfig, n: int, act_dim: int, schedule: NoiseSchedule, *,
+                     generator: torch.Generator | None, device: torch.device, dtype: torch.dtype,
+                     x_init: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+    """``x_T`` (after ``init_scale``) and, for DDPM, one noise draw for every noisy step: the chain's randomness.
+
+    The one place the draw order is fixed (``x_T`` first, then the ``(T−1, n, act_dim)`` step
+    noise), so the generic samplers and a prepared policy (``modhub.guidance.fast``) consume a
+    seeded generator identically. With a generator the draws are made on the generator's device
+    and moved: a CPU generator then gives the same noise whatever device the networks are on.
+    """
+    gen_dev = generator.device if generator is not None else device
+
+    def randn(shape: tuple[int, ...]) -> Tensor:
+        out = torch.randn(shape, generator=generator, device=gen_dev, dtype=dtype)
+        return out if out.device == device else out.to(device)
+
+    x = randn((n, act_dim)) if x_init is None else x_init.reshape(n, act_dim).to(device=device, dtype=dtype)
+    if config.init_scale != 1.0:
+        x = x * config.init_scale
+    noise = None
+    if isinstance(config, DDPMConfig) and schedule.steps > 1:
+        # One draw for all noisy steps (i = T-1 .. 1): fewer calls, same stream for the same seed.
+        noise = randn((schedule.steps - 1, n, act_dim))
+    return x, noise
+
+
+def ddpm_chain(cfg: DDPMConfig, denoise: EpsFn, x: Tensor, noise: Tensor | None, schedule: NoiseSchedule, *,
+               state: Tensor, hook: StepHook | None = None) -> Tensor:
+    """DDPM's reverse process from ``x_T`` and pre-drawn ``noise`` (:func:`draw_chain_noise`): its one copy."""
+    T = schedule.steps
+    if cfg.variance == "posterior":
+        sigmas = [math.exp(0.5 * lv) for lv in schedule.posterior_log_variance_f]
+    else:
+        sigmas = [math.sqrt(b) for b in schedule.betas_f]
+    order = list(range(T - 1, -1, -1)) + [0] * cfg.repeat_last
+    for k, i in enumerate(order):
+        eps = denoise(x, i)
+        x0 = schedule.sqrt_recip_alpha_bars_f[i] * x - schedule.sqrt_recipm1_alpha_bars_f[i] * eps
+        x0 = _clamp(x0, cfg.clip_x0)
+        mean = schedule.coef_x0_f[i] * x0 + schedule.coef_xt_f[i] * x
+        if hook is not None:
+            mean = hook(DenoiseStep(index=i, x_t=x, x0_hat=x0, mean=mean, state=state, schedule=schedule,
+                                    final=k == len(order) - 1))
+        if i > 0 and noise is not None and cfg.noise_scale > 0:
+            x = mean + (sigmas[i] * cfg.noise_scale) * noise[T - 1 - i]
+        else:
+            x = mean
+        x = _clamp(x, cfg.clip_sample)
+    return _clamp(x, cfg.clip_final)
 
 
 def sample(
@@ -161,35 +220,13 @@ def sample(
     act_dim = _resolve_act_dim(model, act_dim, x_init)
     flat_state, batch = _flatten(state, act_dim, x_init)
     n, dev, dtype = flat_state.shape[0], flat_state.device, flat_state.dtype
-    T = schedule.steps
     ctx = nullcontext() if grad else torch.no_grad()
     with ctx:
-        x = torch.randn((n, act_dim), generator=generator, device=dev, dtype=dtype) if x_init is None else (
-            x_init.reshape(n, act_dim).to(dtype))
-        if cfg.init_scale != 1.0:
-            x = x * cfg.init_scale
-        # One draw for all noisy steps (i = T-1 .. 1): fewer calls, same stream for the same seed.
-        noise = torch.randn((T - 1, n, act_dim), generator=generator, device=dev, dtype=dtype) if T > 1 else None
-        times = _times(schedule, dev)
-        if cfg.variance == "posterior":
-            sigmas = [math.exp(0.5 * lv) for lv in schedule.posterior_log_variance_f]
-        else:
-            sigmas = [math.sqrt(b) for b in schedule.betas_f]
-        order = list(range(T - 1, -1, -1)) + [0] * cfg.repeat_last
-        for k, i in enumerate(order):
-            eps = model(x, times[i], flat_state)
-            x0 = schedule.sqrt_recip_alpha_bars_f[i] * x - schedule.sqrt_recipm1_alpha_bars_f[i] * eps
-            x0 = _clamp(x0, cfg.clip_x0)
-            mean = schedule.coef_x0_f[i] * x0 + schedule.coef_xt_f[i] * x
-            if hook is not None:
-                mean = hook(DenoiseStep(index=i, x_t=x, x0_hat=x0, mean=mean, state=flat_state, schedule=schedule,
-                                        final=k == len(order) - 1))
-            if i > 0 and noise is not None and cfg.noise_scale > 0:
-                x = mean + (sigmas[i] * cfg.noise_scale) * noise[T - 1 - i]
-            else:
-                x = mean
-            x = _clamp(x, cfg.clip_sample)
-        x = _clamp(x, cfg.clip_final)
+        x, noise = draw_chain_noise(cfg, n, act_dim, schedule, generator=generator, device=dev, dtype=dtype,
+                                    x_init=x_init)
+        times = model_times(schedule, dev)
+        x = ddpm_chain(cfg, lambda a, i: model(a, times[i], flat_state), x, noise, schedule, state=flat_state,
+                       hook=hook)
     return x.reshape(*batch, act_dim)
 
 
@@ -224,6 +261,49 @@ def solver_indices(schedule: NoiseSchedule, steps: int, spacing: Literal["unifor
     return out
 
 
+def few_step_chain(config: DDIMConfig | DPMSolverConfig, denoise: EpsFn, x: Tensor, schedule: NoiseSchedule, *,
+                   state: Tensor, hook: StepHook | None = None) -> Tensor:
+    """DDIM (η = 0) or DPM-Solver++(2M) from ``x_T`` (:func:`draw_chain_noise`): the one copy of their math."""
+    idx = solver_indices(schedule, config.steps, config.spacing)
+    ab = schedule.alpha_bars_f
+    alpha = [math.sqrt(ab[i]) for i in idx]
+    sigma = [math.sqrt(1.0 - ab[i]) for i in idx]
+    lam = [math.log(a) - math.log(s) for a, s in zip(alpha, sigma, strict=True)]
+    ddim = isinstance(config, DDIMConfig)
+    prev_x0: Tensor | None = None
+    for k, i in enumerate(idx):
+        eps = denoise(x, i)
+        x0 = _clamp((x - sigma[k] * eps) / alpha[k], config.clip_x0)
+        final = k == len(idx) - 1
+        if final:
+            nxt = x0  # to σ = 0: first order, the clean estimate itself
+        elif ddim:
+            eps_c = (x - alpha[k] * x0) / sigma[k]  # ε consistent with the clamped x̂_0
+            nxt = alpha[k + 1] * x0 + sigma[k + 1] * eps_c
+        else:
+            h = lam[k + 1] - lam[k]
+            if prev_x0 is None:
+                d = x0
+            else:
+                r = (lam[k] - lam[k - 1]) / h
+                d = (1.0 + 0.5 / r) * x0 - (0.5 / r) * prev_x0
+            nxt = (sigma[k + 1] / sigma[k]) * x - alpha[k + 1] * math.expm1(-h) * d
+        if hook is not None:
+            nxt = hook(DenoiseStep(index=i, x_t=x, x0_hat=x0, mean=nxt, state=state, schedule=schedule,
+                                   final=final))
+        prev_x0 = x0
+        x = nxt
+    return _clamp(x, config.clip_final)
+
+
+def run_chain(config: AnySamplerConfig, denoise: EpsFn, x: Tensor, noise: Tensor | None, schedule: NoiseSchedule, *,
+              state: Tensor, hook: StepHook | None = None) -> Tensor:
+    """The reverse process of any sampler config from pre-drawn randomness (:func:`draw_chain_noise`)."""
+    if isinstance(config, DDPMConfig):
+        return ddpm_chain(config, denoise, x, noise, schedule, state=state, hook=hook)
+    return few_step_chain(config, denoise, x, schedule, state=state, hook=hook)
+
+
 def _few_step(
     kind: Literal["ddim", "dpm_solver_2m"],
     model: Denoiser,
@@ -237,45 +317,17 @@ def _few_step(
     hook: StepHook | None,
     x_init: Tensor | None,
 ) -> Tensor:
+    del kind  # the config's type says which
     act_dim = _resolve_act_dim(model, act_dim, x_init)
     flat_state, batch = _flatten(state, act_dim, x_init)
     n, dev, dtype = flat_state.shape[0], flat_state.device, flat_state.dtype
-    idx = solver_indices(schedule, config.steps, config.spacing)
-    ab = schedule.alpha_bars_f
-    alpha = [math.sqrt(ab[i]) for i in idx]
-    sigma = [math.sqrt(1.0 - ab[i]) for i in idx]
-    lam = [math.log(a) - math.log(s) for a, s in zip(alpha, sigma, strict=True)]
     ctx = nullcontext() if grad else torch.no_grad()
     with ctx:
-        x = torch.randn((n, act_dim), generator=generator, device=dev, dtype=dtype) if x_init is None else (
-            x_init.reshape(n, act_dim).to(dtype))
-        if config.init_scale != 1.0:
-            x = x * config.init_scale
-        prev_x0: Tensor | None = None
-        for k, i in enumerate(idx):
-            t = schedule.model_time(torch.tensor(i, device=dev))
-            eps = model(x, t, flat_state)
-            x0 = _clamp((x - sigma[k] * eps) / alpha[k], config.clip_x0)
-            final = k == len(idx) - 1
-            if final:
-                nxt = x0  # to σ = 0: first order, the clean estimate itself
-            elif kind == "ddim":
-                eps_c = (x - alpha[k] * x0) / sigma[k]  # ε consistent with the clamped x̂_0
-                nxt = alpha[k + 1] * x0 + sigma[k + 1] * eps_c
-            else:
-                h = lam[k + 1] - lam[k]
-                if prev_x0 is None:
-                    d = x0
-                else:
-                    r = (lam[k] - lam[k - 1]) / h
-                    d = (1.0 + 0.5 / r) * x0 - (0.5 / r) * prev_x0
-                nxt = (sigma[k + 1] / sigma[k]) * x - alpha[k + 1] * math.expm1(-h) * d
-            if hook is not None:
-                nxt = hook(DenoiseStep(index=i, x_t=x, x0_hat=x0, mean=nxt, state=flat_state, schedule=schedule,
-                                       final=final))
-            prev_x0 = x0
-            x = nxt
-        x = _clamp(x, config.clip_final)
+        x, _ = draw_chain_noise(config, n, act_dim, schedule, generator=generator, device=dev, dtype=dtype,
+                                x_init=x_init)
+        times = model_times(schedule, dev)
+        x = few_step_chain(config, lambda a, i: model(a, times[i], flat_state), x, schedule, state=flat_state,
+                           hook=hook)
     return x.reshape(*batch, act_dim)
 
 

@@ -203,7 +203,8 @@ class NoiseSchedule:
     # ----------------------------------------------------------------------------------
     def model_time(self, index: Tensor | int) -> Tensor:
         """The number the denoiser receives at 0-based step ``index`` (see ``time_input``)."""
-        i = torch.as_tensor(index, device=self.betas.device)
+        # A tensor index keeps its device (a sampler builds it on the networks' device); an int gets the schedule's.
+        i = index if isinstance(index, Tensor) else torch.as_tensor(index, device=self.betas.device)
         mode = self.config.time_input
         if mode == "index":
             return i

@@ -146,19 +146,42 @@ def select_candidates(
             f"selection: candidates must be (B, N, act_dim) and states (B, obs_dim) with the same B; got "
             f"{tuple(candidates.shape)} and {tuple(state.shape)}"
         )
-    b, n, _ = candidates.shape
-    s = _candidates_state(state, n)
     with torch.no_grad():
-        values = reduce_q(critic, s, candidates, config.q_reduce)
-        if config.value == "advantage":
-            values = values - critic.v(state).unsqueeze(-1)
-        if config.mode == "argmax" or n == 1:
-            index = values.argmax(dim=-1)
-        else:
-            probs = torch.softmax(values / config.temperature, dim=-1)
-            index = torch.multinomial(probs, 1, generator=generator).squeeze(-1)
-    action = candidates[torch.arange(b, device=candidates.device), index]
-    return Selection(action=action, index=index, values=values)
+        values = candidate_values(config, critic, state, candidates)
+        index = choose_index(config, values, selection_probs(config, values), generator=generator)
+    return Selection(action=gather_choice(candidates, index), index=index, values=values)
+
+
+def candidate_values(config: SelectionConfig, critic: CriticLike, state: Tensor, candidates: Tensor) -> Tensor:
+    """The value each candidate is ranked by, ``(B, N)``: min/mean Q, or the advantage ``Q − V(s)``."""
+    s = _candidates_state(state, candidates.shape[1])
+    values = reduce_q(critic, s, candidates, config.q_reduce)
+    if config.value == "advantage":
+        values = values - critic.v(state).unsqueeze(-1)
+    return values
+
+
+def selection_probs(config: SelectionConfig, values: Tensor) -> Tensor | None:
+    """``softmax(values / temperature)`` for a softmax rule over several candidates; ``None`` for a greedy one."""
+    if config.mode == "argmax" or values.shape[-1] == 1:
+        return None
+    return torch.softmax(values / config.temperature, dim=-1)
+
+
+def choose_index(config: SelectionConfig, values: Tensor, probs: Tensor | None, *,
+                 generator: torch.Generator | None) -> Tensor:
+    """The chosen candidate per state: the argmax, or one draw from ``probs`` (on the generator's device)."""
+    del config  # the rule is already in ``probs``: None means greedy
+    if probs is None:
+        return values.argmax(dim=-1)
+    if generator is not None and generator.device != probs.device:
+        return torch.multinomial(probs.to(generator.device), 1, generator=generator).squeeze(-1).to(probs.device)
+    return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+
+
+def gather_choice(candidates: Tensor, index: Tensor) -> Tensor:
+    """``candidates[b, index[b]]`` for every state ``b``: ``(B, N, act_dim)`` -> ``(B, act_dim)``."""
+    return candidates[torch.arange(candidates.shape[0], device=candidates.device), index]
 
 
 def normalised_grad(critic: CriticLike, state: Tensor, action: Tensor, how: QReduce, eps: float) -> Tensor:

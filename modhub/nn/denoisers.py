@@ -109,6 +109,19 @@ class _Denoiser(Network):
             emb = emb.expand(*batch, emb.shape[-1])
         return emb
 
+    def time_embedding(self, t: Tensor) -> Tensor:
+        """The embedding ``forward`` computes for a scalar step ``t``: a prepared sampler computes each once.
+
+        Why it is public: at inference the chain visits the same T steps on every call, so
+        ``modhub.guidance.fast`` keeps these T vectors and calls :meth:`denoise_embedded` with
+        them, the same arithmetic as ``forward`` without re-running the time MLP every step.
+        """
+        return self.time_encoder(t)
+
+    def denoise_embedded(self, x: Tensor, emb: Tensor, state: Tensor) -> Tensor:
+        """``ε̂`` from a time embedding already computed (one vector, or one per sample); ``forward``'s trunk."""
+        raise NotImplementedError
+
 
 class DQLDenoiser(_Denoiser):
     """``ε̂ = MLP(concat(a_t, time_emb(t), s))`` (DQL's ``MLP`` in ``agents/model.py``)."""
@@ -123,7 +136,10 @@ class DQLDenoiser(_Denoiser):
         self.net = mlp(in_dim, config.act_dim, list(config.hidden), config.act)
 
     def forward(self, x: Tensor, t: Tensor, state: Tensor) -> Tensor:
-        emb = self._inputs(x, t, state)
+        return self.denoise_embedded(x, self._inputs(x, t, state), state)
+
+    def denoise_embedded(self, x: Tensor, emb: Tensor, state: Tensor) -> Tensor:
+        emb = emb.expand(*x.shape[:-1], emb.shape[-1])
         return self.net(torch.cat([x, emb, state], dim=-1))
 
 
@@ -165,6 +181,9 @@ class IDQLDenoiser(_Denoiser):
         self.affine_out = nn.Sequential(*out, nn.Linear(config.hidden_dim, config.act_dim))
 
     def forward(self, x: Tensor, t: Tensor, state: Tensor) -> Tensor:
-        emb = self._inputs(x, t, state)
+        return self.denoise_embedded(x, self._inputs(x, t, state), state)
+
+    def denoise_embedded(self, x: Tensor, emb: Tensor, state: Tensor) -> Tensor:
+        emb = emb.expand(*x.shape[:-1], emb.shape[-1])
         h = self.affine_in(torch.cat([x, state, emb], dim=-1))
         return self.affine_out(self.blocks(h))
