@@ -95,6 +95,36 @@ def set_threads(threads: int | None = None) -> int:
     return n
 
 
+#: What ``--device`` accepts: ``auto`` (CUDA when torch sees a GPU, else the CPU), ``cpu``, ``cuda``, ``cuda:N``.
+DEVICE_CHOICES: tuple[str, ...] = ("auto", "cpu", "cuda")
+
+
+def resolve_device(spec: str | None = "auto") -> str:
+    """The device a run uses, as torch names it (``"cpu"``, ``"cuda"``, ``"cuda:1"``); ``auto`` picks CUDA if present.
+
+    Why one function: training, evaluation and ``bench speed`` must agree on what ``auto``
+    means, and asking for CUDA where torch has none must fail before any work, with the reason.
+    """
+    import torch
+
+    from modhub.errors import ConfigError
+
+    name = (spec or "auto").strip().lower()
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cpu":
+        return "cpu"
+    if name == "cuda" or (name.startswith("cuda:") and name[5:].isdigit()):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device {spec!r} asked for, but this torch ({torch.__version__}) sees no CUDA GPU; "
+                              "use --device cpu (or auto)")
+        index = int(name[5:]) if ":" in name else 0
+        if index >= torch.cuda.device_count():
+            raise ConfigError(f"device {spec!r}: torch sees {torch.cuda.device_count()} CUDA device(s)")
+        return name
+    raise ConfigError(f"unknown device {spec!r}; expected auto, cpu, cuda or cuda:N")
+
+
 def seed_everything(seed: int) -> np.random.Generator:
     """Seed Python, NumPy and torch; return a NumPy generator for explicit use.
 

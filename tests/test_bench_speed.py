@@ -169,3 +169,18 @@ def test_isolated_case_runs_in_a_fresh_process() -> None:
     recs = records_json(run_speed(cfg))
     _check_records(recs)
     assert all(r["params"]["isolated"] for r in recs if r["section"] == "memory")
+
+
+def test_latency_targets_time_each_backend_and_check_identical_actions() -> None:
+    cfg = SpeedConfig.quick_preset(hidden=16, algos=("dql", "idql"), sections=("latency",), latency_batches=(1,),
+                                   latency_backends=("reference", "auto", "eager"))
+    recs = [r for r in records_json(run_speed(cfg)) if r["metric"] == "target_ms"]
+    _check_records(recs)
+    assert {(r["params"]["figure"], r["params"]["backend"]) for r in recs} == {
+        (f, b) for f in ("dql_rule", "one_action", "batch_256", "idql_rule") for b in ("reference", "auto", "eager")}
+    assert all(r["params"]["identical"] for r in recs)
+    assert {r["params"]["resolved"] for r in recs if r["params"]["backend"] == "auto"} == {"trace"}
+    targets = {r["params"]["figure"]: r["params"]["target_ms"] for r in recs}
+    assert targets == {"dql_rule": 1.5, "one_action": 0.4, "batch_256": 5.0, "idql_rule": 10.0}
+    with pytest.raises(ConfigError, match="unknown latency backend jit"):
+        SpeedConfig(latency_backends=("jit",))

@@ -62,9 +62,10 @@ import torch
 from pydantic import Field
 from torch import Tensor, nn
 
-from modhub.config import FrozenConfig, code_version, set_threads
+from modhub.config import FrozenConfig, code_version, resolve_device, set_threads
 from modhub.data import BatchSampler, OfflineDataset
 from modhub.errors import ConfigError, ModhubError
+from modhub.training.device import place
 from modhub.training.loop import Precision
 
 Section = Literal["limit", "sampling", "train", "latency", "eval"]
@@ -105,6 +106,12 @@ class SpeedConfig(FrozenConfig):
     isolate: bool = Field(True, description="each training case in a fresh process (per-case peak RSS)")
     bf16: bool = Field(False, description="also measure every training case under bf16 autocast (fp32 master weights)")
     compile: bool = Field(False, description="also measure every training case with torch.compile'd networks (fp32)")
+    device: str = Field("cpu", description="where networks and batches live: auto, cpu, cuda, cuda:N (eval stays on "
+                                           "the CPU: its cost is the simulator's)")
+    cuda_graphs: bool = Field(False, description="CUDA only: training cases with every network compiled with CUDA "
+                                                 "graphs (torch.compile mode reduce-overhead)")
+    latency_backends: tuple[str, ...] = Field(("reference", "auto"), description="prepared-policy backends timed "
+                                              "for the latency targets (modhub.guidance.fast.BACKENDS)")
 
     @classmethod
     def quick_preset(cls, **overrides: Any) -> SpeedConfig:
@@ -115,7 +122,10 @@ class SpeedConfig(FrozenConfig):
         return cls.model_validate({**base, **overrides})
 
     def model_post_init(self, _: Any) -> None:
-        for name, allowed, given in (("section", SECTIONS, self.sections), ("algo", ALGOS, self.algos)):
+        from modhub.guidance.fast import BACKENDS
+
+        for name, allowed, given in (("section", SECTIONS, self.sections), ("algo", ALGOS, self.algos),
+                                     ("latency backend", BACKENDS, self.latency_backends)):
             bad = sorted(set(given) - set(allowed))
             if bad:
                 raise ConfigError(f"unknown {name} {', '.join(bad)}; expected some of {', '.join(allowed)}")
@@ -190,12 +200,24 @@ class Timing:
                       max=1e3 * max(self.per_call), repeats=len(self.per_call), **kw)
 
 
+def _synchronizer(device: str) -> Callable[[], None]:
+    """What makes a clock reading mean "the work is done": a CUDA synchronise on a GPU, nothing on the CPU."""
+    if device.startswith("cuda"):
+        return lambda: torch.cuda.synchronize(device)
+    return lambda: None
+
+
 def time_calls(fn: Callable[[], object], cfg: SpeedConfig, *, max_calls: int = 1_000_000) -> Timing:
-    """Warm up, pick a call count so a repeat lasts about ``target_s``, then time ``repeats`` repeats."""
+    """Warm up, pick a call count so a repeat lasts about ``target_s``, then time ``repeats`` repeats.
+
+    On CUDA every reading waits for the queued kernels (a launch returns before the work is done).
+    """
     perf = time.perf_counter
+    sync = _synchronizer(cfg.device)
     t0 = perf()
     for _ in range(cfg.warmup):
         fn()
+    sync()
     one = (perf() - t0) / cfg.warmup
     calls = max(cfg.min_calls, min(max_calls, math.ceil(cfg.target_s / one) if one > 0 else max_calls))
     out = []
@@ -203,6 +225,7 @@ def time_calls(fn: Callable[[], object], cfg: SpeedConfig, *, max_calls: int = 1
         t = perf()
         for _ in range(calls):
             fn()
+        sync()
         out.append((perf() - t) / calls)
     return Timing(tuple(out))
 
@@ -392,9 +415,9 @@ class SavedTensorTracker:
 
 def _matmul_timing(m: int, k: int, n: int, dtype: torch.dtype, cfg: SpeedConfig) -> Timing:
     gen = torch.Generator().manual_seed(0)
-    a = torch.randn(m, k, generator=gen).to(dtype)
-    b = torch.randn(k, n, generator=gen).to(dtype)
-    out = torch.empty(m, n, dtype=dtype)
+    a = torch.randn(m, k, generator=gen).to(cfg.device, dtype)
+    b = torch.randn(k, n, generator=gen).to(cfg.device, dtype)
+    out = torch.empty(m, n, dtype=dtype, device=cfg.device)
     return time_calls(lambda: torch.mm(a, b, out=out), cfg)
 
 
@@ -411,7 +434,7 @@ def measure_limit(cfg: SpeedConfig) -> list[Record]:
 
 
 def measure_sampling(cfg: SpeedConfig, dataset: OfflineDataset) -> list[Record]:
-    sampler = BatchSampler(dataset, cfg.batch, seed=0)
+    sampler = BatchSampler(dataset, cfg.batch, seed=0, device=cfg.device)
     t = time_calls(sampler.sample, cfg)
     p = {"batch": cfg.batch, "dataset_size": len(dataset)}
     return [t.rate_record("sampling", "batches_per_s", "batches/s", params=p),
@@ -432,10 +455,11 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
     set_threads(cfg.threads)
     if dataset is None:
         dataset = hopper_shaped_dataset(cfg.dataset_size, cfg.obs_dim, cfg.act_dim)
-    sampler = BatchSampler(dataset, cfg.batch, seed=0)
+    sampler = BatchSampler(dataset, cfg.batch, seed=0, device=cfg.device)
     _import_recipes()  # so the RSS baseline already holds the code, and the delta is the case's own
     rss_before = peak_rss_mb()
     algorithm = build_algorithm(algo, mode, cfg)
+    place(algorithm, cfg.device, graphs=cfg.cuda_graphs)
     clip = getattr(algorithm, "grad_clip", None) or None
     if compiled:
         with precision_context(precision):  # counted on the eager networks: compiling does not change the products
@@ -463,7 +487,9 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
 
     common: dict[str, Any] = {"algo": algo, "mode": mode}
     size = {"hidden": cfg.hidden, "T": cfg.diffusion_steps, "batch": cfg.batch, "threads": cfg.threads,
-            "precision": precision, "compiled": compiled}
+            "precision": precision, "compiled": compiled, "device": cfg.device}
+    if cfg.cuda_graphs:
+        size["cuda_graphs"] = True
     if not compiled:
         with precision_context(precision):
             flops = step_flops(algorithm, sampler.sample(), cfg.warmup + steps * cfg.repeats)
@@ -545,6 +571,7 @@ def _latency_policies(cfg: SpeedConfig) -> list[tuple[str, str, Callable[[Tensor
         if algo not in cfg.algos:
             continue
         rec = build_algorithm(algo, "joint", cfg)
+        place(rec, cfg.device)
         inf = rec.config.inference
         rule = f"{inf.candidates} candidates, {inf.selection}"
         out.append((algo, rule, lambda s, r=rec: r.act(s, gen)))
@@ -563,14 +590,75 @@ def _latency_policies(cfg: SpeedConfig) -> list[tuple[str, str, Callable[[Tensor
     return out
 
 
+#: Issue 12's latency targets, one thread: (key, what is measured, target ms).
+LATENCY_TARGETS: tuple[tuple[str, str, float], ...] = (
+    ("dql_rule", "DQL's rule: 1 state, 50 candidates, T = 5, softmax(min Q)", 1.5),
+    ("one_action", "1 state, 1 action (DQL denoiser, T = 5)", 0.4),
+    ("batch_256", "256 states, 1 action each (DQL denoiser, T = 5)", 5.0),
+    ("idql_rule", "IDQL's rule: 1 state, 256 candidates, argmax min Q", 10.0),
+)
+
+
+def _target_policies(cfg: SpeedConfig, backend: str) -> dict[str, tuple[Any, Tensor]]:
+    """The four targets' policies built once on ``backend`` (fresh weights, seeded: the same for every backend)."""
+    from modhub.algos.policy import DiffusionPolicy, InferenceConfig
+
+    torch.manual_seed(0)
+    dql = build_algorithm("dql", "joint", cfg)
+    idql = build_algorithm("idql", "joint", cfg)
+    place(dql, cfg.device)
+    place(idql, cfg.device)
+    gen = torch.Generator().manual_seed(1)
+    one = torch.randn(1, cfg.obs_dim, generator=gen).to(cfg.device)
+    many = torch.randn(256, cfg.obs_dim, generator=gen).to(cfg.device)
+
+    def build(rec: Any, inf: InferenceConfig) -> DiffusionPolicy:
+        model = rec.actor.ema.module if inf.actor_network == "ema" else rec.actor.model
+        critic = rec.inference_critic() if inf.needs_critic else None
+        return DiffusionPolicy(model, rec.actor.schedule, rec.config.actor.sampler, inf, critic,
+                               act_dim=cfg.act_dim, backend=backend)  # type: ignore[arg-type]
+
+    bc = dql.config.inference.without_critic()
+    rule256 = InferenceConfig(candidates=256, selection="argmax", q_network="target", actor_network="ema")
+    return {"dql_rule": (build(dql, dql.config.inference), one), "one_action": (build(dql, bc), one),
+            "batch_256": (build(dql, bc), many), "idql_rule": (build(idql, rule256), one)}
+
+
+def measure_latency_targets(cfg: SpeedConfig) -> list[Record]:
+    """Milliseconds per call of the four targets on each backend, and whether its actions equal the reference's.
+
+    ``identical`` compares three consecutive calls from one seeded generator with the generic
+    path's (``reference``); a backend that does not give identical actions must not be kept.
+    """
+    records = []
+    built = {b: _target_policies(cfg, b) for b in cfg.latency_backends}
+    reference = built.get("reference") or _target_policies(cfg, "reference")
+    for key, label, target in LATENCY_TARGETS:
+        ref_pol, states = reference[key]
+        gen = torch.Generator().manual_seed(7)
+        want = [ref_pol.act(states, gen) for _ in range(3)]
+        for backend, pols in built.items():
+            pol, st = pols[key]
+            gen = torch.Generator().manual_seed(7)
+            identical = all(torch.equal(w, pol.act(st, gen)) for w in want)
+            run_gen = torch.Generator().manual_seed(0)
+            t = time_calls(lambda p=pol, x=st, g=run_gen: p.act(x, g), cfg)
+            rec = t.ms_record("latency", "target_ms", params={"figure": key, "what": label, "backend": backend,
+                                                              "resolved": pol.prepared.backend, "target_ms": target,
+                                                              "identical": identical, "device": cfg.device})
+            rec.params["met"] = rec.value <= target
+            records.append(rec)
+    return records
+
+
 def measure_latency(cfg: SpeedConfig) -> list[Record]:
-    """Milliseconds per ``act`` call; candidate selection (IDQL's rule) at batch 1 for each N."""
+    """Milliseconds per ``act`` call; candidate selection (IDQL's rule) at batch 1 for each N; the targets."""
     set_threads(cfg.threads)
     gen = torch.Generator().manual_seed(1)
     records = []
     for algo, rule, act in _latency_policies(cfg):
         for b in cfg.latency_batches:
-            states = torch.randn(b, cfg.obs_dim, generator=gen)
+            states = torch.randn(b, cfg.obs_dim, generator=gen).to(cfg.device)
             with torch.no_grad():
                 t = time_calls(lambda a=act, s=states: a(s), cfg)
             records.append(t.ms_record("latency", "act_ms", algo=algo, params={"batch": b, "rule": rule}))
@@ -578,7 +666,8 @@ def measure_latency(cfg: SpeedConfig) -> list[Record]:
         from modhub.algos.policy import InferenceConfig
 
         idql = build_algorithm("idql", "joint", cfg)
-        state = torch.randn(1, cfg.obs_dim, generator=gen)
+        place(idql, cfg.device)
+        state = torch.randn(1, cfg.obs_dim, generator=gen).to(cfg.device)
         for n in cfg.candidates:
             pol = idql.policy(inference=InferenceConfig(candidates=n, selection="argmax", q_network="target",
                                                         actor_network="ema"))
@@ -586,6 +675,8 @@ def measure_latency(cfg: SpeedConfig) -> list[Record]:
                 t = time_calls(lambda p=pol: p.act(state, gen), cfg)
             records.append(t.ms_record("latency", "select_ms", algo="idql",
                                        params={"batch": 1, "candidates": n, "rule": "argmax min Q"}))
+    if "dql" in cfg.algos and "idql" in cfg.algos:
+        records += measure_latency_targets(cfg)
     return records
 
 
@@ -633,11 +724,15 @@ def machine_info() -> dict[str, Any]:
 def run_speed(config: SpeedConfig | None = None, *, log: Callable[[str], None] | None = None) -> SpeedReport:
     """Run the selected sections in turn (never two measurements at once) and return every record."""
     cfg = config or SpeedConfig()
+    cfg = cfg.model_copy(update={"device": resolve_device(cfg.device)})
     say = log or (lambda _msg: None)
     t0 = time.perf_counter()
     previous = torch.get_num_threads()
     set_threads(cfg.threads)
     machine = machine_info()
+    if cfg.device.startswith("cuda"):
+        machine["gpu"] = torch.cuda.get_device_name(cfg.device)
+        machine["cuda"] = torch.version.cuda
     records: list[Record] = []
     notes: list[str] = []
     dataset = hopper_shaped_dataset(cfg.dataset_size, cfg.obs_dim, cfg.act_dim)
@@ -722,7 +817,15 @@ def tables(report: SpeedReport) -> list[tuple[str, list[str], list[list[str]]]]:
                     ["algo", "mode", "precision", "steps/s", "min–max", "cost vs joint", "vs fp32 eager", "compile s",
                      "GFLOP/step", "GFLOP/s", "share of limit", "state MiB", "activations MiB", "RSS peak MiB",
                      "RSS Δ MiB"], rows))
-    lat = [r for r in recs if r.section == "latency"]
+    tgt = [r for r in recs if r.metric == "target_ms"]
+    if tgt:
+        out.append(("Latency targets (issue 12; one thread)",
+                    ["figure", "backend", "ms", "min–max", "target ms", "met", "identical to reference"],
+                    [[r.params["what"], r.params["backend"] + (f" ({r.params['resolved']})"
+                                                              if r.params["resolved"] != r.params["backend"] else ""),
+                      _fmt(r.value), spread(r), _fmt(r.params["target_ms"]), "yes" if r.params["met"] else "no",
+                      "yes" if r.params["identical"] else "NO"] for r in tgt]))
+    lat = [r for r in recs if r.section == "latency" and r.metric != "target_ms"]
     if lat:
         out.append(("Action latency", ["algo", "rule", "batch", "ms", "min–max"],
                     [[r.algo or "", str(r.params.get("rule", "")) if r.metric == "act_ms"
@@ -741,7 +844,9 @@ def render_markdown(report: SpeedReport, command: str) -> str:
     m = report.machine
     lines = ["# modhub bench speed", "", f"Made by `{command}` ({report.wall_s:.0f} s).", "",
              f"- machine: {m['cpu']}, {m['cores']} cores, extensions {', '.join(m['matrix_extensions']) or 'none'}",
-             f"- torch {m['torch']}, Python {m['python']}, modhub {m['code']}, threads {report.config['threads']}",
+             f"- torch {m['torch']}, Python {m['python']}, modhub {m['code']}, threads {report.config['threads']}, "
+             f"device {report.config.get('device', 'cpu')}" + (f" ({m['gpu']}, CUDA {m.get('cuda')})" if m.get("gpu")
+                                                             else ""),
              f"- load average (1/5/15 min) at start {m.get('loadavg_start')}, at end {m.get('loadavg_end')}",
              f"- sizes: hidden {report.config['hidden']}, T {report.config['diffusion_steps']}, batch "
              f"{report.config['batch']}, obs {report.config['obs_dim']}, act {report.config['act_dim']}; "
@@ -770,7 +875,8 @@ def summary_line(records: Sequence[Record]) -> str | None:
 
 
 __all__ = [
-    "ALGOS", "SECTIONS", "TRAIN_CASES", "Record", "SavedTensorTracker", "SpeedConfig", "SpeedReport", "Timing",
-    "build_algorithm", "hopper_shaped_dataset", "machine_info", "measure_train_case", "records_json",
-    "render_markdown", "run_speed", "state_bytes", "step_flops", "summary_line", "tables", "time_calls",
+    "ALGOS", "LATENCY_TARGETS", "SECTIONS", "TRAIN_CASES", "Record", "SavedTensorTracker", "SpeedConfig", "SpeedReport",
+    "Timing", "build_algorithm", "hopper_shaped_dataset", "machine_info", "measure_latency_targets",
+    "measure_train_case", "records_json", "render_markdown", "run_speed", "state_bytes", "step_flops", "summary_line",
+    "tables", "time_calls",
 ]

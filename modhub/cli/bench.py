@@ -33,6 +33,13 @@ def bench_speed(
     isolate: Annotated[bool | None, typer.Option(
         "--isolate/--no-isolate", help="Each training case in a fresh process (default: on, off with --quick).",
         show_default=False)] = None,
+    device: Annotated[str, typer.Option("--device", help="Where networks and batches live: auto (CUDA if torch sees "
+                                        "a GPU), cpu, cuda or cuda:N.")] = "cpu",
+    cuda_graphs: Annotated[bool, typer.Option("--cuda-graphs", help="CUDA only: training cases with every network "
+                                              "compiled with CUDA graphs.")] = False,
+    latency_backend: Annotated[list[str] | None, typer.Option(
+        "--latency-backend", help="Prepared-policy backends timed for the latency targets (repeatable): reference, "
+        "auto, trace, eager, compile (default: reference and auto).", show_default=False)] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Also write the tables as Markdown here (e.g. "
                                                           "bench/results/speed.md).", show_default=False)] = None,
     home: Home = None,
@@ -54,7 +61,10 @@ def bench_speed(
     )
 
     overrides: dict[str, object] = {"threads": threads, "bf16": bf16, "compile": compile_nets,
-                                    "algos": tuple(algo or ALGOS), "sections": tuple(section or SECTIONS)}
+                                    "algos": tuple(algo or ALGOS), "sections": tuple(section or SECTIONS),
+                                    "device": device, "cuda_graphs": cuda_graphs}
+    if latency_backend:
+        overrides["latency_backends"] = tuple(latency_backend)
     if isolate is not None:
         overrides["isolate"] = isolate
     cfg = SpeedConfig.quick_preset(**overrides) if quick else SpeedConfig.model_validate(overrides)

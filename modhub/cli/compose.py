@@ -207,6 +207,8 @@ def eval_cmd(
     candidates: CandOpt = 16,
     guidance2: Guidance2Opt = None,
     force: ForceOpt = False,
+    device: Annotated[str, typer.Option("--device", help="Where the networks run: auto (CUDA if torch sees a GPU), "
+                                        "cpu, cuda or cuda:N; the policy's noise is drawn on the CPU.")] = "auto",
     as_json: Json = False,
     home: Home = None,
 ) -> None:
@@ -220,7 +222,7 @@ def eval_cmd(
         rec = h.evaluate(target, episodes=episodes, seed=seed, num_envs=envs, video=video, rerun=rerun,
                          guidance2=guidance2 if pair else None,
                          settings=_settings(mode, lam, candidates) if pair else None, force=force,
-                         progress=not as_json and sys.stdout.isatty())
+                         progress=not as_json and sys.stdout.isatty(), device=device)
     if as_json:
         emit_json(rec.to_json())
         return

@@ -15,6 +15,7 @@ from typing import Annotated, Any
 import typer
 
 from modhub.cli.app import Home, Json, command, console, emit_json, hub, human_size
+from modhub.config import resolve_device
 from modhub.errors import ConfigError
 
 
@@ -66,6 +67,10 @@ Sets = Annotated[list[str] | None, typer.Option("--set", metavar="KEY=VALUE", he
                                                 "(dotted path, JSON value), e.g. --set expectile=0.9 (repeatable).")]
 PrecisionArg = Annotated[PrecisionOpt, typer.Option("--precision", help="bf16: CPU bf16 autocast with fp32 master "
                                                     "weights (faster matmuls on CPUs with AMX/AVX512-BF16).")]
+DeviceArg = Annotated[str, typer.Option("--device", help="Where the networks and batches live: auto (CUDA if "
+                                         "torch sees a GPU), cpu, cuda or cuda:N.")]
+CudaGraphs = Annotated[bool, typer.Option("--cuda-graphs", help="CUDA only: compile each network with CUDA graphs "
+                                          "(torch.compile mode reduce-overhead).")]
 Alias = Annotated[str | None, typer.Option("--alias", help="Point this alias at the stored version.")]
 KeepRun = Annotated[bool, typer.Option("--keep-run", help="Keep the run folder (checkpoints) after pushing.")]
 Progress = Annotated[bool | None, typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr "
@@ -103,9 +108,13 @@ def _render(versions: list[Any], as_json: bool) -> None:
 
 
 def _common(batch_size: int, hidden: int | None, conventions: ConventionsOpt, sets: list[str] | None,
-            progress: bool | None, precision: PrecisionOpt) -> dict[str, Any]:
-    return {"batch_size": batch_size, "hidden": hidden, "conventions": conventions.value,
-            "overrides": parse_sets(sets) or None, "progress": progress, "precision": precision.value}
+            progress: bool | None, precision: PrecisionOpt, device: str, cuda_graphs: bool) -> dict[str, Any]:
+    out = {"batch_size": batch_size, "hidden": hidden, "conventions": conventions.value,
+           "overrides": parse_sets(sets) or None, "progress": progress, "precision": precision.value,
+           "device": resolve_device(device)}
+    if cuda_graphs:
+        out["cuda_graphs"] = True
+    return out
 
 
 @command(name="train-guidance")
@@ -123,6 +132,8 @@ def train_guidance(
     conventions: Conventions = ConventionsOpt.original,
     sets: Sets = None,
     precision: PrecisionArg = PrecisionOpt.fp32,
+    device: DeviceArg = "auto",
+    cuda_graphs: CudaGraphs = False,
     alias: Alias = None,
     keep_run: KeepRun = False,
     progress: Progress = None,
@@ -133,7 +144,8 @@ def train_guidance(
     with hub(home) as h:
         v = h.train_guidance(dataset, algo=algo.value, steps=steps, seed=seed, name=name, policy_ref=policy,
                              alias=alias, keep_run=keep_run,
-                             **_common(batch_size, hidden, conventions, sets, progress, precision))
+                             **_common(batch_size, hidden, conventions, sets, progress, precision, device,
+                                       cuda_graphs))
     _render([v], as_json)
 
 
@@ -158,6 +170,8 @@ def train_diffusion(
     conventions: Conventions = ConventionsOpt.original,
     sets: Sets = None,
     precision: PrecisionArg = PrecisionOpt.fp32,
+    device: DeviceArg = "auto",
+    cuda_graphs: CudaGraphs = False,
     alias: Alias = None,
     keep_run: KeepRun = False,
     progress: Progress = None,
@@ -169,7 +183,8 @@ def train_diffusion(
         versions = h.train_diffusion(dataset, algo=algo.value, mode=mode.value, steps=steps, seed=seed,
                                      guidance_ref=guidance, name=name, force=force, alias=alias, keep_run=keep_run,
                                      diffusion_steps=diffusion_steps, warmup_steps=warmup,
-                                     **_common(batch_size, hidden, conventions, sets, progress, precision))
+                                     **_common(batch_size, hidden, conventions, sets, progress, precision, device,
+                                               cuda_graphs))
     _render(versions, as_json)
 
 
@@ -187,6 +202,8 @@ def train_joint(
     conventions: Conventions = ConventionsOpt.original,
     sets: Sets = None,
     precision: PrecisionArg = PrecisionOpt.fp32,
+    device: DeviceArg = "auto",
+    cuda_graphs: CudaGraphs = False,
     alias: Alias = None,
     keep_run: KeepRun = False,
     progress: Progress = None,
@@ -197,5 +214,6 @@ def train_joint(
     with hub(home) as h:
         versions = h.train(dataset, algo=algo.value, steps=steps, seed=seed, name=name, alias=alias,
                            keep_run=keep_run, diffusion_steps=diffusion_steps, warmup_steps=warmup,
-                           **_common(batch_size, hidden, conventions, sets, progress, precision))
+                           **_common(batch_size, hidden, conventions, sets, progress, precision, device,
+                                     cuda_graphs))
     _render(versions, as_json)

@@ -170,6 +170,7 @@ class NoiseSchedule:
             "coef_xt": (1.0 - abar_prev) * alphas.sqrt() / (1.0 - abar),
         }
         self._f64 = d64
+        self._on_device: dict[tuple[int, torch.device], Tensor] = {}
         for key, value in d64.items():
             setattr(self, key, value.to(torch.float32))
             setattr(self, key + "_f", value.tolist())
@@ -198,6 +199,7 @@ class NoiseSchedule:
         """Move the tensors (the sampler's Python-float constants need no moving)."""
         for key in self._f64:
             setattr(self, key, getattr(self, key).to(device))
+        self._on_device.clear()  # keyed by the old tables' ids
         return self
 
     # ----------------------------------------------------------------------------------
@@ -221,6 +223,13 @@ class NoiseSchedule:
         """``table[t]`` shaped to broadcast against ``like`` (``(*batch, act_dim)``)."""
         if t.dtype not in (torch.int64, torch.int32):
             raise ShapeMismatch(f"diffusion step indices must be integer tensors; got {t.dtype}")
+        if table.device != t.device:
+            # The tables follow the indices (a step on the GPU), one cached copy per device.
+            key = (id(table), t.device)
+            moved = self._on_device.get(key)
+            if moved is None:
+                moved = self._on_device[key] = table.to(t.device)
+            table = moved
         if t.dim() == 0:
             return table[t]
         if tuple(t.shape) != tuple(like.shape[:-1]):

@@ -189,7 +189,9 @@ class PreparedPolicy:
         if run is not None:
             return run
         if self.backend == "trace":
-            with warnings.catch_warnings():
+            # Tracing runs the module once: keep its draws (dropout in train mode) off the global generators.
+            devices = [state.device] if state.device.type == "cuda" else []
+            with warnings.catch_warnings(), torch.random.fork_rng(devices=devices):
                 # torch >= 2.10 marks TorchScript deprecated; it is still the fastest identical backend here.
                 warnings.filterwarnings("ignore", message=r".*torch\.jit\.trace.*deprecated", category=Warning)
                 warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)

@@ -31,7 +31,7 @@ from pydantic import computed_field
 from modhub.artifacts import Artifact, Manifest
 from modhub.compose.checks import CHECKER_VERSION, CompatReport, Status, verdict_of
 from modhub.compose.policy import ComposedPolicy, ComposeSettings, check_pair, compose, requirements
-from modhub.config import FrozenConfig, canonical_digest
+from modhub.config import FrozenConfig, canonical_digest, resolve_device
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, MissingDependency
 from modhub.eval.envs import EnvSpec, env_spec
 from modhub.eval.video import VideoResult
@@ -394,11 +394,11 @@ class ComposeHubMixin:
         raise ConfigError(f"{v.ref} is a {v.kind} artifact: evaluate a policy or a diffusion model, or a pair "
                           "(--guidance G --diffusion D)")
 
-    def _build(self, plan: _Plan, seed: int) -> ComposedPolicy:
+    def _build(self, plan: _Plan, seed: int, device: str | None = None) -> ComposedPolicy:
         d_art = self._load(plan.diffusion)
         try:
             return compose(d_art, [self._load(g) for g in plan.guidance], plan.settings, seed=seed,
-                           native=plan.native)
+                           native=plan.native, device=resolve_device(device) if device is not None else None)
         except IncompatibleComposition as exc:
             if plan.native and not plan.guidance:
                 raise ConfigError(f"{plan.diffusion.ref} records an inference rule that needs a critic, and no "
@@ -453,7 +453,8 @@ class ComposeHubMixin:
 
     def evaluate(self, target: str | tuple[str, str], *, episodes: int = 10, seed: int = 0, num_envs: int = 8,
                  video: str | Path | None = None, rerun: bool = False, guidance2: str | None = None,
-                 settings: ComposeSettings | None = None, force: bool = False, progress: bool = False) -> EvalRecord:
+                 settings: ComposeSettings | None = None, force: bool = False, progress: bool = False,
+                 device: str | None = None) -> EvalRecord:
         """Roll a composition out in its real environment and store the scores.
 
         ``target`` is a ref (a ``policy``, or a ``diffusion`` model with its own guidance) or a
@@ -461,7 +462,8 @@ class ComposeHubMixin:
         Episode i starts from seed ``seed + i``; the policy's noise is seeded with ``seed``. The
         identical evaluation (same bytes, inference config, environment record, seeds, episodes,
         vector width) is answered from the store unless ``rerun``. ``video`` writes one episode
-        (from ``seed``) as a GIF.
+        (from ``seed``) as a GIF. ``device`` (``auto``/``cpu``/``cuda``) is where the networks run; the
+        policy's noise is drawn on the CPU either way, so a device changes only float rounding.
         """
         from modhub.eval import evaluate as run_evaluation
         from modhub.eval import record_video
@@ -469,7 +471,7 @@ class ComposeHubMixin:
         if episodes < 1:
             raise ConfigError(f"episodes must be >= 1, got {episodes}")
         plan = self._plan(target, guidance2=guidance2, settings=settings, force=force)
-        policy = self._build(plan, seed)
+        policy = self._build(plan, seed, device)
         env = self._env_of(plan.diffusion)
         q = self._question(plan, policy, env, episodes, seed, num_envs)
         stored = self.results.evaluation(

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from modhub.artifacts import Artifact
-from modhub.config import canonical_digest
+from modhub.config import canonical_digest, resolve_device
 from modhub.errors import ConfigError, InvalidRef
 from modhub.registry import ArtifactVersion, LineageSpec, Ref
 from modhub.registry.refs import parse_ref, validate_name
@@ -39,10 +39,17 @@ RUNS_DIR = "runs"
 
 
 
+_LATER_DEFAULTS: dict[str, Any] = {"precision": "fp32", "device": "cpu", "cuda_graphs": False}
+
+
 def _run_options(options: dict[str, Any]) -> dict[str, Any]:
     """Options as they name a run folder. Options added after release are left out at their
-    defaults, so a run interrupted under an older modhub resumes in the same folder."""
-    return {k: v for k, v in options.items() if not (k == "precision" and v == "fp32")}
+    defaults, so a run interrupted under an older modhub resumes in the same folder; the device
+    is named as resolved (``auto`` on a CPU machine is the CPU)."""
+    named = dict(options)
+    if "device" in named:
+        named["device"] = resolve_device(named["device"])
+    return {k: v for k, v in named.items() if not (k in _LATER_DEFAULTS and v == _LATER_DEFAULTS[k])}
 
 class _HubCore(Protocol):
     """The part of :class:`modhub.hub.Hub` this mixin builds on."""

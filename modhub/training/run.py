@@ -74,7 +74,7 @@ from modhub.artifacts.codecs import (
 )
 from modhub.artifacts.io import Artifact, write_artifact
 from modhub.artifacts.manifest import Manifest
-from modhub.config import FrozenConfig, canonical_digest, code_version, seed_everything
+from modhub.config import FrozenConfig, canonical_digest, code_version, resolve_device, seed_everything
 from modhub.data.dataset import OfflineDataset
 from modhub.data.normstats import NormStats
 from modhub.data.sampler import BatchSampler
@@ -84,6 +84,7 @@ from modhub.diffusion.schedules import make_schedule
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, ShapeMismatch
 from modhub.guidance.critic import q_on_sketch, q_statistics
 from modhub.nn.critics import TwinQ, VNetwork
+from modhub.training.device import place
 from modhub.training.loop import EvalHook, LoopConfig, Precision, TrainResult, module_digest, train
 
 GuidanceAlgo = Literal["iql", "td"]
@@ -184,13 +185,16 @@ class RunOptions(FrozenConfig):
     threads: int | None = None
     eval_every: int | None = None
     precision: Precision = "fp32"
+    device: str = Field("cpu", description="where the networks and the batches live (resolved: cpu, cuda, cuda:N)")
+    cuda_graphs: bool = Field(False, description="CUDA only: each network compiled with CUDA graphs")
 
     def identity(self) -> dict[str, Any]:
         """These options as they pin a run directory. Fields added later are left out at their
         defaults, so a run interrupted under an older modhub still resumes under this one."""
         out = self.model_dump(mode="json")
-        if out["precision"] == "fp32":
-            del out["precision"]
+        for key, default in (("precision", "fp32"), ("device", "cpu"), ("cuda_graphs", False)):
+            if out[key] == default:
+                del out[key]
         return out
 
     def loop(self) -> LoopConfig:
@@ -319,12 +323,17 @@ def _run_loop(algorithm: Any, data: TrainingData, stats: NormStats, opts: RunOpt
               run: Mapping[str, Any], *, progress: bool | None, resume: bool, description: str,
               hooks: Sequence[EvalHook] = ()) -> TrainResult:
     _check_run_dir(out_dir, run)
-    sampler = BatchSampler(data.dataset, opts.batch_size, seed=opts.seed, normstats=stats)
+    sampler = BatchSampler(data.dataset, opts.batch_size, seed=opts.seed, normstats=stats, device=opts.device)
     loop = opts.loop()
     if getattr(algorithm, "grad_clip", None):
         loop = loop.model_copy(update={"grad_clip": dict(algorithm.grad_clip)})
-    return train(algorithm, sampler, loop, checkpoint_dir=out_dir / "checkpoints", resume=resume, progress=progress,
-                 description=description, hooks=hooks)
+    place(algorithm, opts.device, graphs=opts.cuda_graphs)
+    try:
+        return train(algorithm, sampler, loop, checkpoint_dir=out_dir / "checkpoints", resume=resume,
+                     progress=progress, description=description, hooks=hooks)
+    finally:
+        if opts.device != "cpu":  # artifacts, Q statistics and sketches are computed and written on the CPU
+            place(algorithm, "cpu")
 
 
 class EvalOptions(FrozenConfig):
@@ -354,7 +363,7 @@ def _eval_hook(env_id: str, stats: NormStats, ev: EvalOptions) -> EvalHook:
 
         def policy(obs: np.ndarray) -> np.ndarray:
             s = stats.normalize_obs(torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)))
-            return algorithm.act(s, generator).detach().numpy()  # type: ignore[no-any-return]
+            return algorithm.act(s, generator).cpu().numpy()  # type: ignore[no-any-return]
 
         result = evaluate(policy, env_id, ev.episodes, ev.seed, ev.num_envs)
         out = {"eval/return": result.return_mean}
@@ -404,6 +413,8 @@ def _policy_next_actions(policy: Artifact, critic_stats: NormStats, act_dim: int
 
     def next_actions(obs: Tensor) -> Tensor:
         s = obs if same else own.normalize_obs(critic_stats.denormalize_obs(obs))
+        if next(denoiser.parameters()).device != s.device:  # the run was placed on another device
+            denoiser.to(s.device)
         return run_sampler(sampler, denoiser, s, schedule, act_dim=act_dim, generator=None, grad=False)
 
     return next_actions
@@ -425,6 +436,8 @@ def train_guidance(
     log_every: int = 100,
     threads: int | None = None,
     precision: Precision = "fp32",
+    device: str = "cpu",
+    cuda_graphs: bool = False,
     progress: bool | None = False,
     resume: bool = True,
 ) -> TrainedArtifact:
@@ -441,7 +454,7 @@ def train_guidance(
         raise ConfigError("IQL is an in-sample critic and needs no policy; a policy is for --algo td")
     data = TrainingData.of(dataset)
     opts = RunOptions(steps=steps, seed=seed, batch_size=batch_size, ckpt_every=ckpt_every, log_every=log_every,
-                      threads=threads, precision=precision)
+                      threads=threads, precision=precision, device=resolve_device(device), cuda_graphs=cuda_graphs)
     obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
     config: IQLConfig | TDConfig
     if algo == "iql":
@@ -576,6 +589,8 @@ def train_diffusion(
     log_every: int = 100,
     threads: int | None = None,
     precision: Precision = "fp32",
+    device: str = "cpu",
+    cuda_graphs: bool = False,
     progress: bool | None = False,
     resume: bool = True,
     eval_every: int | None = None,
@@ -607,7 +622,8 @@ def train_diffusion(
     ev = EvalOptions(every=eval_every, episodes=eval_episodes, seed=eval_seed, num_envs=eval_envs) \
         if eval_every is not None else None
     opts = RunOptions(steps=steps, seed=seed, batch_size=batch_size, ckpt_every=ckpt_every, log_every=log_every,
-                      threads=threads, eval_every=eval_every, precision=precision)
+                      threads=threads, eval_every=eval_every, precision=precision, device=resolve_device(device),
+                      cuda_graphs=cuda_graphs)
     obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
     critic: TwinQ | None = None
     value: VNetwork | None = None
