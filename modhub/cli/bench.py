@@ -33,6 +33,10 @@ def bench_speed(
     isolate: Annotated[bool | None, typer.Option(
         "--isolate/--no-isolate", help="Each training case in a fresh process (default: on, off with --quick).",
         show_default=False)] = None,
+    repeats: Annotated[int | None, typer.Option("--repeats", min=1, help="Timed repeats per measurement (default "
+                                                "5; 2 with --quick).", show_default=False)] = None,
+    target_s: Annotated[float | None, typer.Option("--target-s", min=0.0, help="Aim for each timed repeat to last "
+                                                   "about this long (default 1 s).", show_default=False)] = None,
     device: Annotated[str, typer.Option("--device", help="Where networks and batches live: auto (CUDA if torch sees "
                                         "a GPU), cpu, cuda or cuda:N.")] = "cpu",
     cuda_graphs: Annotated[bool, typer.Option("--cuda-graphs", help="CUDA only: training cases with every network "
@@ -63,6 +67,10 @@ def bench_speed(
     overrides: dict[str, object] = {"threads": threads, "bf16": bf16, "compile": compile_nets,
                                     "algos": tuple(algo or ALGOS), "sections": tuple(section or SECTIONS),
                                     "device": device, "cuda_graphs": cuda_graphs}
+    if repeats is not None:
+        overrides["repeats"] = repeats
+    if target_s is not None:
+        overrides["target_s"] = target_s
     if latency_backend:
         overrides["latency_backends"] = tuple(latency_backend)
     if isolate is not None:

@@ -73,7 +73,7 @@ class BatchSampler:
 
     def sample(self) -> dict[str, torch.Tensor]:
         """One batch of ``batch_size`` rows drawn uniformly with replacement."""
-        idx = torch.randint(0, self.size, (self.batch_size,), generator=self._generator)
+        idx = torch.randint(0, self.size, (self.batch_size,), generator=self._generator, device="cpu")
         if self._device.type != "cpu":
             idx = idx.to(self._device)
         self.batches_drawn += 1

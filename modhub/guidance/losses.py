@@ -45,7 +45,9 @@ Denominator = Literal["same", "other"]
 
 
 def _random_head(n: int, generator: torch.Generator | None) -> int:
-    return int(torch.randint(0, n, (), generator=generator)) if n > 1 else 0
+    """A host-side choice: drawn on the generator's device (the CPU's global one by default), whatever the networks'."""
+    device = generator.device if generator is not None else "cpu"
+    return int(torch.randint(0, n, (), generator=generator, device=device)) if n > 1 else 0
 
 
 def normalised_q_loss(qs: Tensor, *, denominator: Denominator, normalise: bool = True,
