@@ -111,3 +111,14 @@ def test_place_moves_networks_and_optimiser_state_and_refuses_missing_cuda() -> 
             place(rec, "cuda")
         with pytest.raises(ConfigError, match="CUDA graphs need a CUDA device; this run is on 'cpu'"):
             place(rec, "cpu", graphs=True)
+
+
+def test_run_identity_names_a_device_only_off_the_cpu() -> None:
+    """A CPU run keeps the run folder it had before --device existed (resume across the upgrade)."""
+    from modhub.hub.training import _run_options
+    from modhub.training.run import RunOptions
+
+    assert "device" not in RunOptions(steps=1, device="cpu").identity()
+    assert RunOptions(steps=1, device="cuda", cuda_graphs=True).identity()["device"] == "cuda"
+    assert _run_options({"device": "auto", "seed": 0}) == ({"seed": 0} if not torch.cuda.is_available()
+                                                          else {"seed": 0, "device": "cuda"})

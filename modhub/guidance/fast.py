@@ -147,6 +147,7 @@ class PreparedPolicy:
         self.backend: str = backend if fast else "reference"
         critic = self.critics[0] if self.selection is not None else None
         self._chain = _Chain(model, schedule, self.sampler, self.n, self.act_dim, critic, self.selection)
+        self._subs = [sub for m in self._modules() for sub in m.modules()]
         self._embs: tuple[tuple[Any, ...], Tensor] | None = None
         self._runners: dict[tuple[Any, ...], Callable[..., tuple[Tensor, Tensor, Tensor]]] = {}
 
@@ -158,16 +159,23 @@ class PreparedPolicy:
         """(which parameter and buffer objects, in which train/eval mode; their in-place versions).
 
         A traced graph depends on the first (it holds the objects and bakes the mode); the time
-        embeddings on both (an optimiser or EMA step bumps a parameter's version).
+        embeddings on both (an optimiser or EMA step bumps a parameter's version). Read from the
+        submodules listed once at construction (``nn.Module.parameters()`` walks and names the
+        whole tree on every call, a large share of a one-action call): a parameter or buffer
+        swapped inside a submodule is seen, a submodule swapped for another needs a new policy.
         """
         structure: list[Any] = []
         versions: list[int] = []
-        for m in self._modules():
-            for p in m.parameters():
-                structure.append(id(p))
-                versions.append(p._version)
-            structure.extend(id(b) for b in m.buffers())
-            structure.append(tuple(sub.training for sub in m.modules()))
+        for sub in self._subs:
+            for t in sub._parameters.values():
+                if t is not None:
+                    structure.append(id(t))
+                    versions.append(t._version)
+            for t in sub._buffers.values():
+                if t is not None:
+                    structure.append(id(t))
+                    versions.append(t._version)
+            structure.append(sub.training)
         return tuple(structure), tuple(versions)
 
     def _embeddings(self, device: torch.device, dtype: torch.dtype, keys: tuple[Any, ...]) -> Tensor:
