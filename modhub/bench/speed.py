@@ -36,7 +36,14 @@ T = 5, batch 256, Hopper dimensions obs 11 / act 3, one torch thread unless told
   own; in-process, a delta is only how much the case raised the shared high-water mark.
 - ``latency``: one ``act`` call per recipe's inference rule at batch 1 and 256, the composer's
   gradient shift (:class:`modhub.compose.policy.ComposedPolicy`), and IDQL's candidate selection
-  with N = 16/64/256 at batch 1.
+  with N = 16/64/256 at batch 1; then issue 12's four targets (DQL's rule at 1 state ≤ 1.5 ms,
+  1 action ≤ 0.4 ms, 256 states ≤ 5 ms, IDQL's 256-candidate rule ≤ 10 ms), each timed on every
+  backend of ``latency_backends`` (:mod:`modhub.guidance.fast`: ``reference`` is the generic
+  path, ``auto`` the default) with policies built once, and each backend's actions checked
+  identical to the reference's for a fixed generator (``identical``).
+- ``device`` (``--device``): networks, batches and the matmul limit on that device, every
+  timing synchronised on CUDA; ``cuda_graphs`` compiles the training cases' networks with CUDA
+  graphs (:mod:`modhub.training.device`). ``eval`` stays on the CPU (its cost is the simulator).
 - ``eval``: environment steps/s of :func:`modhub.eval.run_episodes` on Hopper-v5 with a small MLP
   policy at 1/8/32 environments (the figure ``run_episodes`` reports, env construction included).
 
