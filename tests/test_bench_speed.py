@@ -179,8 +179,17 @@ def test_latency_targets_time_each_backend_and_check_identical_actions() -> None
     assert {(r["params"]["figure"], r["params"]["backend"]) for r in recs} == {
         (f, b) for f in ("dql_rule", "one_action", "batch_256", "idql_rule") for b in ("reference", "auto", "eager")}
     assert all(r["params"]["identical"] for r in recs)
+    assert all(r["params"]["top_ops"] and r["params"]["top_ops"][0][0].startswith("aten::") for r in recs)
     assert {r["params"]["resolved"] for r in recs if r["params"]["backend"] == "auto"} == {"trace"}
     targets = {r["params"]["figure"]: r["params"]["target_ms"] for r in recs}
     assert targets == {"dql_rule": 1.5, "one_action": 0.4, "batch_256": 5.0, "idql_rule": 10.0}
     with pytest.raises(ConfigError, match="unknown latency backend jit"):
         SpeedConfig(latency_backends=("jit",))
+
+
+def test_top_ops_name_the_arithmetic_of_a_matmul_loop() -> None:
+    from modhub.bench.speed import top_ops
+
+    a, b = torch.randn(64, 64), torch.randn(64, 64)
+    ops = top_ops(lambda: torch.mm(a, b), calls=3, k=2)
+    assert ops[0][0] == "aten::mm" and 0.5 < ops[0][1] <= 1.0

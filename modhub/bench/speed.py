@@ -631,6 +631,24 @@ def _target_policies(cfg: SpeedConfig, backend: str) -> dict[str, tuple[Any, Ten
             "batch_256": (build(dql, bc), many), "idql_rule": (build(idql, rule256), one)}
 
 
+def top_ops(fn: Callable[[], object], calls: int = 5, k: int = 4) -> list[list[Any]]:
+    """The ``k`` ATen operations with the most self time over ``calls`` calls: ``[[name, share], ...]``.
+
+    Why in a latency record: a missed target must say what stands in the way, arithmetic
+    (``aten::addmm``, ``aten::mish``) or overhead (many small operations, Python).
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(calls):
+            fn()
+    events = [e for e in prof.key_averages() if e.key.startswith("aten::")]
+    total = sum(e.self_cpu_time_total for e in events) or 1.0
+    events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
+    return [[e.key, round(e.self_cpu_time_total / total, 3)] for e in events[:k]]
+
+
 def measure_latency_targets(cfg: SpeedConfig) -> list[Record]:
     """Milliseconds per call of the four targets on each backend, and whether its actions equal the reference's.
 
@@ -654,6 +672,8 @@ def measure_latency_targets(cfg: SpeedConfig) -> list[Record]:
                                                               "resolved": pol.prepared.backend, "target_ms": target,
                                                               "identical": identical, "device": cfg.device})
             rec.params["met"] = rec.value <= target
+            if not cfg.device.startswith("cuda"):  # CPU self time is what a CPU target is made of
+                rec.params["top_ops"] = top_ops(lambda p=pol, x=st, g=run_gen: p.act(x, g))
             records.append(rec)
     return records
 
@@ -827,11 +847,13 @@ def tables(report: SpeedReport) -> list[tuple[str, list[str], list[list[str]]]]:
     tgt = [r for r in recs if r.metric == "target_ms"]
     if tgt:
         out.append(("Latency targets (issue 12; one thread)",
-                    ["figure", "backend", "ms", "min–max", "target ms", "met", "identical to reference"],
+                    ["figure", "backend", "ms", "min–max", "target ms", "met", "identical to reference",
+                     "top ops (share of ATen self time)"],
                     [[r.params["what"], r.params["backend"] + (f" ({r.params['resolved']})"
                                                               if r.params["resolved"] != r.params["backend"] else ""),
                       _fmt(r.value), spread(r), _fmt(r.params["target_ms"]), "yes" if r.params["met"] else "no",
-                      "yes" if r.params["identical"] else "NO"] for r in tgt]))
+                      "yes" if r.params["identical"] else "NO",
+                      ", ".join(f"{n[6:]} {100 * sh:.0f}%" for n, sh in r.params.get("top_ops", []))] for r in tgt]))
     lat = [r for r in recs if r.section == "latency" and r.metric != "target_ms"]
     if lat:
         out.append(("Action latency", ["algo", "rule", "batch", "ms", "min–max"],
