@@ -121,3 +121,19 @@ def test_gradient_shift_keeps_the_generic_path_and_errors_are_specific() -> None
         pol.act(torch.zeros(OBS))
     with pytest.raises(ConfigError, match="unknown inference backend 'jit'"):
         _policy(rec, inf, "jit")
+
+
+def test_a_deep_copied_recipe_acts_with_its_own_networks() -> None:
+    import copy
+
+    rec = _recipes()["dql"]
+    states = torch.randn(2, OBS)
+    before = rec.act(states, torch.Generator().manual_seed(4))  # type: ignore[attr-defined]
+    twin = copy.deepcopy(rec)
+    with torch.no_grad():
+        for p in twin.actor.model.parameters():  # type: ignore[attr-defined]
+            p.add_(0.5)
+    assert torch.equal(rec.act(states, torch.Generator().manual_seed(4)), before)  # type: ignore[attr-defined]
+    moved = twin.act(states, torch.Generator().manual_seed(4))  # type: ignore[attr-defined]
+    ref = _policy(twin, twin.config.inference, "reference").act(states, torch.Generator().manual_seed(4))  # type: ignore[attr-defined]
+    assert torch.equal(moved, ref) and not torch.equal(moved, before)

@@ -151,6 +151,16 @@ class PreparedPolicy:
         self._embs: tuple[tuple[Any, ...], Tensor] | None = None
         self._runners: dict[tuple[Any, ...], Callable[..., tuple[Tensor, Tensor, Tensor]]] = {}
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Copies (``copy.deepcopy`` of a recipe, pickling) start with empty caches: traces belong to their modules."""
+        state = dict(self.__dict__)
+        state.update(_embs=None, _runners={})
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._subs = [sub for m in self._modules() for sub in m.modules()]
+
     # ------------------------------------------------------------------ cached pieces
     def _modules(self) -> list[nn.Module]:
         return [m for m in (self.model, *self.critics) if isinstance(m, nn.Module)]
