@@ -122,3 +122,17 @@ def test_run_identity_names_a_device_only_off_the_cpu() -> None:
     assert RunOptions(steps=1, device="cuda", cuda_graphs=True).identity()["device"] == "cuda"
     assert _run_options({"device": "auto", "seed": 0}) == ({"seed": 0} if not torch.cuda.is_available()
                                                           else {"seed": 0, "device": "cuda"})
+
+
+def test_placing_on_the_cpu_drops_a_compiled_forward() -> None:
+    """After a CUDA-graph run the networks come back to the CPU as plain modules (no CPU recompilation)."""
+    rec = build_algorithm("iql", None, SpeedConfig(hidden=8))
+
+    def compiled(*args: Any, **kwargs: Any) -> Any:
+        raise AssertionError("the compiled forward ran on the CPU")
+
+    for net in networks(rec):
+        net._compiled_call_impl = compiled  # what nn.Module.compile installs (compiling itself is slow to import)
+    place(rec, "cpu")
+    assert all(getattr(net, "_compiled_call_impl", None) is None for net in networks(rec))
+    assert rec.critic(torch.zeros(2, 11), torch.zeros(2, 3)).shape == (2, 2)

@@ -57,6 +57,10 @@ def place(algorithm: Any, device: str | torch.device | None, *, graphs: bool = F
         raise ConfigError(f"CUDA graphs need a CUDA device; this run is on {name!r}")
     for net in networks(algorithm):
         net.to(name)
+        if not name.startswith("cuda") and getattr(net, "_compiled_call_impl", None) is not None:
+            # Back on the CPU (writing artifacts after a CUDA-graph run): plain eager calls again,
+            # not a CPU recompilation of every network. nn.Module.compile keeps its wrapper here.
+            net._compiled_call_impl = None
     for opt in getattr(algorithm, "optimizers", {}).values():
         for state in opt.state.values():
             for k, v in list(state.items()):
