@@ -73,9 +73,8 @@ def randn(shape: Sequence[int], generator: Source, *, device: torch.device | str
           dtype: torch.dtype | None = None) -> Tensor:
     """Standard normal noise of ``shape`` (members: stacked per-member draws of ``shape[1:]``)."""
     if isinstance(generator, MemberGenerators):
-        inner = _per_member(generator, shape)
-        return torch.stack([torch.randn(inner, generator=g, device=device, dtype=dtype)
-                            for g in generator.generators])
+        inner = _per_member(generator, shape)  # drawn on the members' CPU generators, then moved
+        return torch.stack([torch.randn(inner, generator=g, dtype=dtype) for g in generator.generators]).to(device)
     return torch.randn(tuple(shape), generator=generator, device=device, dtype=dtype)
 
 
@@ -84,8 +83,7 @@ def randint(low: int, high: int, shape: Sequence[int], generator: Source, *,
     """Integers in ``[low, high)`` of ``shape`` (members as :func:`randn`)."""
     if isinstance(generator, MemberGenerators):
         inner = _per_member(generator, shape)
-        return torch.stack([torch.randint(low, high, inner, generator=g, device=device)
-                            for g in generator.generators])
+        return torch.stack([torch.randint(low, high, inner, generator=g) for g in generator.generators]).to(device)
     return torch.randint(low, high, tuple(shape), generator=generator, device=device)
 
 
@@ -96,9 +94,8 @@ def dropout_mask(like: Tensor, p: float, generator: MemberGenerators) -> Tensor:
     ``div_(1 − p)``), from each member's generator, so a member's dropout equals the single run's.
     """
     inner = _per_member(generator, like.shape)
-    masks = [torch.empty(inner, dtype=like.dtype, device=like.device).bernoulli_(1.0 - p, generator=g)
-             for g in generator.generators]
-    return torch.stack(masks).div_(1.0 - p)
+    masks = [torch.empty(inner, dtype=like.dtype).bernoulli_(1.0 - p, generator=g) for g in generator.generators]
+    return torch.stack(masks).div_(1.0 - p).to(like.device)
 
 
 def batch_mean(x: Tensor, generator: Source) -> Tensor:
