@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import shutil
@@ -169,6 +170,40 @@ def test_isolated_case_runs_in_a_fresh_process() -> None:
     recs = records_json(run_speed(cfg))
     _check_records(recs)
     assert all(r["params"]["isolated"] for r in recs if r["section"] == "memory")
+
+
+def test_members_section_reports_member_steps_and_the_ratio() -> None:
+    from modhub.bench.speed import render_markdown
+
+    cfg = SpeedConfig.quick_preset(hidden=8, algos=("iql", "dql"), modes=("gfdt",), sections=("limit", "members"),
+                                   members=(1, 3))
+    report = run_speed(cfg)
+    recs = report.find("members", "member_steps_per_s")
+    assert {(r.algo, r.mode, r.params["members"]) for r in recs} == {("iql", None, 1), ("iql", None, 3),
+                                                                      ("dql", "gfdt", 1), ("dql", "gfdt", 3)}
+    for r in recs:
+        assert r.value == pytest.approx(r.params["members"] * r.params["stacked_steps_per_s"])
+        assert r.params["ratio_vs_single"] > 0 and r.params["share_of_limit"] > 0
+        if r.params["members"] == 1:
+            assert r.params["ratio_vs_single"] == pytest.approx(1.0)
+    three = next(r for r in recs if r.algo == "iql" and r.params["members"] == 3)
+    one = next(r for r in recs if r.algo == "iql" and r.params["members"] == 1)
+    assert three.params["gflop_per_step"] == pytest.approx(3 * one.params["gflop_per_step"], rel=1e-6)
+    assert "Members: S seeds as one stacked model" in render_markdown(report, "modhub bench speed")
+    with pytest.raises(ConfigError, match="members sizes"):
+        SpeedConfig(members=(1, 1))
+
+
+def test_profile_section_lists_the_top_operators_of_the_dql_steps() -> None:
+    cfg = SpeedConfig.quick_preset(hidden=8, algos=("dql",), sections=("profile",), profile_steps=2, profile_top=5)
+    recs = run_speed(cfg).find("profile", "op_self_ms_per_step")
+    assert {(r.algo, r.mode) for r in recs} == {("dql", "joint"), ("dql", "gfdt")}
+    for mode in ("joint", "gfdt"):
+        rows = [r for r in recs if r.mode == mode]
+        assert [r.params["rank"] for r in rows] == [1, 2, 3, 4, 5]
+        assert all(a.value >= b.value for a, b in itertools.pairwise(rows))
+        assert 0 < sum(r.params["share_of_step"] for r in rows) <= 1.0 + 1e-9
+    assert any(r.params["op"] in ("aten::addmm", "aten::mm") for r in recs)  # the matmuls are there
 
 
 def test_latency_targets_time_each_backend_and_check_identical_actions() -> None:

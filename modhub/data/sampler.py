@@ -16,6 +16,7 @@ of batches depends on ``(dataset, seed, batch_size)`` alone, and :meth:`BatchSam
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator, Mapping
 from typing import Any
 
@@ -52,20 +53,28 @@ class BatchSampler:
         self.size = len(dataset)
         self.dataset_digest = dataset.digest()
         self.normstats_digest = normstats.digest() if normstats is not None else None
-        obs, next_obs = dataset.observations, dataset.next_observations
-        rew = dataset.rewards
-        if normstats is not None:
-            if (normstats.obs_dim, normstats.act_dim) != (dataset.obs_dim, dataset.act_dim):
-                raise ShapeMismatch(f"sampler: normstats dims ({normstats.obs_dim}, {normstats.act_dim}) differ from "
-                                    f"dataset ({dataset.obs_dim}, {dataset.act_dim})")
-            obs, next_obs = normstats.normalize_obs(obs), normstats.normalize_obs(next_obs)
-            rew = normstats.normalize_reward(rew)
+        if normstats is not None and (normstats.obs_dim, normstats.act_dim) != (dataset.obs_dim, dataset.act_dim):
+            raise ShapeMismatch(f"sampler: normstats dims ({normstats.obs_dim}, {normstats.act_dim}) differ from "
+                                f"dataset ({dataset.obs_dim}, {dataset.act_dim})")
         self._device = torch.device(device)
-        columns = [obs, dataset.actions, rew.reshape(-1, 1), next_obs,
-                   (~dataset.terminals).astype(np.float32).reshape(-1, 1)]
-        self._widths = [int(c.shape[1]) for c in columns]
-        packed = np.concatenate([np.asarray(c, dtype=np.float32) for c in columns], axis=1)
-        self._packed = torch.from_numpy(np.ascontiguousarray(packed)).to(self._device)
+        self._widths = [dataset.obs_dim, dataset.act_dim, 1, dataset.obs_dim, 1]
+        # Filled column by column into one preallocated array, normalised in place: the peak memory is
+        # the dataset plus this one copy (no normalised or concatenated temporaries).
+        packed = np.empty((self.size, sum(self._widths)), dtype=np.float32)
+        o, a = dataset.obs_dim, dataset.act_dim
+        obs_col, act_col, rew_col = packed[:, :o], packed[:, o:o + a], packed[:, o + a]
+        next_col, done_col = packed[:, o + a + 1:2 * o + a + 1], packed[:, 2 * o + a + 1]
+        act_col[:] = dataset.actions
+        np.logical_not(dataset.terminals, out=done_col)
+        if normstats is not None:
+            normstats.normalize_obs_into(dataset.observations, obs_col)
+            normstats.normalize_obs_into(dataset.next_observations, next_col)
+            normstats.normalize_reward_into(dataset.rewards.reshape(-1), rew_col)
+        else:
+            obs_col[:] = dataset.observations
+            next_col[:] = dataset.next_observations
+            rew_col[:] = dataset.rewards.reshape(-1)
+        self._packed = torch.from_numpy(packed).to(self._device)
         # The generator lives on the CPU: its state is portable and device-independent.
         self._generator = torch.Generator(device="cpu")
         self._generator.manual_seed(seed)
@@ -112,3 +121,51 @@ class BatchSampler:
             raise ConfigError("sampler state: 'generator' must be a uint8 tensor from torch.Generator.get_state()")
         self._generator.set_state(gen.clone())
         self.batches_drawn = int(state.get("batches_drawn", 0))
+
+
+class MemberBatchSampler:
+    """One batch stream per member, each exactly the single-seed :class:`BatchSampler` of its seed, stacked.
+
+    A members run (``modhub.algos.members``) trains S seeds at once: member ``m`` must see the
+    batches the single run with seed ``seeds[m]`` sees. The dataset is packed once and shared;
+    each member has its own seeded generator. Batches are ``(S, B, ·)`` views of one gather.
+    """
+
+    def __init__(self, dataset: OfflineDataset, batch_size: int, *, seeds: list[int] | tuple[int, ...],
+                 normstats: NormStats | None = None, device: str | torch.device = "cpu") -> None:
+        if not seeds:
+            raise ConfigError("member sampler: at least one seed is needed")
+        first = BatchSampler(dataset, batch_size, seed=seeds[0], normstats=normstats, device=device)
+        self.samplers = [first]
+        for seed in seeds[1:]:
+            if not isinstance(seed, int) or seed < 0:
+                raise ConfigError(f"sampler: seed must be a non-negative integer, got {seed!r}")
+            other = copy.copy(first)  # shares the packed tensor
+            other.seed = seed
+            other._generator = torch.Generator(device="cpu")
+            other._generator.manual_seed(seed)
+            other.batches_drawn = 0
+            self.samplers.append(other)
+        self.batch_size = batch_size
+        self.seeds = tuple(seeds)
+
+    def sample(self) -> dict[str, torch.Tensor]:
+        """``(S, B, ·)`` batches: member ``m``'s rows are its own sampler's draw."""
+        first = self.samplers[0]
+        idx = torch.cat([torch.randint(0, s.size, (s.batch_size,), generator=s._generator) for s in self.samplers])
+        for s in self.samplers:
+            s.batches_drawn += 1
+        if first._device.type != "cpu":
+            idx = idx.to(first._device)
+        rows = torch.index_select(first._packed, 0, idx).view(len(self.samplers), self.batch_size, -1)
+        return dict(zip(BATCH_KEYS, torch.split(rows, first._widths, dim=-1), strict=True))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"seeds": list(self.seeds), "members": [s.state_dict() for s in self.samplers]}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if list(state.get("seeds", ())) != list(self.seeds):
+            raise ConfigError(f"member sampler state: seeds {state.get('seeds')!r} in the checkpoint but "
+                              f"{list(self.seeds)} here")
+        for s, st in zip(self.samplers, state["members"], strict=True):
+            s.load_state_dict(st)

@@ -38,10 +38,12 @@ import torch
 from pydantic import Field, TypeAdapter, ValidationError
 from torch import Tensor
 
+from modhub import rng
 from modhub.config import FrozenConfig
 from modhub.diffusion.schedules import NoiseSchedule
 from modhub.diffusion.types import Denoiser, DenoiseStep, StepHook
 from modhub.errors import ConfigError, ShapeMismatch
+from modhub.rng import MemberGenerators, Source
 
 
 class DDPMConfig(FrozenConfig):
@@ -119,13 +121,16 @@ def _resolve_act_dim(model: Denoiser, act_dim: int | None, x_init: Tensor | None
     raise ConfigError("sampler: pass act_dim= (the denoiser has no act_dim attribute and no x_init was given)")
 
 
-def _flatten(state: Tensor, act_dim: int, x_init: Tensor | None) -> tuple[Tensor, tuple[int, ...]]:
-    if state.dim() < 2:
-        raise ShapeMismatch(f"sampler: state must be (batch..., obs_dim); got {tuple(state.shape)}")
+def _flatten(state: Tensor, act_dim: int, x_init: Tensor | None,
+             members: tuple[int, ...] = ()) -> tuple[Tensor, tuple[int, ...]]:
+    """``(*members, *batch, obs_dim)`` → ``(*members, n, obs_dim)``: the member axis is kept, the batch flattened."""
+    if state.dim() < 2 + len(members) or tuple(state.shape[:len(members)]) != members:
+        raise ShapeMismatch(f"sampler: state must be ({'members, ' if members else ''}batch..., obs_dim); "
+                            f"got {tuple(state.shape)}")
     batch = tuple(state.shape[:-1])
     if x_init is not None and tuple(x_init.shape) != (*batch, act_dim):
         raise ShapeMismatch(f"sampler: x_init must have shape {(*batch, act_dim)}; got {tuple(x_init.shape)}")
-    return state.reshape(-1, state.shape[-1]), batch
+    return state.reshape(*members, -1, state.shape[-1]), batch
 
 
 def _clamp(x: Tensor, bound: float | None) -> Tensor:
@@ -145,7 +150,7 @@ AnySamplerConfig = DDPMConfig | DDIMConfig | DPMSolverConfig
 
 
 def draw_chain_noise(config: AnySamplerConfig, n: int, act_dim: int, schedule: NoiseSchedule, *,
-                     generator: torch.Generator | None, device: torch.device, dtype: torch.dtype,
+                     generator: Source, device: torch.device, dtype: torch.dtype,
                      x_init: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
     """``x_T`` (after ``init_scale``) and, for DDPM, one noise draw for every noisy step: the chain's randomness.
 
@@ -153,14 +158,18 @@ def draw_chain_noise(config: AnySamplerConfig, n: int, act_dim: int, schedule: N
     noise), so the generic samplers and a prepared policy (``modhub.guidance.fast``) consume a
     seeded generator identically. With a generator the draws are made on the generator's device
     and moved: a CPU generator then gives the same noise whatever device the networks are on.
+    Members (:class:`~modhub.rng.MemberGenerators`): every draw has the member axis first, member
+    ``m``'s slice drawn from its own (CPU) generator exactly as a single run draws it.
     """
-    gen_dev = generator.device if generator is not None else device
+    members = rng.lead(generator)
+    gen_dev = torch.device("cpu") if isinstance(generator, MemberGenerators) else (
+        generator.device if generator is not None else device)
 
     def randn(shape: tuple[int, ...]) -> Tensor:
-        out = torch.randn(shape, generator=generator, device=gen_dev, dtype=dtype)
+        out = rng.randn((*members, *shape), generator, device=gen_dev, dtype=dtype)
         return out if out.device == device else out.to(device)
 
-    x = randn((n, act_dim)) if x_init is None else x_init.reshape(n, act_dim).to(device=device, dtype=dtype)
+    x = randn((n, act_dim)) if x_init is None else x_init.reshape(*members, n, act_dim).to(device=device, dtype=dtype)
     if config.init_scale != 1.0:
         x = x * config.init_scale
     noise = None
@@ -188,7 +197,7 @@ def ddpm_chain(cfg: DDPMConfig, denoise: EpsFn, x: Tensor, noise: Tensor | None,
             mean = hook(DenoiseStep(index=i, x_t=x, x0_hat=x0, mean=mean, state=state, schedule=schedule,
                                     final=k == len(order) - 1))
         if i > 0 and noise is not None and cfg.noise_scale > 0:
-            x = mean + (sigmas[i] * cfg.noise_scale) * noise[T - 1 - i]
+            x = mean + (sigmas[i] * cfg.noise_scale) * noise[..., T - 1 - i, :, :]
         else:
             x = mean
         x = _clamp(x, cfg.clip_sample)
@@ -201,7 +210,7 @@ def sample(
     schedule: NoiseSchedule,
     *,
     act_dim: int | None = None,
-    generator: torch.Generator | None,
+    generator: Source,
     grad: bool = False,
     config: DDPMConfig | None = None,
     hook: StepHook | None = None,
@@ -218,8 +227,8 @@ def sample(
     """
     cfg = config or DDPMConfig()
     act_dim = _resolve_act_dim(model, act_dim, x_init)
-    flat_state, batch = _flatten(state, act_dim, x_init)
-    n, dev, dtype = flat_state.shape[0], flat_state.device, flat_state.dtype
+    flat_state, batch = _flatten(state, act_dim, x_init, rng.lead(generator))
+    n, dev, dtype = flat_state.shape[-2], flat_state.device, flat_state.dtype
     ctx = nullcontext() if grad else torch.no_grad()
     with ctx:
         x, noise = draw_chain_noise(cfg, n, act_dim, schedule, generator=generator, device=dev, dtype=dtype,
@@ -311,7 +320,7 @@ def _few_step(
     schedule: NoiseSchedule,
     *,
     act_dim: int | None = None,
-    generator: torch.Generator | None,
+    generator: Source,
     grad: bool,
     config: DDIMConfig | DPMSolverConfig,
     hook: StepHook | None,
@@ -319,8 +328,8 @@ def _few_step(
 ) -> Tensor:
     del kind  # the config's type says which
     act_dim = _resolve_act_dim(model, act_dim, x_init)
-    flat_state, batch = _flatten(state, act_dim, x_init)
-    n, dev, dtype = flat_state.shape[0], flat_state.device, flat_state.dtype
+    flat_state, batch = _flatten(state, act_dim, x_init, rng.lead(generator))
+    n, dev, dtype = flat_state.shape[-2], flat_state.device, flat_state.dtype
     ctx = nullcontext() if grad else torch.no_grad()
     with ctx:
         x, _ = draw_chain_noise(config, n, act_dim, schedule, generator=generator, device=dev, dtype=dtype,
@@ -332,7 +341,7 @@ def _few_step(
 
 
 def sample_ddim(model: Denoiser, state: Tensor, schedule: NoiseSchedule, *, act_dim: int | None = None,
-                generator: torch.Generator | None, grad: bool = False, config: DDIMConfig | None = None,
+                generator: Source, grad: bool = False, config: DDIMConfig | None = None,
                 hook: StepHook | None = None, x_init: Tensor | None = None) -> Tensor:
     """Deterministic DDIM (η = 0) in ``config.steps`` denoiser calls; only ``x_T`` is random."""
     return _few_step("ddim", model, state, schedule, act_dim=act_dim, generator=generator, grad=grad,
@@ -340,7 +349,7 @@ def sample_ddim(model: Denoiser, state: Tensor, schedule: NoiseSchedule, *, act_
 
 
 def sample_dpm_solver(model: Denoiser, state: Tensor, schedule: NoiseSchedule, *, act_dim: int | None = None,
-                      generator: torch.Generator | None, grad: bool = False, config: DPMSolverConfig | None = None,
+                      generator: Source, grad: bool = False, config: DPMSolverConfig | None = None,
                       hook: StepHook | None = None, x_init: Tensor | None = None) -> Tensor:
     """DPM-Solver++(2M) in ``config.steps`` denoiser calls; only ``x_T`` is random."""
     return _few_step("dpm_solver_2m", model, state, schedule, act_dim=act_dim, generator=generator, grad=grad,
@@ -348,7 +357,7 @@ def sample_dpm_solver(model: Denoiser, state: Tensor, schedule: NoiseSchedule, *
 
 
 def run_sampler(config: Any, model: Denoiser, state: Tensor, schedule: NoiseSchedule, *, act_dim: int | None = None,
-                generator: torch.Generator | None, grad: bool = False, hook: StepHook | None = None,
+                generator: Source, grad: bool = False, hook: StepHook | None = None,
                 x_init: Tensor | None = None) -> Tensor:
     """Dispatch on a stored sampler config (``name``: ``ddpm``, ``ddim``, ``dpm_solver_2m``)."""
     cfg = parse_sampler_config(config)
