@@ -91,7 +91,9 @@ def test_pickle_is_refused_and_never_runs(tmp_path: Path) -> None:
     evil = tmp_path / "model.safetensors"
     evil.write_bytes(pickle.dumps(_WritesAFile(marker)))
     for reader in (read_artifact, read_header, read_safetensors):
-        with pytest.raises(UnsafeFormat, match="pickle"):
+        # The specific message, not just "pickle": the tmp folder is named after this test, so a
+        # bare "pickle" would also match the generic header refusal with the path in it.
+        with pytest.raises(UnsafeFormat, match="is a Python pickle stream, not safetensors"):
             reader(evil)
     assert not marker.exists()
 

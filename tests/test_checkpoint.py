@@ -130,7 +130,7 @@ def test_pickles_and_foreign_files_are_refused(tmp_path: Path) -> None:
 
     index["files"][TENSORS_FILE] = {"sha256": hashlib.sha256(payload).hexdigest(), "bytes": len(payload)}
     (path / INDEX_FILE).write_text(json.dumps(index))
-    with pytest.raises(UnsafeFormat, match="pickle"):
+    with pytest.raises(UnsafeFormat, match="is a pickle stream; refused without loading it"):
         load_checkpoint(path)
     with pytest.raises(NotFound):
         load_checkpoint(tmp_path / "nothing")

@@ -1,4 +1,6 @@
-"""The layer rule of DEVELOPERS.md, enforced: a module may import only from lower layers.
+"""The layer rule (README.md, "Layout"; the order is ``LAYERS`` below), enforced: a module may
+import only from lower layers, so a lower package can be read, tested and reused without the ones
+above it, and no import cycle can form between subpackages.
 
 Foundation modules (errors, config, settings) may import each other; every other subpackage
 may import itself and strictly lower layers. Imports inside functions count too: a lazy import
@@ -45,7 +47,10 @@ def _imports(tree: ast.AST, path: Path) -> list[tuple[int, str]]:
                 mod = ".".join(base + ((node.module,) if node.module else ()))
             else:
                 mod = node.module or ""
-            found.append((node.lineno, mod))
+            # Each imported name as a possible submodule: ``from modhub import hub`` and
+            # ``from .. import hub`` import ``modhub.hub``, not just ``modhub``. A name that is
+            # not a subpackage (``from modhub.registry import Hub``) keeps the module's target.
+            found += [(node.lineno, f"{mod}.{a.name}") for a in node.names if a.name != "*"]
     return [(ln, m) for ln, m in found if m == "modhub" or m.startswith("modhub.")]
 
 
@@ -71,6 +76,12 @@ def _violations() -> list[str]:
                 bad.append(f"{path.relative_to(PKG.parent)}:{lineno}: {unit} (layer {LAYERS[unit]}) "
                            f"imports {mod} (layer {LAYERS[target]})")
     return bad
+
+
+def test_each_imported_name_counts_as_its_subpackage(tmp_path: Path) -> None:
+    src = "from modhub import hub\nfrom .. import cli\nfrom ..registry import Hub\nimport modhub.bench\n"
+    mods = [m for _, m in _imports(ast.parse(src), PKG / "data" / "x.py")]
+    assert [m.split(".")[1] for m in mods] == ["hub", "cli", "registry", "bench"]
 
 
 def test_layers_are_respected() -> None:

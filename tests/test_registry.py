@@ -199,15 +199,18 @@ def test_push_from_files(hub: Hub, tmp_path: Path) -> None:
     w = hub.push("guidance", "plain", plain, manifest=Manifest(kind="guidance", algo="bc"))
     assert hub.load(w.ref).manifest.algo == "bc"
     assert torch.equal(hub.load(w.ref).tensors["w"], torch.zeros(3))
-    out = hub.pull("iql", tmp_path / "out")
-    assert out.name == "iql-v1.safetensors" or out.read_bytes() == art.read_bytes()
+    (tmp_path / "out").mkdir()
+    out = hub.pull("iql", tmp_path / "out")  # a folder: the file is named name-vN
+    assert out == tmp_path / "out" / "iql-v1.safetensors" and out.read_bytes() == art.read_bytes()
+    named = hub.pull("iql", tmp_path / "copy.safetensors")  # a file path is used as given
+    assert named == tmp_path / "copy.safetensors" and named.read_bytes() == art.read_bytes()
 
 
 def test_pickle_push_is_refused_without_running_it(hub: Hub, tmp_path: Path) -> None:
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.safetensors"
     evil.write_bytes(b"\x80\x04" + b"c__builtin__\nopen\n(V" + str(marker).encode() + b"\nVw\ntR.")
-    with pytest.raises(UnsafeFormat, match="pickle"):
+    with pytest.raises(UnsafeFormat, match="is a Python pickle stream, not safetensors"):
         hub.push("guidance", "evil", evil, manifest=Manifest(kind="guidance"))
     assert not marker.exists() and hub.ls() == []
 
