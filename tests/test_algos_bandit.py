@@ -54,7 +54,7 @@ def _high_share(algo: Any, seed: int = 1, n: int = 500, **policy_kw: Any) -> flo
 
 
 @pytest.fixture(scope="module")
-def iql_critic() -> TwinQ:
+def iql_guidance() -> IQL:
     """A pretrained in-sample guidance: IQL on the bandit data alone (GFDT's stage 1, no policy)."""
     torch.manual_seed(0)
     cfg = IQLConfig.create(OBS, ACT, hidden=WIDTH, critic_optim=FAST, value_optim=FAST, target=EMAConfig.polyak(0.05))
@@ -63,7 +63,12 @@ def iql_critic() -> TwinQ:
     with torch.no_grad():
         q = algo.critic.q_min(torch.zeros(2, OBS), torch.tensor([[-0.5], [0.5]]))
     assert abs(q[0].item() - 0.0) < 0.15 and abs(q[1].item() - 1.0) < 0.15
-    return algo.critic
+    return algo
+
+
+@pytest.fixture(scope="module")
+def iql_critic(iql_guidance: IQL) -> TwinQ:
+    return iql_guidance.critic
 
 
 def test_bc_reproduces_both_modes() -> None:
@@ -110,6 +115,22 @@ def test_gfdt_picks_high_mode_with_frozen_critic(name: str, precision: str, iql_
     assert all("critic_loss" not in m for m in logs)
     after = critic.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
+    assert _high_share(algo) >= 0.9
+
+
+@pytest.mark.parametrize("name", ["dql", "edp", "idql"])
+def test_unfreeze_keeps_training_the_pretrained_critic_and_picks_high_mode(name: str, iql_guidance: IQL) -> None:
+    torch.manual_seed(0)
+    critic = copy.deepcopy(iql_guidance.critic)
+    before = {k: v.clone() for k, v in critic.state_dict().items()}
+    extra = {"value": copy.deepcopy(iql_guidance.value)} if name == "idql" else {}
+    algo = RECIPES[name][1](_config(name, "unfreeze", critic), critic=critic, **extra)
+    # unfreeze: the given critic itself is trained (own optimiser and target), nothing is frozen
+    assert algo.critic is critic and {"critic", "actor"} <= set(algo.optimizers) and "critic_target" in algo.emas
+    assert algo.frozen == frozenset() and all(p.requires_grad for p in critic.parameters())
+    logs = train(algo, bandit(), STEPS, batch_size=BATCH)
+    assert any("critic_loss" in m for m in logs)
+    assert any(not torch.equal(before[k], v) for k, v in critic.state_dict().items())
     assert _high_share(algo) >= 0.9
 
 

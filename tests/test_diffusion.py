@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import time
 from collections.abc import Callable
 
 import pytest
@@ -129,16 +128,15 @@ def _bimodal_batch(g: torch.Generator, n: int) -> tuple[Tensor, Tensor]:
     return 0.6 * sign + 0.05 * torch.randn(n, 1, generator=g), torch.zeros(n, 1)
 
 
-def test_bc_denoiser_reproduces_both_modes() -> None:
-    """A few hundred BC steps on a 1-D two-mode action distribution; DDPM samples land in both modes.
+def train_bimodal_bc() -> Tensor:
+    """400 BC steps on a 1-D two-mode action distribution; 2000 DDPM samples of the result.
 
     A small IDQL-style LN-ResNet and a 20-step VP schedule: with T = 5 even the *exact* mixture
     denoiser leaves ~20% of the mass between the modes (5 Gaussian reverse steps are too coarse),
     and DQL's Mish MLP sits on a loss plateau for ~1500 steps before finding the modes (measured),
-    too long for a unit test.
+    too long for a unit test. Also timed by ``tests/test_timing.py`` (slow).
     """
     torch.manual_seed(0)
-    start = time.perf_counter()
     sched = make_schedule(VPScheduleConfig(steps=20))
     net = IDQLDenoiser(IDQLDenoiserConfig(
         obs_dim=1, act_dim=1, hidden_dim=64, n_blocks=2, dropout=0.0,
@@ -152,12 +150,16 @@ def test_bc_denoiser_reproduces_both_modes() -> None:
         loss.backward()
         opt.step()
     net.eval()
-    out = sample(net, torch.zeros(2000, 1), sched, generator=torch.Generator().manual_seed(5)).squeeze(-1)
+    return sample(net, torch.zeros(2000, 1), sched, generator=torch.Generator().manual_seed(5)).squeeze(-1)
+
+
+def test_bc_denoiser_reproduces_both_modes() -> None:
+    """DDPM samples of a BC-trained denoiser land in both modes of the data, little between them."""
+    out = train_bimodal_bc()
     near_hi = ((out - 0.6).abs() < 0.2).float().mean().item()
     near_lo = ((out + 0.6).abs() < 0.2).float().mean().item()
     assert 0.3 < near_hi < 0.7 and 0.3 < near_lo < 0.7, (near_hi, near_lo)
     assert near_hi + near_lo > 0.9, (near_hi, near_lo)  # little mass between the modes
-    assert time.perf_counter() - start < 30
 
 
 def _gaussian_eps(sched_alpha_bars: Tensor, mu: float, sd: float) -> Callable[[Tensor, Tensor, Tensor], Tensor]:

@@ -345,15 +345,10 @@ class _ConstSampler:
         pass
 
 
-def test_loop_overhead_is_small(capsys: pytest.CaptureFixture[str]) -> None:
-    steps = 5000
-    res = train(_Trivial(), _ConstSampler(), LoopConfig(steps=steps, batch_size=1, log_every=100))
-    per_step_us = 1e6 * res.summary["wall_s"] / steps
-    with capsys.disabled():
-        print(f"\nloop overhead: {res.summary['loop_overhead_us']:.1f} us/step outside sample+update; "
-              f"{per_step_us:.1f} us/step in all for a trivial algorithm")
-    # A DQL step at Hopper sizes is ~30-50 ms; 200 us would be well under 1%.
-    assert per_step_us < 200
+def test_loop_reports_its_overhead() -> None:
+    """The summary splits wall time into work and loop overhead; how small it is: tests/test_timing.py (slow)."""
+    res = train(_Trivial(), _ConstSampler(), LoopConfig(steps=200, batch_size=1, log_every=100))
+    assert res.summary["wall_s"] > 0 and res.summary["loop_overhead_us"] >= 0
 
 
 _CHILD = """
