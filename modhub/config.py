@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import importlib
 import json
 import random
 import subprocess
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -107,3 +110,27 @@ def seed_everything(seed: int) -> np.random.Generator:
     np.random.seed(seed % (2**32))
     torch.manual_seed(seed)
     return np.random.default_rng(seed)
+
+
+def lazy_exports(package: str, exports: dict[str, str]) -> tuple[Callable[[str], Any], Callable[[], list[str]]]:
+    """``__getattr__`` and ``__dir__`` for a package whose public names live in heavy submodules.
+
+    ``exports`` maps each public name to the submodule (relative to ``package``) defining it. The
+    submodule is imported on first access (PEP 562), so ``import modhub.data.scores`` or a registry
+    command does not import torch through ``modhub/data/__init__.py``; an import error in the
+    submodule is raised at that access, unchanged. Packages list the same names under
+    ``TYPE_CHECKING`` so type checkers and readers see where each comes from.
+    """
+
+    def __getattr__(name: str) -> Any:
+        module = exports.get(name)
+        if module is None:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        value = getattr(importlib.import_module(f"{package}.{module}"), name)
+        sys.modules[package].__dict__[name] = value  # later lookups skip __getattr__
+        return value
+
+    def __dir__() -> list[str]:
+        return sorted({*sys.modules[package].__dict__, *exports})
+
+    return __getattr__, __dir__

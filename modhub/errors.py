@@ -86,6 +86,20 @@ class IncompatibleComposition(ModhubError):
 
     exit_code = 7
 
+    @classmethod
+    def refuse_fail(cls, verdict: str, force: bool, reason: str) -> bool:
+        """The one compatibility decision, shared by composing and by frozen-guidance training.
+
+        A ``FAIL`` verdict raises this error with ``reason`` unless ``force``; ``WARN`` and ``PASS``
+        go ahead. Returns ``forced``: true exactly when a FAIL was overridden, which both callers
+        record (the policy's composition, the trained artifact's manifest). It lives with the error
+        because ``training`` may import neither ``compose`` (its own layer) nor ``hub`` (above it);
+        the verdict is a plain string (``compose.checks.Status`` is a StrEnum, so it compares equal).
+        """
+        if verdict == "FAIL" and not force:
+            raise cls(reason)
+        return verdict == "FAIL"
+
 
 class TrainingDiverged(ModhubError):
     """A loss became NaN/inf or exploded; the last good checkpoint is kept."""

@@ -16,6 +16,7 @@ from modhub.data.dataset import OfflineDataset
 from modhub.data.normstats import NormStats
 from modhub.data.sketch import DatasetSketch
 from modhub.data.synthetic import toy_dataset
+from modhub.errors import IncompatibleComposition
 
 
 def _facts(kind: str, data: OfflineDataset, norm: NormStats, **kw: object) -> ComponentFacts:
@@ -125,3 +126,13 @@ def test_report_is_json_round_trippable(halves: tuple[OfflineDataset, OfflineDat
     again = type(report).model_validate_json(report.model_dump_json())
     assert again == report
     assert again.verdict is Status.FAIL
+
+
+@pytest.mark.parametrize(("verdict", "force", "forced"), [
+    (Status.PASS, False, False), (Status.WARN, False, False), (Status.PASS, True, False), (Status.FAIL, True, True),
+])
+def test_one_decision_refuses_only_an_unforced_fail(verdict: Status, force: bool, forced: bool) -> None:
+    # composing (hub/compose.py) and frozen-guidance training (training/run.py) both decide through it
+    assert IncompatibleComposition.refuse_fail(verdict, force, "why") is forced
+    with pytest.raises(IncompatibleComposition, match=r"^refused: the reason$"):
+        IncompatibleComposition.refuse_fail(Status.FAIL, False, "refused: the reason")

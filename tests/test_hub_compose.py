@@ -11,7 +11,7 @@ import pytest
 from composefixtures import diffusion_source, guidance_source, hopper_random, toy
 from hubfixtures import db_url, hub, pg_db_url  # noqa: F401  (fixtures)
 
-import modhub.hub.compose as hub_compose
+import modhub.compose.policy as compose_policy
 from modhub.compose.checks import Status
 from modhub.compose.policy import ComposeSettings, compose
 from modhub.errors import ConfigError, IncompatibleComposition, MissingDependency
@@ -22,13 +22,13 @@ from modhub.hub import Hub
 def calls(monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, str]]:
     """Every real compatibility computation the hub makes (the check still runs)."""
     seen: list[tuple[str, str]] = []
-    real = hub_compose.check_pair
+    real = compose_policy.check_pair  # the hub imports it when it computes a report (torch), so patch it there
 
     def counting(*args: Any, **kwargs: Any) -> Any:
         seen.append((kwargs["guidance_ref"], kwargs["diffusion_ref"]))
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(hub_compose, "check_pair", counting)
+    monkeypatch.setattr(compose_policy, "check_pair", counting)
     return seen
 
 

@@ -47,7 +47,7 @@ ForceOpt = Annotated[bool, typer.Option("--force", help="Compose even when the v
 
 
 def _settings(mode: str, lam: float, candidates: int) -> Any:
-    from modhub.compose.policy import ComposeSettings
+    from modhub.compose.settings import ComposeSettings
 
     return ComposeSettings(mode=mode, lam=lam, candidates=candidates)  # type: ignore[arg-type]
 

@@ -27,25 +27,23 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable, Sequence
 from enum import StrEnum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import Field
 
 from modhub.compose.distances import coverage, frechet_from_moments, mmd_rbf
 from modhub.config import FrozenConfig
-from modhub.data.normstats import NormStats
-from modhub.data.sketch import DatasetSketch
 from modhub.errors import ShapeMismatch
-from modhub.guidance.critic import q_statistics
+from modhub.guidance.capabilities import CAPABILITIES, q_statistics
+
+if TYPE_CHECKING:  # annotations only: checks read their attributes, so torch stays unimported
+    from modhub.data.normstats import NormStats
+    from modhub.data.sketch import DatasetSketch
 
 #: Bumped whenever a check, a metric or a default threshold changes: stored reports are keyed
 #: by (guidance sha256, diffusion sha256, checker version), so a new version recomputes.
 CHECKER_VERSION = "modhub.compat/1"
-
-#: What a critic can offer a strategy. ``q``: Q(s, a) values; ``q_grad``: Q differentiable in a;
-#: ``v``: a state value V(s) (IQL), so the advantage Q - V is available.
-CRITIC_CAPABILITIES = frozenset({"q", "q_grad", "v"})
 
 
 class Status(StrEnum):
@@ -93,7 +91,7 @@ class ComponentFacts(FrozenConfig):
     action_high: tuple[float, ...]
     dataset_digest: str | None = None
     normstats_digest: str | None = None
-    #: guidance only: subset of CRITIC_CAPABILITIES
+    #: guidance only: subset of CAPABILITIES
     capabilities: frozenset[str] = frozenset()
     #: diffusion only: the stored noise-schedule config (a checkpoint means nothing without it)
     schedule: dict[str, Any] | None = None
@@ -190,11 +188,11 @@ def _hard_checks(g: ComponentFacts, d: ComponentFacts, requires: frozenset[str],
     else:
         out.append(Check(name="env", status=Status.PASS, value=g.env_id, threshold="same id",
                          reason="same environment"))
-    unknown = requires - CRITIC_CAPABILITIES
+    unknown = requires - CAPABILITIES
     missing = requires - g.capabilities
     if unknown:
         out.append(Check(name="critic_interface", status=Status.FAIL, value=",".join(sorted(unknown)),
-                         threshold=f"subset of {sorted(CRITIC_CAPABILITIES)}",
+                         threshold=f"subset of {sorted(CAPABILITIES)}",
                          reason=f"strategy requires unknown critic capabilities {sorted(unknown)}"))
     else:
         out.append(Check(name="critic_interface", status=Status.FAIL if missing else Status.PASS,

@@ -19,11 +19,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
-from pydantic import Field
 from torch import Tensor
 
 from modhub.artifacts.codecs import (
@@ -38,56 +37,18 @@ from modhub.artifacts.codecs import (
 )
 from modhub.artifacts.io import Artifact
 from modhub.compose.checks import CompatReport, ComponentFacts, QStats, Thresholds, check_alignment
-from modhub.config import FrozenConfig
+
+# declared without torch in modhub.compose.settings (the registry commands read them); re-exported
+from modhub.compose.settings import ComposeSettings as ComposeSettings
+from modhub.compose.settings import Mode as Mode
+from modhub.compose.settings import requirements as requirements
 from modhub.data.normstats import NormStats
 from modhub.data.sketch import DatasetSketch
 from modhub.diffusion.samplers import DDPMConfig, parse_sampler_config
 from modhub.diffusion.schedules import NoiseSchedule, make_schedule
 from modhub.errors import ConfigError, ManifestError, ShapeMismatch
 from modhub.guidance.critic import Critic, CriticLike, q_on_sketch
-from modhub.guidance.inference import (
-    AnyInferenceConfig,
-    DoubleGuidanceConfig,
-    GradientShiftConfig,
-    InferenceStrategy,
-    NoGuidanceConfig,
-    SelectionConfig,
-    build_inference,
-    parse_inference_config,
-)
-
-Mode = Literal["gradient", "select", "both", "none"]
-
-
-class ComposeSettings(FrozenConfig):
-    """Inference settings of a composition (the CLI's ``--mode --lambda --candidates``)."""
-
-    mode: Mode = "gradient"
-    lam: float = Field(0.05, ge=0, description="λ of the gradient shift: the most one step moves an action")
-    candidates: int = Field(16, ge=1, description="candidates per state for selection")
-    selection: Literal["argmax", "softmax"] = "argmax"
-    temperature: float = Field(1.0, gt=0)
-    value: Literal["q", "advantage"] = "q"
-    sampler: dict[str, Any] | None = Field(None, description="override of the diffusion model's stored sampler")
-
-    def inference_config(self, n_guidance: int) -> AnyInferenceConfig:
-        """The :mod:`modhub.guidance.inference` config these settings mean for 0, 1 or 2 critics."""
-        select = SelectionConfig(n_candidates=self.candidates, mode=self.selection, temperature=self.temperature,
-                                 value=self.value)
-        shift = GradientShiftConfig(scale=self.lam)
-        if n_guidance == 0 or self.mode == "none":
-            return NoGuidanceConfig()
-        if n_guidance == 1:
-            return {"gradient": shift, "select": select,
-                    "both": shift.model_copy(update={"select": select})}[self.mode]
-        if n_guidance == 2:
-            if self.mode == "gradient":
-                return DoubleGuidanceConfig(mode="average_shift", shift=shift, select=None)
-            if self.mode == "both":
-                return DoubleGuidanceConfig(mode="shift_select", shift=shift, select=select)
-            raise ConfigError("double guidance needs --mode gradient (averaged shifts) or both (shift by the first "
-                              "guidance, select by the second); 'select' uses one critic")
-        raise ConfigError(f"a composition takes one or two guidance modules, got {n_guidance}")
+from modhub.guidance.inference import AnyInferenceConfig, InferenceStrategy, build_inference, parse_inference_config
 
 
 class FramedCritic(torch.nn.Module):
@@ -225,11 +186,6 @@ def compose(diffusion: Artifact, guidance: Sequence[Artifact] = (), settings: Co
     else:
         config = settings.inference_config(len(critics))
     return ComposedPolicy(parts, build_inference(config), critics, seed=seed, sampler=settings.sampler)
-
-
-def requirements(settings: ComposeSettings, n_guidance: int) -> list[frozenset[str]]:
-    """What each guidance slot must offer under these settings (for the composer's interface check)."""
-    return list(build_inference(settings.inference_config(n_guidance)).requires)
 
 
 # ---------------------------------------------------------------------------------------------- checks

@@ -1,15 +1,11 @@
 """The critic interface every guidance strategy talks to, and what each strategy requires of it.
 
-The composer's question "can this guidance steer that policy?" starts with capabilities
-(DESIGN.md): gradient guidance needs ``Q(s, a)`` differentiable in ``a``; candidate selection
-needs ``Q`` values (or an advantage ``Q − V``, which needs ``V(s)``). Capabilities are plain
-strings so strategies can declare them as data (``strategy.requires``) and the composer can
-compare them with what a stored guidance artifact offers:
-
-- ``"q"``: ``q(s, a)`` returns the ensemble's values, ``(n_heads, *batch)``.
-- ``"q_grad"``: those values are differentiable in the action (true for any network critic;
-  false for, e.g., a tabular or tree critic wrapped in this protocol).
-- ``"v"``: ``v(s)`` returns a state value, ``(*batch,)`` (IQL critics have one).
+The composer's question "can this guidance steer that policy?" starts with capabilities:
+gradient guidance needs ``Q(s, a)`` differentiable in ``a``; candidate selection needs ``Q``
+values (or an advantage ``Q − V``, which needs ``V(s)``). Capabilities are plain strings, declared
+once in :mod:`modhub.guidance.capabilities` (``q``, ``q_grad``, ``v``; re-exported here), so
+strategies can declare them as data (``strategy.requires``) and the composer can compare them with
+what a stored guidance artifact offers without importing torch.
 
 :class:`Critic` adapts modhub's networks (``modhub.nn.critics.TwinQ`` and ``VNetwork``) or any
 modules with the same call shapes; it holds references, not copies, so wrapping a critic under
@@ -19,7 +15,7 @@ training costs nothing and frozen weights stay frozen.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -29,12 +25,12 @@ from modhub.data.normstats import NormStats
 from modhub.data.sketch import DatasetSketch
 from modhub.errors import IncompatibleComposition, ShapeMismatch
 
-Q: str = "q"
-Q_GRAD: str = "q_grad"
-V: str = "v"
-CAPABILITIES: frozenset[str] = frozenset({Q, Q_GRAD, V})
-
-QReduce = Literal["min", "mean"]
+# re-exported: callers that hold a critic find the capability names and the Q summary here too
+from modhub.guidance.capabilities import CAPABILITIES as CAPABILITIES
+from modhub.guidance.capabilities import Q_GRAD, Q, V
+from modhub.guidance.capabilities import Q_LEVELS as Q_LEVELS
+from modhub.guidance.capabilities import q_statistics as q_statistics
+from modhub.guidance.configs import QReduce as QReduce
 
 
 @runtime_checkable
@@ -143,17 +139,6 @@ def probe_q_grad(critic: CriticLike, state: Tensor, action: Tensor) -> bool:
         except RuntimeError:
             return False
     return grad is not None and bool(torch.isfinite(grad).all()) and bool(grad.abs().sum() > 0)
-
-
-#: Quantile levels of a critic's Q summary (the composer compares scales with the 1% and 99% ones).
-Q_LEVELS: tuple[float, ...] = (0.01, 0.05, 0.5, 0.95, 0.99)
-
-
-def q_statistics(q: np.ndarray | Tensor) -> dict[str, Any]:
-    """Mean, std and quantiles of Q values: what a guidance artifact records as ``details.q_stats``."""
-    arr = np.asarray(q.detach().cpu() if isinstance(q, Tensor) else q, dtype=np.float64).reshape(-1)
-    return {"mean": float(arr.mean()), "std": float(arr.std()),
-            "quantiles": {f"{lv:g}": float(v) for lv, v in zip(Q_LEVELS, np.quantile(arr, Q_LEVELS), strict=True)}}
 
 
 def q_on_sketch(critic: CriticLike, normstats: NormStats, sketch: DatasetSketch) -> np.ndarray:

@@ -1,7 +1,8 @@
 """Inference-time guidance: how one or two frozen critics pick or shape a diffusion policy's action.
 
 Strategies (each a small class with a frozen config; ``requires`` lists, per critic slot, the
-capabilities of :mod:`modhub.guidance.critic` it needs):
+capabilities of :mod:`modhub.guidance.capabilities` it needs, from
+:func:`modhub.guidance.configs.requires_of`, so the composer can ask without building one):
 
 - :class:`NoGuidance`: one sample per state (BC policies, the ``bc`` mode).
 - :class:`CandidateSelection`: N candidates per state, all states in one batched sampler call,
@@ -36,88 +37,33 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import torch
-from pydantic import Field, TypeAdapter, ValidationError, model_validator
 from torch import Tensor
 
-from modhub.config import FrozenConfig
 from modhub.diffusion.samplers import DDIMConfig, DDPMConfig, DPMSolverConfig, run_sampler
 from modhub.diffusion.schedules import NoiseSchedule
 from modhub.diffusion.types import Denoiser, DenoiseStep
-from modhub.errors import ConfigError, ShapeMismatch
-from modhub.guidance.critic import Q_GRAD, CriticLike, Q, QReduce, V, check_requirements, reduce_q
+from modhub.errors import ShapeMismatch
+
+# The configs are declared in modhub.guidance.configs (no torch: the composer and the registry
+# commands read them); re-exported here, next to the strategies they configure.
+from modhub.guidance.configs import AnyInferenceConfig as AnyInferenceConfig
+from modhub.guidance.configs import (
+    DoubleGuidanceConfig,
+    GradientShiftConfig,
+    NoGuidanceConfig,
+    SelectionConfig,
+    parse_inference_config,
+    requires_of,
+)
+from modhub.guidance.configs import InferenceConfig as InferenceConfig
+from modhub.guidance.critic import CriticLike, QReduce, check_requirements, reduce_q
 
 SamplerChoice = DDPMConfig | DDIMConfig | DPMSolverConfig
 
 
-# ----------------------------------------------------------------------------------------------
-# configs
-class SelectionConfig(FrozenConfig):
-    """Pick one of ``n_candidates`` samples per state by the critic's value."""
-
-    name: Literal["select"] = "select"
-    n_candidates: int = Field(50, ge=1)
-    mode: Literal["argmax", "softmax"] = "argmax"
-    temperature: float = Field(1.0, gt=0)
-    value: Literal["q", "advantage"] = "q"
-    q_reduce: QReduce = "min"
-
-    @classmethod
-    def idql(cls, n_candidates: int = 64) -> SelectionConfig:
-        """IDQL's original: greedy argmax of min Q over N candidates."""
-        return cls(n_candidates=n_candidates)
-
-    @classmethod
-    def dql(cls) -> SelectionConfig:
-        """DQL's original: 50 candidates, a draw from softmax(min Q)."""
-        return cls(n_candidates=50, mode="softmax", temperature=1.0)
-
-    @classmethod
-    def cleandiffuser(cls, w: float, n_candidates: int = 50, value: Literal["q", "advantage"] = "q") -> SelectionConfig:
-        """CleanDiffuser's multinomial over ``softmax(value·w)`` (per-task ``w``)."""
-        return cls(n_candidates=n_candidates, mode="softmax", temperature=1.0 / w, value=value)
-
-
-class GradientShiftConfig(FrozenConfig):
-    """``a ← a + λ·∇ₐQ/(‖∇ₐQ‖ + ε)`` at each reverse step (``scale`` is λ)."""
-
-    name: Literal["gradient_shift"] = "gradient_shift"
-    scale: float = Field(0.05, ge=0)
-    eps: float = Field(1e-6, gt=0)
-    at: Literal["x_t", "mean", "x0"] = "x_t"
-    q_reduce: QReduce = "min"
-    last_steps: int | None = Field(None, ge=1)
-    select: SelectionConfig | None = None
-
-
-class DoubleGuidanceConfig(FrozenConfig):
-    """Two critics at inference: shift by one (or both, averaged), select by the other."""
-
-    name: Literal["double"] = "double"
-    mode: Literal["shift_select", "average_shift"] = "shift_select"
-    shift: GradientShiftConfig = Field(default_factory=GradientShiftConfig)
-    select: SelectionConfig | None = Field(default_factory=SelectionConfig)
-
-    @model_validator(mode="after")
-    def _one_selection(self) -> DoubleGuidanceConfig:
-        if self.shift.select is not None:
-            raise ConfigError("double guidance: put the selection in 'select' (critic 1), not in 'shift.select'")
-        if self.mode == "shift_select" and self.select is None:
-            raise ConfigError("double guidance mode 'shift_select' needs a 'select' config for the second critic")
-        return self
-
-
-class NoGuidanceConfig(FrozenConfig):
-    """Plain sampling, one action per state."""
-
-    name: Literal["none"] = "none"
-
-
-AnyInferenceConfig = NoGuidanceConfig | SelectionConfig | GradientShiftConfig | DoubleGuidanceConfig
-InferenceConfig = Annotated[AnyInferenceConfig, Field(discriminator="name")]
-_ADAPTER: TypeAdapter[Any] = TypeAdapter(InferenceConfig)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -237,7 +183,7 @@ class CandidateSelection(_Strategy):
 
     def __init__(self, config: SelectionConfig | None = None) -> None:
         self.config = config or SelectionConfig()
-        self.requires = (frozenset({Q, V}) if self.config.value == "advantage" else frozenset({Q}),)
+        self.requires = requires_of(self.config)
 
     def act(self, model: Denoiser, state: Tensor, schedule: NoiseSchedule, critics: Sequence[CriticLike] = (), *,
             generator: torch.Generator | None, sampler: SamplerChoice | None = None,
@@ -248,18 +194,12 @@ class CandidateSelection(_Strategy):
         return select_candidates(self.config, critics[0], state, cands, generator=generator).action
 
 
-def _selection_requires(config: SelectionConfig | None) -> frozenset[str]:
-    if config is None:
-        return frozenset()
-    return frozenset({Q, V}) if config.value == "advantage" else frozenset({Q})
-
-
 class GradientShift(_Strategy):
     name = "gradient_shift"
 
     def __init__(self, config: GradientShiftConfig | None = None) -> None:
         self.config = config or GradientShiftConfig()
-        self.requires = (frozenset({Q_GRAD}) | _selection_requires(self.config.select),)
+        self.requires = requires_of(self.config)
 
     def act(self, model: Denoiser, state: Tensor, schedule: NoiseSchedule, critics: Sequence[CriticLike] = (), *,
             generator: torch.Generator | None, sampler: SamplerChoice | None = None,
@@ -280,11 +220,7 @@ class DoubleGuidance(_Strategy):
 
     def __init__(self, config: DoubleGuidanceConfig | None = None) -> None:
         self.config = config or DoubleGuidanceConfig()
-        sel = _selection_requires(self.config.select)
-        if self.config.mode == "shift_select":
-            self.requires = (frozenset({Q_GRAD}), sel)
-        else:
-            self.requires = (frozenset({Q_GRAD}), frozenset({Q_GRAD}) | sel)
+        self.requires = requires_of(self.config)
 
     def act(self, model: Denoiser, state: Tensor, schedule: NoiseSchedule, critics: Sequence[CriticLike] = (), *,
             generator: torch.Generator | None, sampler: SamplerChoice | None = None,
@@ -306,16 +242,6 @@ InferenceStrategy = NoGuidance | CandidateSelection | GradientShift | DoubleGuid
 _STRATEGIES: dict[str, type[_Strategy]] = {
     "none": NoGuidance, "select": CandidateSelection, "gradient_shift": GradientShift, "double": DoubleGuidance,
 }
-
-
-def parse_inference_config(config: Any) -> AnyInferenceConfig:
-    """A typed inference-guidance config from a dict (e.g. an eval manifest) or a config."""
-    if isinstance(config, NoGuidanceConfig | SelectionConfig | GradientShiftConfig | DoubleGuidanceConfig):
-        return config
-    try:
-        return _ADAPTER.validate_python(config)
-    except ValidationError as exc:
-        raise ConfigError(f"invalid inference guidance config {config!r}: {exc}") from None
 
 
 def build_inference(config: Any) -> InferenceStrategy:

@@ -30,7 +30,7 @@ from pydantic import computed_field
 
 from modhub.artifacts import Artifact, Manifest
 from modhub.compose.checks import CHECKER_VERSION, CompatReport, Status, verdict_of
-from modhub.compose.policy import ComposedPolicy, ComposeSettings, check_pair, compose, requirements
+from modhub.compose.settings import ComposeSettings, requirements
 from modhub.config import FrozenConfig, canonical_digest
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, MissingDependency
 from modhub.eval.envs import EnvSpec, env_spec
@@ -38,6 +38,7 @@ from modhub.eval.video import VideoResult
 from modhub.registry import ArtifactVersion, CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
 
 if TYPE_CHECKING:
+    from modhub.compose.policy import ComposedPolicy
     from modhub.data.normstats import NormStats
     from modhub.registry import Registry
 
@@ -231,6 +232,8 @@ class ComposeHubMixin:
         cache = arts if arts is not None else {}
 
         def compute() -> dict[str, Any]:
+            from modhub.compose.policy import check_pair  # torch: only when a report is computed
+
             for v in (g, d):
                 if v.sha256 not in cache:
                     cache[v.sha256] = self._load(v)
@@ -310,11 +313,10 @@ class ComposeHubMixin:
         arts: dict[str, Artifact] = {}
         recs = [self._compat_stored(g, d, settings, slot, len(gs), arts) for slot, g in enumerate(gs)]
         verdict = verdict_of(c for r in recs for c in r.report.checks) if recs else Status.PASS
-        if verdict is Status.FAIL and not force:
-            bad = "; ".join(r.report.summary() for r in recs if r.report.verdict is Status.FAIL)
-            raise IncompatibleComposition(f"refusing to compose: {bad} (pass --force to compose anyway; the policy "
-                                          "then records forced: true)")
-        return recs, verdict, verdict is Status.FAIL
+        bad = "; ".join(r.report.summary() for r in recs if r.report.verdict is Status.FAIL)
+        forced = IncompatibleComposition.refuse_fail(verdict, force, f"refusing to compose: {bad} (pass --force to "
+                                                     "compose anyway; the policy then records forced: true)")
+        return recs, verdict, forced
 
     def compose(self, guidance_ref: str, diffusion_ref: str, *, mode: str = "gradient", lam: float = 0.05,
                 candidates: int = 16, guidance2: str | None = None, force: bool = False, name: str | None = None,
@@ -331,6 +333,8 @@ class ComposeHubMixin:
         d = self._version(diffusion_ref, ("diffusion",), "the diffusion model")
         gs = [self._version(r, ("guidance",), "a guidance") for r in (guidance_ref, guidance2) if r is not None]
         recs, verdict, forced = self._check_parts(d, gs, settings, force)
+        from modhub.compose.policy import compose  # torch: only when a policy is built
+
         # building it once proves it runs (capabilities, shapes) before anything is registered
         compose(self._load(d), [self._load(g) for g in gs], settings)
         record = {
@@ -395,6 +399,8 @@ class ComposeHubMixin:
                           "(--guidance G --diffusion D)")
 
     def _build(self, plan: _Plan, seed: int) -> ComposedPolicy:
+        from modhub.compose.policy import compose  # torch: only when a policy is built
+
         d_art = self._load(plan.diffusion)
         try:
             return compose(d_art, [self._load(g) for g in plan.guidance], plan.settings, seed=seed,

@@ -31,21 +31,14 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from modhub.artifacts import Architecture, Artifact, ArtifactHeader, Manifest, read_safetensors
-from modhub.artifacts.codecs import (
-    dataset_from_artifact,
-    dataset_to_artifact,
-    normstats_to_artifact,
-    sketch_from_artifact,
-)
 from modhub.data.dataset import OfflineDataset
-from modhub.data.normstats import NormStats
 from modhub.data.scores import normalized_score
-from modhub.data.sketch import DatasetSketch
 from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, ManifestError, NotFound
 from modhub.registry import ArtifactDetails, ArtifactVersion, Earlier, LineageSpec, NewVersion, Ref
 from modhub.registry.refs import NAME_RE, parse_ref, validate_name
 
 if TYPE_CHECKING:
+    from modhub.data.sketch import DatasetSketch
     from modhub.registry import LineageEntry
 
 #: suffix of the default normalisation artifact of dataset NAME: ``normstats/NAME-zscore``
@@ -206,6 +199,10 @@ class DataHubMixin(_Base):
         """
         if not isinstance(dataset, OfflineDataset):
             raise ConfigError(f"add_dataset takes an OfflineDataset, got {type(dataset).__name__}")
+        # torch (codecs, normstats): imported by the commands that build or read arrays, not by `ls`
+        from modhub.artifacts.codecs import dataset_to_artifact, normstats_to_artifact
+        from modhub.data.normstats import NormStats
+
         validate_name(name)
         if len(name) > _MAX_BASE:
             raise InvalidRef(f"dataset name {name!r} is too long: at most {_MAX_BASE} characters, so that its "
@@ -269,11 +266,15 @@ class DataHubMixin(_Base):
     # ------------------------------------------------------------------ reading
     def load_dataset(self, ref: str | Ref) -> OfflineDataset:
         """The dataset a ref names: sha256-verified, its content digest re-checked."""
+        from modhub.artifacts.codecs import dataset_from_artifact
+
         return dataset_from_artifact(self.load(dataset_ref(ref)))
 
     def load_sketch(self, ref: str | Ref) -> DatasetSketch:
         """The state-action sketch of a dataset (a bare name), or of a guidance/diffusion ref that carries one."""
         r = parse_ref(ref) if isinstance(ref, str) else ref
+        from modhub.artifacts.codecs import sketch_from_artifact
+
         return sketch_from_artifact(self.load(r if r.kind is not None else dataset_ref(r)))
 
     def normstats_of(self, ref: str | Ref) -> ArtifactVersion:

@@ -385,7 +385,8 @@ class Registry:
     def _ingest_file(self, path: Path, kind: str, name: str, manifest: Manifest | None) -> tuple[Manifest, str, int]:
         if not path.is_file():
             raise NotFound(f"file {path} does not exist")
-        tensors, metadata, _ = read_safetensors(path, source=str(path))
+        # NumPy to validate: storing a modhub file byte for byte needs no torch (`modhub push` stays light)
+        _, metadata, _ = read_safetensors(path, source=str(path), framework="np")
         own: Manifest | None = None
         if "modhub.manifest" in metadata:
             own = read_header(path).manifest
@@ -400,6 +401,8 @@ class Registry:
             stored = self.blobs.put_file(path, expected_sha256=head.sha256)
             return manifest, stored.sha256, stored.size
         final = manifest
+        # re-encoded under the new manifest: torch tensors, since only torch holds BF16 as BF16
+        tensors, _, _ = read_safetensors(path, source=str(path))
         stored = self.blobs.put(lambda f: write_artifact_stream(f, tensors, final))
         return final, stored.sha256, stored.size
 

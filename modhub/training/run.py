@@ -549,10 +549,10 @@ def _alignment_record(alignment: AlignmentReport | None, force: bool, guidance: 
         return {"verdict": "UNCHECKED", "forced": True, "summary": "no alignment check was run"}
     verdict = str(getattr(alignment.verdict, "value", alignment.verdict))
     summary = alignment.summary()
-    if verdict == "FAIL" and not force:
-        raise IncompatibleComposition(f"refusing to train with this guidance: {summary}. It was trained on another "
-                                      "data distribution; pass --force (force=True) to train anyway")
-    return {"verdict": verdict, "forced": bool(force and verdict == "FAIL"), "summary": summary}
+    forced = IncompatibleComposition.refuse_fail(verdict, force, f"refusing to train with this guidance: {summary}. It "
+                                                 "was trained on another data distribution; pass --force (force=True) "
+                                                 "to train anyway")
+    return {"verdict": verdict, "forced": forced, "summary": summary}
 
 
 def train_diffusion(

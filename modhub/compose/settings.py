@@ -1,0 +1,61 @@
+"""What a composition is asked to do (:class:`ComposeSettings`) and what it then needs of each critic.
+
+Apart from :mod:`modhub.compose.policy` (which builds and runs the policy, with torch) so that
+stored-report commands (``modhub compat show``, ``compat ls``) can key a report by the critic
+capabilities a strategy requires without importing torch.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import Field
+
+from modhub.config import FrozenConfig
+from modhub.errors import ConfigError
+from modhub.guidance.configs import (
+    AnyInferenceConfig,
+    DoubleGuidanceConfig,
+    GradientShiftConfig,
+    NoGuidanceConfig,
+    SelectionConfig,
+    requires_of,
+)
+
+Mode = Literal["gradient", "select", "both", "none"]
+
+
+class ComposeSettings(FrozenConfig):
+    """Inference settings of a composition (the CLI's ``--mode --lambda --candidates``)."""
+
+    mode: Mode = "gradient"
+    lam: float = Field(0.05, ge=0, description="λ of the gradient shift: the most one step moves an action")
+    candidates: int = Field(16, ge=1, description="candidates per state for selection")
+    selection: Literal["argmax", "softmax"] = "argmax"
+    temperature: float = Field(1.0, gt=0)
+    value: Literal["q", "advantage"] = "q"
+    sampler: dict[str, Any] | None = Field(None, description="override of the diffusion model's stored sampler")
+
+    def inference_config(self, n_guidance: int) -> AnyInferenceConfig:
+        """The :mod:`modhub.guidance.inference` config these settings mean for 0, 1 or 2 critics."""
+        select = SelectionConfig(n_candidates=self.candidates, mode=self.selection, temperature=self.temperature,
+                                 value=self.value)
+        shift = GradientShiftConfig(scale=self.lam)
+        if n_guidance == 0 or self.mode == "none":
+            return NoGuidanceConfig()
+        if n_guidance == 1:
+            return {"gradient": shift, "select": select,
+                    "both": shift.model_copy(update={"select": select})}[self.mode]
+        if n_guidance == 2:
+            if self.mode == "gradient":
+                return DoubleGuidanceConfig(mode="average_shift", shift=shift, select=None)
+            if self.mode == "both":
+                return DoubleGuidanceConfig(mode="shift_select", shift=shift, select=select)
+            raise ConfigError("double guidance needs --mode gradient (averaged shifts) or both (shift by the first "
+                              "guidance, select by the second); 'select' uses one critic")
+        raise ConfigError(f"a composition takes one or two guidance modules, got {n_guidance}")
+
+
+def requirements(settings: ComposeSettings, n_guidance: int) -> list[frozenset[str]]:
+    """What each guidance slot must offer under these settings (for the composer's interface check)."""
+    return list(requires_of(settings.inference_config(n_guidance)))
