@@ -1,4 +1,5 @@
-"""EMA maths: the update rules of algorithms.md, the schedule, and exact state round trips."""
+"""EMA maths: the update rules of modhub.nn.ema (standard and CleanDiffuser's swapped), the schedule,
+and exact state round trips."""
 
 from __future__ import annotations
 

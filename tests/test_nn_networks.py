@@ -68,7 +68,7 @@ def test_published_architectures() -> None:
     assert sum(isinstance(m, torch.nn.Dropout) for m in idql.modules()) == 3
     assert {(m.in_features, m.out_features) for m in idql.modules() if isinstance(m, torch.nn.Linear)} >= {
         (256, 1024), (1024, 256), (ACT + OBS + 256, 256), (256, ACT)}
-    # CleanDiffuser's IDQLMlp is ~1.6M parameters (algorithms.md)
+    # CleanDiffuser's IDQLMlp is ~1.6M parameters (its 3 residual blocks of 256 -> 1024 -> 256)
     assert 1.55e6 < parameter_count(build_network(IDQLDenoiserConfig.cleandiffuser(OBS, ACT))) < 1.7e6
     assert isinstance(build_network(IDQLDenoiserConfig.cleandiffuser(OBS, ACT)).affine_out[0], torch.nn.Linear)
     cdq = build_network(TwinQConfig.cleandiffuser_dql(OBS, ACT))

@@ -3,7 +3,7 @@
 Why one class: DQL, EDP, IDQL and the TD critic's stage-1 behaviour actor all train an
 ε-prediction denoiser by the same BC loss and draw actions from the same reverse process; they
 differ only in networks, schedule, sampler and EMA settings, which are data (:class:`ActorConfig`,
-stored with every diffusion checkpoint: decision 2). The recipe files then hold only what makes
+stored with every diffusion checkpoint, which means nothing without them). The recipe files then hold only what makes
 each algorithm itself.
 
 Randomness during training comes from torch's global generator (``generator=None``), which the

@@ -9,12 +9,12 @@ once, here, by construction:
 - ``joint``: a fresh critic (``config.critic``) with a :class:`CriticTrainer` (optimiser + target).
 - ``gfdt``: the given critic is frozen once (eval, ``requires_grad=False``) and listed in
   ``frozen``; there is no critic optimiser, no target network and no TD step: the algorithm
-  *owns* none of them, so a GFDT step cannot call them (decision 8).
+  *owns* none of them, so a GFDT step cannot call them.
 - ``unfreeze``: the given critic gets a trainer (its target starts as a copy of it).
 - ``bc``: no critic at all. ``gai``: trained as ``bc``; a given critic is held frozen for inference.
 
 The actor step is ``L = L_BC + η_t·L_Q`` with ``η_t = η·warmup(t)``; when ``η_t = 0`` (or no critic
-guides training) the differentiable guidance pass is skipped entirely (decision 9).
+guides training) the differentiable guidance pass is skipped entirely: it would only add 0·L_Q.
 """
 
 from __future__ import annotations
@@ -151,7 +151,7 @@ class DiffusionRecipe(Parts):
                                   f"the recipe's recorded critic {config.critic!r}")
 
     def _hold_frozen(self, critic: TwinQ) -> None:
-        """gfdt, gai: the given critic is frozen once and never trained (decision 8)."""
+        """gfdt, gai: the given critic is frozen once and never trained."""
         self.critic = critic
         self.add_frozen("critic", critic)
 

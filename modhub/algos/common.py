@@ -3,13 +3,14 @@
 Why one small module: the recipes (``iql``, ``td``, ``dql``, ``edp``, ``idql``) must agree on what a
 mode means and on how an optimiser is recorded, or two artifacts that claim the same settings
 would have been trained differently. Each choice below is a config value, stored with the
-weights (algorithms.md, decisions 2-5), never a code default read back later.
+weights (schedule, critic architecture, normaliser and reward scale, optimiser: the references all
+differ on them), never a code default read back later.
 
 Modes (issue 4, the paper's Tables 3/4):
 
 - ``joint``: critic and diffusion trained together (the published baseline).
 - ``gfdt``: a pretrained critic, frozen; the step computes only the BC loss and the Q-loss
-  through that critic (decision 8): no critic loss, no target network, no next-action sampling,
+  through that critic: no critic loss, no target network, no next-action sampling,
   and no critic optimiser exists at all.
 - ``unfreeze``: the pretrained critic keeps training with its own loss, target and optimiser.
 - ``bc``: no guidance.
@@ -88,7 +89,10 @@ class OptimConfig(FrozenConfig):
 
 
 class DataConventions(FrozenConfig):
-    """Which observation normaliser and reward transform the batches went through (decision 4).
+    """Which observation normaliser and reward transform the batches went through.
+
+    The references differ (raw, z-scored, x1000/(max - min return), min-max to [-1, 1]), and a
+    guidance only transfers between policies that saw the same ones, so both are recorded.
 
     Applied by the data layer (``modhub.data.sampler.BatchSampler`` with a ``NormStats``), recorded
     here so that a checkpoint says what frame its inputs and Q values live in.
@@ -115,7 +119,7 @@ class WarmupConfig(FrozenConfig):
 
 
 def freeze(module: nn.Module) -> nn.Module:
-    """Eval mode and no parameter gradients, once (decision 8): a frozen guidance never changes."""
+    """Eval mode and no parameter gradients, once (not every step): a frozen guidance never changes."""
     module.requires_grad_(False)
     module.eval()
     return module

@@ -1,6 +1,6 @@
 """The policy side of every diffusion recipe: ``act(state_batch, generator) -> actions``.
 
-Each algorithm's inference rule is data (decision 6), an :class:`InferenceConfig`:
+Each algorithm's inference rule is data (per-task temperatures included), an :class:`InferenceConfig`:
 
 - DQL (orig): 50 candidates from the *online* actor, one drawn from softmax(min Q_target).
 - IDQL (orig): N candidates from the *EMA* actor, greedy argmax of min Q_target.

@@ -19,7 +19,7 @@ Two flavours of :class:`TD` (``TDConfig.behaviour``):
 - ``behaviour=ActorConfig``: the paper's stage 1. A BC diffusion actor trains alongside by the
   ε-loss only, and the critic's next actions come from its EMA copy. The paper's code gets this
   by running joint DQL at η = 0, which still back-propagates 0·Q through the T-step chain; here
-  that pass does not exist (decision 9), about twice as fast (algorithms.md).
+  that pass does not exist (η = 0 contributes nothing), about twice as fast.
 
 Deviations: none in the update; PyTorch default initialisation; ``cleandiffuser`` conventions
 switch to CD's LayerNorm critic, swapped target rule every 5 steps and AdamW wd 0.01.

@@ -1,6 +1,6 @@
 """Normalisation statistics: how observations and rewards were transformed before a network saw them.
 
-Every reference implementation normalises differently (reference/algorithms.md): DQL feeds raw
+Every reference implementation normalises differently: DQL feeds raw
 observations and rewards, CleanDiffuser z-scores observations and scales rewards by
 ``1000 / (max - min episode return)``, EDP min-max scales rewards to ``[-1, 1]``. A critic trained
 under one convention gives meaningless values under another, so the convention *and* its numbers

@@ -1,8 +1,8 @@
 """Discrete noise schedules as data: a frozen config in every checkpoint, tensors derived from it.
 
-A diffusion checkpoint means nothing without its schedule and its step indexing
-(algorithms.md, decision 2), so a schedule is *only* its config; :class:`NoiseSchedule` derives
-every constant from it, in float64, then stores float32 tensors.
+A diffusion checkpoint means nothing without its schedule and its step indexing (the references
+differ: VP vs cosine, discretisation, 0- or 1-based steps), so a schedule is *only* its config;
+:class:`NoiseSchedule` derives every constant from it, in float64, then stores float32 tensors.
 
 Schedules (0-based step index ``i = 0..T-1``; ``ᾱ_i = Π_{k<=i} (1 − β_k)``):
 

@@ -8,7 +8,8 @@ is duck-typed against it: any object with these attributes works, no inheritance
 
 An algorithm is deliberately **not** an ``nn.Module`` (``nn.Module.modules`` is a method and
 would clash): it is a plain object holding named networks, their optimisers and EMA copies,
-so a network can be exported without dragging training state along (DESIGN.md).
+so a network can be exported without dragging training state along (CleanDiffuser keeps the
+optimiser and EMA inside its model object, and saving or swapping a model then carries them).
 
 Rules the loop relies on (and checks where it can):
 

@@ -1,6 +1,7 @@
 """The base every modhub network derives from: a module that carries the config it was built from.
 
-d3rlpy's rule (DESIGN.md): config -> create -> object, and the config is saved with the weights.
+d3rlpy's rule: config -> create -> object, and the config is saved with the weights, so a model is
+rebuilt from its own checkpoint and a changed code default cannot silently change an old model.
 A :class:`Network` keeps its :class:`NetworkConfigBase` on ``self.config`` so
 ``modhub.nn.build.network_config(module)`` can write it into a checkpoint and
 ``build_network(config_dict)`` can rebuild the exact architecture from it, never from code

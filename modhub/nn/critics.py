@@ -1,6 +1,7 @@
 """Critics: an ensemble ("twin") of Q(s, a) heads and a state-value network V(s).
 
-The architectures differ across the references (algorithms.md), so each variant is a config:
+The architectures differ across the reference implementations (below, each with its file and lines),
+so each variant is a config:
 
 - DQL (Zhendong-Wang/Diffusion-Policies-for-Offline-RL ``agents/ql_diffusion.py`` L17-46): two
   Q heads on ``concat(s, a)``, 3×(Linear 256, Mish), **no LayerNorm**: :meth:`TwinQConfig.dql`.

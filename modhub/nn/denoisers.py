@@ -15,7 +15,7 @@ IDQL (Hansen-Estruch et al. 2023; philippe-eecs/IDQL @7582571, ``ddpm_iql_simple
 ``jaxrl5/networks/resnet.py``): learnable Fourier(128) -> Dense 256 -> swish -> Dense 256 time
 features; ``concat(a_t, s, time) -> Dense 256 -> 3 × [Dropout 0.1 -> LayerNorm -> Dense 1024 ->
 swish -> Dense 256] (residual) -> swish -> Dense act_dim``. CleanDiffuser's ``IDQLMlp``: Mish,
-positional(64) time, and (in the version algorithms.md cites) no activation before the output
+positional(64) time, and (in the version the paper's code uses) no activation before the output
 layer: :meth:`IDQLDenoiserConfig.cleandiffuser`.
 
 Deviations: PyTorch's default Linear initialisation everywhere (IDQL's JAX code uses

@@ -1,13 +1,13 @@
 """Exponential moving averages of network weights, kept apart from the networks themselves.
 
 Why a separate object: CleanDiffuser puts the EMA copy (and the optimiser) inside its model
-class, so saving, loading and swapping a model drags training state along (DESIGN.md, "avoid
-optimiser and EMA inside the model object"). Here an :class:`EMA` owns only a shadow copy of
-one source module plus a small frozen :class:`EMAConfig`; an algorithm holds named EMAs, and the
-training loop (``modhub.training.loop``) steps and checkpoints them. It lives in layer 1 because
-algorithm recipes (layer 3) use EMA copies as target networks.
+class, so saving, loading and swapping a model drags training state along. Here an
+:class:`EMA` owns only a shadow copy of one source module plus a small frozen
+:class:`EMAConfig`; an algorithm holds named EMAs, and the training loop (``modhub.training.loop``)
+steps and checkpoints them. It lives in layer 1 because algorithm recipes (layer 3) use EMA copies
+as target networks.
 
-Update rules (``algorithms.md``):
+Update rules (as each reference implementation applies them):
 
 - ``standard`` (default): ``shadow ← decay·shadow + (1 − decay)·source``. Polyak averaging with
   rate τ is ``decay = 1 − τ`` (DQL/IDQL critic targets: τ = 0.005 every step).
