@@ -29,8 +29,10 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -x
 
+# ruff (with pydocstyle's D rules) everywhere; mypy strict on the packages pyproject's [tool.mypy] lists.
 lint: $(STAMP)
 	$(VENV)/bin/ruff check modhub tests examples bench
+	$(PY) -m mypy
 
 reference: $(STAMP)
 	$(VENV)/bin/modhub reference --out cli/REFERENCE.md

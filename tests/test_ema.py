@@ -1,5 +1,6 @@
 """EMA maths: the update rules of modhub.nn.ema (standard and CleanDiffuser's swapped), the schedule,
-and exact state round trips."""
+and exact state round trips.
+"""
 
 from __future__ import annotations
 

@@ -71,7 +71,7 @@ class Header:
 
 
 def sniff(prefix: bytes, source: str) -> None:
-    """Refuse well-known non-safetensors formats by their magic bytes, before any parsing.
+    r"""Refuse well-known non-safetensors formats by their magic bytes, before any parsing.
 
     Give at least the first 9 bytes when the file has them. A pickle starts ``\x80 <protocol 0-5>``,
     but so does a valid safetensors file whose header length is 128, 384, 640 ... 1408 bytes (the
@@ -268,8 +268,11 @@ def _as_numpy(name: str, value: Any) -> tuple[str, np.ndarray]:
 
 
 def _c_order(arr: np.ndarray) -> np.ndarray:
-    """C-contiguous, same shape. Not ``np.ascontiguousarray``: it returns ndim >= 1, so a scalar
-    (shape ``()``, e.g. a step counter or a temperature) would come back as shape ``[1]``."""
+    """C-contiguous, same shape.
+
+    Not ``np.ascontiguousarray``: it returns ndim >= 1, so a scalar (shape ``()``, e.g. a step counter
+    or a temperature) would come back as shape ``[1]``.
+    """
     return arr if arr.flags.c_contiguous else np.array(arr, order="C", copy=True)
 
 
@@ -297,7 +300,8 @@ def build_header(tensors: Mapping[str, Any], metadata: Mapping[str, str]) -> tup
 
 
 def _chunks(arr: np.ndarray) -> Iterator[memoryview]:
-    flat = memoryview(arr.reshape(-1).view(np.uint8)) if arr.size else memoryview(b"")
+    # bytes of a C-contiguous array; numpy's stubs do not declare ndarray a Buffer
+    flat = memoryview(arr.reshape(-1).view(np.uint8).data) if arr.size else memoryview(b"")
     for i in range(0, len(flat), CHUNK):
         yield flat[i : i + CHUNK]
 

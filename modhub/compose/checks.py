@@ -1,4 +1,4 @@
-"""Alignment checks: can this guidance steer this diffusion model?
+"""Alignment checks: whether this guidance can steer this diffusion model.
 
 The paper's central caveat (section 5): a frozen critic helps a diffusion policy when both were
 trained on the same data distribution, and usually hurts otherwise (28 of 36 cross-dataset
@@ -47,6 +47,8 @@ CHECKER_VERSION = "modhub.compat/1"
 
 
 class Status(StrEnum):
+    """A check's outcome; a report's verdict is its worst check (SKIP counts as PASS)."""
+
     PASS = "PASS"
     WARN = "WARN"
     FAIL = "FAIL"
@@ -252,7 +254,8 @@ def _subsample(x: np.ndarray, n: int) -> np.ndarray:
     if len(x) <= n:
         return x
     idx = np.linspace(0, len(x) - 1, n).round().astype(int)
-    return x[idx]
+    out: np.ndarray = x[idx]
+    return out
 
 
 def distribution_metrics(g_sketch: DatasetSketch, d_sketch: DatasetSketch, *, max_points: int = 2000,

@@ -47,8 +47,9 @@ from modhub.data.sketch import DatasetSketch
 from modhub.diffusion.samplers import DDPMConfig, parse_sampler_config
 from modhub.diffusion.schedules import NoiseSchedule, make_schedule
 from modhub.errors import ConfigError, ManifestError, ShapeMismatch
+from modhub.guidance.configs import AnyInferenceConfig, parse_inference_config
 from modhub.guidance.critic import Critic, CriticLike, q_on_sketch
-from modhub.guidance.inference import AnyInferenceConfig, InferenceStrategy, build_inference, parse_inference_config
+from modhub.guidance.inference import InferenceStrategy, build_inference
 
 
 class FramedCritic(torch.nn.Module):
@@ -64,6 +65,8 @@ class FramedCritic(torch.nn.Module):
         scale = outer.obs_std.astype(np.float64) / own.obs_std
         shift = (outer.obs_mean.astype(np.float64) - own.obs_mean) / own.obs_std
         self.identity = bool(np.allclose(scale, 1.0) and np.allclose(shift, 0.0))
+        self.scale: Tensor
+        self.shift: Tensor
         self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32))
         self.register_buffer("shift", torch.as_tensor(shift, dtype=torch.float32))
 
@@ -89,6 +92,8 @@ class FramedCritic(torch.nn.Module):
 
 @dataclass
 class DiffusionParts:
+    """A diffusion artifact decoded for sampling: denoiser, schedule, sampler, its own inference rule, frame."""
+
     denoiser: torch.nn.Module
     schedule: NoiseSchedule
     sampler: Any
@@ -99,6 +104,8 @@ class DiffusionParts:
 
 @dataclass
 class GuidanceParts:
+    """A guidance artifact decoded for steering: its critic and the normalisation frame it was trained in."""
+
     critic: Critic
     normstats: NormStats
 

@@ -44,8 +44,9 @@ class ComposeSettings(FrozenConfig):
         if n_guidance == 0 or self.mode == "none":
             return NoGuidanceConfig()
         if n_guidance == 1:
-            return {"gradient": shift, "select": select,
-                    "both": shift.model_copy(update={"select": select})}[self.mode]
+            one: dict[str, AnyInferenceConfig] = {"gradient": shift, "select": select,
+                                                  "both": shift.model_copy(update={"select": select})}
+            return one[self.mode]
         if n_guidance == 2:
             if self.mode == "gradient":
                 return DoubleGuidanceConfig(mode="average_shift", shift=shift, select=None)

@@ -307,7 +307,7 @@ class OfflineDataset:
 
 
 def _to_numpy(value: Any) -> np.ndarray:
-    """numpy view of a numpy array or a CPU torch tensor (safetensors may hand back either)."""
+    """Numpy view of a numpy array or a CPU torch tensor (safetensors may hand back either)."""
     if hasattr(value, "detach") and hasattr(value, "numpy"):
         return value.detach().cpu().numpy()
     return np.asarray(value)

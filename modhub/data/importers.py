@@ -86,7 +86,7 @@ def _float_array(key: str, value: np.ndarray, rank: int) -> np.ndarray:
 
 
 def _flag_array(key: str, value: np.ndarray) -> np.ndarray:
-    """bool flags; (N, 1) and numeric 0/1 (float32 terminals of relabelled AntMaze files) accepted."""
+    """Bool flags; (N, 1) and numeric 0/1 (float32 terminals of relabelled AntMaze files) accepted."""
     arr = np.asarray(value)
     if arr.ndim == 2 and arr.shape[1] == 1:
         arr = arr[:, 0]

@@ -118,7 +118,7 @@ class DatasetSketch:
                    seed=seed, dataset_digest=dataset.digest(), env_id=dataset.env_id)
 
     def normalized(self, stats: NormStats) -> DatasetSketch:
-        """This sketch in ``stats``'s observation frame (actions unchanged), computed exactly."""
+        """The sketch in ``stats``'s observation frame (actions unchanged), computed exactly."""
         if self.normstats_digest is not None:
             raise ConfigError(f"sketch: already normalised (normstats {self.normstats_digest[:12]}); "
                               "normalise the raw sketch instead")

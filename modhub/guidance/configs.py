@@ -83,7 +83,7 @@ class NoGuidanceConfig(FrozenConfig):
 
 AnyInferenceConfig = NoGuidanceConfig | SelectionConfig | GradientShiftConfig | DoubleGuidanceConfig
 InferenceConfig = Annotated[AnyInferenceConfig, Field(discriminator="name")]
-_ADAPTER: TypeAdapter[Any] = TypeAdapter(InferenceConfig)
+_ADAPTER: TypeAdapter[AnyInferenceConfig] = TypeAdapter(InferenceConfig)
 
 
 def parse_inference_config(config: Any) -> AnyInferenceConfig:

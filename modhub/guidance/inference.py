@@ -164,6 +164,8 @@ class _Strategy(ABC):
 
 
 class NoGuidance(_Strategy):
+    """Plain sampling: one action per state, no critic."""
+
     name = "none"
     requires: tuple[frozenset[str], ...] = ()
 
@@ -179,6 +181,8 @@ class NoGuidance(_Strategy):
 
 
 class CandidateSelection(_Strategy):
+    """N candidates per state, one picked by the critic (:class:`SelectionConfig`)."""
+
     name = "select"
 
     def __init__(self, config: SelectionConfig | None = None) -> None:
@@ -195,6 +199,8 @@ class CandidateSelection(_Strategy):
 
 
 class GradientShift(_Strategy):
+    """The paper's guidance: every reverse step shifted by λ·∇ₐQ/‖∇ₐQ‖, optionally then a selection."""
+
     name = "gradient_shift"
 
     def __init__(self, config: GradientShiftConfig | None = None) -> None:
@@ -216,6 +222,8 @@ class GradientShift(_Strategy):
 
 
 class DoubleGuidance(_Strategy):
+    """Two critics: shift by one (or both, averaged), select by the second."""
+
     name = "double"
 
     def __init__(self, config: DoubleGuidanceConfig | None = None) -> None:

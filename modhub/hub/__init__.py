@@ -118,7 +118,8 @@ class Hub(ComposeHubMixin, TrainingHubMixin, DataHubMixin):
 
     def ls(self, kind: str | None = None, **filters: Any) -> list[ArtifactVersion]:
         """Versions, filtered by name, algo, env_id, obs_dim, act_dim, dataset_digest, normstats_digest;
-        ``include_deleted`` and ``latest_only`` widen or narrow the list."""
+        ``include_deleted`` and ``latest_only`` widen or narrow the list.
+        """
         return self.registry.ls(kind, **filters)
 
     def show(self, ref: str | Ref) -> ArtifactDetails:

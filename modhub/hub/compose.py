@@ -276,7 +276,8 @@ class ComposeHubMixin:
         """Verdicts of every matching guidance against every matching diffusion model (gradient
         guidance), computing and storing the missing reports. Patterns are globs on the name
         (``hopper-*``), or on ``name:vN`` / ``kind/name:vN`` when they contain ``:`` / ``/``; only the
-        newest version of each name takes part unless ``all_versions``."""
+        newest version of each name takes part unless ``all_versions``.
+        """
         latest = not all_versions
         gs = [v for v in self.registry.ls("guidance", latest_only=latest) if _match(guidance_pattern, v)]
         ds = [v for v in self.registry.ls("diffusion", latest_only=latest) if _match(diffusion_pattern, v)]
@@ -414,7 +415,8 @@ class ComposeHubMixin:
 
     def load_policy(self, ref: str, seed: int = 0) -> ComposedPolicy:
         """A runnable policy: a ``policy`` artifact, or a diffusion model alone (guided by the guidance
-        its ``guided_by`` lineage names, with its own stored inference rule; without one, plain sampling)."""
+        its ``guided_by`` lineage names, with its own stored inference rule; without one, plain sampling).
+        """
         return self._build(self._plan(ref), seed)
 
     # ------------------------------------------------------------------ evaluation
@@ -433,7 +435,8 @@ class ComposeHubMixin:
     def _identity(plan: _Plan, policy: ComposedPolicy) -> tuple[str, dict[str, Any], dict[str, Any]]:
         """(composition key, composition record, inference config) of a built policy: what actually
         runs (each part's bytes in slot order, the strategy and sampler configs), whatever ref or
-        settings form it was asked for in."""
+        settings form it was asked for in.
+        """
         inference = {"strategy": policy.strategy.config.model_dump(mode="json"),
                      "sampler": policy.sampler.model_dump(mode="json")}
         composition = {"diffusion": PartRef.of(plan.diffusion).model_dump(),
@@ -488,7 +491,8 @@ class ComposeHubMixin:
     def eval_ls(self, ref: str | None = None, *, guidance: str | None = None, diffusion: str | None = None,
                 env_id: str | None = None) -> list[EvalRecord]:
         """Stored evaluations: of one composition (``ref``: a policy or diffusion model, resolved to
-        what it runs), or filtered by a guidance (either slot), a diffusion model, an environment."""
+        what it runs), or filtered by a guidance (either slot), a diffusion model, an environment.
+        """
         comp_key = None
         target = "-"
         if ref is not None:
@@ -506,7 +510,8 @@ class ComposeHubMixin:
     def report(self, out: str | Path) -> ReportFiles:
         """PNG figures under ``out``: learning curves of every live guidance and diffusion version
         that recorded them (``details.curve``, written by training), and a
-        table of every stored evaluation (also written as ``scores.md``)."""
+        table of every stored evaluation (also written as ``scores.md``).
+        """
         try:
             import matplotlib
 
@@ -573,7 +578,8 @@ def _score_row(r: EvalRecord) -> list[str]:
 
 def _curves(m: Manifest) -> dict[str, tuple[list[float], list[float]]]:
     """Metric name -> (steps, values) from the curve training recorded (``details.curve.points``:
-    evenly spaced log windows, each ``{"step": N, "<metric>": value, ...}``), if any."""
+    evenly spaced log windows, each ``{"step": N, "<metric>": value, ...}``), if any.
+    """
     out: dict[str, tuple[list[float], list[float]]] = {}
     curve = m.details.get(CURVE_KEY)
     rows = curve.get("points") if isinstance(curve, dict) else None

@@ -181,7 +181,8 @@ def _finite(x: Any) -> float | None:
 
 class DataHubMixin(_Base):
     """``add_dataset``, ``load_dataset``, ``load_sketch``, ``make_dataset``, ``import_dataset`` and
-    ``dataset_info`` on :class:`modhub.hub.Hub`."""
+    ``dataset_info`` on :class:`modhub.hub.Hub`.
+    """
 
     # ------------------------------------------------------------------ registering
     def add_dataset(self, dataset: OfflineDataset, name: str, *, lineage: Iterable[LineageSpec] = (),
@@ -433,7 +434,8 @@ def _score(env_id: str, value: float | None) -> float | None:
 def dataset_summary(v: ArtifactVersion, manifest: Manifest | None = None, parents: Iterable[LineageEntry] = (),
                     children: Iterable[LineageEntry] = ()) -> DatasetInfo:
     """:class:`DatasetInfo` of a dataset version from its manifest (the row's, unless ``manifest`` is given)
-    and, when given, its direct lineage; reads no file."""
+    and, when given, its direct lineage; reads no file.
+    """
     m = manifest or v.manifest
     details = m.details.get("dataset")
     if m.kind != "dataset" or not isinstance(details, Mapping):

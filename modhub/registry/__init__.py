@@ -1,5 +1,6 @@
-"""Where artifacts live: refs, the content-addressed blob store and the SQL registry. Stores and
-resolves; never trains.
+"""Where artifacts live: refs, the content-addressed blob store and the SQL registry.
+
+Stores and resolves; never trains.
 """
 
 from modhub.registry.entities import (

@@ -40,6 +40,8 @@ def crashpoint(name: str) -> None:
 
 @dataclass(frozen=True)
 class StoredBlob:
+    """A blob in the store: its sha256 (its name), size in bytes and path."""
+
     sha256: str
     size: int
     path: Path

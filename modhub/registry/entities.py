@@ -1,5 +1,7 @@
-"""Frozen entities the registry hands out. ORM rows never leave the registry (MLflow's rule):
-callers get these immutable values, safe to keep after the session is gone.
+"""Frozen entities the registry hands out.
+
+ORM rows never leave the registry (MLflow's rule): callers get these immutable values, safe to keep
+after the session is gone.
 """
 
 from __future__ import annotations
@@ -22,8 +24,11 @@ class _Frozen(BaseModel):
 
 
 class ArtifactVersion(_Frozen):
-    """One version as the registry knows it. ``existed`` is True when a push found identical
-    content already stored under this name and returned that version instead of a new one."""
+    """One version as the registry knows it.
+
+    ``existed`` is True when a push found identical content already stored under this name and returned
+    that version instead of a new one.
+    """
 
     kind: str
     name: str
@@ -67,6 +72,8 @@ class LineageEntry(_Frozen):
 
 
 class AliasChange(_Frozen):
+    """One move of an alias (``None``: set for the first time, or removed), and when."""
+
     alias: str
     old_version: int | None
     new_version: int | None
@@ -90,6 +97,8 @@ class ArtifactDetails(_Frozen):
 
 
 class VerifyProblem(_Frozen):
+    """One thing ``verify`` found wrong: the version (or orphan file), the path, and what is wrong."""
+
     ref: str
     path: str
     problem: str
@@ -128,6 +137,8 @@ class GcReport(_Frozen):
 
 
 class ExportReport(_Frozen):
+    """What ``export`` wrote: the bundle path, the versions in it and its size in bytes."""
+
     path: Path
     versions: tuple[ArtifactVersion, ...]
     size: int

@@ -1,5 +1,7 @@
-"""SQLAlchemy models of the registry. ORM rows never leave ``modhub.registry``: callers get the
-frozen entities of :mod:`modhub.registry.entities`.
+"""SQLAlchemy models of the registry.
+
+ORM rows never leave ``modhub.registry``: callers get the frozen entities of
+:mod:`modhub.registry.entities`.
 
 Extending: a later issue adds a table here (a compatibility report, an eval result) plus one
 alembic revision under ``migrations/versions``. A column that holds the sha256 of a blob the
@@ -49,6 +51,8 @@ def utcnow() -> datetime:
 
 
 class Base(DeclarativeBase):
+    """Declarative base with named constraints, so Alembic migrations can refer to them by name."""
+
     metadata = MetaData(naming_convention=_NAMING)
 
 
@@ -134,7 +138,8 @@ class LineageEdge(Base):
 
 class AliasEvent(Base):
     """History of alias moves (who pointed ``best`` where, and when): aliases are mutable, so
-    their past is kept here rather than lost on every compare-and-swap."""
+    their past is kept here rather than lost on every compare-and-swap.
+    """
 
     __tablename__ = "alias_events"
 
@@ -179,7 +184,8 @@ class EvalResultRow(Base):
     """A stored evaluation, keyed by ``eval_key``: the digest of the resolved composition (the
     bytes of every part plus the inference config actually used), the environment record
     (id, kwargs, gymnasium and MuJoCo versions), the seeds, the episode count and the number of
-    vector environments (a composed policy batches its noise, so that changes the episodes)."""
+    vector environments (a composed policy batches its noise, so that changes the episodes).
+    """
 
     __tablename__ = "eval_results"
     __table_args__ = (

@@ -50,7 +50,8 @@ def _sha(value: str | None, what: str, *, optional: bool = False) -> str | None:
 class CompatQuestion(_Frozen):
     """Which report: guidance bytes, diffusion (or dataset) bytes, checker version, and the critic
     capabilities the strategy requires of this guidance (the only part of the settings a report
-    depends on). The refs are for display only."""
+    depends on). The refs are for display only.
+    """
 
     guidance_sha256: str
     diffusion_sha256: str
@@ -267,8 +268,10 @@ class ResultStore:
             return _eval_entity(row) if row is not None else None
 
     def evaluation(self, q: EvalQuestion, compute: Callable[[], EvalResult], *, rerun: bool = False) -> StoredEval:
-        """The stored evaluation, or ``compute()`` stored and returned. ``rerun`` computes again and
-        replaces the stored answer (one answer per question, the newest)."""
+        """The stored evaluation, or ``compute()`` stored and returned.
+
+        ``rerun`` computes again and replaces the stored answer (one answer per question, the newest).
+        """
         _sha(q.diffusion_sha256, "diffusion sha256")
         for what, sha in (("guidance", q.guidance_sha256), ("guidance2", q.guidance2_sha256),
                           ("policy", q.policy_sha256)):

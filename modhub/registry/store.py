@@ -134,7 +134,8 @@ class NewVersion:
 @dataclass(frozen=True)
 class _Parent:
     """A lineage parent before the transaction: a ref to resolve, an earlier item of the same
-    ``push_many`` (``batch``), or an already-resolved form (``version_id`` when it is a local row)."""
+    ``push_many`` (``batch``), or an already-resolved form (``version_id`` when it is a local row).
+    """
 
     relation: str
     attrs: dict[str, Any]
@@ -786,7 +787,8 @@ class Registry:
 
     def pinned_blobs(self) -> set[str]:
         """The gc mark set: blobs of live versions, parents of live versions' lineage edges, and
-        every column any table declares with ``info=PINS_BLOB`` (stored reports and the like)."""
+        every column any table declares with ``info=PINS_BLOB`` (stored reports and the like).
+        """
         with self.db.read() as s:
             marks = set(s.scalars(select(Version.sha256).where(Version.status == STATUS_READY)))
             marks |= set(s.scalars(select(LineageEdge.parent_sha256).join(Version, LineageEdge.child_id == Version.id)
