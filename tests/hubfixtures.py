@@ -1,6 +1,7 @@
-"""Hub fixtures shared by the registry and CLI tests: every case runs on SQLite, and on
-PostgreSQL too when ``MODHUB_TEST_PG_URL`` is set (one fresh database per test module,
-emptied between tests, dropped at the end).
+"""Hub fixtures shared by the registry and CLI tests.
+
+Every case runs on SQLite, and on PostgreSQL too when ``MODHUB_TEST_PG_URL`` is set (one fresh database per
+test module, emptied between tests, dropped at the end).
 """
 
 from __future__ import annotations

@@ -113,8 +113,9 @@ def batches(data: Mapping[str, Tensor], batch_size: int, seed: int) -> Iterator[
 
 def train(algo: object, data: Mapping[str, Tensor], steps: int, batch_size: int = 128, seed: int = 0,
           start: int = 0, precision: Precision = "fp32") -> list[Mapping[str, float]]:
-    """Drive ``algo`` for ``steps`` steps as the training loop does: ``update`` (in the loop's
-    precision context), then EMAs in name order.
+    """Drive ``algo`` for ``steps`` steps as the training loop does.
+
+    ``update`` (in the loop's precision context), then EMAs in name order.
     """
     torch.manual_seed(seed)
     stream = batches(data, batch_size, seed)

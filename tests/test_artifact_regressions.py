@@ -1,5 +1,7 @@
-"""Regressions in the artifact/registry layer: valid headers of 128 + 256k bytes taken for pickles,
-0-d tensors written as shape [1], and bundle imports that left earlier entries behind.
+"""Regressions in the artifact/registry layer.
+
+Valid headers of 128 + 256k bytes taken for pickles, 0-d tensors written as shape [1], and bundle imports that
+left earlier entries behind.
 """
 # ruff: noqa: F811  (pytest fixtures imported from hubfixtures are redefined as arguments)
 

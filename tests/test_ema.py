@@ -1,5 +1,6 @@
-"""EMA maths: the update rules of modhub.nn.ema (standard and CleanDiffuser's swapped), the schedule,
-and exact state round trips.
+"""EMA maths: update rules, schedule, exact state round trips.
+
+The update rules are modhub.nn.ema's standard one and CleanDiffuser's swapped one.
 """
 
 from __future__ import annotations

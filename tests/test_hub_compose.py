@@ -165,8 +165,10 @@ def test_eval_on_hopper_stored_by_composition(hub: Hub, tmp_path: Path) -> None:
 
 def test_training_alignment_report_is_stored_and_shared_with_the_composer(hub: Hub,
                                                                         calls: list[tuple[str, str]]) -> None:
-    """GFDT's pre-training check lands in compat_reports keyed by (guidance, dataset); a rerun and the
-    composer's question about the same pair reuse it, and it is in the guidance's frame either way.
+    """GFDT's pre-training check is stored and reused by the composer.
+
+    It lands in compat_reports keyed by (guidance, dataset); a rerun and the composer's question about the
+    same pair reuse it, and it is in the guidance's frame either way.
     """
     from modhub.data.synthetic import toy_dataset
 
@@ -204,8 +206,10 @@ def test_composer_answers_a_dataset_side_question_in_the_guidance_frame(hub: Hub
 
 
 def test_unfreeze_model_acts_with_the_critic_it_went_on_training(tmp_path: Path) -> None:
-    """An unfreeze diffusion model is guided_by both the pretrained guidance and its trained critic; alone it
-    must act with the trained one (one critic, not two).
+    """An unfreeze diffusion model acts with the critic it trained.
+
+    It is guided_by both the pretrained guidance and its trained critic; alone it must act with the trained
+    one (one critic, not two).
     """
     from modhub.data.synthetic import toy_dataset
 

@@ -1,6 +1,7 @@
-"""The layer rule (README.md, "Layout"; the order is ``LAYERS`` below), enforced: a module may
-import only from lower layers, so a lower package can be read, tested and reused without the ones
-above it, and no import cycle can form between subpackages.
+"""The layer rule, enforced: a module may import only from lower layers.
+
+README.md ("Layout") states the rule; the order is ``LAYERS`` below. A lower package can then be read, tested
+and reused without the ones above it, and no import cycle can form between subpackages.
 
 Foundation modules (errors, config, settings) may import each other; every other subpackage
 may import itself and strictly lower layers. Imports inside functions count too: a lazy import

@@ -1,5 +1,6 @@
-"""No module in ``modhub/`` can unpickle: no ``torch.load``, ``pickle.load(s)``/``Unpickler`` and
-no ``allow_pickle`` other than a literal ``False``.
+"""No module in ``modhub/`` can unpickle.
+
+No ``torch.load``, ``pickle.load(s)``/``Unpickler`` and no ``allow_pickle`` other than a literal ``False``.
 
 Loading a pickle runs arbitrary code, so "modhub never unpickles" is checked on the source, not
 only by feeding pickles to the readers (``tests/test_artifacts.py``, ``tests/test_checkpoint.py``):

@@ -210,8 +210,10 @@ def eval_cmd(
     as_json: Json = False,
     home: Home = None,
 ) -> None:
-    """Roll a composition out in its real environment: D4RL-normalised score, std and 95% CI, stored
-    keyed by the resolved composition, environment version and seeds (reused unless --rerun).
+    """Roll a composition out in its real environment and store its score.
+
+    D4RL-normalised score, std and 95% CI, stored keyed by the resolved composition, environment
+    version and seeds (reused unless --rerun).
     """
     pair = guidance is not None or diffusion is not None
     if pair == (ref is not None) or (pair and (guidance is None or diffusion is None)):

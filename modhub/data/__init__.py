@@ -1,5 +1,6 @@
-"""Offline datasets: the in-memory dataset, digests, normalisation stats, sketches, importers and D4RL-
-style generation.
+"""Offline datasets and what modhub derives from them.
+
+The in-memory dataset, digests, normalisation stats, sketches, importers and D4RL-style generation.
 
 Public API (import from here): :class:`OfflineDataset` and :func:`concat`; :class:`NormStats`;
 :class:`DatasetSketch`; :class:`BatchSampler`; the importers :func:`load_d4rl_hdf5`,

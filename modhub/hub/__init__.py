@@ -117,8 +117,10 @@ class Hub(ComposeHubMixin, TrainingHubMixin, DataHubMixin):
         return self.registry.pull(ref, out)
 
     def ls(self, kind: str | None = None, **filters: Any) -> list[ArtifactVersion]:
-        """Versions, filtered by name, algo, env_id, obs_dim, act_dim, dataset_digest, normstats_digest;
-        ``include_deleted`` and ``latest_only`` widen or narrow the list.
+        """Versions matching every given filter.
+
+        Filters: name, algo, env_id, obs_dim, act_dim, dataset_digest, normstats_digest; ``include_deleted``
+        and ``latest_only`` widen or narrow the list.
         """
         return self.registry.ls(kind, **filters)
 

@@ -261,8 +261,9 @@ class ComposeHubMixin:
 
     def compat(self, guidance_ref: str, diffusion_ref: str, *, settings: ComposeSettings | None = None,
                slot: int = 0, n_guidance: int = 1) -> CompatReport:
-        """The compatibility report of a guidance with a diffusion model (or with a dataset, the check
-        frozen-guidance training makes), computed once and stored.
+        """The compatibility report of a guidance with a diffusion model, computed once and stored.
+
+        The diffusion side may also be a dataset: the check frozen-guidance training makes.
 
         ``settings`` matter only through what the strategy needs from the critic (gradient guidance
         needs a differentiable Q, advantage selection a V); ``slot``/``n_guidance`` say which critic
@@ -273,10 +274,11 @@ class ComposeHubMixin:
 
     def compat_matrix(self, guidance_pattern: str | None = None, diffusion_pattern: str | None = None, *,
                       all_versions: bool = False, progress: bool = False) -> CompatMatrix:
-        """Verdicts of every matching guidance against every matching diffusion model (gradient
-        guidance), computing and storing the missing reports. Patterns are globs on the name
-        (``hopper-*``), or on ``name:vN`` / ``kind/name:vN`` when they contain ``:`` / ``/``; only the
-        newest version of each name takes part unless ``all_versions``.
+        """Verdicts of every matching guidance against every matching diffusion model (gradient guidance).
+
+        Missing reports are computed and stored. Patterns are globs on the name (``hopper-*``), or on
+        ``name:vN`` / ``kind/name:vN`` when they contain ``:`` / ``/``; only the newest version of each name
+        takes part unless ``all_versions``.
         """
         latest = not all_versions
         gs = [v for v in self.registry.ls("guidance", latest_only=latest) if _match(guidance_pattern, v)]
@@ -414,8 +416,10 @@ class ComposeHubMixin:
             raise
 
     def load_policy(self, ref: str, seed: int = 0) -> ComposedPolicy:
-        """A runnable policy: a ``policy`` artifact, or a diffusion model alone (guided by the guidance
-        its ``guided_by`` lineage names, with its own stored inference rule; without one, plain sampling).
+        """A runnable policy: a ``policy`` artifact, or a diffusion model alone.
+
+        A diffusion model alone is guided by the guidance its ``guided_by`` lineage names, with its own stored
+        inference rule; without one, it samples plainly.
         """
         return self._build(self._plan(ref), seed)
 
@@ -433,9 +437,10 @@ class ComposeHubMixin:
 
     @staticmethod
     def _identity(plan: _Plan, policy: ComposedPolicy) -> tuple[str, dict[str, Any], dict[str, Any]]:
-        """(composition key, composition record, inference config) of a built policy: what actually
-        runs (each part's bytes in slot order, the strategy and sampler configs), whatever ref or
-        settings form it was asked for in.
+        """(composition key, composition record, inference config) of a built policy.
+
+        They describe what actually runs (each part's bytes in slot order, the strategy and sampler configs),
+        whatever ref or settings form it was asked for in.
         """
         inference = {"strategy": policy.strategy.config.model_dump(mode="json"),
                      "sampler": policy.sampler.model_dump(mode="json")}
@@ -490,8 +495,10 @@ class ComposeHubMixin:
 
     def eval_ls(self, ref: str | None = None, *, guidance: str | None = None, diffusion: str | None = None,
                 env_id: str | None = None) -> list[EvalRecord]:
-        """Stored evaluations: of one composition (``ref``: a policy or diffusion model, resolved to
-        what it runs), or filtered by a guidance (either slot), a diffusion model, an environment.
+        """Stored evaluations, of one composition or filtered.
+
+        ``ref`` is a policy or diffusion model, resolved to what it runs; or filter by a guidance (either
+        slot), a diffusion model, an environment.
         """
         comp_key = None
         target = "-"
@@ -508,9 +515,11 @@ class ComposeHubMixin:
     # ------------------------------------------------------------------ report
 
     def report(self, out: str | Path) -> ReportFiles:
-        """PNG figures under ``out``: learning curves of every live guidance and diffusion version
-        that recorded them (``details.curve``, written by training), and a
-        table of every stored evaluation (also written as ``scores.md``).
+        """PNG figures under ``out``: learning curves and a table of stored evaluations.
+
+        The curves are those of every live guidance and diffusion version that recorded them
+        (``details.curve``, written by training); the table lists every stored evaluation (also written as
+        ``scores.md``).
         """
         try:
             import matplotlib
@@ -577,8 +586,10 @@ def _score_row(r: EvalRecord) -> list[str]:
 
 
 def _curves(m: Manifest) -> dict[str, tuple[list[float], list[float]]]:
-    """Metric name -> (steps, values) from the curve training recorded (``details.curve.points``:
-    evenly spaced log windows, each ``{"step": N, "<metric>": value, ...}``), if any.
+    """Metric name -> (steps, values) from the curve training recorded, if any.
+
+    The curve is ``details.curve.points``: evenly spaced log windows, each ``{"step": N, "<metric>": value,
+    ...}``.
     """
     out: dict[str, tuple[list[float], list[float]]] = {}
     curve = m.details.get(CURVE_KEY)

@@ -180,8 +180,10 @@ def _finite(x: Any) -> float | None:
 
 
 class DataHubMixin(_Base):
-    """``add_dataset``, ``load_dataset``, ``load_sketch``, ``make_dataset``, ``import_dataset`` and
-    ``dataset_info`` on :class:`modhub.hub.Hub`.
+    """Datasets on :class:`modhub.hub.Hub`.
+
+    ``add_dataset``, ``load_dataset``, ``load_sketch``, ``make_dataset``, ``import_dataset`` and
+    ``dataset_info``.
     """
 
     # ------------------------------------------------------------------ registering
@@ -433,8 +435,9 @@ def _score(env_id: str, value: float | None) -> float | None:
 
 def dataset_summary(v: ArtifactVersion, manifest: Manifest | None = None, parents: Iterable[LineageEntry] = (),
                     children: Iterable[LineageEntry] = ()) -> DatasetInfo:
-    """:class:`DatasetInfo` of a dataset version from its manifest (the row's, unless ``manifest`` is given)
-    and, when given, its direct lineage; reads no file.
+    """:class:`DatasetInfo` of a dataset version from its manifest; reads no file.
+
+    The manifest is the row's unless ``manifest`` is given; the direct lineage is included when given.
     """
     m = manifest or v.manifest
     details = m.details.get("dataset")

@@ -137,8 +137,9 @@ class LineageEdge(Base):
 
 
 class AliasEvent(Base):
-    """History of alias moves (who pointed ``best`` where, and when): aliases are mutable, so
-    their past is kept here rather than lost on every compare-and-swap.
+    """History of alias moves: who pointed ``best`` where, and when.
+
+    Aliases are mutable, so their past is kept here rather than lost on every compare-and-swap.
     """
 
     __tablename__ = "alias_events"
@@ -152,8 +153,10 @@ class AliasEvent(Base):
 
 
 class CompatReportRow(Base):
-    """A stored compatibility report: the composer's answer for one (guidance bytes, diffusion
-    bytes, checker version, strategy requirements) question, so it is never computed twice.
+    """A stored compatibility report, so the same question is never computed twice.
+
+    The question: (guidance bytes, diffusion bytes, checker version, strategy requirements); the answer: the
+    composer's report.
 
     ``requires`` is the only part of the inference settings a report depends on (which critic
     capabilities the strategy needs from this guidance, e.g. ``q_grad``); λ or the candidate count
@@ -181,10 +184,12 @@ class CompatReportRow(Base):
 
 
 class EvalResultRow(Base):
-    """A stored evaluation, keyed by ``eval_key``: the digest of the resolved composition (the
-    bytes of every part plus the inference config actually used), the environment record
-    (id, kwargs, gymnasium and MuJoCo versions), the seeds, the episode count and the number of
-    vector environments (a composed policy batches its noise, so that changes the episodes).
+    """A stored evaluation, keyed by ``eval_key``.
+
+    The key is the digest of the resolved composition (the bytes of every part plus the inference config
+    actually used), the environment record (id, kwargs, gymnasium and MuJoCo versions), the seeds, the episode
+    count and the number of vector environments (a composed policy batches its noise, so that changes the
+    episodes).
     """
 
     __tablename__ = "eval_results"

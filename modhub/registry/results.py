@@ -1,5 +1,6 @@
-"""Stored answers: compatibility reports and evaluation results (tables ``compat_reports`` and
-``eval_results``, revision 0003).
+"""Stored answers: compatibility reports and evaluation results.
+
+Tables ``compat_reports`` and ``eval_results``, revision 0003.
 
 Both follow one rule, "the same question is never computed twice": a question is a key built
 from resolved content (sha256s, never refs, which move), and :meth:`ResultStore.compat` /
@@ -48,9 +49,11 @@ def _sha(value: str | None, what: str, *, optional: bool = False) -> str | None:
 
 # ---------------------------------------------------------------------------------------------- compat
 class CompatQuestion(_Frozen):
-    """Which report: guidance bytes, diffusion (or dataset) bytes, checker version, and the critic
-    capabilities the strategy requires of this guidance (the only part of the settings a report
-    depends on). The refs are for display only.
+    """Which report: the bytes on both sides, the checker version and the required capabilities.
+
+    The bytes are the guidance's and the diffusion model's (or dataset's); the capabilities are those the
+    strategy requires of this guidance (the only part of the settings a report depends on). The refs are for
+    display only.
     """
 
     guidance_sha256: str

@@ -133,8 +133,10 @@ class NewVersion:
 
 @dataclass(frozen=True)
 class _Parent:
-    """A lineage parent before the transaction: a ref to resolve, an earlier item of the same
-    ``push_many`` (``batch``), or an already-resolved form (``version_id`` when it is a local row).
+    """A lineage parent before the transaction.
+
+    A ref to resolve, an earlier item of the same ``push_many`` (``batch``), or an already-resolved form
+    (``version_id`` when it is a local row).
     """
 
     relation: str
@@ -786,8 +788,10 @@ class Registry:
                             stale_tmp=tuple(str(p) for p in self.blobs.iter_tmp()))
 
     def pinned_blobs(self) -> set[str]:
-        """The gc mark set: blobs of live versions, parents of live versions' lineage edges, and
-        every column any table declares with ``info=PINS_BLOB`` (stored reports and the like).
+        """The gc mark set: every blob something still needs.
+
+        Blobs of live versions, parents of live versions' lineage edges, and every column any table declares
+        with ``info=PINS_BLOB`` (stored reports and the like).
         """
         with self.db.read() as s:
             marks = set(s.scalars(select(Version.sha256).where(Version.status == STATUS_READY)))

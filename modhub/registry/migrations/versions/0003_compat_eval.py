@@ -1,5 +1,6 @@
-"""Stored compatibility reports and evaluation results (issue 5): the same question is never
-computed twice, and both tables pin the blobs they name against gc.
+"""Stored compatibility reports and evaluation results (issue 5).
+
+The same question is never computed twice, and both tables pin the blobs they name against gc.
 
 Revision ID: 0003
 Revises: 0002
