@@ -27,7 +27,7 @@ from modhub.errors import (
 )
 from modhub.hub import Hub
 from modhub.registry import Earlier, NewVersion
-from modhub.registry.db import head_revision
+from modhub.registry.db import SCHEMA_HEAD, head_revision
 
 
 def _writable(p: Path) -> None:
@@ -311,6 +311,11 @@ def test_export_import_round_trip(hub: Hub, tmp_path: Path) -> None:
         third.close()
 
 
+def test_schema_head_constant_is_alembics_head() -> None:
+    # check_schema's fast path compares with SCHEMA_HEAD; a new migration must move it too
+    assert head_revision() == SCHEMA_HEAD
+
+
 def test_old_schema_says_run_db_upgrade(tmp_path: Path) -> None:
     home = tmp_path / "old"
     h = Hub(home=home)
@@ -334,6 +339,12 @@ def test_old_schema_says_run_db_upgrade(tmp_path: Path) -> None:
     con.close()
     with Hub(home=home) as h2, pytest.raises(SchemaOutdated, match="newer modhub"):
         h2.ls()
+    con = sqlite3.connect(home / "registry.db")
+    con.execute("INSERT INTO modhub_alembic_version (version_num) VALUES ('0003')")
+    con.commit()
+    con.close()
+    with Hub(home=home) as h3, pytest.raises(SchemaOutdated, match=r"several schema heads \['0003', '9999'\]"):
+        h3.ls()
 
 
 def test_hub_uses_modhub_home_lazily(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -33,6 +33,9 @@ from modhub.errors import RegistryUnavailable, SchemaOutdated
 T = TypeVar("T")
 
 VERSION_TABLE = "modhub_alembic_version"
+#: The newest migration's revision, so that opening an up-to-date hub (every command) reads one
+#: row and imports no Alembic; ``tests/test_registry.py`` checks it equals Alembic's head.
+SCHEMA_HEAD = "0003"
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 _PG_MIGRATION_LOCK = 0x6D6F646875620001  # "modhub" + 1: advisory lock key for schema upgrades
 _RETRIES = 12
@@ -177,17 +180,28 @@ class Database:
     # ------------------------------------------------------------------ schema
 
     def current_revision(self) -> str | None:
-        from alembic.runtime.migration import MigrationContext
+        """The schema revision recorded in the version table (``None``: no modhub schema yet).
 
+        Read with one query, as Alembic's ``MigrationContext.get_current_revision`` reads it, so
+        opening a hub does not import Alembic (a tenth of a registry command's start-up).
+        """
         try:
             with self.engine.connect() as conn:
-                return MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE}).get_current_revision()
+                if not inspect(conn).has_table(VERSION_TABLE):
+                    return None
+                rows = list(conn.execute(text(f"SELECT version_num FROM {VERSION_TABLE}")).scalars())
         except OperationalError as exc:
             raise _unavailable(exc, self.url) from None
+        if len(rows) > 1:
+            raise SchemaOutdated(f"database {self._shown()} records several schema heads {sorted(rows)}; modhub's "
+                                 "migrations are linear, so it was not migrated by modhub")
+        return str(rows[0]) if rows else None
 
     def check_schema(self) -> None:
         """Refuse an out-of-date or unknown schema; create the schema in a brand-new database."""
         current = self.current_revision()
+        if current == SCHEMA_HEAD:
+            return
         head = head_revision()
         if current == head:
             return
