@@ -18,6 +18,12 @@ D4RL_INFOS: dict[str, tuple[float, float]] = {
     "halfcheetah": (-280.178953, 12135.0),
     "walker2d": (1.629008, 4592.3),
     "ant": (-325.6, 3879.7),
+    "antmaze": (0.0, 1.0),  # sparse goal reward: the normalised score is the success rate x 100
+    # d4rl/hand_manipulation_suite/__init__.py: *_RANDOM_SCORE, *_EXPERT_SCORE
+    "pen": (96.262799, 3076.8331017826877),
+    "hammer": (-274.856578, 12794.134825156867),
+    "relocate": (-6.425911, 4233.877797728884),
+    "door": (-56.512833, 2880.5693087298737),
 }
 
 
@@ -29,7 +35,9 @@ def test_every_family_has_d4rls_literal_pair() -> None:
 @pytest.mark.parametrize(("env_id", "family"), [
     ("Hopper-v5", "hopper"), ("hopper-medium-v2", "hopper"), ("HalfCheetah-v5", "halfcheetah"),
     ("halfcheetah-expert-v2", "halfcheetah"), ("Walker2d-v5", "walker2d"), ("walker2d-random-v2", "walker2d"),
-    ("Ant-v5", "ant"), ("ant-medium-replay-v2", "ant"),
+    ("Ant-v5", "ant"), ("ant-medium-replay-v2", "ant"), ("antmaze-large-diverse-v2", "antmaze"),
+    ("D4RLAntMaze_UMaze-v5", "antmaze"), ("AdroitHandPen-v1", "pen"), ("hammer-expert-v1", "hammer"),
+    ("relocate-cloned-v1", "relocate"), ("AdroitHandDoor-v1", "door"),
 ])
 def test_random_scores_0_and_expert_scores_100(env_id: str, family: str) -> None:
     lo, hi = D4RL_INFOS[family]

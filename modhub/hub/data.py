@@ -1,6 +1,6 @@
 """Datasets through the hub: register, load, make (D4RL recipes), import files, summarise.
 
-Why in the hub: :mod:`modhub.data` knows datasets and files, :mod:`modhub.training.collect` knows
+Why in the hub: :mod:`modhub.data` knows datasets and files, :mod:`modhub.behaviour.collect` knows
 how to roll out behaviour policies, the registry knows versions; none knows the others. This
 mixin joins them with one rule for every way a dataset arrives (made, imported, handed in):
 
@@ -147,7 +147,7 @@ def made_dataset_name(name: str, size: int | None, seed: int) -> str:
     A 2000-transition quick set is not a revision of the 1M one, so it must not become
     ``hopper-medium:latest``; the defaults (D4RL size, seed 0) keep the plain name.
     """
-    from modhub.training.collect import DEFAULT_SIZE
+    from modhub.behaviour.collect import DEFAULT_SIZE
 
     out = name
     if size is not None and size != DEFAULT_SIZE:
@@ -196,7 +196,7 @@ class DataHubMixin(_Base):
         rows (with the ``computed_from`` edge between them) are written in one transaction, so a
         failure never leaves a dataset without its normstats. With
         ``behaviour`` (default), a behaviour policy recorded in the metadata by
-        :mod:`modhub.training.collect` is registered as a ``policy`` artifact and linked with
+        :mod:`modhub.behaviour.collect` is registered as a ``policy`` artifact and linked with
         ``generated_by``; its file is looked up in ``assets_dir`` (default: the shipped assets).
         Identical content returns the existing versions (``existed``), missing edges added.
         """
@@ -254,16 +254,34 @@ class DataHubMixin(_Base):
         dataset; medium-replay links the medium policy (``via: sac-replay-buffer``),
         medium-expert both of its parts. A missing shipped policy is refused before any rollout.
         """
-        from modhub.training import collect
+        from modhub.behaviour import collect
+        from modhub.data.domains import ANTMAZE_TASKS, adroit_task
 
+        assets = Path(assets_dir) if assets_dir is not None else None
+        if name in ANTMAZE_TASKS:
+            return self._make_antmaze(name, size, seed, progress=progress, assets=assets, alias=alias)
+        if adroit_task(name) is not None:
+            raise NotFound(adroit_make_message(name))
         collect.parse_name(name)
         target = made_dataset_name(name, size, seed)
         validate_name(target)
-        assets = Path(assets_dir) if assets_dir is not None else None
         _require_shipped(name, assets)
         dataset = collect.make_dataset(name, size, seed, num_envs=num_envs, progress=progress, assets_dir=assets)
         # Wall times would make the same data hash differently on every run (no dedup, a new version each time).
         dataset = dataset.replace(metadata={k: v for k, v in dataset.metadata.items() if k not in _VOLATILE_METADATA})
+        return self.add_dataset(dataset, target, alias=alias, assets_dir=assets)
+
+    def _make_antmaze(self, name: str, size: int | None, seed: int, *, progress: bool, assets: Path | None,
+                      alias: str | None) -> ArtifactVersion:
+        """``antmaze-*``: the shipped goal-reaching ant driven by the maze planner (modhub.behaviour.antmaze)."""
+        from modhub.behaviour import antmaze
+        from modhub.behaviour.collect import ASSETS_DIR
+
+        target = made_dataset_name(name, size, seed)
+        validate_name(target)
+        if not ((assets or ASSETS_DIR) / f"{antmaze.FAMILY}.json").exists():
+            raise NotFound(antmaze.missing_policy_message(name))
+        dataset = antmaze.make_dataset(name, size, seed, assets_dir=assets, progress=progress)
         return self.add_dataset(dataset, target, alias=alias, assets_dir=assets)
 
     # ------------------------------------------------------------------ reading
@@ -349,9 +367,26 @@ class DataHubMixin(_Base):
                             "behaviour=False and give its lineage yourself")
 
 
-def _family(dataset: OfflineDataset) -> str:
-    from modhub.training.collect import parse_name
+def adroit_make_message(name: str) -> str:
+    """Why ``data make`` cannot make an Adroit dataset, and the file to import instead (one line)."""
+    from modhub.data.domains import ADROIT_ENVS, adroit_task
 
+    task = adroit_task(name)
+    assert task is not None
+    family, level = task
+    how = {"human": "human teleoperation demonstrations", "cloned": "a policy cloned from the human demonstrations",
+           "expert": "D4RL's expert policy, trained with the demonstrations (DAPG)"}[level]
+    return (f"{name} cannot be made here: D4RL's {family}-{level} data come from {how}, which modhub does not have; "
+            f"download D4RL's {family}-{level}-v1.hdf5 (or Minari's D4RL/{family}/{level}-v2 folder) and run "
+            f"`modhub data import {family}-{level}-v1.hdf5` (environment {ADROIT_ENVS[family]})")
+
+
+def _family(dataset: OfflineDataset) -> str:
+    from modhub.behaviour.collect import parse_name
+
+    family = dataset.metadata.get("behaviour_family")
+    if isinstance(family, str):
+        return family  # a recipe outside the 15 locomotion names (antmaze-*: the goal-reaching ant)
     name = dataset.metadata.get("name")
     if not isinstance(name, str):
         raise ManifestError("a collected dataset's metadata must record its recipe name (metadata.name)")
@@ -361,13 +396,13 @@ def _family(dataset: OfflineDataset) -> str:
 def _sac_behaviour_source(ident: Mapping[str, Any], family: str,
                           assets: Path | None) -> tuple[dict[str, Any], Manifest]:
     """Tensors and manifest of a shipped SAC actor as a ``policy`` artifact (its file re-hashed first)."""
-    from modhub.algos.sac import ACTOR_FORMAT, ActorConfig
-    from modhub.training.collect import ASSETS_DIR, load_recipe
+    from modhub.behaviour.collect import ASSETS_DIR, load_recipe
+    from modhub.behaviour.sac import ACTOR_FORMAT, ActorConfig
 
     root = assets or ASSETS_DIR
     path = root / str(ident.get("file"))
     if not path.is_file():
-        raise NotFound(f"behaviour policy file {path} is missing; ship it with `python -m modhub.training.collect "
+        raise NotFound(f"behaviour policy file {path} is missing; ship it with `python -m modhub.behaviour.collect "
                        f"ship {family} RUN_DIR`")
     tensors, meta, _ = read_safetensors(path, expected_sha256=str(ident.get("sha256")),
                                         source=f"behaviour policy {path}")
@@ -398,7 +433,7 @@ def _sac_behaviour_source(ident: Mapping[str, Any], family: str,
 
 def _require_shipped(name: str, assets: Path | None) -> None:
     """Refuse, before any rollout, a name whose shipped behaviour policy (or replay actions) is missing."""
-    from modhub.training.collect import ASSETS_DIR, FAMILIES, load_recipe, parse_name
+    from modhub.behaviour.collect import ASSETS_DIR, FAMILIES, load_recipe, parse_name
 
     family, level = parse_name(name)
     needs = {"random": [], "medium": ["medium"], "expert": ["expert"], "medium-expert": ["medium", "expert"],
@@ -406,8 +441,8 @@ def _require_shipped(name: str, assets: Path | None) -> None:
     if not needs:
         return
     root = assets or ASSETS_DIR
-    how = (f"train {family}'s behaviour policies with `python -m modhub.training.behaviour train --env "
-           f"{FAMILIES[family]}` (or `... suite` for all three) and ship them with `python -m modhub.training.collect "
+    how = (f"train {family}'s behaviour policies with `python -m modhub.behaviour.trainer train --env "
+           f"{FAMILIES[family]}` (or `... suite` for all three) and ship them with `python -m modhub.behaviour.collect "
            f"ship {family} RUN_DIR`; {family}-random needs no policy")
     try:
         recipe = load_recipe(family, assets)
