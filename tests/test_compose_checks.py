@@ -16,6 +16,7 @@ from modhub.data.dataset import OfflineDataset
 from modhub.data.normstats import NormStats
 from modhub.data.sketch import DatasetSketch
 from modhub.data.synthetic import toy_dataset
+from modhub.errors import IncompatibleComposition
 
 
 def _facts(kind: str, data: OfflineDataset, norm: NormStats, **kw: object) -> ComponentFacts:
@@ -140,3 +141,13 @@ def test_cross_domain_pairs_are_refused_with_the_reason(halves: tuple[OfflineDat
     assert maze.status is Status.FAIL and maze.threshold == "same family"  # another maze: same domain, other task
     same = _run(a, a, g_kw={"env_id": "D4RLAntMaze_Large-v5"}, d_kw={"env_id": "D4RLAntMaze_Large-v5"}).check("env")
     assert same.status is Status.PASS
+
+
+@pytest.mark.parametrize(("verdict", "force", "forced"), [
+    (Status.PASS, False, False), (Status.WARN, False, False), (Status.PASS, True, False), (Status.FAIL, True, True),
+])
+def test_one_decision_refuses_only_an_unforced_fail(verdict: Status, force: bool, forced: bool) -> None:
+    # composing (hub/compose.py) and frozen-guidance training (training/run.py) both decide through it
+    assert IncompatibleComposition.refuse_fail(verdict, force, "why") is forced
+    with pytest.raises(IncompatibleComposition, match=r"^refused: the reason$"):
+        IncompatibleComposition.refuse_fail(Status.FAIL, False, "refused: the reason")

@@ -108,8 +108,11 @@ def test_reflection_commutes_with_ant_physics() -> None:
 
 
 def _d4rl_layout_rollout(maze: str, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """A random-action rollout from D4RL's start, in D4RL's own frame: the v5 maze with its rows reversed
-    (D4RL's rows grow along +y) and the origin moved to the start cell. No modhub frame code involved."""
+    """A random-action rollout from D4RL's start, in D4RL's own frame.
+
+    The frame: the v5 maze with its rows reversed (D4RL's rows grow along +y) and the origin moved to
+    the start cell. No modhub frame code involved.
+    """
     import gymnasium as gym
     import gymnasium_robotics
 

@@ -1,4 +1,7 @@
-"""EMA maths: the update rules of algorithms.md, the schedule, and exact state round trips."""
+"""EMA maths: update rules, schedule, exact state round trips.
+
+The update rules are modhub.nn.ema's standard one and CleanDiffuser's swapped one.
+"""
 
 from __future__ import annotations
 

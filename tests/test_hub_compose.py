@@ -11,7 +11,7 @@ import pytest
 from composefixtures import diffusion_source, guidance_source, hopper_random, toy
 from hubfixtures import db_url, hub, pg_db_url  # noqa: F401  (fixtures)
 
-import modhub.hub.compose as hub_compose
+import modhub.compose.policy as compose_policy
 from modhub.compose.checks import Status
 from modhub.compose.policy import ComposeSettings, compose
 from modhub.errors import ConfigError, IncompatibleComposition, MissingDependency
@@ -22,13 +22,13 @@ from modhub.hub import Hub
 def calls(monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, str]]:
     """Every real compatibility computation the hub makes (the check still runs)."""
     seen: list[tuple[str, str]] = []
-    real = hub_compose.check_pair
+    real = compose_policy.check_pair  # the hub imports it when it computes a report (torch), so patch it there
 
     def counting(*args: Any, **kwargs: Any) -> Any:
         seen.append((kwargs["guidance_ref"], kwargs["diffusion_ref"]))
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(hub_compose, "check_pair", counting)
+    monkeypatch.setattr(compose_policy, "check_pair", counting)
     return seen
 
 
@@ -165,8 +165,11 @@ def test_eval_on_hopper_stored_by_composition(hub: Hub, tmp_path: Path) -> None:
 
 def test_training_alignment_report_is_stored_and_shared_with_the_composer(hub: Hub,
                                                                         calls: list[tuple[str, str]]) -> None:
-    """GFDT's pre-training check lands in compat_reports keyed by (guidance, dataset); a rerun and the
-    composer's question about the same pair reuse it, and it is in the guidance's frame either way."""
+    """GFDT's pre-training check is stored and reused by the composer.
+
+    It lands in compat_reports keyed by (guidance, dataset); a rerun and the composer's question about the
+    same pair reuse it, and it is in the guidance's frame either way.
+    """
     from modhub.data.synthetic import toy_dataset
 
     data = hub.add_dataset(toy_dataset(20, seed=0), "toy")
@@ -203,8 +206,11 @@ def test_composer_answers_a_dataset_side_question_in_the_guidance_frame(hub: Hub
 
 
 def test_unfreeze_model_acts_with_the_critic_it_went_on_training(tmp_path: Path) -> None:
-    """An unfreeze diffusion model is guided_by both the pretrained guidance and its trained critic; alone it
-    must act with the trained one (one critic, not two)."""
+    """An unfreeze diffusion model acts with the critic it trained.
+
+    It is guided_by both the pretrained guidance and its trained critic; alone it must act with the trained
+    one (one critic, not two).
+    """
     from modhub.data.synthetic import toy_dataset
 
     with Hub(home=tmp_path / "hub") as h:

@@ -27,7 +27,7 @@ from modhub.errors import (
 )
 from modhub.hub import Hub
 from modhub.registry import Earlier, NewVersion
-from modhub.registry.db import head_revision
+from modhub.registry.db import SCHEMA_HEAD, head_revision
 
 
 def _writable(p: Path) -> None:
@@ -199,15 +199,18 @@ def test_push_from_files(hub: Hub, tmp_path: Path) -> None:
     w = hub.push("guidance", "plain", plain, manifest=Manifest(kind="guidance", algo="bc"))
     assert hub.load(w.ref).manifest.algo == "bc"
     assert torch.equal(hub.load(w.ref).tensors["w"], torch.zeros(3))
-    out = hub.pull("iql", tmp_path / "out")
-    assert out.name == "iql-v1.safetensors" or out.read_bytes() == art.read_bytes()
+    (tmp_path / "out").mkdir()
+    out = hub.pull("iql", tmp_path / "out")  # a folder: the file is named name-vN
+    assert out == tmp_path / "out" / "iql-v1.safetensors" and out.read_bytes() == art.read_bytes()
+    named = hub.pull("iql", tmp_path / "copy.safetensors")  # a file path is used as given
+    assert named == tmp_path / "copy.safetensors" and named.read_bytes() == art.read_bytes()
 
 
 def test_pickle_push_is_refused_without_running_it(hub: Hub, tmp_path: Path) -> None:
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.safetensors"
     evil.write_bytes(b"\x80\x04" + b"c__builtin__\nopen\n(V" + str(marker).encode() + b"\nVw\ntR.")
-    with pytest.raises(UnsafeFormat, match="pickle"):
+    with pytest.raises(UnsafeFormat, match="is a Python pickle stream, not safetensors"):
         hub.push("guidance", "evil", evil, manifest=Manifest(kind="guidance"))
     assert not marker.exists() and hub.ls() == []
 
@@ -308,6 +311,11 @@ def test_export_import_round_trip(hub: Hub, tmp_path: Path) -> None:
         third.close()
 
 
+def test_schema_head_constant_is_alembics_head() -> None:
+    # check_schema's fast path compares with SCHEMA_HEAD; a new migration must move it too
+    assert head_revision() == SCHEMA_HEAD
+
+
 def test_old_schema_says_run_db_upgrade(tmp_path: Path) -> None:
     home = tmp_path / "old"
     h = Hub(home=home)
@@ -331,6 +339,12 @@ def test_old_schema_says_run_db_upgrade(tmp_path: Path) -> None:
     con.close()
     with Hub(home=home) as h2, pytest.raises(SchemaOutdated, match="newer modhub"):
         h2.ls()
+    con = sqlite3.connect(home / "registry.db")
+    con.execute("INSERT INTO modhub_alembic_version (version_num) VALUES ('0003')")
+    con.commit()
+    con.close()
+    with Hub(home=home) as h3, pytest.raises(SchemaOutdated, match=r"several schema heads \['0003', '9999'\]"):
+        h3.ls()
 
 
 def test_hub_uses_modhub_home_lazily(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -17,7 +17,7 @@ read the same files the same way:
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import torch
@@ -196,7 +196,7 @@ Q_STATS_KEY = "q_stats"  # guidance: Q statistics on its own training data
 #: diffusion: ``{"sha256": <its own critic artifact>, "network": "q" | "q_target"}``, the critic weights its
 #: recipe's act() ranked candidates with (so a rebuilt policy uses the same ones)
 SELECTION_CRITIC_KEY = "selection_critic"
-TARGET_MODULE = "q_target"  # guidance: the target network of a critic trained by TD (joint/unfreeze runs)
+TARGET_MODULE: Final = "q_target"  # guidance: the target network of a critic trained by TD (joint/unfreeze runs)
 
 
 def diffusion_artifact_parts(denoiser: nn.Module, *, schedule: Mapping[str, Any], sampler: Mapping[str, Any],

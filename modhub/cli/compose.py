@@ -47,7 +47,7 @@ ForceOpt = Annotated[bool, typer.Option("--force", help="Compose even when the v
 
 
 def _settings(mode: str, lam: float, candidates: int) -> Any:
-    from modhub.compose.policy import ComposeSettings
+    from modhub.compose.settings import ComposeSettings
 
     return ComposeSettings(mode=mode, lam=lam, candidates=candidates)  # type: ignore[arg-type]
 
@@ -212,8 +212,11 @@ def eval_cmd(
     as_json: Json = False,
     home: Home = None,
 ) -> None:
-    """Roll a composition out in its real environment: D4RL-normalised score, std and 95% CI, stored
-    keyed by the resolved composition, environment version and seeds (reused unless --rerun)."""
+    """Roll a composition out in its real environment and store its score.
+
+    D4RL-normalised score, std and 95% CI, stored keyed by the resolved composition, environment
+    version and seeds (reused unless --rerun).
+    """
     pair = guidance is not None or diffusion is not None
     if pair == (ref is not None) or (pair and (guidance is None or diffusion is None)):
         raise ConfigError("eval takes either REF, or both --guidance G and --diffusion D")

@@ -261,8 +261,10 @@ def flatten_antmaze_obs(achieved_goal: np.ndarray, observation: np.ndarray) -> n
 
 
 def antmaze_task(name: str) -> AntMazeTask | None:
-    """The task a D4RL/Minari dataset name refers to (``antmaze-medium-play-v2``, ``D4RL/antmaze/medium-play-v1``,
-    ``antmaze-umaze``), or None."""
+    """The task a D4RL/Minari dataset name refers to, or None.
+
+    Names like ``antmaze-medium-play-v2``, ``D4RL/antmaze/medium-play-v1`` or ``antmaze-umaze``.
+    """
     key = name.strip().lower().replace("_", "-")
     if key.startswith("d4rl/antmaze/"):
         key = "antmaze-" + key.removeprefix("d4rl/antmaze/")

@@ -30,7 +30,7 @@ from pydantic import computed_field
 
 from modhub.artifacts import Artifact, Manifest
 from modhub.compose.checks import CHECKER_VERSION, CompatReport, Status, verdict_of
-from modhub.compose.policy import ComposedPolicy, ComposeSettings, check_pair, compose, requirements
+from modhub.compose.settings import ComposeSettings, requirements
 from modhub.config import FrozenConfig, canonical_digest, resolve_device
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, MissingDependency
 from modhub.eval.envs import EnvSpec, env_spec
@@ -38,6 +38,7 @@ from modhub.eval.video import VideoResult
 from modhub.registry import ArtifactVersion, CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
 
 if TYPE_CHECKING:
+    from modhub.compose.policy import ComposedPolicy
     from modhub.data.normstats import NormStats
     from modhub.registry import Registry
 
@@ -231,6 +232,8 @@ class ComposeHubMixin:
         cache = arts if arts is not None else {}
 
         def compute() -> dict[str, Any]:
+            from modhub.compose.policy import check_pair  # torch: only when a report is computed
+
             for v in (g, d):
                 if v.sha256 not in cache:
                     cache[v.sha256] = self._load(v)
@@ -258,8 +261,9 @@ class ComposeHubMixin:
 
     def compat(self, guidance_ref: str, diffusion_ref: str, *, settings: ComposeSettings | None = None,
                slot: int = 0, n_guidance: int = 1) -> CompatReport:
-        """The compatibility report of a guidance with a diffusion model (or with a dataset, the check
-        frozen-guidance training makes), computed once and stored.
+        """The compatibility report of a guidance with a diffusion model, computed once and stored.
+
+        The diffusion side may also be a dataset: the check frozen-guidance training makes.
 
         ``settings`` matter only through what the strategy needs from the critic (gradient guidance
         needs a differentiable Q, advantage selection a V); ``slot``/``n_guidance`` say which critic
@@ -270,10 +274,12 @@ class ComposeHubMixin:
 
     def compat_matrix(self, guidance_pattern: str | None = None, diffusion_pattern: str | None = None, *,
                       all_versions: bool = False, progress: bool = False) -> CompatMatrix:
-        """Verdicts of every matching guidance against every matching diffusion model (gradient
-        guidance), computing and storing the missing reports. Patterns are globs on the name
-        (``hopper-*``), or on ``name:vN`` / ``kind/name:vN`` when they contain ``:`` / ``/``; only the
-        newest version of each name takes part unless ``all_versions``."""
+        """Verdicts of every matching guidance against every matching diffusion model (gradient guidance).
+
+        Missing reports are computed and stored. Patterns are globs on the name (``hopper-*``), or on
+        ``name:vN`` / ``kind/name:vN`` when they contain ``:`` / ``/``; only the newest version of each name
+        takes part unless ``all_versions``.
+        """
         latest = not all_versions
         gs = [v for v in self.registry.ls("guidance", latest_only=latest) if _match(guidance_pattern, v)]
         ds = [v for v in self.registry.ls("diffusion", latest_only=latest) if _match(diffusion_pattern, v)]
@@ -310,11 +316,10 @@ class ComposeHubMixin:
         arts: dict[str, Artifact] = {}
         recs = [self._compat_stored(g, d, settings, slot, len(gs), arts) for slot, g in enumerate(gs)]
         verdict = verdict_of(c for r in recs for c in r.report.checks) if recs else Status.PASS
-        if verdict is Status.FAIL and not force:
-            bad = "; ".join(r.report.summary() for r in recs if r.report.verdict is Status.FAIL)
-            raise IncompatibleComposition(f"refusing to compose: {bad} (pass --force to compose anyway; the policy "
-                                          "then records forced: true)")
-        return recs, verdict, verdict is Status.FAIL
+        bad = "; ".join(r.report.summary() for r in recs if r.report.verdict is Status.FAIL)
+        forced = IncompatibleComposition.refuse_fail(verdict, force, f"refusing to compose: {bad} (pass --force to "
+                                                     "compose anyway; the policy then records forced: true)")
+        return recs, verdict, forced
 
     def compose(self, guidance_ref: str, diffusion_ref: str, *, mode: str = "gradient", lam: float = 0.05,
                 candidates: int = 16, guidance2: str | None = None, force: bool = False, name: str | None = None,
@@ -331,6 +336,8 @@ class ComposeHubMixin:
         d = self._version(diffusion_ref, ("diffusion",), "the diffusion model")
         gs = [self._version(r, ("guidance",), "a guidance") for r in (guidance_ref, guidance2) if r is not None]
         recs, verdict, forced = self._check_parts(d, gs, settings, force)
+        from modhub.compose.policy import compose  # torch: only when a policy is built
+
         # building it once proves it runs (capabilities, shapes) before anything is registered
         compose(self._load(d), [self._load(g) for g in gs], settings)
         record = {
@@ -395,6 +402,8 @@ class ComposeHubMixin:
                           "(--guidance G --diffusion D)")
 
     def _build(self, plan: _Plan, seed: int, device: str | None = None) -> ComposedPolicy:
+        from modhub.compose.policy import compose  # torch: only when a policy is built
+
         d_art = self._load(plan.diffusion)
         try:
             return compose(d_art, [self._load(g) for g in plan.guidance], plan.settings, seed=seed,
@@ -407,8 +416,11 @@ class ComposeHubMixin:
             raise
 
     def load_policy(self, ref: str, seed: int = 0) -> ComposedPolicy:
-        """A runnable policy: a ``policy`` artifact, or a diffusion model alone (guided by the guidance
-        its ``guided_by`` lineage names, with its own stored inference rule; without one, plain sampling)."""
+        """A runnable policy: a ``policy`` artifact, or a diffusion model alone.
+
+        A diffusion model alone is guided by the guidance its ``guided_by`` lineage names, with its own stored
+        inference rule; without one, it samples plainly.
+        """
         return self._build(self._plan(ref), seed)
 
     # ------------------------------------------------------------------ evaluation
@@ -425,9 +437,11 @@ class ComposeHubMixin:
 
     @staticmethod
     def _identity(plan: _Plan, policy: ComposedPolicy) -> tuple[str, dict[str, Any], dict[str, Any]]:
-        """(composition key, composition record, inference config) of a built policy: what actually
-        runs (each part's bytes in slot order, the strategy and sampler configs), whatever ref or
-        settings form it was asked for in."""
+        """(composition key, composition record, inference config) of a built policy.
+
+        They describe what actually runs (each part's bytes in slot order, the strategy and sampler configs),
+        whatever ref or settings form it was asked for in.
+        """
         inference = {"strategy": policy.strategy.config.model_dump(mode="json"),
                      "sampler": policy.sampler.model_dump(mode="json")}
         composition = {"diffusion": PartRef.of(plan.diffusion).model_dump(),
@@ -483,8 +497,11 @@ class ComposeHubMixin:
 
     def eval_ls(self, ref: str | None = None, *, guidance: str | None = None, diffusion: str | None = None,
                 env_id: str | None = None) -> list[EvalRecord]:
-        """Stored evaluations: of one composition (``ref``: a policy or diffusion model, resolved to
-        what it runs), or filtered by a guidance (either slot), a diffusion model, an environment."""
+        """Stored evaluations, of one composition or filtered.
+
+        ``ref`` is a policy or diffusion model, resolved to what it runs; or filter by a guidance (either
+        slot), a diffusion model, an environment.
+        """
         comp_key = None
         target = "-"
         if ref is not None:
@@ -500,9 +517,12 @@ class ComposeHubMixin:
     # ------------------------------------------------------------------ report
 
     def report(self, out: str | Path) -> ReportFiles:
-        """PNG figures under ``out``: learning curves of every live guidance and diffusion version
-        that recorded them (``details.curve``, written by training), and a
-        table of every stored evaluation (also written as ``scores.md``)."""
+        """PNG figures under ``out``: learning curves and a table of stored evaluations.
+
+        The curves are those of every live guidance and diffusion version that recorded them
+        (``details.curve``, written by training); the table lists every stored evaluation (also written as
+        ``scores.md``).
+        """
         try:
             import matplotlib
 
@@ -568,8 +588,11 @@ def _score_row(r: EvalRecord) -> list[str]:
 
 
 def _curves(m: Manifest) -> dict[str, tuple[list[float], list[float]]]:
-    """Metric name -> (steps, values) from the curve training recorded (``details.curve.points``:
-    evenly spaced log windows, each ``{"step": N, "<metric>": value, ...}``), if any."""
+    """Metric name -> (steps, values) from the curve training recorded, if any.
+
+    The curve is ``details.curve.points``: evenly spaced log windows, each ``{"step": N, "<metric>": value,
+    ...}``.
+    """
     out: dict[str, tuple[list[float], list[float]]] = {}
     curve = m.details.get(CURVE_KEY)
     rows = curve.get("points") if isinstance(curve, dict) else None

@@ -133,8 +133,11 @@ class NewVersion:
 
 @dataclass(frozen=True)
 class _Parent:
-    """A lineage parent before the transaction: a ref to resolve, an earlier item of the same
-    ``push_many`` (``batch``), or an already-resolved form (``version_id`` when it is a local row)."""
+    """A lineage parent before the transaction.
+
+    A ref to resolve, an earlier item of the same ``push_many`` (``batch``), or an already-resolved form
+    (``version_id`` when it is a local row).
+    """
 
     relation: str
     attrs: dict[str, Any]
@@ -385,7 +388,8 @@ class Registry:
     def _ingest_file(self, path: Path, kind: str, name: str, manifest: Manifest | None) -> tuple[Manifest, str, int]:
         if not path.is_file():
             raise NotFound(f"file {path} does not exist")
-        tensors, metadata, _ = read_safetensors(path, source=str(path))
+        # NumPy to validate: storing a modhub file byte for byte needs no torch (`modhub push` stays light)
+        _, metadata, _ = read_safetensors(path, source=str(path), framework="np")
         own: Manifest | None = None
         if "modhub.manifest" in metadata:
             own = read_header(path).manifest
@@ -400,6 +404,8 @@ class Registry:
             stored = self.blobs.put_file(path, expected_sha256=head.sha256)
             return manifest, stored.sha256, stored.size
         final = manifest
+        # re-encoded under the new manifest: torch tensors, since only torch holds BF16 as BF16
+        tensors, _, _ = read_safetensors(path, source=str(path))
         stored = self.blobs.put(lambda f: write_artifact_stream(f, tensors, final))
         return final, stored.sha256, stored.size
 
@@ -782,8 +788,11 @@ class Registry:
                             stale_tmp=tuple(str(p) for p in self.blobs.iter_tmp()))
 
     def pinned_blobs(self) -> set[str]:
-        """The gc mark set: blobs of live versions, parents of live versions' lineage edges, and
-        every column any table declares with ``info=PINS_BLOB`` (stored reports and the like)."""
+        """The gc mark set: every blob something still needs.
+
+        Blobs of live versions, parents of live versions' lineage edges, and every column any table declares
+        with ``info=PINS_BLOB`` (stored reports and the like).
+        """
         with self.db.read() as s:
             marks = set(s.scalars(select(Version.sha256).where(Version.status == STATUS_READY)))
             marks |= set(s.scalars(select(LineageEdge.parent_sha256).join(Version, LineageEdge.child_id == Version.id)
