@@ -181,7 +181,7 @@ def read_artifact(path: str | os.PathLike[str], expected_sha256: str | None = No
     return Artifact(tensors=tensors, manifest=manifest, sha256=sha, size=len(data))
 
 
-def _declared_len(data: bytes) -> int:
+def _declared_len(data: bytes | bytearray) -> int:
     if len(data) < 8:
         return 0
     n = int.from_bytes(data[:8], "little")

@@ -70,7 +70,7 @@ class Header:
         return max((t.end for t in self.tensors.values()), default=0)
 
 
-def sniff(prefix: bytes, source: str) -> None:
+def sniff(prefix: bytes | bytearray, source: str) -> None:
     r"""Refuse well-known non-safetensors formats by their magic bytes, before any parsing.
 
     Give at least the first 9 bytes when the file has them. A pickle starts ``\x80 <protocol 0-5>``,
@@ -90,7 +90,7 @@ def sniff(prefix: bytes, source: str) -> None:
         raise UnsafeFormat(f"{source} is an HDF5 file, not safetensors (datasets are converted by `modhub data`)")
 
 
-def parse_header(raw: bytes, file_size: int, source: str) -> Header:
+def parse_header(raw: bytes | bytearray, file_size: int, source: str) -> Header:
     """Validate the first ``8 + N`` bytes of a file of ``file_size`` bytes.
 
     ``raw`` must hold at least the 8 length bytes; if it holds fewer than ``8 + N`` the file is
@@ -243,7 +243,7 @@ def decode_numpy(data: bytes | bytearray, header: Header) -> dict[str, np.ndarra
     return out
 
 
-def decode_torch(data: bytes, header: Header) -> dict[str, Any]:
+def decode_torch(data: bytes | bytearray, header: Header) -> dict[str, Any]:
     """Slice validated bytes into torch tensors."""
     import torch
 
