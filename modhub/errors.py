@@ -109,3 +109,27 @@ class RegistryUnavailable(ModhubError):
     """The registry database cannot be reached or stayed locked/busy through every retry."""
 
     exit_code = 10
+
+
+class AuthRequired(ModhubError):
+    """A hub server needs a token and none (or an unknown, revoked one) was given (HTTP 401)."""
+
+    exit_code = 11
+
+
+class PermissionDenied(ModhubError):
+    """A hub server token lacks the scope an operation needs (read < write < admin; HTTP 403)."""
+
+    exit_code = 11
+
+
+class PayloadTooLarge(ModhubError):
+    """An upload to a hub server exceeds its size cap (HTTP 413); nothing was stored."""
+
+    exit_code = 12
+
+
+class ServerError(ModhubError):
+    """A hub server could not be reached, or answered with something that is not a modhub answer."""
+
+    exit_code = 10

@@ -314,8 +314,9 @@ def test_old_schema_says_run_db_upgrade(tmp_path: Path) -> None:
     h.push("guidance", "iql", toy(seed=1))
     h.close()
     con = sqlite3.connect(home / "registry.db")
-    for table in ("alias_events", "compat_reports", "eval_results"):  # the tables of revisions after 0001
+    for table in ("alias_events", "compat_reports", "eval_results", "api_tokens"):  # tables after 0001
         con.execute(f"DROP TABLE {table}")
+    con.execute("ALTER TABLE versions DROP COLUMN created_by")  # revision 0004's column
     con.execute("UPDATE modhub_alembic_version SET version_num = '0001'")
     con.commit()
     con.close()
@@ -331,6 +332,31 @@ def test_old_schema_says_run_db_upgrade(tmp_path: Path) -> None:
     con.close()
     with Hub(home=home) as h2, pytest.raises(SchemaOutdated, match="newer modhub"):
         h2.ls()
+
+
+def test_revision_0004_upgrades_a_0003_hub_in_place(tmp_path: Path) -> None:
+    """A hub made before the server (revision 0003, with versions and alias history) upgrades to
+    0004 with nothing lost; its rows say they were written locally (created_by / actor None)."""
+    home = tmp_path / "pre-server"
+    h = Hub(home=home)
+    g = h.push("guidance", "iql", toy(seed=1), alias="best")
+    h.close()
+    con = sqlite3.connect(home / "registry.db")
+    con.execute("DROP TABLE api_tokens")
+    con.execute("ALTER TABLE versions DROP COLUMN created_by")
+    con.execute("ALTER TABLE alias_events DROP COLUMN actor")
+    con.execute("UPDATE modhub_alembic_version SET version_num = '0003'")
+    con.commit()
+    con.close()
+    h = Hub(home=home)
+    with pytest.raises(SchemaOutdated, match="revision 0003, this modhub needs 0004"):
+        h.ls()
+    assert h.db_upgrade() == ("0003", "0004")
+    d = h.show("iql@best")
+    assert (d.version.sha256, d.version.created_by) == (g.sha256, None)
+    assert [(a.alias, a.new_version, a.actor) for a in d.alias_history] == [("best", 1, None)]
+    assert h.push("guidance", "iql", toy(seed=2)).version == 2
+    h.close()
 
 
 def test_hub_uses_modhub_home_lazily(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

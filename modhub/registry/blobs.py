@@ -60,9 +60,23 @@ class BlobStore:
     def exists(self, sha256: str) -> bool:
         return self.path_for(sha256).is_file()
 
-    def _tmp_file(self) -> Path:
+    def new_tmp(self) -> Path:
+        """A fresh, unique temp file name under ``tmp/`` (not created): where bytes are staged.
+
+        A hub server streams an upload here; whatever happens to the process, a partial upload
+        is never anywhere but ``tmp/``, and gc removes it after its grace period."""
         self.tmp.mkdir(parents=True, exist_ok=True)
         return self.tmp / f"{os.getpid()}-{uuid.uuid4().hex}.partial"
+
+    def commit(self, tmp: Path, sha256: str) -> Path:
+        """Move a fully written, fsynced temp file whose bytes hash to ``sha256`` into place."""
+        os.chmod(tmp, stat.S_IRUSR | stat.S_IRGRP | stat.S_IROTH)
+        dest = self.path_for(sha256)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        # Replacing an existing blob is harmless (same bytes) and heals one that was damaged.
+        os.replace(tmp, dest)
+        _fsync_dir(dest.parent)
+        return dest
 
     def put(self, write: Callable[[IO[bytes]], tuple[str, int]], expected_sha256: str | None = None) -> StoredBlob:
         """Stage bytes produced by ``write(f) -> (sha256, size)`` and move them into place.
@@ -70,7 +84,7 @@ class BlobStore:
         If ``expected_sha256`` is given and the bytes hash differently, nothing is stored and
         :class:`ArtifactCorrupt` is raised.
         """
-        tmp = self._tmp_file()
+        tmp = self.new_tmp()
         try:
             with open(tmp, "xb") as f:
                 sha, size = write(f)
@@ -79,12 +93,7 @@ class BlobStore:
             crashpoint("blob-written")
             if expected_sha256 is not None and sha != expected_sha256:
                 raise ArtifactCorrupt(f"content hashes to {sha}, expected {expected_sha256}")
-            os.chmod(tmp, stat.S_IRUSR | stat.S_IRGRP | stat.S_IROTH)
-            dest = self.path_for(sha)
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            # Replacing an existing blob is harmless (same bytes) and heals one that was damaged.
-            os.replace(tmp, dest)
-            _fsync_dir(dest.parent)
+            dest = self.commit(tmp, sha)
         finally:
             tmp.unlink(missing_ok=True)
         crashpoint("blob-stored")

@@ -23,7 +23,8 @@ class _Frozen(BaseModel):
 
 class ArtifactVersion(_Frozen):
     """One version as the registry knows it. ``existed`` is True when a push found identical
-    content already stored under this name and returned that version instead of a new one."""
+    content already stored under this name and returned that version instead of a new one.
+    ``created_by`` is the hub server token that wrote it (None for a local push)."""
 
     kind: str
     name: str
@@ -36,6 +37,7 @@ class ArtifactVersion(_Frozen):
     aliases: tuple[str, ...] = ()
     deleted_at: datetime | None = None
     existed: bool = False
+    created_by: str | None = None
 
     @computed_field  # type: ignore[prop-decorator]
     @property
@@ -67,10 +69,13 @@ class LineageEntry(_Frozen):
 
 
 class AliasChange(_Frozen):
+    """One alias move; ``actor`` is the hub server token that made it (None when made locally)."""
+
     alias: str
     old_version: int | None
     new_version: int | None
     at: datetime
+    actor: str | None = None
 
 
 class ArtifactDetails(_Frozen):

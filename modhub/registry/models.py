@@ -94,6 +94,8 @@ class Version(Base):
     normstats_digest: Mapped[str | None] = mapped_column(String(64), nullable=True)
     manifest_json: Mapped[str] = mapped_column(Text)
     manifest_digest: Mapped[str] = mapped_column(String(64))
+    #: who wrote it: the hub server's token name (revision 0004); NULL for a local push
+    created_by: Mapped[str | None] = mapped_column(String(100), nullable=True)
 
 
 class Alias(Base):
@@ -144,6 +146,8 @@ class AliasEvent(Base):
     old_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
     new_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
     at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    #: who moved it: the hub server's token name (revision 0004); NULL for a local move
+    actor: Mapped[str | None] = mapped_column(String(100), nullable=True)
 
 
 class CompatReportRow(Base):
@@ -216,6 +220,26 @@ class EvalResultRow(Base):
     returns_json: Mapped[str] = mapped_column(Text)
     result_json: Mapped[str] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class ApiToken(Base):
+    """A hub server's access token (revision 0004). Only the sha256 of the secret is stored: a
+    token is shown once, when it is made, and a leaked database does not leak working tokens.
+    The secrets are 256 random bits, so a plain hash is enough (no slow KDF: nothing to guess)."""
+
+    __tablename__ = "api_tokens"
+    __table_args__ = (
+        UniqueConstraint("name", name="uq_api_tokens_name"),
+        UniqueConstraint("secret_sha256", name="uq_api_tokens_secret_sha256"),
+        CheckConstraint("scope IN ('read', 'write', 'admin')", name="scope"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(100))
+    scope: Mapped[str] = mapped_column(String(16))
+    secret_sha256: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
 
 def pinning_columns() -> list[Any]:

@@ -195,10 +195,21 @@ def _fill_eval(row: EvalResultRow, q: EvalQuestion, r: EvalResult) -> None:
 
 # ---------------------------------------------------------------------------------------------- store
 class ResultStore:
-    """Get-or-compute access to stored reports and evaluations of one registry."""
+    """Get-or-compute access to stored reports and evaluations of one registry.
 
-    def __init__(self, registry: Registry) -> None:
+    The get-or-compute rule (:meth:`compat`, :meth:`evaluation`) is written once, over six
+    primitives: ``get_compat`` / ``put_compat`` / ``list_compat`` and ``get_eval`` / ``put_eval`` /
+    ``list_eval``. A hub server's client (:mod:`modhub.server.client`) overrides only those, so a
+    remote hub computes a missing answer locally and stores it on the server.
+    """
+
+    def __init__(self, registry: Registry | None) -> None:
         self.registry = registry
+
+    @property
+    def _db(self) -> Any:
+        assert self.registry is not None, "a ResultStore without a registry must override the primitives"
+        return self.registry.db
 
     # ---------------------------------------------------------------- compat
 
@@ -211,7 +222,7 @@ class ResultStore:
 
     def get_compat(self, q: CompatQuestion) -> StoredCompat | None:
         """The stored report for this question, or None."""
-        with self.registry.db.read() as s:
+        with self._db.read() as s:
             row = self._compat_row(s, q)
             return _compat_entity(row) if row is not None else None
 
@@ -222,7 +233,13 @@ class ResultStore:
         found = self.get_compat(q)
         if found is not None:
             return found
-        report = dict(compute())
+        return self.put_compat(q, compute())
+
+    def put_compat(self, q: CompatQuestion, answer: Mapping[str, Any]) -> StoredCompat:
+        """Store the answer to ``q`` unless one is stored already (the first answer written wins)."""
+        _sha(q.guidance_sha256, "guidance sha256")
+        _sha(q.diffusion_sha256, "diffusion sha256")
+        report = dict(answer)
         verdict = report.get("verdict")
         if verdict not in VERDICTS:
             raise ConfigError(f"a compatibility report needs a verdict in {VERDICTS}, got {verdict!r}")
@@ -240,7 +257,7 @@ class ResultStore:
             s.flush()
             return _compat_entity(row, computed=True)
 
-        return self.registry.db.write(txn)
+        return self._db.write(txn)
 
     def list_compat(self, *, verdict: str | None = None, guidance_sha256: str | None = None,
                     diffusion_sha256: str | None = None, checker_version: str | None = None) -> list[StoredCompat]:
@@ -256,13 +273,13 @@ class ResultStore:
                          (CompatReportRow.checker_version, checker_version)):
             if val is not None:
                 q = q.where(col == val)
-        with self.registry.db.read() as s:
+        with self._db.read() as s:
             return [_compat_entity(r) for r in s.scalars(q.order_by(CompatReportRow.created_at, CompatReportRow.id))]
 
     # ---------------------------------------------------------------- evaluations
 
     def get_eval(self, q: EvalQuestion) -> StoredEval | None:
-        with self.registry.db.read() as s:
+        with self._db.read() as s:
             row = s.scalar(select(EvalResultRow).where(EvalResultRow.eval_key == q.eval_key))
             return _eval_entity(row) if row is not None else None
 
@@ -277,7 +294,14 @@ class ResultStore:
             found = self.get_eval(q)
             if found is not None:
                 return found
-        result = compute()
+        return self.put_eval(q, compute(), rerun=rerun)
+
+    def put_eval(self, q: EvalQuestion, result: EvalResult, *, rerun: bool = False) -> StoredEval:
+        """Store ``result`` as the answer to ``q``: kept if one is stored already, unless ``rerun``."""
+        _sha(q.diffusion_sha256, "diffusion sha256")
+        for what, sha in (("guidance", q.guidance_sha256), ("guidance2", q.guidance2_sha256),
+                          ("policy", q.policy_sha256)):
+            _sha(sha, f"{what} sha256", optional=True)
         key = q.eval_key
 
         def txn(s: Session) -> StoredEval:
@@ -297,7 +321,7 @@ class ResultStore:
             s.flush()
             return _eval_entity(row, computed=True)
 
-        return self.registry.db.write(txn)
+        return self._db.write(txn)
 
     def list_eval(self, *, composition_key: str | None = None, diffusion_sha256: str | None = None,
                   guidance_sha256: str | None = None, env_id: str | None = None) -> list[StoredEval]:
@@ -310,5 +334,5 @@ class ResultStore:
         if guidance_sha256 is not None:
             q = q.where((EvalResultRow.guidance_sha256 == guidance_sha256)
                         | (EvalResultRow.guidance2_sha256 == guidance_sha256))
-        with self.registry.db.read() as s:
+        with self._db.read() as s:
             return [_eval_entity(r) for r in s.scalars(q.order_by(EvalResultRow.created_at, EvalResultRow.id))]

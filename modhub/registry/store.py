@@ -120,7 +120,9 @@ LineageSpec = tuple[str, LineageTarget] | tuple[str, LineageTarget, Mapping[str,
 
 @dataclass(frozen=True)
 class NewVersion:
-    """One version to write with :meth:`Registry.push_many`: a file, or tensors with a manifest."""
+    """One version to write with :meth:`Registry.push_many`: a file, tensors with a manifest, or
+    ``blob``, the sha256 of bytes already in this hub's blob store (what a hub server received
+    with ``PUT /api/v1/blobs``; they are re-hashed and their header re-read before the row)."""
 
     kind: str
     name: str
@@ -129,6 +131,7 @@ class NewVersion:
     file: str | os.PathLike[str] | None = None
     lineage: Sequence[LineageSpec] = ()
     alias: str | None = None
+    blob: str | None = None
 
 
 @dataclass(frozen=True)
@@ -229,7 +232,7 @@ class Registry:
         return ArtifactVersion(
             kind=comp.kind, name=comp.name, version=v.version, sha256=v.sha256, size=v.size, created_at=created,
             status=v.status, manifest=Manifest.parse(v.manifest_json, source=f"registry row {comp.kind}/{comp.name}"),
-            aliases=aliases, deleted_at=_aware(v.deleted_at), existed=existed,
+            aliases=aliases, deleted_at=_aware(v.deleted_at), existed=existed, created_by=v.created_by,
         )
 
     # ------------------------------------------------------------------ resolution
@@ -298,13 +301,14 @@ class Registry:
 
     def push(self, kind: str, name: str, *, file: str | os.PathLike[str] | None = None,
              tensors: Mapping[str, Any] | None = None, manifest: Manifest | None = None,
-             lineage: Iterable[LineageSpec] = (), alias: str | None = None) -> ArtifactVersion:
+             lineage: Iterable[LineageSpec] = (), alias: str | None = None, actor: str | None = None
+             ) -> ArtifactVersion:
         """Store an artifact from a file or from (tensors, manifest); return its version."""
         (version,) = self.push_many([NewVersion(kind=kind, name=name, tensors=tensors, manifest=manifest, file=file,
-                                                lineage=tuple(lineage), alias=alias)])
+                                                lineage=tuple(lineage), alias=alias)], actor=actor)
         return version
 
-    def push_many(self, items: Sequence[NewVersion]) -> list[ArtifactVersion]:
+    def push_many(self, items: Sequence[NewVersion], *, actor: str | None = None) -> list[ArtifactVersion]:
         """Store several versions all or nothing; return them in the order given.
 
         Every item is checked and its blob stored first (the write protocol's step 1, for each),
@@ -312,7 +316,8 @@ class Registry:
         allocation, dedup of identical content and UNIQUE backstop as :meth:`push`. A lineage
         target :class:`Earlier` names an earlier item of this call, so edges between the new
         versions are written in that transaction too. A failure anywhere before the commit
-        leaves no row of any item (only unreferenced blobs, which gc removes).
+        leaves no row of any item (only unreferenced blobs, which gc removes). ``actor`` (a hub
+        server's token name) is recorded as each new version's ``created_by`` and on alias moves.
         """
         items = list(items)
         if not items:
@@ -320,7 +325,7 @@ class Registry:
         checked = [self._check_item(i, item) for i, item in enumerate(items)]
         staged = [self._stage(item, parents) for item, parents in zip(items, checked, strict=True)]
         crashpoint("before-row")
-        return self.db.write(lambda s: self._insert_many(s, staged))
+        return self.db.write(lambda s: self._insert_many(s, staged, actor))
 
     def _check_item(self, index: int, item: NewVersion) -> tuple[_Parent, ...]:
         """Validate one item before any blob is written; its lineage parents."""
@@ -328,8 +333,10 @@ class Registry:
         validate_name(item.name)
         if item.alias is not None:
             validate_alias(item.alias)
-        if (item.file is None) == (item.tensors is None):
-            raise ConfigError("push needs exactly one source: a file, or tensors with a manifest")
+        if sum(x is not None for x in (item.file, item.tensors, item.blob)) != 1:
+            raise ConfigError("push needs exactly one source: a file, tensors with a manifest, or a stored blob")
+        if item.blob is not None and item.manifest is not None:
+            raise ConfigError(f"{item.kind}/{item.name}: a stored blob carries its own manifest; none may be given")
         if item.tensors is not None:
             if item.manifest is None:
                 raise ManifestError(f"pushing tensors as {item.kind}/{item.name} needs a manifest")
@@ -348,20 +355,23 @@ class Registry:
             manifest, tensors = item.manifest, item.tensors
             blob = self.blobs.put(lambda f: write_artifact_stream(f, tensors, manifest))
             sha, size, final = blob.sha256, blob.size, manifest
+        elif item.blob is not None:
+            final, sha, size = self._ingest_blob(item.blob, item.kind, item.name)
         else:
             assert item.file is not None
             final, sha, size = self._ingest_file(Path(item.file), item.kind, item.name, item.manifest)
         return _Staged(kind=item.kind, name=item.name, sha256=sha, size=size, manifest=final, parents=parents,
                        alias=item.alias)
 
-    def _insert_many(self, s: Session, staged: Sequence[_Staged]) -> list[ArtifactVersion]:
+    def _insert_many(self, s: Session, staged: Sequence[_Staged], actor: str | None = None
+                     ) -> list[ArtifactVersion]:
         """Write step 2 for every staged item inside one transaction (``s``)."""
         rows: list[tuple[Version, Component]] = []
         out: list[ArtifactVersion] = []
         for item in staged:
             parents = [self._earlier(p, rows) for p in item.parents]
             v, comp, existed = self._insert_row(s, item.kind, item.name, item.sha256, item.size, item.manifest,
-                                                parents, item.alias)
+                                                parents, item.alias, actor)
             rows.append((v, comp))
             crashpoint("after-row")
             out.append(self._entity(s, v, comp, existed=existed))
@@ -381,6 +391,18 @@ class Registry:
         if manifest.kind != kind:
             raise ManifestError(f"{where}: the manifest says kind {manifest.kind!r}, "
                                 f"but it is being pushed as {kind!r}")
+
+    def _ingest_blob(self, sha: str, kind: str, name: str) -> tuple[Manifest, str, int]:
+        """A blob already in the store (received by a hub server): re-hashed, header re-parsed."""
+        if not _HEX64.fullmatch(sha):
+            raise ConfigError(f"{kind}/{name}: blob must be a full sha256 (64 lowercase hex), got {sha[:80]!r}")
+        path = self.blobs.path_for(sha)
+        if not path.is_file():
+            raise NotFound(f"{kind}/{name}: no uploaded blob {sha} in this hub (upload it first, then write the "
+                           "version; an unreferenced upload is removed by gc after its grace period)")
+        head = read_header(path, expected_sha256=sha, source=f"uploaded blob {sha}")
+        self._check_kind(head.manifest, kind, f"{kind}/{name}")
+        return head.manifest, sha, head.size
 
     def _ingest_file(self, path: Path, kind: str, name: str, manifest: Manifest | None) -> tuple[Manifest, str, int]:
         if not path.is_file():
@@ -440,7 +462,8 @@ class Registry:
         return self._entity(s, v, comp, existed=existed)
 
     def _insert_row(self, s: Session, kind: str, name: str, sha: str, size: int, manifest: Manifest,
-                    parents: Sequence[_Parent], alias: str | None) -> tuple[Version, Component, bool]:
+                    parents: Sequence[_Parent], alias: str | None, actor: str | None = None
+                    ) -> tuple[Version, Component, bool]:
         """Step 2 of one push inside ``s``: dedup or allocate ``max(version) + 1``, edges, alias."""
         comp = self._get_component(s, kind, name)
         existing = s.scalar(select(Version).where(Version.component_id == comp.id, Version.sha256 == sha,
@@ -456,13 +479,13 @@ class Registry:
                 action_low=list(manifest.action_low) if manifest.action_low is not None else None,
                 action_high=list(manifest.action_high) if manifest.action_high is not None else None,
                 dataset_digest=manifest.dataset_digest, normstats_digest=manifest.normstats_digest,
-                manifest_json=text, manifest_digest=canonical_digest(json.loads(text)),
+                manifest_json=text, manifest_digest=canonical_digest(json.loads(text)), created_by=actor,
             )
             s.add(existing)
             s.flush()
         self._add_edges(s, existing, comp, parents)
         if alias is not None:
-            self._move_alias(s, comp, alias, existing)
+            self._move_alias(s, comp, alias, existing, actor)
         return existing, comp, existed
 
     def _add_edges(self, s: Session, child: Version, comp: Component, parents: Sequence[_Parent]) -> None:
@@ -506,26 +529,19 @@ class Registry:
 
     @staticmethod
     def _cross_check(v: ArtifactVersion, manifest: Manifest, source: str) -> None:
-        """The file's ``modhub.*`` header must say what the registry row says."""
-        if manifest != v.manifest:
-            diffs = sorted(k for k in Manifest.model_fields if getattr(manifest, k) != getattr(v.manifest, k))
-            raise ArtifactCorrupt(f"{source}: its header disagrees with the registry row on {', '.join(diffs)}")
+        cross_check(v, manifest, source)
 
     def load(self, ref: str | Ref, *, verify: bool = True, framework: str = "pt") -> Artifact:
         """Tensors and manifest of a version, re-hashed (unless ``verify=False``) and cross-checked."""
         v = self.resolve(ref)
         path, src = self._blob_source(v)
-        art = read_artifact(path, expected_sha256=v.sha256 if verify else None, source=src, framework=framework)
-        self._cross_check(v, art.manifest, src)
-        return art
+        return load_checked(v, path, src, verify=verify, framework=framework)
 
     def header(self, ref: str | Ref) -> ArtifactHeader:
         """Manifest and tensor table of a version without loading tensors (still re-hashed)."""
         v = self.resolve(ref)
         path, src = self._blob_source(v)
-        head = read_header(path, expected_sha256=v.sha256, source=src)
-        self._cross_check(v, head.manifest, src)
-        return head
+        return header_checked(v, path, src)
 
     def pull(self, ref: str | Ref, out: str | os.PathLike[str] | None = None) -> Path:
         """Copy a version's file out (hash-verified), to ``out`` (a file, or a folder for ``name-vN.safetensors``)."""
@@ -589,7 +605,7 @@ class Registry:
                                        .order_by(LineageEdge.id)))
             history = tuple(
                 AliasChange(alias=ev.alias, old_version=ev.old_version, new_version=ev.new_version,
-                            at=_aware(ev.at) or utcnow())
+                            at=_aware(ev.at) or utcnow(), actor=ev.actor)
                 for ev in s.scalars(select(AliasEvent).where(AliasEvent.component_id == comp.id)
                                     .order_by(AliasEvent.id)))
         return ArtifactDetails(version=ent, parents=parents, children=children, alias_history=history)
@@ -636,7 +652,8 @@ class Registry:
 
     # ------------------------------------------------------------------ aliases, deletion
 
-    def _move_alias(self, s: Session, comp: Component, alias: str, target: Version | None) -> None:
+    def _move_alias(self, s: Session, comp: Component, alias: str, target: Version | None,
+                    actor: str | None = None) -> None:
         current = s.get(Alias, (comp.id, alias), with_for_update=True)
         old_version = s.get(Version, current.version_id).version if current else None  # type: ignore[union-attr]
         new_version = target.version if target is not None else None
@@ -651,7 +668,7 @@ class Registry:
             current.version_id = target.id
             current.updated_at = utcnow()
         s.add(AliasEvent(component_id=comp.id, alias=alias, old_version=old_version, new_version=new_version,
-                         at=utcnow()))
+                         at=utcnow(), actor=actor))
 
     @staticmethod
     def _parse_expect(expect: str | int | None) -> tuple[bool, int | None]:
@@ -680,7 +697,8 @@ class Registry:
             said = f"v{want}" if want is not None else "unset"
             raise AliasConflict(f"{where} {now}, but --expect said {said}; nothing was changed")
 
-    def alias_set(self, ref: str | Ref, alias: str, *, expect: str | int | None = None) -> ArtifactVersion:
+    def alias_set(self, ref: str | Ref, alias: str, *, expect: str | int | None = None, actor: str | None = None
+                  ) -> ArtifactVersion:
         """Point ``alias`` at the version ``ref`` resolves to; with ``expect``, only if it still points there."""
         validate_alias(alias)
         r = parse_ref(ref) if isinstance(ref, str) else ref
@@ -688,13 +706,14 @@ class Registry:
         def txn(s: Session) -> ArtifactVersion:
             v, comp = self._resolve(s, r, lock=True)
             self._check_expect(s, comp, alias, expect)
-            self._move_alias(s, comp, alias, v)
+            self._move_alias(s, comp, alias, v, actor)
             s.flush()
             return self._entity(s, v, comp)
 
         return self.db.write(txn)
 
-    def alias_rm(self, ref: str | Ref, alias: str, *, expect: str | int | None = None) -> ArtifactVersion:
+    def alias_rm(self, ref: str | Ref, alias: str, *, expect: str | int | None = None, actor: str | None = None
+                 ) -> ArtifactVersion:
         """Remove ``alias`` from the artifact ``ref`` names; returns the version it pointed to."""
         r = parse_ref(ref) if isinstance(ref, str) else ref
         if r.has_selector:
@@ -708,13 +727,13 @@ class Registry:
             self._check_expect(s, comp, alias, expect)
             v = s.get(Version, current.version_id)
             assert v is not None
-            self._move_alias(s, comp, alias, None)
+            self._move_alias(s, comp, alias, None, actor)
             s.flush()
             return self._entity(s, v, comp)
 
         return self.db.write(txn)
 
-    def rm(self, ref: str | Ref) -> ArtifactVersion:
+    def rm(self, ref: str | Ref, *, actor: str | None = None) -> ArtifactVersion:
         """Soft-delete one version: it stops resolving, its aliases go, its number is never reused."""
         r = parse_ref(ref) if isinstance(ref, str) else ref
         if not r.has_selector:
@@ -723,7 +742,7 @@ class Registry:
         def txn(s: Session) -> ArtifactVersion:
             v, comp = self._resolve(s, r, lock=True)
             for a in list(s.scalars(select(Alias).where(Alias.version_id == v.id))):
-                self._move_alias(s, comp, a.alias, None)
+                self._move_alias(s, comp, a.alias, None, actor)
             v.status = STATUS_DELETED
             v.deleted_at = utcnow()
             s.flush()
@@ -908,6 +927,29 @@ class Registry:
                                               "imported") from None
         return self.db.write(lambda s: [self._insert(s, c.kind, c.name, c.sha256, c.size, c.manifest, c.parents, None)
                                         for c in checked])
+
+
+def cross_check(v: ArtifactVersion, manifest: Manifest, source: str) -> None:
+    """The file's ``modhub.*`` header must say what the registry row says."""
+    if manifest != v.manifest:
+        diffs = sorted(k for k in Manifest.model_fields if getattr(manifest, k) != getattr(v.manifest, k))
+        raise ArtifactCorrupt(f"{source}: its header disagrees with the registry row on {', '.join(diffs)}")
+
+
+def load_checked(v: ArtifactVersion, path: Path, source: str, *, verify: bool = True, framework: str = "pt"
+                 ) -> Artifact:
+    """Load the file of version ``v``: its sha256 re-checked (unless ``verify=False``) and its header
+    cross-checked with the row. One rule for a hub's own blob store and a server client's cache."""
+    art = read_artifact(path, expected_sha256=v.sha256 if verify else None, source=source, framework=framework)
+    cross_check(v, art.manifest, source)
+    return art
+
+
+def header_checked(v: ArtifactVersion, path: Path, source: str) -> ArtifactHeader:
+    """:func:`load_checked` without the tensors (the whole file is still re-hashed)."""
+    head = read_header(path, expected_sha256=v.sha256, source=source)
+    cross_check(v, head.manifest, source)
+    return head
 
 
 @dataclass(frozen=True)
