@@ -19,7 +19,7 @@ LAYERS: dict[str, int] = {
     "artifacts": 3, "algos": 3, "eval": 3,
     "registry": 4, "compose": 4, "training": 4,
     "hub": 5,
-    "bench": 6,
+    "bench": 6, "server": 6,
     "cli": 7,
 }
 PKG = Path(__file__).resolve().parent.parent / "modhub"

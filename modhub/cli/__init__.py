@@ -18,6 +18,7 @@ from modhub.cli import maintenance as maintenance  # verify, gc, export, import
 from modhub.cli import paper as paper  # bench paper (tables 3-7, section 5, figure 2)
 from modhub.cli import quickstart as quickstart  # the guided walk-through (`make demo`)
 from modhub.cli import reference as reference  # cli/REFERENCE.md generator
+from modhub.cli import server as server  # serve, token create / ls / revoke, login
 from modhub.cli import sweep as sweep  # sweep CONFIG (local pool or Ray)
 from modhub.cli import train as train  # train-guidance, train-diffusion, train
 from modhub.cli.app import app

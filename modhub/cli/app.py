@@ -94,10 +94,46 @@ def command(parent: typer.Typer = app, name: str | None = None, **kwargs: Any) -
     return deco
 
 
+#: ``modhub --hub URL ...``: the hub server every command of this invocation talks to.
+_REMOTE: dict[str, str | None] = {"url": None}
+
+
+@app.callback()
+def _main(
+    hub_url: Annotated[str | None, typer.Option(
+        "--hub", metavar="URL", show_default=False,
+        help="Work against a hub server (`modhub serve`) instead of a local home (default: $MODHUB_URL). "
+             "Its token comes from $MODHUB_TOKEN or `modhub login`; --home then only holds the local blob cache.",
+    )] = None,
+) -> None:
+    """modhub: versioned guidance modules and diffusion policies for offline RL."""
+    _REMOTE["url"] = hub_url
+
+
+def hub_url() -> str | None:
+    """The hub server this invocation works against (``--hub``, else ``$MODHUB_URL``), or None."""
+    return _REMOTE["url"] or os.environ.get("MODHUB_URL") or None
+
+
 def hub(home: Path | None) -> Any:
-    """The Hub for ``--home`` (imported lazily so ``--help`` stays fast)."""
+    """The Hub for ``--home``, or for the hub server of ``--hub`` / ``$MODHUB_URL`` (imported lazily
+    so ``--help`` stays fast)."""
+    url = hub_url()
+    if url:
+        from modhub.server.client import remote_hub
+
+        return remote_hub(url, home)
     from modhub.hub import Hub
 
+    return Hub(home=home)
+
+
+def local_hub(home: Path | None, what: str) -> Any:
+    """The Hub of the local home ``--home``, for commands that only make sense there (serve, token)."""
+    from modhub.hub import Hub
+
+    if _REMOTE["url"]:
+        raise ConfigError(f"{what} works on a local home (--home), not on a hub server (--hub)")
     return Hub(home=home)
 
 

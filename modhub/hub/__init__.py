@@ -29,8 +29,11 @@ from modhub.registry import (
     NewVersion,
     Ref,
     Registry,
+    ResultStore,
+    Store,
     VerifyReport,
 )
+from modhub.registry.tokens import TokenInfo, TokenStore
 from modhub.settings import Settings, get_settings
 
 Source = str | os.PathLike[str] | tuple[Mapping[str, Any], Manifest] | Artifact
@@ -46,9 +49,15 @@ class Hub(ComposeHubMixin, TrainingHubMixin, DataHubMixin):
     :meth:`close`, to release database connections.
     """
 
-    def __init__(self, home: str | os.PathLike[str] | None = None, db_url: str | None = None) -> None:
+    def __init__(self, home: str | os.PathLike[str] | None = None, db_url: str | None = None, *,
+                 store: Store | None = None, results: ResultStore | None = None) -> None:
+        """``store``/``results``: run on another store than this home's registry (a hub server's
+        client, :class:`modhub.server.client.RemoteStore`); ``home`` then holds only local things
+        (the blob cache, training runs)."""
         self.settings: Settings = get_settings(home=home, db_url=db_url)
-        self.registry = Registry(self.settings)
+        self.registry: Store = store if store is not None else Registry(self.settings)
+        if results is not None:
+            self.__dict__["_results"] = results
 
     @property
     def home(self) -> Path:
@@ -167,3 +176,22 @@ class Hub(ComposeHubMixin, TrainingHubMixin, DataHubMixin):
     def db_revision(self) -> tuple[str | None, str]:
         """(the database's schema revision, the revision this code needs)."""
         return self.registry.db_revision()
+
+    # ------------------------------------------------------------------ server tokens
+
+    def _tokens(self) -> TokenStore:
+        if not isinstance(self.registry, Registry):
+            raise ConfigError("tokens are managed on the hub server's own home (run `modhub token` there)")
+        return TokenStore(self.registry)
+
+    def token_create(self, name: str, scope: str) -> tuple[TokenInfo, str]:
+        """A new hub server token: (its info, the secret, shown this once and stored only hashed)."""
+        return self._tokens().create(name, scope)
+
+    def token_ls(self) -> list[TokenInfo]:
+        """Every token of this hub (revoked ones too), never their secrets."""
+        return self._tokens().list()
+
+    def token_revoke(self, name: str) -> TokenInfo:
+        """Revoke a token now: the server refuses it from its next request on."""
+        return self._tokens().revoke(name)

@@ -15,6 +15,7 @@ from modhub.registry.entities import (
 )
 from modhub.registry.refs import Ref, format_ref, parse_ref, validate_alias
 from modhub.registry.results import CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
+from modhub.registry.protocol import Store
 from modhub.registry.store import Earlier, LineageSpec, NewVersion, Registry
 
 __all__ = [
@@ -33,6 +34,7 @@ __all__ = [
     "Ref",
     "Registry",
     "ResultStore",
+    "Store",
     "StoredCompat",
     "StoredEval",
     "VerifyProblem",

@@ -405,23 +405,10 @@ class Registry:
         return head.manifest, sha, head.size
 
     def _ingest_file(self, path: Path, kind: str, name: str, manifest: Manifest | None) -> tuple[Manifest, str, int]:
-        if not path.is_file():
-            raise NotFound(f"file {path} does not exist")
-        tensors, metadata, _ = read_safetensors(path, source=str(path))
-        own: Manifest | None = None
-        if "modhub.manifest" in metadata:
-            own = read_header(path).manifest
-        if manifest is None:
-            if own is None:
-                raise ManifestError(f"{path} has no modhub manifest in its header; give one with --manifest M.json")
-            manifest = own
-        self._check_kind(manifest, kind, f"{kind}/{name}")
-        if own is not None and own == manifest:
-            # Already a modhub artifact with this manifest: store its bytes as they are.
-            head = read_header(path)
-            stored = self.blobs.put_file(path, expected_sha256=head.sha256)
-            return manifest, stored.sha256, stored.size
-        final = manifest
+        final, tensors, sha = file_source(path, kind, name, manifest)
+        if tensors is None:
+            stored = self.blobs.put_file(path, expected_sha256=sha)
+            return final, stored.sha256, stored.size
         stored = self.blobs.put(lambda f: write_artifact_stream(f, tensors, final))
         return final, stored.sha256, stored.size
 
@@ -519,6 +506,10 @@ class Registry:
                               parent_name=pname, parent_version=pver, parent_sha256=psha, attrs=p.attrs))
 
     # ------------------------------------------------------------------ reading
+
+    def blob_path(self, v: ArtifactVersion) -> Path:
+        """The stored file of version ``v`` (found by its row's sha256; ArtifactCorrupt if missing)."""
+        return self._blob_source(v)[0]
 
     def _blob_source(self, v: ArtifactVersion) -> tuple[Path, str]:
         path = self.blobs.path_for(v.sha256)
@@ -927,6 +918,32 @@ class Registry:
                                               "imported") from None
         return self.db.write(lambda s: [self._insert(s, c.kind, c.name, c.sha256, c.size, c.manifest, c.parents, None)
                                         for c in checked])
+
+
+def file_source(path: Path, kind: str, name: str, manifest: Manifest | None
+                ) -> tuple[Manifest, Mapping[str, Any] | None, str | None]:
+    """What pushing ``path`` as ``kind/name`` stores: (manifest, tensors to write with it, or None
+    when the file is already this artifact and its bytes, of sha256 ``sha``, are stored as they are).
+
+    Every check of a file push happens here (not safetensors: pickle, zip, truncated; no manifest;
+    wrong kind), so a hub server's client refuses exactly what a local push refuses, before any
+    byte is uploaded (the server checks the bytes it receives again).
+    """
+    if not path.is_file():
+        raise NotFound(f"file {path} does not exist")
+    tensors, metadata, _ = read_safetensors(path, source=str(path))
+    own: Manifest | None = None
+    if "modhub.manifest" in metadata:
+        own = read_header(path).manifest
+    if manifest is None:
+        if own is None:
+            raise ManifestError(f"{path} has no modhub manifest in its header; give one with --manifest M.json")
+        manifest = own
+    Registry._check_kind(manifest, kind, f"{kind}/{name}")
+    if own is not None and own == manifest:
+        # Already a modhub artifact with this manifest: its bytes are stored as they are.
+        return manifest, None, read_header(path).sha256
+    return manifest, tensors, None
 
 
 def cross_check(v: ArtifactVersion, manifest: Manifest, source: str) -> None:
