@@ -13,9 +13,9 @@ from modhub.registry.entities import (
     VerifyProblem,
     VerifyReport,
 )
+from modhub.registry.protocol import Store
 from modhub.registry.refs import Ref, format_ref, parse_ref, validate_alias
 from modhub.registry.results import CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
-from modhub.registry.protocol import Store
 from modhub.registry.store import Earlier, LineageSpec, NewVersion, Registry
 
 __all__ = [

@@ -156,6 +156,16 @@ def check_ref(raw: Any) -> str:
     return raw
 
 
+def name_param(request: Request, key: str, validate: Callable[[str], str]) -> str | None:
+    """A kind or name from the query string, checked by the grammar (InvalidRef, never echoed whole)."""
+    raw = request.query_params.get(key)
+    if raw is None or raw == "":
+        return None
+    if len(raw) > MAX_REF or "\x00" in raw:
+        raise InvalidRef(f"{key} {raw[:40]!r}... is too long or contains a NUL byte")
+    return validate(raw)
+
+
 def str_param(request: Request, key: str, *, limit: int = MAX_REF) -> str | None:
     raw = request.query_params.get(key)
     if raw is None or raw == "":
@@ -232,12 +242,8 @@ def api_routes(server: Server) -> list[Route]:
         return {"name": who.actor, "scope": t.scope if t else ("admin" if who is NO_AUTH else "read")}
 
     def ls(request: Request, who: Caller) -> Any:
-        kind = str_param(request, "kind")
-        name = str_param(request, "name")
-        if kind is not None:
-            validate_kind(kind)
-        if name is not None:
-            validate_name(name)
+        kind = name_param(request, "kind", validate_kind)
+        name = name_param(request, "name", validate_name)
         versions = reg.ls(kind, name=name, algo=str_param(request, "algo"), env_id=str_param(request, "env_id"),
                           obs_dim=int_param(request, "obs_dim"), act_dim=int_param(request, "act_dim"),
                           dataset_digest=str_param(request, "dataset_digest"),
