@@ -32,9 +32,11 @@ from modhub.artifacts import Artifact, Manifest
 from modhub.compose.checks import CHECKER_VERSION, CompatReport, Status, verdict_of
 from modhub.compose.policy import ComposedPolicy, ComposeSettings, check_pair, compose, requirements
 from modhub.config import FrozenConfig, canonical_digest
-from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, MissingDependency
+from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, ModhubError
 from modhub.eval.envs import EnvSpec, env_spec
 from modhub.eval.video import VideoResult
+from modhub.hub import plots
+from modhub.hub.plots import ScorePoint
 from modhub.registry import ArtifactVersion, CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
 
 if TYPE_CHECKING:
@@ -45,7 +47,7 @@ if TYPE_CHECKING:
 COMPOSITION_KEY = "composition"
 COMPOSITION_FORMAT = 1
 #: ``details`` key where training records its learning curve (``modhub.training.run``).
-CURVE_KEY = "curve"
+CURVE_KEY = plots.CURVE_KEY
 
 
 class PartRef(FrozenConfig):
@@ -497,56 +499,76 @@ class ComposeHubMixin:
 
     # ------------------------------------------------------------------ report
 
-    def report(self, out: str | Path) -> ReportFiles:
-        """PNG figures under ``out``: learning curves of every live guidance and diffusion version
-        that recorded them (``details.curve``, written by training), and a
-        table of every stored evaluation (also written as ``scores.md``)."""
-        try:
-            import matplotlib
+    def compat_stored_matrix(self) -> tuple[CompatMatrix, dict[tuple[str, str], CompatRecord]]:
+        """The matrix of the reports already stored (nothing computed): rows are guidance refs,
+        columns the diffusion (or dataset) refs they were checked against; with each cell's record."""
+        cells: dict[tuple[str, str], CompatRecord] = {}
+        for rec in self.compat_ls():
+            cells[(rec.report.guidance_ref, rec.report.diffusion_ref)] = rec  # the newest answer per pair
+        gs = tuple(sorted({g for g, _ in cells}))
+        ds = tuple(sorted({d for _, d in cells}, key=lambda r: (not r.startswith("diffusion/"), r)))
+        verdicts = {g: {d: cells[(g, d)].report.verdict.value for d in ds if (g, d) in cells} for g in gs}
+        return CompatMatrix(guidance=gs, diffusion=ds, verdicts=verdicts), cells
 
-            matplotlib.use("Agg")
-            import matplotlib.pyplot as plt
-        except ImportError as exc:
-            raise MissingDependency(f"modhub report draws with matplotlib ({exc}): pip install 'modhub[plot]'") \
-                from None
+    def score_points(self, records: Sequence[EvalRecord]) -> list[ScorePoint]:
+        """Evaluations with a normalised score, as points grouped by the diffusion model's training
+        dataset and mode (what a reader compares: GFDT vs joint on the same data)."""
+        names: dict[str, str] = {}
+        out: list[ScorePoint] = []
+        for r in records:
+            if r.normalized_score is None or r.normalized_ci95 is None:
+                continue
+            try:
+                m = self.registry.resolve(f"{r.diffusion_ref}@sha256:{r.diffusion_sha256}",
+                                          include_deleted=True).manifest
+            except ModhubError:
+                m = None
+            digest = m.dataset_digest if m is not None else None
+            if digest and digest not in names:
+                found = self.registry.ls("dataset", dataset_digest=digest, latest_only=True)
+                names[digest] = found[0].name if found else digest[:12]
+            dataset = names.get(digest or "", r.env_id)
+            mode = str(m.training.get("mode")) if m is not None and m.training.get("mode") else "composed"
+            low, high = r.normalized_ci95
+            out.append(ScorePoint(label=r.policy_ref or r.parts, group=f"{dataset} / {mode}",
+                                  mean=float(r.normalized_score), low=float(low), high=float(high)))
+        return out
+
+    def report(self, out: str | Path) -> ReportFiles:
+        """PNG figures under ``out``: the learning curve of every live guidance and diffusion version
+        that recorded one (one panel per quantity, :mod:`modhub.hub.plots`), every stored
+        evaluation as scores with 95 % intervals grouped by dataset and mode (also written as the
+        table ``scores.md``), and the matrix of stored compatibility reports."""
         dest = Path(out)
         dest.mkdir(parents=True, exist_ok=True)
         files: list[str] = []
         curves = 0
         for v in [*self.registry.ls("guidance"), *self.registry.ls("diffusion")]:
-            series = _curves(v.manifest)
-            if not series:
+            fig = plots.curve_figure(v.manifest, v.ref)
+            if fig is None:
                 continue
-            fig, ax = plt.subplots(figsize=(7, 4))
-            for label, (xs, ys) in sorted(series.items()):
-                ax.plot(xs, ys, label=label)
-            ax.set_xlabel("gradient step")
-            ax.set_title(v.ref)
-            ax.legend(fontsize=7)
-            ax.grid(alpha=0.3)
             path = dest / f"curve-{v.kind}-{v.name}-v{v.version}.png"
-            fig.tight_layout()
-            fig.savefig(path, dpi=100)
-            plt.close(fig)
+            plots.save_png(fig, path)
             files.append(str(path))
             curves += 1
         records = self.eval_ls()
         if records:
             header = ["policy", "parts", "env", "seeds", "score", "± std", "95% CI", "return"]
             rows = [_score_row(r) for r in records]
-            fig, ax = plt.subplots(figsize=(12, 0.6 + 0.35 * (len(rows) + 1)))
-            ax.axis("off")
-            table = ax.table(cellText=rows, colLabels=header, loc="center", cellLoc="left")
-            table.auto_set_font_size(False)
-            table.set_fontsize(8)
-            table.auto_set_column_width(list(range(len(header))))
-            path = dest / "scores.png"
-            fig.savefig(path, dpi=120, bbox_inches="tight")
-            plt.close(fig)
+            points = self.score_points(records)
+            if points:
+                path = dest / "scores.png"
+                plots.save_png(plots.scores_figure(points), path, dpi=120)
+                files.append(str(path))
             md = dest / "scores.md"
             md.write_text("| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n"
                           + "".join("| " + " | ".join(r) + " |\n" for r in rows), encoding="utf-8")
-            files += [str(path), str(md)]
+            files.append(str(md))
+        matrix, _ = self.compat_stored_matrix()
+        if matrix.guidance:
+            path = dest / "compat-matrix.png"
+            plots.save_png(plots.matrix_figure(matrix.guidance, matrix.diffusion, matrix.verdicts), path)
+            files.append(str(path))
         return ReportFiles(out=str(dest), files=tuple(files), curves=curves, scores=len(records))
 
 
@@ -563,21 +585,3 @@ def _score_row(r: EvalRecord) -> list[str]:
         score = std = ci = "-"
     return [r.policy_ref or "-", r.parts, f"{r.env_id}", f"{seeds} ({r.episodes} ep)", score, std, ci,
             f"{r.return_mean:.1f}"]
-
-
-def _curves(m: Manifest) -> dict[str, tuple[list[float], list[float]]]:
-    """Metric name -> (steps, values) from the curve training recorded (``details.curve.points``:
-    evenly spaced log windows, each ``{"step": N, "<metric>": value, ...}``), if any."""
-    out: dict[str, tuple[list[float], list[float]]] = {}
-    curve = m.details.get(CURVE_KEY)
-    rows = curve.get("points") if isinstance(curve, dict) else None
-    for row in rows if isinstance(rows, list) else []:
-        if not isinstance(row, dict) or not isinstance(row.get("step"), int | float):
-            continue
-        for name, val in row.items():
-            if name == "step" or name.startswith("time/") or isinstance(val, bool) or not isinstance(val, int | float):
-                continue
-            xs, ys = out.setdefault(name, ([], []))
-            xs.append(float(row["step"]))
-            ys.append(float(val))
-    return out

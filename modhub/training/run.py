@@ -360,6 +360,8 @@ def _eval_hook(env_id: str, stats: NormStats, ev: EvalOptions) -> EvalHook:
         out = {"eval/return": result.return_mean}
         if result.normalized_score is not None:
             out["eval/score"] = result.normalized_score
+            if result.normalized_ci95 is not None:  # the curve's panel draws the score with its interval
+                out["eval/score_ci95_low"], out["eval/score_ci95_high"] = result.normalized_ci95
         return out
 
     return hook
