@@ -174,8 +174,8 @@ def scores_figure(points: Sequence[ScorePoint], title: str = "evaluation scores"
     ax.invert_yaxis()
     ax.set_xlabel("D4RL-normalised score (mean, 95 % interval)", fontsize=8)
     ax.grid(axis="x", alpha=0.3)
-    if ordered:
-        ax.legend(fontsize=7, title="dataset / mode", title_fontsize=7, loc="best")
+    if ordered:  # beside the axes, never over a point
+        ax.legend(fontsize=7, title="dataset / mode", title_fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return fig
@@ -203,7 +203,7 @@ def matrix_figure(guidance: Sequence[str], diffusion: Sequence[str], verdicts: M
 
 
 def save_png(fig: Figure, path: Any, dpi: int = 110) -> None:
-    fig.savefig(path, dpi=dpi)
+    fig.savefig(path, dpi=dpi, bbox_inches="tight")
     _pyplot().close(fig)
 
 
@@ -212,7 +212,7 @@ def to_svg(fig: Figure) -> str:
     plt = _pyplot()
     buf = io.StringIO()
     with plt.rc_context({"svg.fonttype": "none"}):  # text stays text: searchable, selectable, small
-        fig.savefig(buf, format="svg")
+        fig.savefig(buf, format="svg", bbox_inches="tight")
     plt.close(fig)
     text = buf.getvalue()
     return text[text.index("<svg"):]
