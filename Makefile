@@ -15,16 +15,17 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ".[gym,plot,postgres,dev,ray]"
+	$(PY) -m pip install --quiet -e ".[gym,plot,postgres,server,dev,ray]"
 	touch $(STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/modhub quickstart
 
 # The full suite: SQLite always; PostgreSQL too (installed from Debian's packages if missing,
-# started on loopback for the run and stopped afterwards).
+# started on loopback for the run and stopped afterwards); headless Chromium for the web pages
+# (Debian's chromium + chromium-driver, installed if missing).
 test: $(STAMP)
-	bash .ci/with-postgres.sh $(PY) -m pytest -q
+	bash .ci/with-chromium.sh bash .ci/with-postgres.sh $(PY) -m pytest -q
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -x
