@@ -239,7 +239,7 @@ def report_cmd(
     as_json: Json = False,
     home: Home = None,
 ) -> None:
-    """Draw learning curves (recorded by training) and a table of stored evaluation scores as PNG."""
+    """Draw learning curves (one panel per quantity), scores with 95 % intervals and the compat matrix as PNG."""
     with hub(home) as h:
         rep = h.report(out)
     if as_json:
