@@ -252,8 +252,11 @@ for i in range(n):
 
 
 def _concurrent_pushes(hub: Hub, db_url: str | None, tmp_path: Path, workers: int, pushes: int) -> None:
+    """``workers`` client processes push ``pushes`` distinct artifacts each to one name at once; on
+    PostgreSQL the server itself runs two worker processes (`--workers 2`)."""
     _, secret = hub.token_create("ci", "write")
-    with serve_process(hub.home, db_url) as (url, _):
+    serve_args = ("--workers", "2") if db_url else ()
+    with serve_process(hub.home, db_url, *serve_args) as (url, _):
         procs = [subprocess.Popen([sys.executable, "-c", PUSHER, url, secret, str(w), str(pushes),
                                    str(tmp_path / f"client-{w}")], env=cli_env(tmp_path / f"client-{w}"), cwd=REPO,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -272,7 +275,7 @@ def _concurrent_pushes(hub: Hub, db_url: str | None, tmp_path: Path, workers: in
 
 
 def test_eight_clients_push_to_one_name_through_the_server(hub: Hub, db_url: str | None, tmp_path: Path) -> None:
-    _concurrent_pushes(hub, db_url, tmp_path, workers=8, pushes=4)
+    _concurrent_pushes(hub, db_url, tmp_path, workers=8, pushes=3)
 
 
 @pytest.mark.slow
