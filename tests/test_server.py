@@ -207,6 +207,12 @@ def test_pickle_posing_as_safetensors_is_refused_and_never_parsed(server: tuple[
     assert _blob_files(hub) == [] and _tmp_files(hub) == [] and hub.ls() == []
 
 
+def test_compat_matrix_endpoint_serves_stored_reports_only(server: tuple[Hub, str, dict[str, str]]) -> None:
+    hub, url, tokens = server
+    status, _, body = raw(url, "GET", "/compat/matrix", token=tokens["read"])
+    assert status == 200 and json.loads(body) == {"guidance": [], "diffusion": [], "verdicts": {}, "computed": 0}
+
+
 def test_blob_download_has_etag_and_ranges(server: tuple[Hub, str, dict[str, str]]) -> None:
     hub, url, tokens = server
     v = hub.push("guidance", "iql", toy(seed=1))

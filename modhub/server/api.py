@@ -337,6 +337,9 @@ def api_routes(server: Server) -> list[Route]:
                                        checker_version=str_param(request, "checker_version"))
         return [r.model_dump(mode="json") for r in rows]
 
+    def compat_matrix(request: Request, who: Caller) -> Any:
+        return hub.compat_stored_matrix()[0].to_json()  # stored reports only: a GET never computes
+
     def eval_get(request: Request, who: Caller) -> Any:
         q = EvalQuestion.model_validate(request.state.body)
         found = hub.results.get_eval(q)
@@ -401,6 +404,7 @@ def api_routes(server: Server) -> list[Route]:
         Route(f"{p}/compat/get", with_body(compat_get, "read"), methods=["POST"]),
         Route(f"{p}/compat/put", with_body(compat_put, "write"), methods=["POST"]),
         Route(f"{p}/compat", _sync(server, "read", compat_list)),
+        Route(f"{p}/compat/matrix", _sync(server, "read", compat_matrix)),
         Route(f"{p}/evals/get", with_body(eval_get, "read"), methods=["POST"]),
         Route(f"{p}/evals/put", with_body(eval_put, "write"), methods=["POST"]),
         Route(f"{p}/evals", _sync(server, "read", eval_list)),
