@@ -99,6 +99,17 @@ def test_no_token_401_read_token_403_and_revoke(server: tuple[Hub, str, dict[str
     assert status == 401 and "unknown or has been revoked" in error_of(body)["message"]
 
 
+def test_the_web_cookie_admits_reads_only(server: tuple[Hub, str, dict[str, str]]) -> None:
+    hub, url, tokens = server
+    hub.push("guidance", "iql", toy(seed=1))
+    cookie = {"cookie": f"modhub_token={tokens['admin']}"}
+    status, _, _ = raw(url, "GET", "/resolve", params={"ref": "iql"}, headers=cookie)
+    assert status == 200
+    status, _, body = raw(url, "POST", "/rm", body=json.dumps({"ref": "iql:v1"}), headers=cookie)
+    assert status == 401 and error_of(body)["class"] == "AuthRequired"
+    assert hub.resolve("iql").version == 1
+
+
 def test_writes_record_the_token_name(server: tuple[Hub, str, dict[str, str]], tmp_path: Path) -> None:
     hub, url, tokens = server
     w = client(url, tmp_path / "w", tokens["write"])

@@ -26,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
+import logging
 import os
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
@@ -63,7 +64,7 @@ MAX_REF = 300
 MAX_JSON = 16 * 1024 * 1024
 #: The cookie the web login sets (the token itself, HttpOnly, SameSite=Strict).
 COOKIE = "modhub_token"
-CHUNK = 1024 * 1024
+log = logging.getLogger("modhub.server")
 
 
 @dataclass(frozen=True)
@@ -117,7 +118,9 @@ class Server:
             if scheme.lower() != "bearer" or not value.strip():
                 raise AuthRequired("the Authorization header must be 'Bearer <token>'")
             secret = value.strip()
-        elif request.cookies.get(COOKIE):
+        elif request.cookies.get(COOKIE) and request.method in ("GET", "HEAD"):
+            # the web login's cookie admits reads only: a write always carries its token explicitly,
+            # so no other site can make a browser write with it (SameSite=Strict besides)
             secret = request.cookies[COOKIE]
         if secret is None:
             if need == "read" and self.config.anonymous_read:
@@ -485,6 +488,16 @@ async def _modhub_error(request: Request, exc: Exception) -> Response:
     return JSONResponse(error_body(exc), status_code=status_of(exc))
 
 
+async def _internal(request: Request, exc: Exception) -> Response:
+    """A bug, not a user error: logged with its traceback, answered as one JSON error object."""
+    log.exception("modhub serve: internal error on %s %s", request.method, request.url.path, exc_info=exc)
+    first = str(exc).splitlines()[0] if str(exc) else ""
+    message = (f"internal server error ({type(exc).__name__}: {first[:200]}); this is a modhub bug, the server's "
+               "log has the traceback")
+    body = {"error": {"class": "ServerError", "exit_code": 10, "message": message}}
+    return JSONResponse(body, status_code=500)
+
+
 async def _timeout(request: Request, exc: Exception) -> Response:
     return JSONResponse({"error": {"class": "ServerError", "message": "the request took longer than this server's "
                                    "time limit (modhub serve --request-timeout)", "exit_code": 10}}, status_code=504)
@@ -504,7 +517,7 @@ def create_app(hub: Hub, config: ServeConfig | None = None) -> Starlette:
         return Response("not found", status_code=404, media_type="text/plain")
 
     app = Starlette(routes=routes, exception_handlers={ModhubError: _modhub_error, TimeoutError: _timeout,
-                                                      404: not_found})
+                                                      404: not_found, Exception: _internal})
     app.state.server = server
     return app
 

@@ -125,7 +125,7 @@ class Http:
 
     def _conn(self) -> http.client.HTTPConnection:
         cls = http.client.HTTPSConnection if self.https else http.client.HTTPConnection
-        return cls(self.host, self.port, timeout=self.timeout)
+        return cls(self.host, self.port, timeout=self.timeout, blocksize=CHUNK)
 
     def _target(self, path: str, params: Mapping[str, Any] | None) -> str:
         query = {k: _param(v) for k, v in (params or {}).items() if v is not None and v is not False}

@@ -400,7 +400,12 @@ async def login_post(request: Request) -> Response:
     from modhub.server.api import COOKIE
 
     server: Server = request.app.state.server
-    form = (await request.body())[:4096].decode("utf-8", "replace")
+    raw = b""
+    async for chunk in request.stream():  # a login form is a few hundred bytes: read at most 4 KiB
+        raw += chunk
+        if len(raw) > 4096:
+            return login_page(server, request, "login form too large")
+    form = raw.decode("utf-8", "replace")
     token = urllib.parse.parse_qs(form).get("token", [""])[0].strip()
     info = await run_in_threadpool(server.tokens.authenticate, token)
     if info is None:
