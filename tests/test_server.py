@@ -219,9 +219,20 @@ def test_pickle_posing_as_safetensors_is_refused_and_never_parsed(server: tuple[
 
 
 def test_compat_matrix_endpoint_serves_stored_reports_only(server: tuple[Hub, str, dict[str, str]]) -> None:
+    from composefixtures import diffusion_source, guidance_source
+    from composefixtures import toy as toy_data
+
     hub, url, tokens = server
     status, _, body = raw(url, "GET", "/compat/matrix", token=tokens["read"])
     assert status == 200 and json.loads(body) == {"guidance": [], "diffusion": [], "verdicts": {}, "computed": 0}
+    data = toy_data(seed=0)
+    hub.push("diffusion", "dql", diffusion_source(data))
+    hub.push("guidance", "iql", guidance_source(data))
+    hub.push("guidance", "other", guidance_source(data, seed=1))
+    hub.compat("iql", "dql")
+    status, _, body = raw(url, "GET", "/compat/matrix", token=tokens["read"])
+    assert json.loads(body) == {"guidance": ["guidance/iql:v1"], "diffusion": ["diffusion/dql:v1"],
+                                "verdicts": {"guidance/iql:v1": {"diffusion/dql:v1": "PASS"}}, "computed": 0}
 
 
 def test_blob_download_has_etag_and_ranges(server: tuple[Hub, str, dict[str, str]]) -> None:
