@@ -102,6 +102,8 @@ def test_push_pull_alias_rm_compose_through_a_server(seeded: Hub, tmp_path: Path
         assert out.strip().splitlines()[-1] == "policy/dql-with-iql:v1"
         code, _, err = _run("compose", "-g", "far", "-d", "dql", *remote, env=env)
         assert code == 7 and err.startswith("error: refusing to compose: FAIL")
+        code, out, err = _run("show", "new", *remote, env=env)
+        assert code == 0 and "  created by       ci" in out and "alias paper: - -> v1" in out and ", by ci)" in out
         code, out, err = _run("rm", "new:v1", *remote, env=env)
         assert code == 0 and out.strip() == "deleted guidance/new:v1", err
         code, _, err = _run("gc", *remote, env=env)

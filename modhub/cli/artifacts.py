@@ -138,6 +138,8 @@ def show(
     console.print(f"  size             {human_size(v.size)}")
     console.print(f"  created          {v.created_at:%Y-%m-%d %H:%M:%S} UTC")
     console.print(f"  aliases          {', '.join(v.aliases) or '-'}")
+    if v.created_by:
+        console.print(f"  created by       {v.created_by}", markup=False)
     m = v.manifest.model_dump(mode="json", exclude_defaults=True)
     for key, val in m.items():
         console.print(f"  {key:<17}{val}", markup=False)
@@ -148,7 +150,8 @@ def show(
     for a in d.alias_history:
         old = f"v{a.old_version}" if a.old_version else "-"
         new = f"v{a.new_version}" if a.new_version else "-"
-        console.print(f"  alias {a.alias}: {old} -> {new}  ({a.at:%Y-%m-%d %H:%M})")
+        by = f", by {a.actor}" if a.actor else ""
+        console.print(f"  alias {a.alias}: {old} -> {new}  ({a.at:%Y-%m-%d %H:%M}{by})", markup=False)
 
 
 @command()
