@@ -32,6 +32,8 @@ from modhub.artifacts.codecs import (
     Q_STATS_KEY,
     SAMPLER_KEY,
     SCHEDULE_KEY,
+    SELECTION_CRITIC_KEY,
+    TARGET_MODULE,
     decode_modules,
     normstats_from_artifact,
     sketch_from_artifact,
@@ -45,6 +47,7 @@ from modhub.diffusion.samplers import DDPMConfig, parse_sampler_config
 from modhub.diffusion.schedules import NoiseSchedule, make_schedule
 from modhub.errors import ConfigError, ManifestError, ShapeMismatch
 from modhub.guidance.critic import Critic, CriticLike, q_on_sketch
+from modhub.guidance.fast import Backend, PreparedPolicy
 from modhub.guidance.inference import (
     AnyInferenceConfig,
     DoubleGuidanceConfig,
@@ -164,17 +167,24 @@ def load_diffusion(art: Artifact) -> DiffusionParts:
                           normstats=normstats_from_artifact(art), act_dim=act_dim)
 
 
-def load_guidance(art: Artifact) -> GuidanceParts:
-    """The critic (twin Q, plus V when present) and normalisation of a guidance artifact."""
+def load_guidance(art: Artifact, network: Literal["q", "q_target"] = "q") -> GuidanceParts:
+    """The critic (twin Q, plus V when present) and normalisation of a guidance artifact.
+
+    ``network="q_target"`` takes the target network a joint/unfreeze run stored beside its online
+    critic (``q_target/``), the one its recipe's ``act()`` ranked candidates with.
+    """
     if art.manifest.kind != "guidance":
         raise ConfigError(f"expected a guidance artifact, got a {art.manifest.kind} artifact ({art.sha256[:12]})")
     arch = art.manifest.architecture
     names = tuple((arch.config.get("modules") or {}) if arch else ())
-    modules = decode_modules(art, tuple(n for n in ("q", "v") if n in names))
-    if "q" not in modules:
+    if network != "q" and network not in names:
+        raise ManifestError(f"guidance artifact {art.sha256[:12]} has no {network!r} module (it has "
+                            f"{sorted(names)}); only a critic trained by a joint/unfreeze run stores its target")
+    modules = decode_modules(art, tuple(n for n in (network, "v") if n in names))
+    if network not in modules:
         raise ManifestError(f"guidance artifact {art.sha256[:12]} has no 'q' module")
     caps = set(art.manifest.details.get(CAPABILITIES_KEY) or ["q", "q_grad"])
-    critic = Critic(modules["q"], modules.get("v"), differentiable="q_grad" in caps)
+    critic = Critic(modules[network], modules.get("v"), differentiable="q_grad" in caps)
     for p in critic.parameters():
         p.requires_grad_(False)
     return GuidanceParts(critic=critic.eval(), normstats=normstats_from_artifact(art))
@@ -188,43 +198,68 @@ class ComposedPolicy:
     """
 
     def __init__(self, diffusion: DiffusionParts, strategy: InferenceStrategy, critics: Sequence[CriticLike], *,
-                 seed: int = 0, sampler: Any = None) -> None:
+                 seed: int = 0, sampler: Any = None, backend: Backend = "auto",
+                 device: torch.device | str | None = None) -> None:
         self.diffusion = diffusion
         self.strategy = strategy
         self.critics = list(critics)
         self.sampler = parse_sampler_config(sampler) if sampler is not None else diffusion.sampler
         self.generator = torch.Generator().manual_seed(seed)
-        strategy._check(self.critics)
+        if device is not None:  # the networks move; the generator stays on the CPU (same draws on any device)
+            diffusion.denoiser.to(device)
+            for c in self.critics:
+                if isinstance(c, torch.nn.Module):
+                    c.to(device)
+        # Bound once: every call reuses the prepared strategy (issue 12), actions as the generic path's.
+        self.prepared = PreparedPolicy(strategy, diffusion.denoiser, diffusion.schedule, self.critics,
+                                       sampler=self.sampler, act_dim=diffusion.act_dim, backend=backend)
 
     def reset(self, seed: int) -> None:
         self.generator.manual_seed(seed)
 
     def act_tensor(self, obs: Tensor) -> Tensor:
-        """Raw observations ``(B, obs_dim)`` -> actions ``(B, act_dim)``."""
+        """Raw observations ``(B, obs_dim)`` -> actions ``(B, act_dim)`` (on the networks' device)."""
         state = self.diffusion.normstats.normalize_obs(obs.to(torch.float32))
-        with torch.no_grad():
-            return self.strategy.act(self.diffusion.denoiser, state, self.diffusion.schedule, self.critics,
-                                     generator=self.generator, sampler=self.sampler, act_dim=self.diffusion.act_dim)
+        return self.prepared.act(state, self.generator)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
         if x.dim() != 2 or x.shape[1] != self.diffusion.normstats.obs_dim:
             raise ShapeMismatch(f"composed policy: observations must be (B, {self.diffusion.normstats.obs_dim}); "
                                 f"got {tuple(x.shape)}")
-        return self.act_tensor(x).numpy()
+        return self.act_tensor(x).cpu().numpy()
+
+
+def selection_network(diffusion: Artifact, guidance: Artifact) -> Literal["q", "q_target"]:
+    """Which network of ``guidance`` to use with ``diffusion``: the one the diffusion's recipe ranked with.
+
+    A diffusion artifact names its own critic artifact and the network its ``act()`` used
+    (``details.selection_critic``: the target network for DQL/EDP/IDQL joint and unfreeze runs); any
+    other guidance is used through its online critic ``q``, the network it was trained and frozen as.
+    """
+    own = diffusion.manifest.details.get(SELECTION_CRITIC_KEY)
+    if isinstance(own, dict) and own.get("sha256") == guidance.sha256 and own.get("network") == TARGET_MODULE:
+        return TARGET_MODULE
+    return "q"
 
 
 def compose(diffusion: Artifact, guidance: Sequence[Artifact] = (), settings: ComposeSettings | None = None, *,
-            seed: int = 0, native: bool = False) -> ComposedPolicy:
-    """Build the policy. ``native=True`` uses the diffusion model's own stored inference rule."""
+            seed: int = 0, native: bool = False, device: torch.device | str | None = None) -> ComposedPolicy:
+    """Build the policy (``native=True``: the diffusion model's own stored rule; ``device``: where the networks run).
+
+    Its own critic artifact is used through the network its recipe ranked with
+    (:func:`selection_network`), so the rebuilt policy acts as the recipe's ``act()`` did.
+    """
     settings = settings or ComposeSettings()
     parts = load_diffusion(diffusion)
-    critics = [FramedCritic(g.critic, g.normstats, parts.normstats) for g in map(load_guidance, guidance)]
+    critics = [FramedCritic(g.critic, g.normstats, parts.normstats)
+               for g in (load_guidance(art, selection_network(diffusion, art)) for art in guidance)]
     if native and parts.inference is not None:
         config: AnyInferenceConfig = parts.inference
     else:
         config = settings.inference_config(len(critics))
-    return ComposedPolicy(parts, build_inference(config), critics, seed=seed, sampler=settings.sampler)
+    return ComposedPolicy(parts, build_inference(config), critics, seed=seed, sampler=settings.sampler,
+                          device=device)
 
 
 def requirements(settings: ComposeSettings, n_guidance: int) -> list[frozenset[str]]:
