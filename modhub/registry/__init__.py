@@ -14,6 +14,7 @@ from modhub.registry.entities import (
     VerifyProblem,
     VerifyReport,
 )
+from modhub.registry.protocol import Store
 from modhub.registry.refs import Ref, format_ref, parse_ref, validate_alias
 from modhub.registry.results import CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
 from modhub.registry.store import Earlier, LineageSpec, NewVersion, Registry
@@ -34,6 +35,7 @@ __all__ = [
     "Ref",
     "Registry",
     "ResultStore",
+    "Store",
     "StoredCompat",
     "StoredEval",
     "VerifyProblem",
