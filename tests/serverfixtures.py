@@ -1,6 +1,8 @@
-"""A real hub server on loopback for the server tests: uvicorn on a free port, in a thread of the
-test process (``served``) or as a ``modhub serve`` subprocess (``serve_process``, for kill tests
-and client processes)."""
+"""A real hub server on loopback for the server tests.
+
+uvicorn on a free port, in a thread of the test process (``served``) or as a ``modhub serve``
+subprocess (``serve_process``, for kill tests and client processes).
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,8 @@
-"""The hub's pictures: one panel per quantity (memory never shares an axis with a loss), scores as
-points with intervals, the matrix as a coloured grid; PNG for the report and SVG for the web."""
+"""The hub's pictures, as PNG for the report and SVG for the web.
+
+One panel per quantity (memory never shares an axis with a loss), scores as points with
+intervals, the matrix as a coloured grid.
+"""
 
 from __future__ import annotations
 

@@ -349,8 +349,11 @@ def test_old_schema_says_run_db_upgrade(tmp_path: Path) -> None:
 
 
 def test_revision_0004_upgrades_a_0003_hub_in_place(tmp_path: Path) -> None:
-    """A hub made before the server (revision 0003, with versions and alias history) upgrades to
-    0004 with nothing lost; its rows say they were written locally (created_by / actor None)."""
+    """A hub made before the server (revision 0003) upgrades to 0004 with nothing lost.
+
+    The 0003 hub has versions and alias history; after the upgrade its rows say they were written
+    locally (created_by / actor None).
+    """
     home = tmp_path / "pre-server"
     h = Hub(home=home)
     g = h.push("guidance", "iql", toy(seed=1), alias="best")

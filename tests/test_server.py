@@ -1,5 +1,8 @@
-"""The hub server on loopback with real clients: auth and scopes, refusals (bad refs, oversized and
-unsafe uploads, tampered blobs), streamed blobs (ETag, Range), the client's cache, attribution."""
+"""The hub server on loopback with real clients.
+
+Auth and scopes, refusals (bad refs, oversized and unsafe uploads, tampered blobs), streamed
+blobs (ETag, Range), the client's cache, attribution.
+"""
 # ruff: noqa: F811  (pytest fixtures imported from hubfixtures are redefined as arguments)
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
-"""Every hub command against a real server exactly as against a local home (same --json), the
-token and login commands, training and evaluation through a server, and real processes: a server
-killed mid-upload, and 8 client processes pushing to one name at once."""
+"""Every hub command against a real server exactly as against a local home (same --json).
+
+Also the token and login commands, training and evaluation through a server, and real processes:
+a server killed mid-upload, and 8 client processes pushing to one name at once.
+"""
 # ruff: noqa: F811  (pytest fixtures imported from hubfixtures are redefined as arguments)
 
 from __future__ import annotations
@@ -254,8 +256,10 @@ for i in range(n):
 
 
 def _concurrent_pushes(hub: Hub, db_url: str | None, tmp_path: Path, workers: int, pushes: int) -> None:
-    """``workers`` client processes push ``pushes`` distinct artifacts each to one name at once; on
-    PostgreSQL the server itself runs two worker processes (`--workers 2`)."""
+    """``workers`` client processes push ``pushes`` distinct artifacts each to one name at once.
+
+    On PostgreSQL the server itself runs two worker processes (`--workers 2`).
+    """
     _, secret = hub.token_create("ci", "write")
     serve_args = ("--workers", "2") if db_url else ()
     with serve_process(hub.home, db_url, *serve_args) as (url, _):

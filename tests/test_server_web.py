@@ -1,7 +1,10 @@
-"""The hub's web pages on a seeded hub: plain HTTP checks of every page, and the same pages in a
-real headless Chromium (Debian's ``chromium`` + ``chromium-driver``, driven by selenium) with
-screenshots. ``MODHUB_SCREENSHOTS=DIR`` keeps the screenshots there (docs/screenshots/ holds the
-committed ones); CI installs the browser with ``.ci/with-chromium.sh``."""
+"""The hub's web pages on a seeded hub, over plain HTTP and in a real headless browser.
+
+Plain HTTP checks of every page, and the same pages in a real headless Chromium (Debian's
+``chromium`` + ``chromium-driver``, driven by selenium) with screenshots.
+``MODHUB_SCREENSHOTS=DIR`` keeps the screenshots there (docs/screenshots/ holds the
+committed ones); CI installs the browser with ``.ci/with-chromium.sh``.
+"""
 
 from __future__ import annotations
 
@@ -32,8 +35,11 @@ EVALS = {"points": [{"step": s, "eval/return": 50.0 + s / 10, "eval/score": 3.0 
 
 
 def seed_hub(home: Path) -> Hub:
-    """Dataset -> guidance -> (frozen) diffusion -> policy, a far guidance (FAIL), stored reports, one evaluation
-    and a learning curve: every page has something real to show."""
+    """A seeded hub on which every page has something real to show.
+
+    Dataset -> guidance -> (frozen) diffusion -> policy, a far guidance (FAIL), stored reports,
+    one evaluation and a learning curve.
+    """
     h = Hub(home=home)
     data = hopper_random(300)
     d = h.push("dataset", "hopper-random", dataset_to_artifact(data))

@@ -117,8 +117,10 @@ def hub_url() -> str | None:
 
 
 def hub(home: Path | None) -> Any:
-    """The Hub for ``--home``, or for the hub server of ``--hub`` / ``$MODHUB_URL`` (imported lazily
-    so ``--help`` stays fast)."""
+    """The Hub for ``--home``, or for the hub server of ``--hub`` / ``$MODHUB_URL``.
+
+    The hub modules are imported lazily, so ``--help`` stays fast.
+    """
     url = hub_url()
     if url:
         from modhub.server.client import remote_hub

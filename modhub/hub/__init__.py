@@ -51,9 +51,12 @@ class Hub(ComposeHubMixin, TrainingHubMixin, DataHubMixin):
 
     def __init__(self, home: str | os.PathLike[str] | None = None, db_url: str | None = None, *,
                  store: Store | None = None, results: ResultStore | None = None) -> None:
-        """``store``/``results``: run on another store than this home's registry (a hub server's
+        """A hub on the registry of ``home`` (or ``db_url``), or on the given ``store``/``results``.
+
+        ``store``/``results``: run on another store than this home's registry (a hub server's
         client, :class:`modhub.server.client.RemoteStore`); ``home`` then holds only local things
-        (the blob cache, training runs)."""
+        (the blob cache, training runs).
+        """
         self.settings: Settings = get_settings(home=home, db_url=db_url)
         self.registry: Store = store if store is not None else Registry(self.settings)
         if results is not None:

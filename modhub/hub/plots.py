@@ -1,5 +1,6 @@
-"""The hub's pictures, drawn once for both `modhub report` (PNG files) and the server's web pages
-(inline SVG): learning curves, evaluation scores, the compatibility matrix.
+"""The hub's pictures: learning curves, evaluation scores, the compatibility matrix.
+
+They are drawn once for both `modhub report` (PNG files) and the server's web pages (inline SVG).
 
 Why panels: a training run records quantities on very different scales (losses near 1, Q values
 in the hundreds, peak memory in MiB, step times in ms); one shared axis flattens all but the
@@ -69,9 +70,11 @@ def _points(m: Manifest, key: str) -> list[dict[str, Any]]:
 
 
 def curve_series(m: Manifest) -> Series:
-    """Metric name -> (steps, values) from what training recorded: ``details.curve.points``
-    (evenly spaced log windows) and ``details.evals.points`` (periodic evaluations); the step time
-    becomes ``steps/s``."""
+    """Metric name -> (steps, values) from what training recorded.
+
+    Read from ``details.curve.points`` (evenly spaced log windows) and ``details.evals.points``
+    (periodic evaluations); the step time becomes ``steps/s``.
+    """
     out: Series = {}
     for row in [*_points(m, CURVE_KEY), *_points(m, EVALS_KEY)]:
         step = float(row["step"])
@@ -92,6 +95,12 @@ def curve_series(m: Manifest) -> Series:
 
 @dataclass(frozen=True)
 class Panel:
+    """One axis of a curve figure: its title, its y label, and the series drawn on it.
+
+    One panel per quantity (see :data:`PANELS`), so series on very different scales never share
+    an axis.
+    """
+
     title: str
     ylabel: str
     series: Series
@@ -149,8 +158,11 @@ def curve_figure(m: Manifest, title: str) -> Figure | None:
 
 @dataclass(frozen=True)
 class ScorePoint:
-    """One evaluation for the scores figure: its label, its group (dataset and mode), and the
-    mean D4RL-normalised score with its 95 % interval."""
+    """One evaluation for the scores figure.
+
+    Its label, its group (dataset and mode), and the mean D4RL-normalised score with its 95 %
+    interval.
+    """
 
     label: str
     group: str

@@ -66,7 +66,8 @@ class BlobStore:
         """A fresh, unique temp file name under ``tmp/`` (not created): where bytes are staged.
 
         A hub server streams an upload here; whatever happens to the process, a partial upload
-        is never anywhere but ``tmp/``, and gc removes it after its grace period."""
+        is never anywhere but ``tmp/``, and gc removes it after its grace period.
+        """
         self.tmp.mkdir(parents=True, exist_ok=True)
         return self.tmp / f"{os.getpid()}-{uuid.uuid4().hex}.partial"
 

@@ -234,9 +234,12 @@ class EvalResultRow(Base):
 
 
 class ApiToken(Base):
-    """A hub server's access token (revision 0004). Only the sha256 of the secret is stored: a
-    token is shown once, when it is made, and a leaked database does not leak working tokens.
-    The secrets are 256 random bits, so a plain hash is enough (no slow KDF: nothing to guess)."""
+    """A hub server's access token (revision 0004).
+
+    Only the sha256 of the secret is stored: a token is shown once, when it is made, and a leaked
+    database does not leak working tokens.
+    The secrets are 256 random bits, so a plain hash is enough (no slow KDF: nothing to guess).
+    """
 
     __tablename__ = "api_tokens"
     __table_args__ = (

@@ -1,5 +1,7 @@
-"""What a hub runs on: the store protocol that :class:`~modhub.registry.Registry` (a home on this
-machine) and :class:`modhub.server.client.RemoteStore` (a hub server over HTTP) both implement.
+"""What a hub runs on: the store protocol shared by a local registry and a hub server's client.
+
+Both :class:`~modhub.registry.Registry` (a home on this machine) and
+:class:`modhub.server.client.RemoteStore` (a hub server over HTTP) implement it.
 
 :class:`modhub.Hub` only ever calls these methods, so every hub command (push, pull, ls, show,
 lineage, alias, compat, compose, eval, training) works the same on either. Writes take an

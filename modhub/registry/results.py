@@ -28,6 +28,7 @@ from sqlalchemy.orm import Session
 from modhub.config import canonical_digest, canonical_json
 from modhub.errors import ConfigError
 from modhub.eval.evaluate import EvalResult
+from modhub.registry.db import Database
 from modhub.registry.entities import _Frozen
 from modhub.registry.models import CompatReportRow, EvalResultRow, utcnow
 from modhub.registry.store import Registry
@@ -211,7 +212,7 @@ class ResultStore:
         self.registry = registry
 
     @property
-    def _db(self) -> Any:
+    def _db(self) -> Database:
         assert self.registry is not None, "a ResultStore without a registry must override the primitives"
         return self.registry.db
 

@@ -120,9 +120,12 @@ LineageSpec = tuple[str, LineageTarget] | tuple[str, LineageTarget, Mapping[str,
 
 @dataclass(frozen=True)
 class NewVersion:
-    """One version to write with :meth:`Registry.push_many`: a file, tensors with a manifest, or
-    ``blob``, the sha256 of bytes already in this hub's blob store (what a hub server received
-    with ``PUT /api/v1/blobs``; they are re-hashed and their header re-read before the row)."""
+    """One version to write with :meth:`Registry.push_many`.
+
+    Either a file, tensors with a manifest, or ``blob``, the sha256 of bytes already in this hub's
+    blob store (what a hub server received with ``PUT /api/v1/blobs``; they are re-hashed and
+    their header re-read before the row).
+    """
 
     kind: str
     name: str
@@ -966,8 +969,11 @@ def cross_check(v: ArtifactVersion, manifest: Manifest, source: str) -> None:
 
 def load_checked(v: ArtifactVersion, path: Path, source: str, *, verify: bool = True, framework: str = "pt"
                  ) -> Artifact:
-    """Load the file of version ``v``: its sha256 re-checked (unless ``verify=False``) and its header
-    cross-checked with the row. One rule for a hub's own blob store and a server client's cache."""
+    """Load the file of version ``v``, checked against its row.
+
+    Its sha256 is re-checked (unless ``verify=False``) and its header cross-checked with the row.
+    One rule for a hub's own blob store and a server client's cache.
+    """
     art = read_artifact(path, expected_sha256=v.sha256 if verify else None, source=source, framework=framework)
     cross_check(v, art.manifest, source)
     return art

@@ -472,8 +472,11 @@ def upload_endpoint(server: Server) -> Endpoint:
 
 
 def _source_name(raw: str | None) -> str:
-    """How an upload is named in error messages: the client's file name (as a local push names its
-    file), printable and short, used in messages only, never as a path."""
+    """How an upload is named in error messages.
+
+    The client's file name (as a local push names its file), printable and short, used in
+    messages only, never as a path.
+    """
     if not raw:
         return "the uploaded file"
     clean = "".join(c for c in raw if c.isprintable())[:200]

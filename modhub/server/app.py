@@ -1,5 +1,8 @@
-"""Starting the server: one process (the app built here), or ``--workers N`` processes that each
-build it from the environment (uvicorn's factory mode; PostgreSQL is the database for that)."""
+"""Starting the server: one process, or ``--workers N`` processes.
+
+One process runs the app built here; with ``--workers N`` each process builds it from the
+environment (uvicorn's factory mode; PostgreSQL is the database for that).
+"""
 
 from __future__ import annotations
 
@@ -17,8 +20,11 @@ CONFIG_ENV = "MODHUB_SERVE_CONFIG"
 
 
 def from_env() -> Any:
-    """The app of one worker process: hub and config from ``MODHUB_HOME``/``MODHUB_DB_URL`` and
-    ``MODHUB_SERVE_CONFIG`` (set by :func:`run`)."""
+    """The app of one worker process, built from the environment.
+
+    Hub and config come from ``MODHUB_HOME``/``MODHUB_DB_URL`` and ``MODHUB_SERVE_CONFIG`` (set
+    by :func:`run`).
+    """
     config = ServeConfig(**json.loads(os.environ[CONFIG_ENV]))
     return create_app(Hub(), config)
 

@@ -1,8 +1,10 @@
-"""The hub server's client: :class:`RemoteStore` implements the registry's store protocol
-(:class:`modhub.registry.Store`) over HTTP, and :class:`RemoteResults` the result store's six
-primitives, so ``Hub(store=RemoteStore(...))`` runs every hub command against a server: the
-same entities come back, the same errors (class and message) are raised, and ``--json`` output
-is the same as for a local home.
+"""The hub server's client: the registry's store protocol and the result store over HTTP.
+
+:class:`RemoteStore` implements the registry's store protocol (:class:`modhub.registry.Store`)
+over HTTP, and :class:`RemoteResults` the result store's six primitives, so
+``Hub(store=RemoteStore(...))`` runs every hub command against a server: the same entities come
+back, the same errors (class and message) are raised, and ``--json`` output is the same as for a
+local home.
 
 Bytes: a pulled or loaded blob is kept in a local cache keyed by its sha256
 (``<MODHUB_HOME>/cache/blobs/sha256/ab/cdef...``, the registry's own blob store layout and write
@@ -322,7 +324,9 @@ class RemoteStore:
 
     def push_many(self, items: Sequence[NewVersion], *, actor: str | None = None) -> list[ArtifactVersion]:
         """Upload every item's bytes, then write every row in one request (one server transaction).
-        ``actor`` is ignored: the server records the token's name."""
+
+        ``actor`` is ignored: the server records the token's name.
+        """
         items = list(items)
         if not items:
             raise ConfigError("push_many needs at least one version to write")
@@ -394,8 +398,11 @@ def _details(obj: dict[str, Any]) -> dict[str, Any]:
 
 
 class RemoteResults(ResultStore):
-    """Stored reports and evaluations on a hub server: the get-or-compute rule of
-    :class:`ResultStore` over HTTP (a missing answer is computed here and stored there)."""
+    """Stored reports and evaluations on a hub server.
+
+    The get-or-compute rule of :class:`ResultStore` over HTTP (a missing answer is computed here
+    and stored there).
+    """
 
     def __init__(self, http: Http) -> None:
         super().__init__(None)

@@ -1,5 +1,7 @@
-"""The hub's web pages, rendered on the server (no Node build, no external assets): artifacts with
-filters, one version, the lineage graph, the compatibility matrix, evaluations, learning curves.
+"""The hub's web pages, rendered on the server (no Node build, no external assets).
+
+The pages: artifacts with filters, one version, the lineage graph, the compatibility matrix,
+evaluations, learning curves.
 
 Pictures come from :mod:`modhub.hub.plots` (the same code draws ``modhub report``'s PNGs), as
 inline SVG; the lineage graph is drawn here as SVG (layered by kind: dataset -> normstats ->
@@ -184,8 +186,11 @@ def _curve_svg(v: ArtifactVersion) -> str | None:
 
 
 def lineage_svg(nodes: dict[str, ArtifactVersion | None], edges: Sequence[LineageEntry], focus: str | None) -> str:
-    """A layered drawing: one column per kind, one box per version, an arrow parent -> child per edge
-    (dashed and labelled for frozen guidance, the GFDT edge)."""
+    """The lineage graph as a layered SVG drawing.
+
+    One column per kind, one box per version, an arrow parent -> child per edge (dashed and
+    labelled for frozen guidance, the GFDT edge).
+    """
     columns: dict[str, list[str]] = {k: [] for k in LAYERS}
     for ref in sorted(nodes):
         kind = ref.split("/", 1)[0]

@@ -1,5 +1,6 @@
-"""The wire format shared by the server and its client: one function per direction for every
-value that crosses HTTP, so the two ends cannot drift apart.
+"""The wire format shared by the server and its client.
+
+One function per direction for every value that crosses HTTP, so the two ends cannot drift apart.
 
 Errors travel as ``{"error": {"class": "NotFound", "message": "...", "exit_code": 3}}`` with the
 HTTP status of :data:`STATUS`; the client raises the same :mod:`modhub.errors` class with the
@@ -55,8 +56,11 @@ def error_from(status: int, body: Any, url: str) -> ModhubError:
 
 
 def encode_lineage(specs: Sequence[LineageSpec]) -> list[dict[str, Any]]:
-    """Lineage entries as JSON: a target is a ref string (an ArtifactVersion by its pinned ref) or
-    ``{"earlier": i}`` for an earlier item of the same push."""
+    """Lineage entries as JSON.
+
+    A target is a ref string (an ArtifactVersion by its pinned ref) or ``{"earlier": i}`` for an
+    earlier item of the same push.
+    """
     from modhub.registry import ArtifactVersion
 
     out: list[dict[str, Any]] = []
