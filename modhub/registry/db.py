@@ -35,7 +35,7 @@ T = TypeVar("T")
 VERSION_TABLE = "modhub_alembic_version"
 #: The newest migration's revision, so that opening an up-to-date hub (every command) reads one
 #: row and imports no Alembic; ``tests/test_registry.py`` checks it equals Alembic's head.
-SCHEMA_HEAD = "0003"
+SCHEMA_HEAD = "0004"
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 _PG_MIGRATION_LOCK = 0x6D6F646875620001  # "modhub" + 1: advisory lock key for schema upgrades
 _RETRIES = 12
