@@ -12,6 +12,7 @@ import torch
 from torch import nn
 from typer.testing import CliRunner
 
+from modhub.bench import speed
 from modhub.bench.speed import (
     SavedTensorTracker,
     SpeedConfig,
@@ -135,6 +136,22 @@ def test_bf16_autocast_is_measured_beside_fp32() -> None:
     assert train["bf16"]["params"]["speedup_vs_fp32"] > 0 and train["bf16"]["params"]["share_of_limit"] > 0
     mem = [r for r in recs if r["metric"] == "activations_peak_mb"]
     assert {r["params"]["precision"] for r in mem} == {"fp32", "bf16"}
+
+
+@pytest.mark.parametrize(("flags", "native"), [({"avx2", "fma"}, False), ({"avx512f", "avx512_bf16"}, True),
+                                               ({"amx_bf16", "amx_tile"}, True)])
+def test_emulated_bf16_skips_the_large_bf16_square(monkeypatch: pytest.MonkeyPatch, flags: set[str],
+                                                   native: bool) -> None:
+    # an emulated 2048-square bf16 matmul takes minutes: it must not be timed on such a CPU, and the file says why
+    monkeypatch.setattr(speed, "_cpu_flags", lambda: flags)
+    assert speed.native_bf16() is native and speed.native_bf16("cuda") is True
+    report = run_speed(SpeedConfig.quick_preset(hidden=8, sections=("limit",)))
+    limits = {(r["params"]["shape"], r["params"]["dtype"]) for r in records_json(report)}
+    assert (("large", "bf16") in limits) is native
+    assert {("large", "fp32"), ("step", "bf16")} <= limits
+    assert report.machine["bf16"] == ("native" if native else "emulated")
+    md = render_markdown(report, "modhub bench speed")
+    assert ("the large bf16 square is not timed" in md) is (not native)
 
 
 @pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,

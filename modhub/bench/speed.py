@@ -452,12 +452,41 @@ def _matmul_timing(m: int, k: int, n: int, dtype: torch.dtype, cfg: SpeedConfig)
     return time_calls(lambda: torch.mm(a, b, out=out), cfg)
 
 
+def _cpu_flags() -> set[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def native_bf16(device: str = "cpu") -> bool:
+    """Whether bf16 matmuls run natively here: CUDA, or a CPU with AVX512-BF16 or AMX-BF16.
+
+    Elsewhere torch emulates them (one large bf16 square took minutes on an AVX2 EPYC), so the
+    large bf16 square is not timed and the environment record says ``bf16: emulated``.
+    """
+    if device != "cpu":
+        return True
+    return bool({"avx512_bf16", "amx_bf16"} & _cpu_flags())
+
+
 def measure_limit(cfg: SpeedConfig) -> list[Record]:
-    """Matmul GFLOP/s (2·m·k·n per product) at the step's shape and for a large square, fp32 and bf16."""
+    """Matmul GFLOP/s (2·m·k·n per product) at the step's shape and for a large square, fp32 and bf16.
+
+    The large bf16 square is left out where bf16 is emulated (:func:`native_bf16`).
+    """
     shapes = {STEP_SHAPE: (cfg.batch, cfg.hidden, cfg.hidden), "large": (cfg.large_matmul,) * 3}
+    native = native_bf16(cfg.device)
     out = []
     for name, (m, k, n) in shapes.items():
         for dtype, label in ((torch.float32, "fp32"), (torch.bfloat16, "bf16")):
+            if label == "bf16" and name == "large" and not native:
+                continue
             t = _matmul_timing(m, k, n, dtype, cfg)
             out.append(t.rate_record("limit", "matmul_gflops", "GFLOP/s", scale=2e-9 * m * k * n,
                                      params={"shape": name, "m": m, "k": k, "n": n, "dtype": label}))
@@ -883,20 +912,19 @@ def measure_eval(cfg: SpeedConfig) -> list[Record]:
 
 def machine_info() -> dict[str, Any]:
     """What the figures depend on: CPU, its matrix extensions, torch build, load when measured."""
-    flags: set[str] = set()
+    flags = _cpu_flags()
     model = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as fh:
             for line in fh:
-                if line.startswith("model name") and model in ("", platform.machine()):
+                if line.startswith("model name"):
                     model = line.split(":", 1)[1].strip()
-                elif line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
                     break
     except OSError:
         pass
     return {"cpu": model, "cores": os.cpu_count(),
             "matrix_extensions": sorted(f for f in flags if f.startswith("amx") or f in ("avx512_bf16", "avx512f")),
+            "bf16": "native" if native_bf16() else "emulated",
             "torch": torch.__version__, "python": platform.python_version(), "code": code_version(),
             "loadavg_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
@@ -1048,7 +1076,9 @@ def render_markdown(report: SpeedReport, command: str) -> str:
     """The results file: the command that made it, the machine and its load, every table."""
     m = report.machine
     lines = ["# modhub bench speed", "", f"Made by `{command}` ({report.wall_s:.0f} s).", "",
-             f"- machine: {m['cpu']}, {m['cores']} cores, extensions {', '.join(m['matrix_extensions']) or 'none'}",
+             f"- machine: {m['cpu']}, {m['cores']} cores, extensions {', '.join(m['matrix_extensions']) or 'none'}, "
+             f"bf16 {m.get('bf16', '?')}" + (" (the large bf16 square is not timed; bf16 cases run emulated)"
+                                         if m.get("bf16") == "emulated" else ""),
              f"- torch {m['torch']}, Python {m['python']}, modhub {m['code']}, threads {report.config['threads']}, "
              f"device {report.config.get('device', 'cpu')}" + (f" ({m['gpu']}, CUDA {m.get('cuda')})" if m.get("gpu")
                                                              else ""),
