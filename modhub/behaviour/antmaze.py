@@ -39,7 +39,14 @@ import torch
 
 from modhub.behaviour.collect import ASSETS_DIR, BENCH_DIR, RECIPE_FORMAT, _remake_commands, load_recipe
 from modhub.behaviour.sac import TanhGaussianActor, load_actor
-from modhub.behaviour.trainer import BehaviourConfig, derived_seed, latest_checkpoint, library_versions, snapshot_steps
+from modhub.behaviour.trainer import (
+    BehaviourConfig,
+    derived_seed,
+    latest_checkpoint,
+    library_versions,
+    save_figure,
+    snapshot_steps,
+)
 from modhub.config import file_sha256
 from modhub.data.dataset import OfflineDataset
 from modhub.data.domains import (
@@ -353,12 +360,7 @@ def plot_trajectories(ds: OfflineDataset, out_png: str | Path, *, max_episodes: 
     rate = ds.metadata.get("goal_reached_rate")
     ax.set_title(f"{ds.metadata.get('name')}: goal reached in {100 * float(rate or 0):.0f}% of "
                  f"{ds.metadata.get('episodes')} episodes", fontsize=9)
-    fig.tight_layout()
-    out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out_png)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

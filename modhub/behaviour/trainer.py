@@ -725,6 +725,13 @@ def plot_curve(runs: Mapping[str, str | Path], out_png: str | Path, title: str, 
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    return save_figure(fig, out_png)
+
+
+def save_figure(fig: Any, out_png: str | os.PathLike[str]) -> Path:
+    """Write a behaviour figure (curve, maze trajectories) as PNG, making its folder, and free it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
