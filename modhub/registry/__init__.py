@@ -17,7 +17,8 @@ from modhub.registry.entities import (
 from modhub.registry.protocol import Store
 from modhub.registry.refs import Ref, format_ref, parse_ref, validate_alias
 from modhub.registry.results import CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
-from modhub.registry.store import Earlier, LineageSpec, NewVersion, Registry
+from modhub.registry.store import Registry
+from modhub.registry.writes import Earlier, LineageSpec, NewVersion
 
 __all__ = [
     "RELATIONS",

@@ -7,6 +7,9 @@ Both :class:`~modhub.registry.Registry` (a home on this machine) and
 lineage, alias, compat, compose, eval, training) works the same on either. Writes take an
 ``actor``: the server passes the token name, which the registry records; a client ignores it
 (the server knows who is writing from the token).
+
+``tests/test_store_protocol.py`` compares every method here with both implementations (names,
+parameter kinds, defaults and types), so the two cannot drift apart unnoticed.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from modhub.registry.entities import (
     VerifyReport,
 )
 from modhub.registry.refs import Ref
-from modhub.registry.store import LineageSpec, NewVersion
+from modhub.registry.writes import LineageSpec, NewVersion
 
 
 class Store(Protocol):

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Mapping
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import select
@@ -30,14 +30,10 @@ from modhub.errors import ConfigError
 from modhub.eval.evaluate import EvalResult
 from modhub.registry.db import Database
 from modhub.registry.entities import _Frozen
-from modhub.registry.models import CompatReportRow, EvalResultRow, utcnow
+from modhub.registry.models import CompatReportRow, EvalResultRow, aware, utcnow
 from modhub.registry.store import Registry
 
 VERDICTS: tuple[str, ...] = ("PASS", "WARN", "FAIL")
-
-
-def _aware(dt: datetime) -> datetime:
-    return dt if dt.tzinfo is not None else dt.replace(tzinfo=UTC)
 
 
 def _sha(value: str | None, what: str, *, optional: bool = False) -> str | None:
@@ -90,7 +86,7 @@ def _compat_entity(row: CompatReportRow, *, computed: bool = False) -> StoredCom
         id=row.id, guidance_sha256=row.guidance_sha256, diffusion_sha256=row.diffusion_sha256,
         checker_version=row.checker_version, requires=tuple(x for x in row.requires.split(",") if x),
         verdict=row.verdict, guidance_ref=row.guidance_ref, diffusion_ref=row.diffusion_ref,
-        report=json.loads(row.report_json), created_at=_aware(row.created_at), computed=computed,
+        report=json.loads(row.report_json), created_at=aware(row.created_at), computed=computed,
     )
 
 
@@ -176,7 +172,7 @@ def _eval_entity(row: EvalResultRow, *, computed: bool = False) -> StoredEval:
         seeds=tuple(json.loads(row.seeds_json)), episodes=row.episodes, num_envs=row.num_envs,
         normalized_mean=row.normalized_mean, normalized_std=row.normalized_std, normalized_ci95=ci,
         return_mean=row.return_mean, return_std=row.return_std, returns=tuple(json.loads(row.returns_json)),
-        result=EvalResult.model_validate_json(row.result_json), created_at=_aware(row.created_at), computed=computed,
+        result=EvalResult.model_validate_json(row.result_json), created_at=aware(row.created_at), computed=computed,
     )
 
 

@@ -21,8 +21,8 @@ from sqlalchemy.orm import Session
 
 from modhub.errors import ConfigError, NotFound
 from modhub.registry.entities import _Frozen
-from modhub.registry.models import ApiToken, utcnow
-from modhub.registry.store import Registry, _aware
+from modhub.registry.models import ApiToken, aware, utcnow
+from modhub.registry.store import Registry
 
 SCOPES: tuple[str, ...] = ("read", "write", "admin")
 TOKEN_PREFIX = "mh_"
@@ -58,9 +58,7 @@ def secret_digest(secret: str) -> str:
 
 
 def _info(row: ApiToken) -> TokenInfo:
-    created = _aware(row.created_at)
-    assert created is not None
-    return TokenInfo(name=row.name, scope=row.scope, created_at=created, revoked_at=_aware(row.revoked_at))
+    return TokenInfo(name=row.name, scope=row.scope, created_at=aware(row.created_at), revoked_at=aware(row.revoked_at))
 
 
 class TokenStore:

@@ -13,7 +13,7 @@ re-hashes the cached file, and a cached file that no longer matches is dropped a
 again. A download whose bytes do not hash to the row's sha256 (a tampered blob on the server) is
 refused and never cached.
 
-Pushes check the file exactly as a local push does (:func:`modhub.registry.store.file_source`)
+Pushes check the file exactly as a local push does (:func:`modhub.registry.files.file_source`)
 before a byte is uploaded; the server checks what it receives again.
 """
 
@@ -50,8 +50,8 @@ from modhub.registry import (
     VerifyReport,
 )
 from modhub.registry.blobs import BlobStore, copy_out
+from modhub.registry.files import check_kind, file_source, header_checked, load_checked
 from modhub.registry.refs import validate_alias, validate_kind, validate_name
-from modhub.registry.store import Registry, file_source, header_checked, load_checked
 from modhub.server import API_PREFIX
 from modhub.server.wire import encode_item, error_from
 from modhub.settings import Settings, get_settings
@@ -303,7 +303,7 @@ class RemoteStore:
         if item.tensors is not None:
             if item.manifest is None:
                 raise ManifestError(f"pushing tensors as {item.kind}/{item.name} needs a manifest")
-            Registry._check_kind(item.manifest, item.kind, f"{item.kind}/{item.name}")
+            check_kind(item.manifest, item.kind, f"{item.kind}/{item.name}")
             manifest, tensors, expect, source = item.manifest, item.tensors, None, f"{item.kind}/{item.name}"
         else:
             assert item.file is not None
