@@ -1,4 +1,4 @@
-"""CLI of the composer: compose (ref last, --json), compat show/bare/matrix/ls, eval (stored, reused), report."""
+"""CLI of the composer: compose (ref last, --json), compat show/matrix/ls, eval (stored, reused), report."""
 
 from __future__ import annotations
 
@@ -53,14 +53,14 @@ def test_compose_prints_the_report_then_the_ref(home: str) -> None:
     assert json.loads(out)["manifest"]["details"]["composition"]["forced"] is True
 
 
-def test_compat_bare_show_matrix_and_ls(home: str) -> None:
-    code, out, _ = _run("compat", "iql", "dql", "--json", "--home", home)
+def test_compat_show_matrix_and_ls(home: str) -> None:
+    code, out, _ = _run("compat", "show", "iql", "dql", "--json", "--home", home)
     first = json.loads(out)
     assert code == 0 and first["verdict"] == "PASS" and first["computed"] is True
-    code, out, _ = _run("compat", "show", "iql", "dql", "--json", "--home", home)
+    code, out, _ = _run("compat", "show", "--home", home, "iql", "dql", "--json")  # options anywhere after show
     again = json.loads(out)
     assert again["verdict"] == "PASS" and again["computed"] is False and again["created_at"] == first["created_at"]
-    code, out, _ = _run("compat", "far", "dql", "--home", home)
+    code, out, _ = _run("compat", "show", "far", "dql", "--home", home)
     assert code == 0 and out.startswith("FAIL") and "coverage" in out and "stored" in out
     code, out, _ = _run("compat", "matrix", "--json", "--home", home)
     m = json.loads(out)
@@ -76,8 +76,16 @@ def test_compat_bare_show_matrix_and_ls(home: str) -> None:
     assert code == 0 and "guidance/iql:v1" in out and "guidance/far:v1" in out
     code, _, err = _run("compat", "ls", "--verdict", "maybe", "--home", home)
     assert code == 2 and err.startswith("error: verdict must be one of")
-    code, _, err = _run("compat", "nope", "dql", "--home", home)
+    code, _, err = _run("compat", "show", "nope", "dql", "--home", home)
     assert code == 3 and err.startswith("error: no artifact named 'nope'")
+
+
+def test_compat_without_a_sub_command_is_a_usage_error(home: str) -> None:
+    # the bare form `compat G D` (once routed to `show`) is refused before any report is made
+    code, out, err = _run("compat", "iql", "dql", "--home", home)
+    assert code == 2 and out == "" and "No such command 'iql'" in err
+    code, out, _ = _run("compat", "ls", "--json", "--home", home)
+    assert code == 0 and json.loads(out) == []
 
 
 def test_eval_on_hopper_stored_and_reused_and_report(tmp_path: Path) -> None:

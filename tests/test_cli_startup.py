@@ -70,7 +70,8 @@ def test_registry_commands_never_import_torch(seeded: Path, tmp_path: Path) -> N
                                                                             *home),
         ("push", "guidance", "copy", str(pulled), *home), ("verify", "--all", *home), ("gc", "--dry-run", *home),
         ("export", "iql", "dql", "--out", str(bundle), *home), ("import", str(bundle), "--home", str(tmp_path / "h2")),
-        ("compat", "ls", *home), ("compat", "show", "iql", "dql", "--json", *home), ("compat", "iql", "dql", *home),
+        ("compat", "ls", *home), ("compat", "show", "iql", "dql", "--json", *home),
+        ("compat", "show", "iql", "dql", *home),
     ]
     for args, (code, heavy) in zip(commands, _modhub(*commands), strict=True):
         assert code == 0, args

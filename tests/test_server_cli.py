@@ -66,7 +66,7 @@ def test_every_read_command_prints_the_same_json_locally_and_through_a_server(se
         env = {"MODHUB_TOKEN": secret}
         for args in (("ls",), ("ls", "guidance", "--latest"), ("ls", "--algo", "iql"), ("show", "dql@best"),
                      ("show", "dataset/toy"), ("lineage", "toy", "--down"), ("lineage", "dql"),
-                     ("compat", "iql", "dql"), ("compat", "show", "iql", "dql"), ("compat", "matrix"),
+                     ("compat", "show", "iql", "dql"), ("compat", "matrix"),
                      ("compat", "ls")):
             here = _json(*args, "--home", home)
             there = _json("--hub", url, *args, *remote, env=env)

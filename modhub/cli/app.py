@@ -52,7 +52,7 @@ console = Console(highlight=False, width=None if sys.stdout.isatty() else 200)
 def group(name: str, help_text: str, **kwargs: Any) -> typer.Typer:
     """A sub-command group (``modhub alias ...``) with the app's conventions, registered on the app.
 
-    ``kwargs`` go to ``typer.Typer`` (e.g. ``cls=`` a ``typer.core.TyperGroup`` subclass).
+    ``kwargs`` go to ``typer.Typer``.
     """
     sub = typer.Typer(help=help_text, no_args_is_help=True, add_completion=False, rich_markup_mode=None,
                       pretty_exceptions_enable=False, context_settings=CONTEXT, **kwargs)

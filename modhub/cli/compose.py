@@ -1,8 +1,9 @@
 """Composer commands: compose, compat (show / matrix / ls), eval, report.
 
-``modhub compat G D`` is the bare form of ``modhub compat show G D``: the group routes any first
-argument that is not one of its sub-commands to ``show`` (a guidance literally named ``matrix``,
-``ls`` or ``show`` needs the explicit ``compat show``).
+``compat`` is a plain typer group, so a report is ``modhub compat show G D``. The bare form
+``modhub compat G D`` is gone: routing an unknown sub-command to ``show`` took overriding click's
+argument parsing, which typer offers no public API for, and that kind of internals use has broken
+other CLIs on typer upgrades.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from typing import Annotated, Any, Literal
 
 import typer
 from rich.table import Table
-from typer.core import TyperGroup
 
 from modhub.cli.app import Home, Json, command, console, emit_json, group, hub
 from modhub.errors import ConfigError
@@ -21,18 +21,7 @@ from modhub.errors import ConfigError
 _STYLE = {"PASS": "green", "WARN": "yellow", "FAIL": "red", "SKIP": "dim"}
 
 
-class _BareShowGroup(TyperGroup):
-    """``compat G D`` means ``compat show G D``."""
-
-    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
-        # options may come first (`compat --home H G D`): route to show unless a sub-command is named
-        if args and not any(a in self.commands for a in args) and not {"-h", "--help"} & set(args):
-            args = ["show", *args]
-        return super().parse_args(ctx, args)
-
-
-compat_app = group("compat", "Compatibility reports: can this guidance steer this diffusion model? "
-                   "`compat G D` is `compat show G D`.", cls=_BareShowGroup)
+compat_app = group("compat", "Compatibility reports: can this guidance steer this diffusion model?")
 
 Mode = Literal["gradient", "select", "both"]
 GuidanceOpt = Annotated[str, typer.Option("--guidance", "-g", metavar="REF", help="The guidance module.")]
