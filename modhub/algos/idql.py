@@ -53,7 +53,7 @@ from modhub.nn.critics import TwinQ, VNetwork
 from modhub.nn.denoisers import IDQLDenoiserConfig
 from modhub.nn.ema import EMAConfig
 
-#: IDQL's launcher (philippe-eecs/IDQL @7582571, reference/algorithms.md): batch 512, and D4RL locomotion
+#: IDQL's launcher (github.com/philippe-eecs/IDQL at commit 7582571): batch 512, and D4RL locomotion
 #: rewards scaled by 1000 / (max − min episode return)
 IDQL_BATCH = 512
 IDQL_DATA = DataConventions(reward="return_range")

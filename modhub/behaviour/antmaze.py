@@ -77,7 +77,8 @@ TRAIN_COMMAND = ("OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --e
                  "--steps 1000000 --set eval_every=10000")
 _EPISODE_STREAM, _SCHEDULE_STREAM, _NOISE_STREAM = 21, 22, 23
 
-#: v2 vs v5 (reference/environments.md §3.2): what a dataset made here keeps or changes
+#: What a dataset made here keeps or changes from D4RL's antmaze-*-v2 files (D4RL's generation and relabelling
+#: scripts against gymnasium-robotics 1.4.2's AntMaze_*-v5 code)
 DIFFERENCES_FROM_D4RL_V2: dict[str, str] = {
     "observation": "kept: D4RL's 29-vector qpos[:15]++qvel[:14], but in v5 coordinates (origin at the maze centre, "
                    "rows along -y): a D4RL state maps here by a reflection y->-y plus a shift "

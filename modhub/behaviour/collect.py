@@ -1,7 +1,8 @@
 """D4RL's dataset recipes, rebuilt on gymnasium's MuJoCo v5 tasks from the shipped behaviour policies.
 
 The 15 names follow D4RL: ``{hopper,halfcheetah,walker2d}-{random,medium,medium-replay,expert,medium-expert}``.
-How each level is made (D4RL's own recipe, reference/environments.md §3.4):
+How each level is made (D4RL's own recipe, from its ``scripts/generation/mujoco/`` collect, convert-buffer and
+stitch scripts):
 
 - ``random``: uniform random actions in the action bounds.
 - ``medium``: the first SAC snapshot whose *sampled-action* return reaches about a third of expert

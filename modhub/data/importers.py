@@ -1,9 +1,9 @@
 """Read offline-RL datasets users already have: D4RL HDF5, Minari directories, plain ``.npz``.
 
-No ``d4rl`` or ``minari`` dependency: both formats are read with h5py and json (layouts in
-shared/reference/environments.md §3.4-3.5). Every importer validates the whole file before it
-builds anything, and an :class:`~modhub.data.dataset.OfflineDataset` is only returned complete:
-a missing key, mismatched lengths, a NaN/inf, a wrong dtype or rank raises
+No ``d4rl`` or ``minari`` dependency: both formats are read with h5py and json (the layouts that
+D4RL's ``offline_env.py`` and Minari's ``minari_storage.py`` write). Every importer validates the
+whole file before it builds anything, and an :class:`~modhub.data.dataset.OfflineDataset` is only
+returned complete: a missing key, mismatched lengths, a NaN/inf, a wrong dtype or rank raises
 :class:`~modhub.errors.DatasetFormatError` naming the key and the problem.
 
 Two ways to turn D4RL-layout arrays into transitions (``mode``):

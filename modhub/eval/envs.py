@@ -33,8 +33,8 @@ def prefer_headless_gl() -> None:
 
     MuJoCo picks its OpenGL backend once, when ``mujoco`` is first imported; without a display the
     default (GLFW) fails at the first render. EGL works headless with Mesa's software rasteriser
-    (measured: environments.md §6). An explicit ``MUJOCO_GL`` is always respected, and nothing is
-    changed once MuJoCo is loaded (it would have no effect, only confuse).
+    (checked on Debian 12's Mesa 22.3 llvmpipe). An explicit ``MUJOCO_GL`` is always respected, and
+    nothing is changed once MuJoCo is loaded (it would have no effect, only confuse).
     """
     if "mujoco" in sys.modules or "MUJOCO_GL" in os.environ or not sys.platform.startswith("linux"):
         return

@@ -3,8 +3,9 @@
 Design (and why):
 
 * ``gymnasium.vector.SyncVectorEnv``, not ``AsyncVectorEnv``: on two cores the async IPC costs more
-  than a MuJoCo step (environments.md §2). What vectorising buys is one batched policy call per
-  vector step.
+  than a MuJoCo step (measured on this project's machine: 0.3-1.0 ms of IPC per vector step against
+  0.04-0.25 ms per MuJoCo step; Hopper-v5 ran 7.5k steps/s synchronously, 3.5k with two async
+  workers). What vectorising buys is one batched policy call per vector step.
 * ``autoreset_mode=DISABLED`` and explicit masked resets. Gymnasium 1.x's default NEXT_STEP mode
   spends a step on each reset and SAME_STEP hides the true final observation in ``info``; neither
   can reset an episode with a seed of our choosing. Here the engine resets finished slots itself

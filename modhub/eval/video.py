@@ -10,7 +10,8 @@ Why it is built this way:
   ``MUJOCO_GL=egl`` and then ``osmesa``. If none works, :class:`MissingDependency` lists each
   backend's error and the packages to install.
 * Shadows and reflections are switched off: on Mesa's software rasteriser they cost 8x
-  (7.5 -> 60 frames/s at 240x240, environments.md §6) and a GIF does not need them.
+  (7.5 -> 60 frames/s at 240x240 with ``mujoco.Renderer`` on Mesa's llvmpipe, measured on this
+  project's machine) and a GIF does not need them.
 * The camera tracks the robot's torso with the environment's own default camera distance and
   elevation, so a hopper that moves forward stays in the picture.
 """

@@ -1,7 +1,8 @@
 """Training checkpoints: safetensors for tensors, JSON for structure, sha256 for integrity. No pickle.
 
 Why not ``torch.save``: a ``.pt`` file is a pickle, and loading one runs arbitrary code; d3rlpy
-and CleanDiffuser both checkpoint that way (design-anchors.md). Here an optimiser's
+and CleanDiffuser both checkpoint that way (d3rlpy's ``dump_learnable`` pickles, CleanDiffuser calls
+``torch.save``). Here an optimiser's
 ``state_dict`` (and a scheduler's, an RNG state, any extra loop state) is split by a small codec:
 every tensor goes into one safetensors file under a readable key, and the remaining structure
 (param groups, ints, floats, tuples, dicts with int keys) into JSON that references those keys.
