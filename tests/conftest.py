@@ -10,6 +10,8 @@ import pytest
 
 os.environ.setdefault("MODHUB_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# the fused Mish compiles for seconds per process; tests/test_fused_mish.py switches it on
+os.environ.setdefault("MODHUB_FUSED_MISH", "off")
 
 
 @pytest.fixture(autouse=True)

@@ -171,6 +171,26 @@ def test_resume_after_crash_equals_uninterrupted_run_bit_for_bit(tmp_path: Path)
     assert again.summary["steps_run"] == 0 and _curves(again.history) == _curves(ref.history)
 
 
+def test_time_based_checkpoints_fall_on_log_windows_and_resume_exactly(tmp_path: Path) -> None:
+    """``ckpt_seconds`` (a session's end kills long runs): checkpoints only at log-window ends."""
+    cfg = _cfg(ckpt_every=None, ckpt_seconds=1e-9)  # "due" at every window boundary
+    ref_algo = ToyActorCritic(0)
+    ref = train(ref_algo, _sampler(), cfg, checkpoint_dir=tmp_path / "ref", hooks=[_eval_hook])
+    crashed = ToyActorCritic(0, fail_at=18)
+    with pytest.raises(Interrupted):
+        train(crashed, _sampler(), cfg, checkpoint_dir=tmp_path / "run", hooks=[_eval_hook])
+    assert latest_checkpoint(tmp_path / "run").name == "step-000000016"  # log_every 4, not step 17
+    resumed = ToyActorCritic(5)
+    res = train(resumed, _sampler(), cfg, checkpoint_dir=tmp_path / "run", hooks=[_eval_hook])
+    assert res.summary["resumed_from"] == 16
+    want, got = _state(ref_algo), _state(resumed)
+    assert all(torch.equal(want[k], got[k]) for k in want)
+    assert _curves(res.history) == _curves(ref.history) and res.evals == ref.evals
+    # the default (600 s) never fires in a run this short: only the final checkpoint
+    train(ToyActorCritic(0), _sampler(), _cfg(ckpt_every=None), checkpoint_dir=tmp_path / "default")
+    assert [p.name for p in list_checkpoints(tmp_path / "default")] == ["step-000000023"]
+
+
 def test_evaluation_frequency_does_not_change_training() -> None:
     a, b = ToyActorCritic(0), ToyActorCritic(0)
     train(a, _sampler(), _cfg(steps=12, eval_every=None, ckpt_every=None))

@@ -12,9 +12,10 @@ from collections.abc import Sequence
 from torch import nn
 
 from modhub.errors import ConfigError
+from modhub.nn.fused import Mish
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
-    "mish": nn.Mish,
+    "mish": Mish,  # nn.Mish with a fused CPU kernel (modhub/nn/fused.py)
     "relu": nn.ReLU,
     "silu": nn.SiLU,
     "swish": nn.SiLU,

@@ -103,6 +103,9 @@ class LoopConfig(FrozenConfig):
     batch_size: int = Field(256, ge=1)
     seed: int = Field(0, ge=0)
     ckpt_every: int | None = Field(None, ge=1, description="checkpoint period in steps; None: only at the end")
+    ckpt_seconds: float | None = Field(
+        600.0, gt=0, description="also checkpoint at the first log-window boundary this long after the last "
+                                 "checkpoint (a run killed at a session's end loses at most this much work)")
     eval_every: int | None = Field(None, ge=1, description="evaluation-hook period; None: only at the end")
     log_every: int = Field(100, ge=1, description="metrics are averaged over windows of this many steps")
     grad_clip: float | dict[str, float] | None = Field(
@@ -528,8 +531,11 @@ def train(
     threshold = config.explode_threshold
     log_every, steps = config.log_every, config.steps
     ckpt_every = config.ckpt_every if ckpt_dir is not None else None
+    # time-based checkpoints fall on log-window boundaries, so a resumed run's windows are whole
+    ckpt_seconds = config.ckpt_seconds if ckpt_dir is not None else None
     eval_every = config.eval_every
     perf = time.perf_counter
+    last_ckpt_at = perf()
     done = start
     bar = _Bar(progress, description, steps, start)
     try:
@@ -615,11 +621,14 @@ def train(
                                 rec.update({k: float(v) for k, v in hook(done, one).items()})
                         member_evals[m].append(rec)
                 aside_s += perf() - ta
-            if ckpt_dir is not None and ((ckpt_every is not None and done % ckpt_every == 0) or last):
+            due_by_time = (ckpt_seconds is not None and done % log_every == 0
+                           and perf() - last_ckpt_at >= ckpt_seconds)
+            if ckpt_dir is not None and ((ckpt_every is not None and done % ckpt_every == 0) or last or due_by_time):
                 ta = perf()
                 with _isolated(algorithm.modules):
                     last_ckpt = save(done)
-                aside_s += perf() - ta
+                last_ckpt_at = perf()
+                aside_s += last_ckpt_at - ta
     finally:
         clipper.remove()
         bar.close()

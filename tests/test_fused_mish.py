@@ -1,0 +1,142 @@
+"""The fused Mish kernel (modhub/nn/fused.py): ATen's values, ATen's gradients, ATen's fallbacks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from modhub.errors import ConfigError
+from modhub.nn import fused
+from modhub.nn.mlp import mlp
+
+
+@pytest.fixture
+def fused_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fused kernel for this test (the suite runs with MODHUB_FUSED_MISH=off)."""
+    monkeypatch.setenv("MODHUB_FUSED_MISH", "on")
+
+
+# the probe's grid plus the branch points: very negative (e^x underflows), 0, the linear cut at 20
+EDGES = torch.tensor([-1e4, -104.0, -88.0, -30.0, -5.0, -1e-3, 0.0, 1e-3, 5.0, 19.99, 20.0, 20.01, 50.0, 1e4])
+
+
+def _values_and_grads(x: torch.Tensor, f) -> tuple[torch.Tensor, torch.Tensor]:
+    x = x.clone().requires_grad_(True)
+    y = f(x)
+    (y * torch.linspace(-1.0, 2.0, y.numel()).reshape(y.shape)).sum().backward()
+    assert x.grad is not None
+    return y.detach(), x.grad
+
+
+@pytest.mark.usefixtures("fused_on")
+def test_fused_matches_aten_in_value_and_gradient() -> None:
+    x = torch.cat([torch.randn(256 * 64, generator=torch.Generator().manual_seed(0)) * 6, EDGES])
+    y, g = _values_and_grads(x, fused.mish)
+    y_ref, g_ref = _values_and_grads(x, nn.functional.mish)
+    assert fused.fused_mish_status()["compiled"] is True
+    assert torch.isfinite(y).all() and torch.isfinite(g).all()
+    assert torch.allclose(y, y_ref, rtol=2e-6, atol=2e-6)
+    assert torch.allclose(g, g_ref, rtol=2e-6, atol=4e-6)
+    # and the fused path is really a different kernel (not ATen's called twice)
+    assert not torch.equal(y, y_ref)
+
+
+@pytest.mark.usefixtures("fused_on")
+def test_member_shaped_and_odd_sized_tensors() -> None:
+    """Members run Mish on (S, batch, width); odd sizes take the vector loop's tail."""
+    for shape in [(3, 256, 256), (1, 7), (13,)]:
+        x = torch.randn(*shape, generator=torch.Generator().manual_seed(1)) * 4
+        y, g = _values_and_grads(x, fused.mish)
+        y_ref, g_ref = _values_and_grads(x, nn.functional.mish)
+        assert torch.allclose(y, y_ref, rtol=2e-6, atol=2e-6), shape
+        assert torch.allclose(g, g_ref, rtol=2e-6, atol=4e-6), shape
+
+
+def test_module_is_a_drop_in_nn_mish() -> None:
+    net = mlp(5, 2, (8, 8), act="mish")
+    acts = [m for m in net if isinstance(m, nn.Mish)]
+    assert len(acts) == 2 and all(type(m) is fused.Mish for m in acts)
+    plain = nn.Sequential(nn.Linear(5, 8), nn.Mish(), nn.Linear(8, 8), nn.Mish(), nn.Linear(8, 2))
+    assert list(net.state_dict()) == list(plain.state_dict())
+
+
+@pytest.mark.usefixtures("fused_on")
+def test_training_with_fused_mish_tracks_aten() -> None:
+    """30 Adam steps of a 3x64 Mish MLP regressing a fixed target: the fused run stays within 1e-4."""
+
+    def run(mode: str) -> torch.Tensor:
+        fused.set_fused_mish(mode)
+        try:
+            torch.manual_seed(0)
+            net = mlp(4, 1, (64, 64, 64), act="mish")
+            opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+            gen = torch.Generator().manual_seed(2)
+            x = torch.randn(256, 4, generator=gen)
+            target = torch.sin(x).sum(-1, keepdim=True)
+            losses = []
+            for _ in range(30):
+                loss = (net(x) - target).square().mean()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                losses.append(loss.detach())
+            return torch.stack(losses)
+        finally:
+            fused.set_fused_mish(None)
+
+    on, off = run("on"), run("off")
+    assert on[-1] < 0.5 * on[0]  # it learned
+    assert torch.allclose(on, off, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.usefixtures("fused_on")
+def test_falls_back_to_aten_where_fusing_does_not_apply() -> None:
+    module = fused.Mish()
+    traced = torch.jit.trace(module, (torch.randn(4, 4),), check_trace=False)
+    assert "aten::mish" in str(traced.graph)
+    x16 = torch.randn(8, dtype=torch.bfloat16)
+    assert torch.equal(module(x16), nn.functional.mish(x16))
+    assert module(torch.empty(3, 4, device="meta")).device.type == "meta"
+
+
+@pytest.mark.usefixtures("fused_on")
+def test_double_backward_fails_loudly() -> None:
+    x = torch.randn(5, requires_grad=True)
+    (g,) = torch.autograd.grad(fused.mish(x).sum(), x, create_graph=True)
+    with pytest.raises(RuntimeError, match="element 0 of tensors does not require grad"):
+        g.sum().backward()
+
+
+def test_bad_mode_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MODHUB_FUSED_MISH", "fast")
+    with pytest.raises(ConfigError, match=r"MODHUB_FUSED_MISH must be one of \['auto', 'on', 'off'\], got 'fast'"):
+        fused.mish(torch.randn(3))
+    with pytest.raises(ConfigError, match="fused Mish mode must be one of"):
+        fused.set_fused_mish("always")
+
+
+def test_compile_failure_auto_warns_and_on_refuses(monkeypatch: pytest.MonkeyPatch) -> None:
+    def broken(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("no C++ compiler here")
+
+    monkeypatch.setattr(fused, "_KERNELS", fused._Kernels())
+    monkeypatch.setattr(torch, "compile", broken)
+    monkeypatch.setenv("MODHUB_FUSED_MISH", "auto")
+    x = torch.randn(6)
+    with pytest.warns(RuntimeWarning, match="fused Mish unavailable, using ATen's .RuntimeError: no C.. compiler here"):
+        y = fused.mish(x)
+    assert torch.equal(y, nn.functional.mish(x))
+    monkeypatch.setenv("MODHUB_FUSED_MISH", "on")
+    with pytest.raises(ConfigError, match="MODHUB_FUSED_MISH=on but the fused Mish kernel did not compile: Runtime"):
+        fused.mish(x)
+
+
+@pytest.mark.usefixtures("fused_on")
+def test_first_call_inside_inference_mode_still_compiles(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The kernels are built by whichever Mish runs first, which may be an evaluation's."""
+    monkeypatch.setattr(fused, "_KERNELS", fused._Kernels())
+    with torch.inference_mode():
+        y = fused.mish(torch.linspace(-3.0, 3.0, 9))
+    assert fused.fused_mish_status() == {"mode": "on", "compiled": True, "failed": None}
+    assert torch.allclose(y, nn.functional.mish(torch.linspace(-3.0, 3.0, 9)), atol=2e-6)
