@@ -31,7 +31,7 @@ def _values_and_grads(x: torch.Tensor, f) -> tuple[torch.Tensor, torch.Tensor]:
 
 @pytest.mark.usefixtures("fused_on")
 def test_fused_matches_aten_in_value_and_gradient() -> None:
-    x = torch.cat([torch.randn(256 * 64, generator=torch.Generator().manual_seed(0)) * 6, EDGES])
+    x = torch.cat([EDGES, torch.randn(fused.CHUNK - EDGES.numel(), generator=torch.Generator().manual_seed(0)) * 6])
     y, g = _values_and_grads(x, fused.mish)
     y_ref, g_ref = _values_and_grads(x, nn.functional.mish)
     assert fused.fused_mish_status()["compiled"] is True
@@ -44,8 +44,8 @@ def test_fused_matches_aten_in_value_and_gradient() -> None:
 
 @pytest.mark.usefixtures("fused_on")
 def test_member_shaped_and_odd_sized_tensors() -> None:
-    """Members run Mish on (S, batch, width); odd sizes take the vector loop's tail."""
-    for shape in [(3, 256, 256), (1, 7), (13,)]:
+    """Members run Mish on (S, batch, width); a length past whole chunks takes ATen for its tail."""
+    for shape in [(3, 256, 256), (fused.CHUNK + 13,), (1, 7)]:
         x = torch.randn(*shape, generator=torch.Generator().manual_seed(1)) * 4
         y, g = _values_and_grads(x, fused.mish)
         y_ref, g_ref = _values_and_grads(x, nn.functional.mish)
@@ -63,13 +63,13 @@ def test_module_is_a_drop_in_nn_mish() -> None:
 
 @pytest.mark.usefixtures("fused_on")
 def test_training_with_fused_mish_tracks_aten() -> None:
-    """30 Adam steps of a 3x64 Mish MLP regressing a fixed target: the fused run stays within 1e-4."""
+    """30 Adam steps of a 3x256 Mish MLP (batch 256: one chunk per layer) on a fixed target: within 1e-4."""
 
     def run(mode: str) -> torch.Tensor:
         fused.set_fused_mish(mode)
         try:
             torch.manual_seed(0)
-            net = mlp(4, 1, (64, 64, 64), act="mish")
+            net = mlp(4, 1, (256, 256, 256), act="mish")
             opt = torch.optim.Adam(net.parameters(), lr=1e-3)
             gen = torch.Generator().manual_seed(2)
             x = torch.randn(256, 4, generator=gen)
@@ -93,16 +93,18 @@ def test_training_with_fused_mish_tracks_aten() -> None:
 @pytest.mark.usefixtures("fused_on")
 def test_falls_back_to_aten_where_fusing_does_not_apply() -> None:
     module = fused.Mish()
-    traced = torch.jit.trace(module, (torch.randn(4, 4),), check_trace=False)
+    traced = torch.jit.trace(module, (torch.randn(256, 256),), check_trace=False)
     assert "aten::mish" in str(traced.graph)
-    x16 = torch.randn(8, dtype=torch.bfloat16)
+    x16 = torch.randn(fused.CHUNK, dtype=torch.bfloat16)
     assert torch.equal(module(x16), nn.functional.mish(x16))
-    assert module(torch.empty(3, 4, device="meta")).device.type == "meta"
+    assert module(torch.empty(256, 256, device="meta")).device.type == "meta"
+    strided = torch.randn(256, 512)[:, ::2]  # not contiguous: ATen's kernel, the same values
+    assert torch.equal(module(strided), nn.functional.mish(strided))
 
 
 @pytest.mark.usefixtures("fused_on")
 def test_double_backward_fails_loudly() -> None:
-    x = torch.randn(5, requires_grad=True)
+    x = torch.randn(fused.CHUNK, requires_grad=True)
     (g,) = torch.autograd.grad(fused.mish(x).sum(), x, create_graph=True)
     with pytest.raises(RuntimeError, match="element 0 of tensors does not require grad"):
         g.sum().backward()
@@ -111,7 +113,7 @@ def test_double_backward_fails_loudly() -> None:
 def test_bad_mode_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MODHUB_FUSED_MISH", "fast")
     with pytest.raises(ConfigError, match=r"MODHUB_FUSED_MISH must be one of \['auto', 'on', 'off'\], got 'fast'"):
-        fused.mish(torch.randn(3))
+        fused.mish(torch.randn(fused.CHUNK))
     with pytest.raises(ConfigError, match="fused Mish mode must be one of"):
         fused.set_fused_mish("always")
 
@@ -121,9 +123,9 @@ def test_compile_failure_auto_warns_and_on_refuses(monkeypatch: pytest.MonkeyPat
         raise RuntimeError("no C++ compiler here")
 
     monkeypatch.setattr(fused, "_KERNELS", fused._Kernels())
-    monkeypatch.setattr(torch, "compile", broken)
+    monkeypatch.setattr(fused, "_compile", broken)
     monkeypatch.setenv("MODHUB_FUSED_MISH", "auto")
-    x = torch.randn(6)
+    x = torch.randn(fused.CHUNK)
     with pytest.warns(RuntimeWarning, match="fused Mish unavailable, using ATen's .RuntimeError: no C.. compiler here"):
         y = fused.mish(x)
     assert torch.equal(y, nn.functional.mish(x))
@@ -137,6 +139,6 @@ def test_first_call_inside_inference_mode_still_compiles(monkeypatch: pytest.Mon
     """The kernels are built by whichever Mish runs first, which may be an evaluation's."""
     monkeypatch.setattr(fused, "_KERNELS", fused._Kernels())
     with torch.inference_mode():
-        y = fused.mish(torch.linspace(-3.0, 3.0, 9))
+        y = fused.mish(torch.linspace(-3.0, 3.0, fused.CHUNK))
     assert fused.fused_mish_status() == {"mode": "on", "compiled": True, "failed": None}
-    assert torch.allclose(y, nn.functional.mish(torch.linspace(-3.0, 3.0, 9)), atol=2e-6)
+    assert torch.allclose(y, nn.functional.mish(torch.linspace(-3.0, 3.0, fused.CHUNK)), atol=2e-6)

@@ -8,7 +8,8 @@ beside it. Algebraically ``tanh(softplus(x)) = n / (n + 2)`` with ``n = eˣ(eˣ 
 ``exp`` serves the forward, and with ``σ(x) = eˣ / (1 + eˣ)`` the derivative
 ``tanh(sp) + x·σ(x)·(1 − tanh(sp)²)`` needs only one more. Composed from eager ops that would
 make several passes over memory (``bench/probes/mish_ab.py``: slower than ATen), so both are
-compiled by ``torch.compile`` (inductor's C++ backend: one vectorised loop each).
+compiled by inductor (torch's C++ code generator: one vectorised loop each), for one flat length
+(``CHUNK``) so that calling them needs no shape guards.
 
 The module is a drop-in ``nn.Mish`` (same class hierarchy, no parameters, same state dict), so
 artifacts do not record whether a run used the fused kernel; the values agree with ATen's to
@@ -16,9 +17,10 @@ about 2e-6 absolute (float rounding of a different formula).
 
 ``MODHUB_FUSED_MISH`` chooses: ``auto`` (default: fused where it applies, if the first compile
 succeeds on this machine), ``on`` (fused, and a compile failure is an error), ``off`` (ATen's).
-The fused path applies to float32 CPU tensors outside ``torch.jit`` tracing and outside an
-enclosing ``torch.compile`` (which fuses ATen's Mish itself); everything else (CUDA, bf16,
-``meta``) takes ATen's kernel. Its backward is first-order only (``once_differentiable``):
+The fused path applies to contiguous float32 CPU tensors of at least ``CHUNK`` elements (a
+training batch of 256 through a 256-wide layer; smaller calls are dominated by per-call costs,
+where ATen is as good) outside ``torch.jit`` tracing and outside an enclosing ``torch.compile``
+(which fuses ATen's Mish itself); everything else (CUDA, bf16, ``meta``) takes ATen's kernel. Its backward is first-order only (``once_differentiable``):
 nothing in modhub differentiates twice, and the gradient it returns has no graph, so a double
 backward raises instead of silently returning zeros.
 """
@@ -60,6 +62,12 @@ def _backward(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
     return torch.where(x > _LINEAR_ABOVE, grad, grad * (t + x * sigmoid * (1.0 - t * t)))
 
 
+#: the fused kernels are compiled for one flat length (static shapes: guard-free calls, about 17 µs
+#: each, against 70-200 µs per call through ``torch.compile``'s guards); longer tensors are walked
+#: in chunks of it, shorter ones and the tail take ATen's kernel. 2¹⁶ = one member's batch 256 × 256.
+CHUNK = 1 << 16
+
+
 class _Kernels:
     """The compiled pair, built once per process on first use (compiling costs seconds)."""
 
@@ -94,27 +102,61 @@ class _Kernels:
 
     def _build(self) -> None:
         try:
-            import torch._inductor.config as inductor_config
-
-            # one compile worker: a pool of compile subprocesses is no help on 2 cores and
-            # does not survive the sweep's forked workers
-            inductor_config.compile_threads = 1
-            forward = torch.compile(_forward, dynamic=True)
-            backward = torch.compile(_backward, dynamic=True)
             with torch.inference_mode(False), torch.no_grad():  # the first Mish may run in any mode
-                probe = torch.linspace(-30.0, 30.0, 257)
+                forward, backward = _compile()
+                probe = torch.linspace(-30.0, 30.0, CHUNK)
+                grad = torch.linspace(-1.0, 1.0, CHUNK)
                 err_f = (forward(probe) - nn.functional.mish(probe)).abs().max().item()
-                grad = torch.ones_like(probe)
                 err_b = (backward(probe, grad) - torch.ops.aten.mish_backward(grad, probe)).abs().max().item()
             if not (err_f <= 1e-5 and err_b <= 1e-5):
                 raise RuntimeError(f"compiled Mish disagrees with ATen (forward {err_f:.3g}, backward {err_b:.3g})")
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 -- any compiler failure means: use ATen's kernel
             self.failed = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
             if self.mode() == "auto":
                 warnings.warn(f"fused Mish unavailable, using ATen's ({self.failed}); set MODHUB_FUSED_MISH=off "
                               "to silence this", RuntimeWarning, stacklevel=4)
             return
         self.forward, self.backward = forward, backward
+
+
+def _compile() -> tuple[Callable[[torch.Tensor], torch.Tensor], Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]:
+    """Inductor kernels for one ``CHUNK``-long float32 vector, compiled straight from FX graphs.
+
+    ``torch._inductor.compile`` returns the compiled graph's callable without dynamo's guards
+    (the inputs are always contiguous ``CHUNK`` vectors, so there is nothing to guard). Inductor
+    caches the generated code on disk, so later processes pay about a second, not a compile.
+    """
+    import torch._inductor
+    import torch._inductor.config as inductor_config
+    import torch.fx
+
+    # one compile worker: a pool of compile subprocesses is no help on 2 cores and does not
+    # survive the sweep's forked workers
+    inductor_config.compile_threads = 1
+    x, g = torch.zeros(CHUNK), torch.zeros(CHUNK)
+    forward = torch._inductor.compile(torch.fx.symbolic_trace(_forward), [x])
+    backward = torch._inductor.compile(torch.fx.symbolic_trace(_backward), [x, g])
+    return forward, backward  # type: ignore[return-value]
+
+
+def _aten_backward(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """ATen's Mish derivative with the fused kernel's argument order (ATen's is ``(grad, x)``)."""
+    return torch.ops.aten.mish_backward(grad, x)
+
+
+def _chunked(kernel: Callable[..., torch.Tensor], aten: Callable[..., torch.Tensor], *args: torch.Tensor) -> torch.Tensor:
+    """``kernel`` over whole ``CHUNK``s of the flattened (contiguous) inputs, ``aten`` over the tail."""
+    flat = [a.reshape(-1) for a in args]
+    n = flat[0].numel()
+    whole = n - n % CHUNK
+    if whole == n == CHUNK:
+        return kernel(*flat).view(args[0].shape)
+    out = torch.empty_like(flat[0])
+    for i in range(0, whole, CHUNK):
+        out[i:i + CHUNK] = kernel(*(f[i:i + CHUNK] for f in flat))
+    if whole < n:
+        out[whole:] = aten(*(f[whole:] for f in flat))
+    return out.view(args[0].shape)
 
 
 _KERNELS = _Kernels()
@@ -139,19 +181,19 @@ class _FusedMishFunction(torch.autograd.Function):
     def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(x)
         assert _KERNELS.forward is not None
-        return _KERNELS.forward(x)
+        return _chunked(_KERNELS.forward, nn.functional.mish, x)
 
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
         (x,) = ctx.saved_tensors
         assert _KERNELS.backward is not None
-        return _KERNELS.backward(x, grad)
+        return _chunked(_KERNELS.backward, _aten_backward, x, grad.contiguous())
 
 
 def _fusable(x: torch.Tensor) -> bool:
-    return (x.device.type == "cpu" and x.dtype == torch.float32 and not torch.jit.is_tracing()
-            and not torch.compiler.is_compiling())
+    return (x.numel() >= CHUNK and x.device.type == "cpu" and x.dtype == torch.float32 and x.is_contiguous()
+            and not torch.jit.is_tracing() and not torch.compiler.is_compiling())
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
