@@ -20,9 +20,10 @@ succeeds on this machine), ``on`` (fused, and a compile failure is an error), ``
 The fused path applies to contiguous float32 CPU tensors of at least ``CHUNK`` elements (a
 training batch of 256 through a 256-wide layer; smaller calls are dominated by per-call costs,
 where ATen is as good) outside ``torch.jit`` tracing and outside an enclosing ``torch.compile``
-(which fuses ATen's Mish itself); everything else (CUDA, bf16, ``meta``) takes ATen's kernel. Its backward is first-order only (``once_differentiable``):
-nothing in modhub differentiates twice, and the gradient it returns has no graph, so a double
-backward raises instead of silently returning zeros.
+(which fuses ATen's Mish itself); everything else (CUDA, bf16, ``meta``) takes ATen's kernel.
+Its backward is first-order only (``once_differentiable``): nothing in modhub differentiates
+twice, and the gradient it returns has no graph, so a double backward raises instead of
+silently returning zeros.
 """
 
 from __future__ import annotations
@@ -110,7 +111,7 @@ class _Kernels:
                 err_b = (backward(probe, grad) - torch.ops.aten.mish_backward(grad, probe)).abs().max().item()
             if not (err_f <= 1e-5 and err_b <= 1e-5):
                 raise RuntimeError(f"compiled Mish disagrees with ATen (forward {err_f:.3g}, backward {err_b:.3g})")
-        except Exception as exc:  # noqa: BLE001 -- any compiler failure means: use ATen's kernel
+        except Exception as exc:  # any compiler failure means: use ATen's kernel
             self.failed = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
             if self.mode() == "auto":
                 warnings.warn(f"fused Mish unavailable, using ATen's ({self.failed}); set MODHUB_FUSED_MISH=off "
@@ -144,7 +145,8 @@ def _aten_backward(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
     return torch.ops.aten.mish_backward(grad, x)
 
 
-def _chunked(kernel: Callable[..., torch.Tensor], aten: Callable[..., torch.Tensor], *args: torch.Tensor) -> torch.Tensor:
+def _chunked(kernel: Callable[..., torch.Tensor], aten: Callable[..., torch.Tensor],
+             *args: torch.Tensor) -> torch.Tensor:
     """``kernel`` over whole ``CHUNK``s of the flattened (contiguous) inputs, ``aten`` over the tail."""
     flat = [a.reshape(-1) for a in args]
     n = flat[0].numel()
