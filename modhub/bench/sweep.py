@@ -62,6 +62,7 @@ from typing import Any, Literal, get_args
 
 from pydantic import Field, ValidationError, model_validator
 
+from modhub.compose.settings import native_settings
 from modhub.config import FrozenConfig, canonical_digest, code_version
 from modhub.errors import ConfigError, MissingDependency, ModhubError
 
@@ -544,27 +545,6 @@ def _alignment(report: Any) -> dict[str, Any]:
     """A compatibility report in the form tables need: verdict and every check's value."""
     return {"verdict": report.verdict.value, "summary": report.summary(),
             "checks": {c.name: {"status": c.status.value, "value": c.value} for c in report.checks}}
-
-
-def native_settings(inference: Mapping[str, Any] | None) -> dict[str, Any]:
-    """A diffusion model's stored inference rule as :class:`~modhub.compose.ComposeSettings` fields.
-
-    So a swapped-in critic is used the way the diffusion model's own critic was (its candidates,
-    selection rule and temperature, or its gradient shift), not with the composer's defaults.
-    """
-    inf = dict(inference or {})
-    sel = inf.get("select") if inf.get("name") == "gradient_shift" else inf
-    out: dict[str, Any] = {}
-    if isinstance(sel, Mapping) and sel.get("name") == "select":
-        out.update(candidates=int(sel.get("n_candidates", 16)), selection=sel.get("mode", "argmax"),
-                   temperature=float(sel.get("temperature", 1.0)))
-    if inf.get("name") == "gradient_shift":
-        out.update(mode="both" if "candidates" in out else "gradient", lam=float(inf.get("scale", 0.05)))
-    elif "candidates" in out:
-        out["mode"] = "select"
-    else:
-        out["mode"] = "gradient"
-    return out
 
 
 def _run_dataset(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:

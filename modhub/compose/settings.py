@@ -7,6 +7,7 @@ capabilities a strategy requires without importing torch.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, Literal
 
 from pydantic import Field
@@ -60,3 +61,24 @@ class ComposeSettings(FrozenConfig):
 def requirements(settings: ComposeSettings, n_guidance: int) -> list[frozenset[str]]:
     """What each guidance slot must offer under these settings (for the composer's interface check)."""
     return list(requires_of(settings.inference_config(n_guidance)))
+
+
+def native_settings(inference: Mapping[str, Any] | None) -> dict[str, Any]:
+    """A diffusion model's stored inference rule (``details.inference``) as :class:`ComposeSettings` fields.
+
+    So a swapped-in critic is used the way the diffusion model's own critic was (its candidates,
+    selection rule and temperature, or its gradient shift), not with the composer's defaults.
+    """
+    inf = dict(inference or {})
+    sel = inf.get("select") if inf.get("name") == "gradient_shift" else inf
+    out: dict[str, Any] = {}
+    if isinstance(sel, Mapping) and sel.get("name") == "select":
+        out.update(candidates=int(sel.get("n_candidates", 16)), selection=sel.get("mode", "argmax"),
+                   temperature=float(sel.get("temperature", 1.0)))
+    if inf.get("name") == "gradient_shift":
+        out.update(mode="both" if "candidates" in out else "gradient", lam=float(inf.get("scale", 0.05)))
+    elif "candidates" in out:
+        out["mode"] = "select"
+    else:
+        out["mode"] = "gradient"
+    return out
