@@ -8,8 +8,9 @@ STAMP  := $(VENV)/.modhub-installed
 export OMP_NUM_THREADS ?= 1
 export MODHUB_THREADS ?= 1
 export MUJOCO_GL ?= egl
+CAMPAIGN ?= /work/campaign
 
-.PHONY: demo test test-slow-ci test-fast lint reference clean-venv
+.PHONY: demo test test-slow-ci test-fast lint reference zoo clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -45,6 +46,11 @@ lint: $(STAMP)
 
 reference: $(STAMP)
 	$(VENV)/bin/modhub reference --out cli/REFERENCE.md
+
+# The pretrained zoo `make demo` composes: built from the finished paper-mid campaign's hub into
+# modhub/assets/zoo/ (bench/zoo/README.md). CAMPAIGN is the folder whose home/ is that hub.
+zoo: $(STAMP)
+	CAMPAIGN=$(CAMPAIGN) PY=$(PY) bash bench/zoo/build.sh
 
 clean-venv:
 	rm -rf $(VENV)

@@ -11,6 +11,9 @@ import pytest
 os.environ.setdefault("MODHUB_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+# session fixtures shared across modules must be defined here to be built once
+from zoofixtures import tiny_zoo  # noqa: F401
+
 
 @pytest.fixture(autouse=True)
 def _isolated_home(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:

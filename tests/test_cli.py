@@ -102,7 +102,7 @@ def test_export_import_and_db_commands(tmp_path: Path) -> None:
 def test_quickstart_story_on_a_tiny_budget(tmp_path: Path) -> None:
     """The main job end to end: same-data swap composes, foreign guidance is refused, scores stored."""
     args = ("quickstart", "--home", str(tmp_path / "qs"), "--size", "600", "--guidance-steps", "20",
-            "--diffusion-steps", "10", "--episodes", "1", "--hidden", "32")
+            "--diffusion-steps", "10", "--episodes", "1", "--hidden", "32", "--no-zoo")  # the zoo: tests/test_zoo.py
     code, out, err = _run(*args, "--json")
     assert code == 0, err
     res = json.loads(out)
@@ -113,8 +113,8 @@ def test_quickstart_story_on_a_tiny_budget(tmp_path: Path) -> None:
     assert code == 0, err
     again = json.loads(out)
     assert (again["refs"]["medium"], again["refs"]["random"]) == (res["refs"]["medium"], res["refs"]["random"])
-    code, out, err = _run(*args[:3], "--size", "600", "--guidance-steps", "20", "--diffusion-steps", "10",
-                          "--episodes", "1", "--hidden", "32")
+    code, out, err = _run(*args)
     assert code == 0, err
+    assert "Short run (10 diffusion steps, not converged)" in out and "the behaviour data itself" in out
     assert out.strip().splitlines()[-1].startswith("policy/hopper-medium-n600-dql-with-hopper-medium-n600-iql:v")
 

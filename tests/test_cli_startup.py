@@ -3,7 +3,8 @@
 Each command runs in a fresh interpreter (``python -m modhub``) on a seeded hub, and the test reads
 back which heavy modules that interpreter imported. Torch alone costs over a second and ~300 MB at
 start-up; ``ls`` / ``show`` and the other bookkeeping commands need none of it, so they are checked
-to import none of it (``compat show`` of a *stored* report included: only computing one needs torch).
+to import none of it (``compat show`` of a *stored* report included: only computing one needs torch; ``zoo ls``
+and ``zoo pull`` too: a zoo is JSON and an export bundle).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import pytest
 from composefixtures import diffusion_source, guidance_source, toy
+from zoofixtures import TinyZoo
 
 from modhub.hub import Hub
 
@@ -61,8 +63,9 @@ def seeded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def test_registry_commands_never_import_torch(seeded: Path, tmp_path: Path) -> None:
+def test_registry_commands_never_import_torch(seeded: Path, tmp_path: Path, tiny_zoo: TinyZoo) -> None:
     home = ("--home", str(seeded))
+    zoo = ("--zoo", str(tiny_zoo.zoo))
     bundle, pulled = tmp_path / "b.tar", tmp_path / "iql.safetensors"
     commands: list[tuple[str, ...]] = [
         ("ls", *home), ("ls", "guidance", "--json", *home), ("show", "iql", *home), ("show", "dql", "--json", *home),
@@ -71,6 +74,8 @@ def test_registry_commands_never_import_torch(seeded: Path, tmp_path: Path) -> N
         ("push", "guidance", "copy", str(pulled), *home), ("verify", "--all", *home), ("gc", "--dry-run", *home),
         ("export", "iql", "dql", "--out", str(bundle), *home), ("import", str(bundle), "--home", str(tmp_path / "h2")),
         ("compat", "ls", *home), ("compat", "show", "iql", "dql", "--json", *home), ("compat", "iql", "dql", *home),
+        ("zoo", "ls", *zoo), ("zoo", "ls", "--json", *zoo), ("zoo", "pull", "tiny-joint", *zoo, "--home",
+                                                             str(tmp_path / "h3")),
     ]
     for args, (code, heavy) in zip(commands, _modhub(*commands), strict=True):
         assert code == 0, args

@@ -21,6 +21,7 @@ from modhub.cli import reference as reference  # cli/REFERENCE.md generator
 from modhub.cli import server as server  # serve, token create / ls / revoke, login
 from modhub.cli import sweep as sweep  # sweep CONFIG (local pool or Ray)
 from modhub.cli import train as train  # train-guidance, train-diffusion, train
+from modhub.cli import zoo as zoo  # zoo ls / pull / build (the pretrained zoo)
 from modhub.cli.app import app
 
 __all__ = ["app", "main"]

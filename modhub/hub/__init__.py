@@ -19,6 +19,7 @@ from modhub.errors import ConfigError
 from modhub.hub.compose import ComposeHubMixin
 from modhub.hub.data import DataHubMixin
 from modhub.hub.training import TrainingHubMixin
+from modhub.hub.zoo import EntrySpec, ZooBuild, ZooPull, build_zoo, pull_entry
 from modhub.registry import (
     ArtifactDetails,
     ArtifactVersion,
@@ -182,6 +183,22 @@ class Hub(ComposeHubMixin, TrainingHubMixin, DataHubMixin):
     def db_revision(self) -> tuple[str | None, str]:
         """(the database's schema revision, the revision this code needs)."""
         return self.registry.db_revision()
+
+    # ------------------------------------------------------------------ the pretrained zoo
+
+    def pull_zoo(self, name: str, *, zoo: str | os.PathLike[str] | None = None, make_data: bool = False) -> ZooPull:
+        """Import zoo entry ``name`` and every ancestor it needs except datasets (:mod:`modhub.hub.zoo`).
+
+        ``zoo`` is a zoo folder (default: the one shipped in the package); ``make_data`` remakes the
+        entry's dataset first (``data make``) unless one with its digest is here.
+        """
+        return pull_entry(self, name, zoo=zoo, make_data=make_data)
+
+    def build_zoo(self, entries: Sequence[str | EntrySpec], out: str | os.PathLike[str], *,
+                  dataset: str | None = None, seed: int = 0, match: str | None = None,
+                  command: str | None = None) -> ZooBuild:
+        """Write a zoo (bundles and ``index.json``) of this hub's evaluated artifacts (:mod:`modhub.hub.zoo`)."""
+        return build_zoo(self, entries, out, dataset=dataset, seed=seed, match=match, command=command)
 
     # ------------------------------------------------------------------ server tokens
 

@@ -1,5 +1,10 @@
 """The main job (``make demo``, ``modhub quickstart``): the GFDT story end to end on a small default.
 
+0. when the package ships a pretrained zoo (:mod:`modhub.hub.zoo`): pull its DQL parts, remake their
+   dataset if missing, compose the IQL guidance with the joint model's diffusion, and evaluate GFDT,
+   joint and the swap beside the dataset's own score (converged artifacts, scored in minutes);
+   without one, say so in one line. Then the short run, everything trained here:
+
 1. make a small ``hopper-medium`` dataset (rollouts of the shipped behaviour policy) and a small
    ``hopper-random`` one;
 2. train an IQL guidance module on hopper-medium, once;
@@ -27,6 +32,7 @@ from modhub.compose.checks import CompatReport, Status
 from modhub.config import FrozenConfig
 from modhub.errors import IncompatibleComposition
 from modhub.hub import Hub
+from modhub.hub.zoo import ZooDemo, no_zoo_message, read_zoo, run_zoo_demo
 from modhub.training.run import short_budget_ema
 
 
@@ -43,6 +49,11 @@ class QuickstartConfig(FrozenConfig):
     #: the acting EMA policy's averaging window; None keeps DQL's published schedule, which at this
     #: budget acts with mostly initial weights (see ``modhub.training.run.short_budget_ema``)
     ema_window: int | None = Field(100, ge=1)
+    #: run the zoo part first when a zoo is there (``zoo_dir``, default: the one shipped in the package)
+    zoo: bool = True
+    zoo_dir: str | None = None
+    #: then train and evaluate everything here on the budgets above
+    short_run: bool = True
 
 
 @dataclass
@@ -63,6 +74,11 @@ class QuickstartResult:
     foreign_refusal: str | None = None
     scores: list[ScoreRow] = field(default_factory=list)
     seconds: float = 0.0
+    #: the zoo part (None: skipped, or no zoo; ``zoo_note`` then says which)
+    zoo: ZooDemo | None = None
+    zoo_note: str | None = None
+    #: D4RL-normalised mean return of the short run's hopper-medium data itself
+    dataset_score: float | None = None
 
 
 def run_quickstart(hub: Hub, config: QuickstartConfig | None = None,
@@ -71,13 +87,33 @@ def run_quickstart(hub: Hub, config: QuickstartConfig | None = None,
     cfg = config or QuickstartConfig()
     res = QuickstartResult()
     t0 = time.perf_counter()
+    if cfg.zoo:
+        if read_zoo(cfg.zoo_dir) is None:
+            res.zoo_note = f"{no_zoo_message(cfg.zoo_dir)}: running the short run only"
+            say(res.zoo_note)
+        else:
+            say("0. pretrained zoo: trained artifacts shipped with modhub, composed and evaluated here")
+            res.zoo = run_zoo_demo(hub, zoo=cfg.zoo_dir, episodes=cfg.episodes, seed=cfg.seed, say=say)
+    else:
+        res.zoo_note = "zoo part skipped"
+    if cfg.short_run:
+        _short_run(hub, cfg, res, say)
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _short_run(hub: Hub, cfg: QuickstartConfig, res: QuickstartResult, say: Callable[[str], None]) -> None:
+    """Steps 1-6: everything trained here, now, on the config's small budgets."""
     opts: dict[str, Any] = {} if cfg.hidden is None else {"hidden": cfg.hidden}
     diff_opts = {**opts, **({} if cfg.ema_window is None else {"overrides": short_budget_ema(cfg.ema_window)})}
-
+    say(f"short run: everything below is trained now on a small budget ({cfg.guidance_steps} guidance and "
+        f"{cfg.diffusion_steps} diffusion steps), far from converged")
     say(f"1. datasets: hopper-medium and hopper-random, {cfg.dataset_size} transitions each")
     medium = hub.make_dataset("hopper-medium", size=cfg.dataset_size, seed=cfg.seed)
     random = hub.make_dataset("hopper-random", size=cfg.dataset_size, seed=cfg.seed)
     res.refs.update(medium=medium.ref, random=random.ref)
+    info = hub.dataset_info(medium.ref)
+    res.dataset_score = info.normalized_score.get("mean") if info.normalized_score else None
     say(f"   {medium.ref}, {random.ref}")
 
     say(f"2. guidance: IQL critic on hopper-medium, {cfg.guidance_steps} steps (trained once, reused below)")
@@ -126,8 +162,6 @@ def run_quickstart(hub: Hub, config: QuickstartConfig | None = None,
                                    normalized_ci95=rec.normalized_ci95, return_mean=rec.return_mean))
         say(f"   {label}: normalised {rec.normalized_score:.1f}" if rec.normalized_score is not None
             else f"   {label}: return {rec.return_mean:.1f}")
-    res.seconds = time.perf_counter() - t0
-    return res
 
 
 def verdicts_as_expected(res: QuickstartResult) -> bool:
