@@ -58,6 +58,7 @@ def test_build_writes_one_bundle_and_an_index_of_scored_entries(tiny_zoo: TinyZo
     assert kinds == sorted({(p.kind, p.name) for e in index.entries for p in e.needs})
     assert all(k != "dataset" for k, _ in kinds)
     assert gfdt.command.startswith("modhub train-diffusion --algo dql --mode gfdt --dataset hopper-medium-n600 ")
+    assert "--eval-every 10 --eval-episodes 1" in gfdt.command and "--eval-every" not in joint.command
 
 
 def test_retrain_commands_remake_the_recipes(tiny_zoo: TinyZoo, tmp_path: Path) -> None:

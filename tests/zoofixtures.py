@@ -2,7 +2,8 @@
 
 A 600-transition ``hopper-medium`` (rolled out by the shipped behaviour policy, with ``data make``'s
 defaults so that remaking it gives the same digest), an IQL guidance, DQL GFDT on it and DQL joint,
-each trained for a few steps at width 16 and evaluated for two episodes; then ``build_zoo`` writes the
+each trained for a few steps at width 16 (GFDT with a one-point learning curve) and evaluated for two
+episodes; then ``build_zoo`` writes the
 bundle and the index. The source hub also holds what a build must refuse or tell apart: a DQL BC model
 that was never evaluated, and a second IQL guidance (seed 0, other steps) whose only stored evaluation
 is a composition with the joint model.
@@ -45,7 +46,7 @@ def tiny_zoo(tmp_path_factory: pytest.TempPathFactory) -> TinyZoo:
         data = hub.make_dataset("hopper-medium", size=600, seed=0)
         iql = hub.train_guidance(data.ref, algo="iql", steps=20, seed=0, **TINY)
         (gfdt, *_) = hub.train_diffusion(data.ref, algo="dql", mode="gfdt", guidance_ref=iql.ref, steps=10, seed=0,
-                                         **TINY)
+                                         eval_every=10, eval_episodes=1, eval_envs=1, **TINY)  # with a curve
         joint, critic = hub.train(data.ref, algo="dql", steps=10, seed=0, **TINY)
         (bc, *_) = hub.train_diffusion(data.ref, algo="dql", mode="bc", steps=5, seed=0, **TINY)
         other = hub.train_guidance(data.ref, algo="iql", steps=21, seed=0, name=f"{DATASET}-iql-b", **TINY)

@@ -703,14 +703,23 @@ def _write_zoo(source: Hub, specs: Sequence[EntrySpec], chosen: dict[str, tuple[
             "seed": v.manifest.seed, "command": retrain_command(v, own.name, guidance),
             "code_version": v.manifest.code_version})
     out.mkdir(parents=True, exist_ok=True)
-    previous = read_zoo(out) if index_path(out).is_file() else None
+    try:
+        previous = read_zoo(out)
+    except ManifestError:
+        previous = None  # a damaged index is replaced, not read
     files: list[Path] = []
     bundles: list[ZooBundle] = []
-    for name, versions in groups.items():
-        path = out / f"{name}.tar"
-        source.export([v.pinned_ref for v in versions], path)
-        files.append(path)
-        bundles.append(ZooBundle(file=path.name, sha256=file_sha256(path), size=path.stat().st_size, dataset=name))
+    with tempfile.TemporaryDirectory(prefix=".zoo-build-", dir=out) as tmp:
+        staged = []
+        for name, versions in groups.items():  # every bundle written before any replaces the old ones
+            path = Path(tmp) / f"{name}.tar"
+            source.export([v.pinned_ref for v in versions], path)
+            bundles.append(ZooBundle(file=path.name, sha256=file_sha256(path), size=path.stat().st_size,
+                                     dataset=name))
+            staged.append(path)
+        for path in staged:
+            os.replace(path, out / path.name)
+            files.append(out / path.name)
     index = ZooIndex(created_at=datetime.now(UTC).isoformat(timespec="seconds"), code_version=code_version(),
                      command=command or "modhub.hub.zoo.build_zoo", bundles=tuple(bundles), datasets=datasets,
                      entries=tuple(ZooEntry.model_validate(e) for e in entries))
