@@ -10,6 +10,8 @@ import pytest
 
 os.environ.setdefault("MODHUB_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# the fused Mish compiles for seconds per process; tests/test_fused_mish.py switches it on
+os.environ.setdefault("MODHUB_FUSED_MISH", "off")
 
 # session fixtures shared across modules must be defined here to be built once
 from zoofixtures import tiny_zoo  # noqa: F401
