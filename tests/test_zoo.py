@@ -219,7 +219,7 @@ def test_quickstart_composes_the_zoo_first(tiny_zoo: TinyZoo, tmp_path: Path) ->
     res = json.loads(out)
     zoo = res["zoo"]
     assert zoo["dataset_matches"] is True and zoo["dataset_ref"] == f"dataset/{DATASET}:v1"
-    assert [s["policy"] for s in zoo["scores"]] == ["DQL GFDT (iql guidance)", "DQL joint",
+    assert [s["policy"] for s in zoo["scores"]] == ["DQL GFDT (IQL guidance)", "DQL joint",
                                                     "IQL + DQL-joint diffusion"]
     assert all(s["normalized_score"] is not None and s["episodes"] == 1 for s in zoo["scores"])
     assert zoo["scores"][0]["recorded"]["episodes"] == 2 and zoo["scores"][2]["recorded"] is None

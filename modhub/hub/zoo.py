@@ -820,8 +820,9 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
         say(f"   pulled {e.name}: {pulled.version.ref}")
     plans: list[tuple[str, str, str, ZooScore | None]] = []
     for g in gfdts:
-        plans.append((f"DQL GFDT ({'+'.join(g.guidance) or '?'} guidance)", "frozen pretrained guidance, own rule",
-                      demo.refs[g.name], g.score))
+        recipe = "+".join(g.guidance).upper() or "?"
+        plans.append((f"DQL GFDT ({recipe} guidance)", "frozen pretrained guidance, own rule", demo.refs[g.name],
+                      g.score))
     plans.append(("DQL joint", "own critic (the published baseline)", demo.refs[joint.name], joint.score))
     if iqls:
         jv = hub.resolve(demo.refs[joint.name])
