@@ -709,10 +709,10 @@ def _write_zoo(source: Hub, specs: Sequence[EntrySpec], chosen: dict[str, tuple[
         previous = None  # a damaged index is replaced, not read
     files: list[Path] = []
     bundles: list[ZooBundle] = []
-    with tempfile.TemporaryDirectory(prefix=".zoo-build-", dir=out) as tmp:
+    with tempfile.TemporaryDirectory(prefix=".zoo-build-", dir=out) as stage:
         staged = []
         for name, versions in groups.items():  # every bundle written before any replaces the old ones
-            path = Path(tmp) / f"{name}.tar"
+            path = Path(stage) / f"{name}.tar"
             source.export([v.pinned_ref for v in versions], path)
             bundles.append(ZooBundle(file=path.name, sha256=file_sha256(path), size=path.stat().st_size,
                                      dataset=name))
@@ -724,9 +724,9 @@ def _write_zoo(source: Hub, specs: Sequence[EntrySpec], chosen: dict[str, tuple[
                      command=command or "modhub.hub.zoo.build_zoo", bundles=tuple(bundles), datasets=datasets,
                      entries=tuple(ZooEntry.model_validate(e) for e in entries))
     target = index_path(out)
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.partial")
-    tmp.write_text(json.dumps(index.model_dump(mode="json"), indent=1, sort_keys=True) + "\n", encoding="utf-8")
-    os.replace(tmp, target)
+    partial = target.with_name(f".{target.name}.{os.getpid()}.partial")
+    partial.write_text(json.dumps(index.model_dump(mode="json"), indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    os.replace(partial, target)
     files.append(target)
     if previous is not None:
         for b in previous.bundles:
