@@ -49,6 +49,7 @@ def test_build_writes_one_bundle_and_an_index_of_scored_entries(tiny_zoo: TinyZo
     assert iql.score.eval_key == stored.eval_key
     ds = index.datasets[DATASET]
     assert (ds.dataset_digest, ds.sha256, ds.size) == (info.digest, data_sha, 600)
+    assert all(e.dataset_digest == info.digest for e in index.entries)
     assert ds.command == "modhub data make hopper-medium --size 600" and ds.normalized_score == pytest.approx(
         info.normalized_score["mean"])  # type: ignore[index]
     # the bundle is `modhub export`'s tar: no dataset inside, every needed artifact once
@@ -148,8 +149,11 @@ def test_pull_refuses_unknown_names_and_tampered_bundles(tiny_zoo: TinyZoo, tmp_
             h.pull_zoo("tiny-iql", zoo=tmp_path / "empty")
         bad = tiny_zoo.copy(tmp_path / "tampered")
         tar = bad.zoo / f"{DATASET}.tar"
-        blob = tar.read_bytes()
-        tar.write_bytes(blob[:-2000] + bytes(b ^ 0xFF for b in blob[-2000:-1000]) + blob[-1000:])
+        with tarfile.open(tar) as t:  # flip one byte inside the first blob's bytes (not the tar's padding)
+            member = next(m for m in t.getmembers() if m.name.startswith("blobs/"))
+        data = bytearray(tar.read_bytes())
+        data[member.offset_data + member.size // 2] ^= 0xFF
+        tar.write_bytes(bytes(data))
         with pytest.raises(ArtifactCorrupt, match=rf"zoo bundle {re.escape(str(tar))} is damaged or tampered with: "
                                                   r"it hashes to [0-9a-f]{64}, the zoo index .* records"):
             h.pull_zoo("tiny-iql", zoo=bad.zoo)
@@ -157,7 +161,7 @@ def test_pull_refuses_unknown_names_and_tampered_bundles(tiny_zoo: TinyZoo, tmp_
         index = json.loads((bad.zoo / "index.json").read_text())
         index["bundles"][0]["sha256"] = file_sha256(tar)
         (bad.zoo / "index.json").write_text(json.dumps(index))
-        with pytest.raises(ArtifactCorrupt, match=rf"{re.escape(str(tar))}"):
+        with pytest.raises(ArtifactCorrupt, match=rf"{re.escape(str(tar))}:{member.name} is corrupt: it hashes to"):
             h.pull_zoo("tiny-joint", zoo=bad.zoo)
         assert h.ls() == []  # nothing was imported
         (bad.zoo / "index.json").write_text("{\"format\": \"modhub-zoo\", \"entries\": 3}")

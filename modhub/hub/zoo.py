@@ -140,6 +140,7 @@ class ZooEntry(FrozenConfig):
     needs: tuple[ZooPart, ...] = Field(description="itself and every ancestor except datasets, parents first")
     bundle: str
     dataset: str = Field(description="the dataset it was trained on (a key of ZooIndex.datasets)")
+    dataset_digest: str = Field(description="that dataset's content digest (its manifest's dataset_digest)")
     datasets: tuple[str, ...] = Field(description="every dataset its lineage was trained on")
     score: ZooScore
     steps: int | None
@@ -191,6 +192,8 @@ class ZooIndex(FrozenConfig):
                 raise ValueError(f"entry {e.name} names datasets {missing} the index does not list")
             if e.part not in e.needs:
                 raise ValueError(f"entry {e.name}: its own artifact is not among what it needs")
+            if self.datasets[e.dataset].dataset_digest != e.dataset_digest:
+                raise ValueError(f"entry {e.name}: its dataset digest is not that of dataset {e.dataset}")
         return self
 
     def entry(self, name: str) -> ZooEntry:
@@ -698,7 +701,8 @@ def _write_zoo(source: Hub, specs: Sequence[EntrySpec], chosen: dict[str, tuple[
             "mode": _training_mode(v) if v.kind == "diffusion" else None,
             "guidance": tuple(str(g.manifest.algo) for g in guidance if _training_mode(g) is None),
             "part": ZooPart.of(v), "needs": tuple(ZooPart.of(n) for n in needs), "bundle": f"{own.name}.tar",
-            "dataset": own.name, "datasets": tuple(sorted({d.name for d in trained})),
+            "dataset": own.name, "dataset_digest": own.manifest.dataset_digest,
+            "datasets": tuple(sorted({d.name for d in trained})),
             "score": ZooScore.of(rec, by), "steps": (v.manifest.training.get("loop") or {}).get("steps"),
             "seed": v.manifest.seed, "command": retrain_command(v, own.name, guidance),
             "code_version": v.manifest.code_version})
