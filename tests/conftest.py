@@ -13,6 +13,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 # the fused Mish compiles for seconds per process; tests/test_fused_mish.py switches it on
 os.environ.setdefault("MODHUB_FUSED_MISH", "off")
 
+# session fixtures shared across modules must be defined here to be built once
+from zoofixtures import tiny_zoo  # noqa: F401
+
 
 @pytest.fixture(autouse=True)
 def _isolated_home(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
