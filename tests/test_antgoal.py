@@ -15,11 +15,11 @@ gym = pytest.importorskip("gymnasium")
 pytestmark = pytest.mark.gym
 
 
-def test_observation_is_antmaze_frame_plus_relative_target() -> None:
-    from modhub.eval.antgoal import ANT_GOAL_ID
+@pytest.mark.parametrize("env_id", ["ModhubAntGoal-v0", "ModhubAntGoal-v1"])
+def test_observation_is_antmaze_frame_plus_relative_target(env_id: str) -> None:
     from modhub.eval.envs import make_env
 
-    env = make_env(ANT_GOAL_ID)
+    env = make_env(env_id)
     obs, _ = env.reset(seed=5)
     ant = env.unwrapped.ant
     qpos, qvel = ant.data.qpos.copy(), ant.data.qvel.copy()
@@ -28,8 +28,37 @@ def test_observation_is_antmaze_frame_plus_relative_target() -> None:
     np.testing.assert_allclose(obs[13:27], qvel[:14])
     np.testing.assert_allclose(obs[27:], env.unwrapped.target - qpos[:2])
     assert 1.0 <= np.linalg.norm(obs[27:]) <= 6.0
-    again, _ = make_env(ANT_GOAL_ID).reset(seed=5)
+    again, _ = make_env(env_id).reset(seed=5)
     np.testing.assert_array_equal(obs, again)  # one seed fixes reset noise and target
+
+
+def test_v1_scales_the_progress_reward_by_ten_and_v0_is_unchanged() -> None:
+    """One hand-computed step in each version: same physics, progress term x10 in v1 only."""
+    from modhub.eval.antgoal import ANT_GOAL_ID
+    from modhub.eval.envs import make_env
+
+    assert ANT_GOAL_ID == "ModhubAntGoal-v1"
+    action = np.full(8, 0.3, np.float32)
+    rewards, progress = {}, {}
+    for env_id, scale in (("ModhubAntGoal-v0", 1.0), ("ModhubAntGoal-v1", 10.0)):
+        env = make_env(env_id)
+        env.reset(seed=0)
+        inner = env.unwrapped
+        assert inner.progress_scale == scale and env.spec.kwargs["progress_scale"] == scale  # in the spec
+        before = float(np.linalg.norm(inner.target - inner.ant.data.qpos[:2]))
+        _, r, _, _, info = env.step(action)
+        after = float(np.linalg.norm(inner.target - inner.ant.data.qpos[:2]))
+        assert not info["success"] and info["distance"] == pytest.approx(after)
+        # Ant-v5: dt = 5 x 0.01 s, survive bonus 1, control cost 0.5 * |a|^2 = 0.5 * 8 * 0.09
+        expected = scale * (before - after) / 0.05 + 1.0 - 0.36 + info["reward_contact"]
+        assert r == pytest.approx(expected, abs=1e-6)
+        assert info["reward_progress"] == pytest.approx(scale * (before - after) / 0.05, abs=1e-9)
+        rewards[env_id], progress[env_id] = r, before - after
+    assert progress["ModhubAntGoal-v0"] == progress["ModhubAntGoal-v1"] != 0.0  # the same step
+    assert rewards["ModhubAntGoal-v1"] - rewards["ModhubAntGoal-v0"] == pytest.approx(
+        9.0 * progress["ModhubAntGoal-v0"] / 0.05, abs=1e-9)
+    with pytest.raises(ValueError, match="progress_scale > 0"):
+        make_env("ModhubAntGoal-v1", progress_scale=0.0)
 
 
 def test_reaching_the_target_pays_the_bonus_and_moves_the_target() -> None:
@@ -49,28 +78,39 @@ def test_reaching_the_target_pays_the_bonus_and_moves_the_target() -> None:
 
 
 def test_training_command_starts_checkpoints_and_resumes_exactly(tmp_path: Path) -> None:
-    """The LAUNCH.md command on a tiny budget: stopped at 300 steps and resumed equals one straight run."""
+    """The launch command (v1, --preset antgoal) on a tiny budget: a split run equals a straight one.
+
+    Stopped at 300 steps and resumed; --set overrides the preset, and config.json records both.
+    """
+    import json
+
     from modhub.behaviour.sac import load_actor
-    from modhub.behaviour.trainer import latest_checkpoint, main, snapshot_steps
+    from modhub.behaviour.trainer import PRESETS, BehaviourConfig, latest_checkpoint, main, snapshot_steps
 
     small = ["--set", "hidden=[16,16]", "--set", "start_steps=100", "--set", "batch_size=16",
              "--set", "eval_every=300", "--set", "eval_episodes=1", "--set", "snapshot_every=200",
              "--set", "log_every=10000"]
-    base = ["train", "--env", "ModhubAntGoal-v0", "--seed", "0", *small]
+    base = ["train", "--env", "ModhubAntGoal-v1", "--seed", "0", "--preset", "antgoal", *small]
     main([*base, "--steps", "600", "--root", str(tmp_path / "straight")])
     main([*base, "--steps", "300", "--root", str(tmp_path / "split")])
-    run = tmp_path / "split" / "ModhubAntGoal-v0-seed0"
+    run = tmp_path / "split" / "ModhubAntGoal-v1-seed0"
     assert latest_checkpoint(run) is not None and (run / "curve.csv").exists()
+    cfg = BehaviourConfig.model_validate_json((run / "config.json").read_text())
+    assert cfg.hidden == (16, 16) and cfg.start_steps == 100  # --set wins over the preset
+    assert (cfg.env_steps_per_update, cfg.action_noise, cfg.gamma, cfg.tau, cfg.auto_alpha, cfg.alpha) == (
+        8, 0.3, 0.991, 0.03, True, 0.1) and PRESETS["antgoal"]["hidden"] == (256,) * 4
+    state = json.loads((latest_checkpoint(run) / "state.json").read_text())
+    assert state["timing"]["updates"] == cfg.updates_at(state["step"]) == (state["step"] - 100) // 8 + 1
     main([*base, "--steps", "600", "--root", str(tmp_path / "split")])
-    a = dict(snapshot_steps(tmp_path / "straight" / "ModhubAntGoal-v0-seed0"))
+    a = dict(snapshot_steps(tmp_path / "straight" / "ModhubAntGoal-v1-seed0"))
     b = dict(snapshot_steps(run))
     assert sorted(a) == sorted(b) and max(a) >= 600
     sa, sb = load_actor(a[max(a)]).state_dict(), load_actor(b[max(b)]).state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
-    straight_curve = tmp_path / "straight" / "ModhubAntGoal-v0-seed0" / "curve.csv"
+    straight_curve = tmp_path / "straight" / "ModhubAntGoal-v1-seed0" / "curve.csv"
     assert (run / "curve.csv").read_text() == straight_curve.read_text()
-    with pytest.raises(ConfigError, match="different config"):  # resuming needs the same --set
-        main(["train", "--env", "ModhubAntGoal-v0", "--seed", "0", "--steps", "900",
+    with pytest.raises(ConfigError, match="different config"):  # resuming needs the same --preset and --set
+        main(["train", "--env", "ModhubAntGoal-v1", "--seed", "0", *small, "--steps", "900",
               "--root", str(tmp_path / "split")])
     with pytest.raises(ConfigError, match="cannot set"):
         main([*base, "--steps", "900", "--root", str(tmp_path / "x"), "--set", "seed=3"])
@@ -82,26 +122,30 @@ def test_ship_measures_in_the_maze_and_writes_a_loadable_recipe(tmp_path: Path) 
     import json
 
     from modhub.behaviour import antmaze
-    from modhub.behaviour.trainer import main, parse_changes
+    from modhub.behaviour.trainer import main, parse_changes, snapshot_steps
 
     small = ["--set", "hidden=[16,16]", "--set", "start_steps=100", "--set", "batch_size=16",
-             "--set", "eval_every=300", "--set", "eval_episodes=1", "--set", "snapshot_every=150",
+             "--set", "eval_every=1000", "--set", "eval_episodes=1", "--set", "snapshot_every=500",
              "--set", "log_every=10000"]
-    main(["train", "--env", "ModhubAntGoal-v0", "--seed", "1", *small, "--steps", "300", "--root", str(tmp_path)])
-    run = tmp_path / "ModhubAntGoal-v0-seed1"
+    # trains to the first episode's end (1000 steps unless the ant falls): one evaluation, snapshots at 500, 1000
+    main(["train", "--env", "ModhubAntGoal-v1", "--seed", "1", *small, "--steps", "300", "--root", str(tmp_path)])
+    run = tmp_path / "ModhubAntGoal-v1-seed1"
     logs: list[str] = []
     recipe = antmaze.ship(run, tries=1, episodes=1, mazes=("umaze",), assets_dir=tmp_path / "assets",
                           bench_dir=tmp_path / "bench", log=logs.append)
     entry = recipe["policies"][antmaze.POLICY_LEVEL]
-    assert entry["step"] == 300 and set(entry["measured"]["success_rate"]) == {"umaze"}  # the last snapshot
+    last = snapshot_steps(run)[-1][0]
+    assert last >= 500 and entry["step"] == last and set(entry["measured"]["success_rate"]) == {"umaze"}
     assert len(logs) == 2 and (tmp_path / "bench" / f"{run.name}.csv").exists()
     actor, loaded = antmaze.goal_policy(tmp_path / "assets")
     assert loaded["sha256"] == entry["sha256"] and actor.config.hidden == (16, 16)
     stored = json.loads((tmp_path / "assets" / "antgoal.json").read_text())
     train_cmd = stored["command"].split("  &&  ")[0].split()
-    assert train_cmd[:7] == ["python", "-m", "modhub.behaviour.trainer", "train", "--env", "ModhubAntGoal-v0",
+    assert train_cmd[:7] == ["python", "-m", "modhub.behaviour.trainer", "train", "--env", "ModhubAntGoal-v1",
                              "--seed"]
+    assert stored["env_id"] == "ModhubAntGoal-v1" and stored["env_kwargs"] == {"progress_scale": 10.0}
     sets = [train_cmd[i + 1] for i, a in enumerate(train_cmd) if a == "--set"]
     assert parse_changes(sets)["hidden"] == [16, 16]  # the recorded command remakes this run's config
     ds = antmaze.make_dataset("antmaze-umaze", size=50, assets_dir=tmp_path / "assets")
     assert ds.metadata["behaviour_policy"]["sha256"] == entry["sha256"] and len(ds) == 50
+    assert ds.metadata["behaviour_policy"]["train_env_kwargs"] == {"progress_scale": 10.0}

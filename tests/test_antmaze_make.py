@@ -32,7 +32,8 @@ def test_antmaze_without_the_shipped_policy_names_the_training_command_and_impor
     with pytest.raises(NotFound) as err:
         hub.make_dataset("antmaze-medium-play", assets_dir=empty)
     msg = str(err.value)
-    assert "python -m modhub.behaviour.trainer train --env ModhubAntGoal-v0" in msg
+    assert "python -m modhub.behaviour.trainer train --env ModhubAntGoal-v1 --seed 0 --steps 5000000 " \
+           "--preset antgoal" in msg
     assert "modhub data import" in msg and "antmaze-medium-play-v2.hdf5" in msg and "\n" not in msg
     assert hub.ls() == []
 
@@ -66,6 +67,17 @@ def _fake_antgoal_assets(root: Path) -> Path:
     return root
 
 
+def test_a_recipe_trained_outside_the_goal_ant_versions_is_refused(tmp_path: Path) -> None:
+    from modhub.behaviour import antmaze
+    from modhub.errors import ArtifactCorrupt
+
+    assets = _fake_antgoal_assets(tmp_path / "assets")
+    recipe = json.loads((assets / "antgoal.json").read_text())
+    (assets / "antgoal.json").write_text(json.dumps(recipe | {"env_id": "Ant-v5"}))
+    with pytest.raises(ArtifactCorrupt, match=r"trained on 'Ant-v5', not on a goal-ant version .*ModhubAntGoal-v1"):
+        antmaze.goal_policy(assets)
+
+
 @pytest.mark.gym
 @needs_robotics
 def test_antmaze_make_registers_data_in_the_eval_env_with_its_policy(hub: Hub, tmp_path: Path) -> None:
@@ -78,6 +90,8 @@ def test_antmaze_make_registers_data_in_the_eval_env_with_its_policy(hub: Hub, t
     assert md["collection_env"]["continuing_task"] is True and md["collection_env"]["reset_target"] is False
     assert md["episode_cells"] == [[[1, 1], [3, 1]]] and md["last_episode_cut"] is True
     assert md["action_noise"] == 0.2 and "goal_radius" in md["differences_from_d4rl_v2"]
+    assert md["behaviour_policy"]["train_env_id"] == "ModhubAntGoal-v0"  # an older version's policy says so
+    assert md["behaviour_policy"]["train_env_kwargs"] == {"progress_scale": 1.0}
     assert np.array_equal(ds.terminals, ds.rewards > 0) and not ds.timeouts.any()  # 300 < 700: one cut episode
     assert float(np.abs(ds.actions).max()) <= 1.0
     edges = [(e.relation, e.parent_ref) for e in hub.show(v.ref).parents]

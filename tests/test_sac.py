@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from pydantic import ValidationError
 from safetensors.torch import save_file
 
 from modhub.behaviour.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor, load_actor, read_actor_metadata
@@ -189,6 +190,45 @@ def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
     assert not np.any(straight.buffer.terminated & straight.buffer.truncated)
     assert latest_checkpoint(tmp_path / "b") is not None
     assert any("eval step 600" in line for line in logs)
+
+
+@pytest.mark.gym
+def test_several_env_steps_per_update_keep_the_books_and_resume_exactly(tmp_path: Path) -> None:
+    """env_steps_per_update=3 with action noise and learned α: updates at steps 100, 103, ...; split == straight."""
+    from modhub.behaviour.trainer import BehaviourRun
+
+    cfg = _small_run_config(env_steps_per_update=3, action_noise=0.3, auto_alpha=True, alpha=0.1, alpha_lr=1e-3,
+                            target_entropy=-2.0, gamma=0.991, tau=0.03, eval_every=10_000, snapshot_every=250)
+    assert (cfg.updates_at(99), cfg.updates_at(100), cfg.updates_at(102), cfg.updates_at(103)) == (0, 1, 1, 2)
+    assert cfg.model_copy(update={"updates_per_step": 2}).updates_at(400) == 2 * 101
+    sac_cfg = cfg.sac_config(_actor_cfg())
+    assert (sac_cfg.alpha_lr, sac_cfg.target_entropy, sac_cfg.gamma, sac_cfg.tau) == (1e-3, -2.0, 0.991, 0.03)
+    quiet = dict(log=lambda s: None)
+    straight = BehaviourRun.open(tmp_path / "a", cfg, **quiet)
+    straight.train(500)
+    p = straight.progress
+    assert straight.buffer.size == p.step == sum(int(e["length"]) for e in p.episodes) >= 500
+    assert straight.timing.updates == (p.step - 100) // 3 + 1 == cfg.updates_at(p.step)
+    assert straight.sac.alpha != 0.1  # α is learned from its initial value
+    # the noise reached the stored actions: some sit on the bounds after clipping, none outside
+    acts = straight.buffer.act[100:p.step]
+    assert np.abs(acts).max() <= 1.0 and (np.abs(acts) == 1.0).mean() > 0.01
+    first = BehaviourRun.open(tmp_path / "b", cfg, **quiet)
+    first.train(250)
+    assert first.timing.updates == cfg.updates_at(first.progress.step)
+    first.close()
+    resumed = BehaviourRun.open(tmp_path / "b", **quiet)
+    resumed.train(500)
+    assert resumed.progress.step == p.step and resumed.progress.episodes == p.episodes
+    assert resumed.timing.updates == straight.timing.updates
+    ta, tb = straight.sac.state_tensors()[0], resumed.sac.state_tensors()[0]
+    assert ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
+    assert straight.rng.bit_generator.state == resumed.rng.bit_generator.state
+    assert torch.equal(straight.gen.get_state(), resumed.gen.get_state())
+    for k, v in straight.buffer.ordered().items():
+        np.testing.assert_array_equal(v, resumed.buffer.ordered()[k], err_msg=k)
+    with pytest.raises(ValidationError):
+        _small_run_config(env_steps_per_update=0)
 
 
 @pytest.mark.gym

@@ -3,7 +3,8 @@
 The recipe of D4RL (and of Minari's re-creation), on gymnasium-robotics' v5 mazes:
 
 1. a goal-reaching ant policy, trained online in an open arena on random relative targets
-   (:mod:`modhub.eval.antgoal`, ``python -m modhub.behaviour.trainer train --env ModhubAntGoal-v0``),
+   (:mod:`modhub.eval.antgoal`, ``python -m modhub.behaviour.trainer train --env ModhubAntGoal-v1
+   --preset antgoal``),
    shipped as ``modhub/assets/behaviour/antgoal.safetensors`` with its recipe ``antgoal.json``
    (``python -m modhub.behaviour.antmaze ship RUN_DIR``);
 2. a waypoint planner (:class:`~modhub.eval.antmaze.WaypointController`, Q-iteration on the cell
@@ -58,8 +59,8 @@ from modhub.data.domains import (
     AntMazeTask,
     open_cells,
 )
-from modhub.errors import ConfigError, InvalidRef, NotFound
-from modhub.eval.antgoal import ANT_GOAL_ID
+from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, NotFound
+from modhub.eval.antgoal import ANT_GOAL_ID, ANT_GOAL_VERSIONS
 from modhub.eval.antmaze import (
     MazePlanner,
     WaypointController,
@@ -73,8 +74,8 @@ FAMILY = "antgoal"  # the recipe file and asset prefix of the goal-reaching poli
 POLICY_LEVEL = "goal-reaching"
 ACTION_NOISE = 0.2
 DEFAULT_SIZE = 1_000_000
-TRAIN_COMMAND = ("OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --env ModhubAntGoal-v0 --seed 0 "
-                 "--steps 1000000 --set eval_every=10000")
+TRAIN_COMMAND = (f"OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --env {ANT_GOAL_ID} --seed 0 "
+                 "--steps 5000000 --preset antgoal")
 _EPISODE_STREAM, _SCHEDULE_STREAM, _NOISE_STREAM = 21, 22, 23
 
 #: v2 vs v5 (reference/environments.md §3.2): what a dataset made here keeps or changes
@@ -109,7 +110,10 @@ def missing_policy_message(name: str) -> str:
 
 
 def goal_policy(assets_dir: Path | None = None) -> tuple[TanhGaussianActor, dict[str, Any]]:
-    """The shipped goal-reaching actor and its recipe entry (sha256 checked), or :class:`NotFound`."""
+    """The shipped goal-reaching actor and its recipe entry (sha256 checked), or :class:`NotFound`.
+
+    The entry gains ``train_env_id``, the recipe's goal-ant version, which must be one modhub registers.
+    """
     root = Path(assets_dir or ASSETS_DIR)
     if not (root / f"{FAMILY}.json").exists():
         raise NotFound(missing_policy_message("antmaze-*"))
@@ -121,10 +125,12 @@ def goal_policy(assets_dir: Path | None = None) -> tuple[TanhGaussianActor, dict
     if not path.is_file():
         raise NotFound(f"shipped policy file {path} is missing")
     if file_sha256(path) != entry["sha256"]:
-        from modhub.errors import ArtifactCorrupt
-
         raise ArtifactCorrupt(f"{path}: sha256 differs from the one recorded in {FAMILY}.json")
-    return load_actor(path), entry
+    env_id = recipe.get("env_id")
+    if env_id not in ANT_GOAL_VERSIONS:
+        raise ArtifactCorrupt(f"{root / (FAMILY + '.json')}: its policy was trained on {env_id!r}, not on a goal-ant "
+                              f"version modhub knows ({', '.join(ANT_GOAL_VERSIONS)})")
+    return load_actor(path), entry | {"train_env_id": env_id}
 
 
 # ---- episodes ------------------------------------------------------------------------------------
@@ -205,7 +211,9 @@ def make_dataset(name: str, size: int | None = None, seed: int = 0, *, assets_di
     if actor is None:
         actor, entry = goal_policy(assets_dir)
         identity: dict[str, Any] = {"kind": "sac-actor", "name": f"{FAMILY}-{POLICY_LEVEL}-behaviour",
-                                    "file": entry["file"], "sha256": entry["sha256"], "train_env_id": ANT_GOAL_ID,
+                                    "file": entry["file"], "sha256": entry["sha256"],
+                                    "train_env_id": entry["train_env_id"],
+                                    "train_env_kwargs": ANT_GOAL_VERSIONS[entry["train_env_id"]],
                                     "train_seed": entry["run"]["train"]["seed"], "train_run": entry["run"]["run"],
                                     "train_step": entry["step"], "actions": f"deterministic + N(0, {noise}^2), clipped",
                                     "measured_returns": entry.get("measured")}
@@ -275,8 +283,9 @@ def ship(run_dir: str | Path, *, step: int | None = None, tries: int = 4, episod
     """
     run_dir = Path(run_dir)
     cfg = BehaviourConfig.model_validate_json((run_dir / "config.json").read_text())
-    if cfg.env_id != ANT_GOAL_ID:
-        raise ConfigError(f"{run_dir} trained {cfg.env_id}, not {ANT_GOAL_ID}")
+    if cfg.env_id not in ANT_GOAL_VERSIONS:  # an older version's run still ships, and says which it is
+        raise ConfigError(f"{run_dir} trained {cfg.env_id}, not the goal-reaching ant ({ANT_GOAL_ID}; "
+                          f"known versions: {', '.join(ANT_GOAL_VERSIONS)})")
     ckpt = latest_checkpoint(run_dir)
     if ckpt is None:
         raise NotFound(f"{run_dir} has no checkpoint")
@@ -309,7 +318,7 @@ def ship(run_dir: str | Path, *, step: int | None = None, tries: int = 4, episod
                                                   "updates": state["timing"]["updates"],
                                                   "wall_s": state["timing"]["wall_s"]},
            "sac": json.loads((run_dir / "sac_config.json").read_text()), "versions": state["versions"]}
-    recipe = {"format": RECIPE_FORMAT, "env_id": cfg.env_id, **run,
+    recipe = {"format": RECIPE_FORMAT, "env_id": cfg.env_id, "env_kwargs": ANT_GOAL_VERSIONS[cfg.env_id], **run,
               "policies": {POLICY_LEVEL: {"file": dest.name, "sha256": file_sha256(dest), "step": chosen,
                                           "measured": {"success_rate": rates, "episodes": episodes,
                                                        "action_noise": ACTION_NOISE}, "run": run}}}

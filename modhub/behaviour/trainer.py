@@ -23,9 +23,9 @@ Command line (one core, one process)::
 
     OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer suite            # resume whatever is unfinished
     OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --env Hopper-v5 --seed 0 --steps 300000
-    # the goal-reaching ant behind the AntMaze datasets (modhub.eval.antgoal), with a sparser evaluation
-    OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --env ModhubAntGoal-v0 --seed 0 --steps 1000000 \
-        --set eval_every=10000
+    # the goal-reaching ant behind the AntMaze datasets (modhub.eval.antgoal), Minari-like settings
+    OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --env ModhubAntGoal-v1 --seed 0 --steps 5000000 \
+        --preset antgoal
     # continue a run's latest checkpoint with learned α, in a run of its own (see fork_run)
     python -m modhub.behaviour.trainer fork RUNS/W-seed0 RUNS/W-seed0-autoalpha --set auto_alpha=true
     OMP_NUM_THREADS=1 python -m modhub.behaviour.trainer train --run-dir RUNS/W-seed0-autoalpha --steps 1000000
@@ -90,8 +90,18 @@ class BehaviourConfig(FrozenConfig):
     gamma: float = 0.99
     tau: float = 0.005
     batch_size: int = 256
+    alpha_lr: float = Field(3e-4, gt=0)  # with auto_alpha; ``alpha`` is then the initial value
+    target_entropy: float | None = None  # with auto_alpha; None: -act_dim
     start_steps: int = Field(10_000, ge=1)
     updates_per_step: int = Field(1, ge=1)
+    #: the ``updates_per_step`` updates run once every this many env steps (from ``start_steps`` on).
+    #: An update (~10-45 ms on one thread) costs 25-100 env steps of Ant here, so collecting several
+    #: transitions per update (Minari's goal ant: 16 envs, one update per vector step) is nearly free.
+    env_steps_per_update: int = Field(1, ge=1)
+    #: std of Gaussian noise added to the policy's sampled training actions, in units of half the
+    #: action range, then clipped to the bounds (SB3's ``action_noise``; the noisy action is stored).
+    #: Random warm-up actions get none. Drawn from the run's NumPy stream, so resume stays exact.
+    action_noise: float = Field(0.0, ge=0)
     buffer_capacity: int = Field(1_000_000, ge=1)
     eval_every: int = Field(5_000, ge=1)
     eval_episodes: int = Field(5, ge=1)
@@ -106,13 +116,37 @@ class BehaviourConfig(FrozenConfig):
         return SACConfig(
             actor=actor, critic_hidden=self.hidden, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
             gamma=self.gamma, tau=self.tau, batch_size=self.batch_size, alpha=self.alpha, auto_alpha=self.auto_alpha,
+            alpha_lr=self.alpha_lr, target_entropy=self.target_entropy,
         )
+
+    def updates_at(self, step: int) -> int:
+        """Gradient updates a run has made after ``step`` env steps (the schedule of :meth:`BehaviourRun.train`)."""
+        if step < self.start_steps:
+            return 0
+        return ((step - self.start_steps) // self.env_steps_per_update + 1) * self.updates_per_step
+
 
 
 ParentRun.model_rebuild()
 
 #: what a fork may not change: the environment, the random streams, the shapes of networks and buffer
 FORK_FIXED = frozenset({"env_id", "seed", "hidden", "buffer_capacity", "start_steps", "parent"})
+
+#: named sets of config fields (``train --preset NAME``; ``--set`` overrides them). The run's
+#: config.json records every value, so a preset is only a short way of writing them.
+PRESETS: dict[str, dict[str, Any]] = {
+    # The goal-reaching ant (ModhubAntGoal-v1). Minari's (train_ant.py): SB3 SAC, 4x256 ReLU, lr 3e-4,
+    # gamma 0.991, tau 0.03, learned alpha from 0.1, batch 256, 10k warm-up steps, action noise
+    # N(0, 0.3^2), 16 envs with one update per vector step, 10M+ env steps (625k updates). Scaled to
+    # one CPU core: 8 env steps per update, so 5M env steps buy Minari's 625k updates with half its
+    # data; evaluations, snapshots and logs sparser, because a run is millions of steps long.
+    "antgoal": {
+        "hidden": (256, 256, 256, 256), "actor_lr": 3e-4, "critic_lr": 3e-4, "gamma": 0.991, "tau": 0.03,
+        "auto_alpha": True, "alpha": 0.1, "alpha_lr": 3e-4, "batch_size": 256, "start_steps": 10_000,
+        "action_noise": 0.3, "env_steps_per_update": 8, "eval_every": 25_000, "snapshot_every": 50_000,
+        "log_every": 10_000,
+    },
+}
 
 
 def derived_seed(*parts: int) -> int:
@@ -377,7 +411,12 @@ class BehaviourRun:
     def _act(self, obs: np.ndarray) -> np.ndarray:
         if self.progress.step < self.config.start_steps:
             return self.rng.uniform(self._low, self._high).astype(np.float32)
-        return self.sac.actor.act(obs, deterministic=False, generator=self.gen)
+        act = self.sac.actor.act(obs, deterministic=False, generator=self.gen)
+        if self.config.action_noise > 0:  # no draw at 0: runs without noise keep their random streams
+            half = (self._high - self._low) / 2
+            noise = self.config.action_noise * half * self.rng.standard_normal(act.shape)
+            act = np.clip(act + noise, self._low, self._high).astype(np.float32)
+        return act
 
     def train(self, until: int) -> None:
         """Advance to the first episode boundary at or after ``until`` environment steps."""
@@ -409,7 +448,7 @@ class BehaviourRun:
                 ep_len += 1
                 done = bool(term or trunc)
                 p.step += 1
-                if p.step >= cfg.start_steps:
+                if p.step >= cfg.start_steps and (p.step - cfg.start_steps) % cfg.env_steps_per_update == 0:
                     for _ in range(cfg.updates_per_step):
                         p.last_stats = self.sac.update(self.buffer.sample(self.rng, cfg.batch_size), self.gen)
                     dt = time.monotonic() - t2
@@ -832,6 +871,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p_train.add_argument("--stop-sampled", type=float, default=None,
                          help="stop once an evaluation's sampled-action return reaches this")
     p_train.add_argument("--root", type=Path, default=DEFAULT_RUNS_ROOT)
+    p_train.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                         help="start from a named set of config fields (antgoal: Minari-like SAC for the goal ant); "
+                              "--set overrides them; give the same ones to resume")
     p_train.add_argument("--set", dest="changes", action="append", default=[], metavar="FIELD=JSON",
                          help="a config field other than its default for a new --env run (e.g. eval_every=10000); "
                               "give the same ones to resume it; repeatable")
@@ -851,16 +893,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         if (args.env is None) == (args.run_dir is None):
             parser.error("train needs exactly one of --env and --run-dir")
         if args.run_dir is not None:
-            if args.changes:
-                parser.error("--set only applies to --env runs (a --run-dir run keeps its own config; fork it instead)")
+            if args.changes or args.preset:
+                parser.error("--set and --preset only apply to --env runs "
+                             "(a --run-dir run keeps its own config; fork it instead)")
             run = BehaviourRun.open(args.run_dir)
         else:
             changes = parse_changes(args.changes)
             unknown = sorted(set(changes) - set(BehaviourConfig.model_fields) | (set(changes) & {"env_id", "seed"}))
             if unknown:
                 raise ConfigError(f"--set cannot set {unknown} (env and seed have their own options)")
+            fields = dict(PRESETS[args.preset]) if args.preset else {}
             run = BehaviourRun.open(run_dir_for(args.root, args.env, args.seed),
-                                    BehaviourConfig(env_id=args.env, seed=args.seed, **changes))
+                                    BehaviourConfig(env_id=args.env, seed=args.seed, **(fields | changes)))
         train_to(run, args.steps, stop_sampled=args.stop_sampled)
         run.close()
     elif args.cmd == "fork":
