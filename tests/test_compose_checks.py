@@ -16,6 +16,7 @@ from modhub.data.dataset import OfflineDataset
 from modhub.data.normstats import NormStats
 from modhub.data.sketch import DatasetSketch
 from modhub.data.synthetic import toy_dataset
+from modhub.diffusion.configs import VPScheduleConfig
 from modhub.errors import IncompatibleComposition
 
 
@@ -25,7 +26,7 @@ def _facts(kind: str, data: OfflineDataset, norm: NormStats, **kw: object) -> Co
         obs_dim=data.obs_dim, act_dim=data.act_dim, action_low=(-1.0,) * data.act_dim,
         action_high=(1.0,) * data.act_dim, dataset_digest=data.digest(), normstats_digest=norm.digest(),
         capabilities=frozenset({"q", "q_grad", "v"}) if kind == "guidance" else frozenset(),
-        schedule={"name": "vp", "num_steps": 5} if kind == "diffusion" else None,
+        schedule=VPScheduleConfig(steps=5) if kind == "diffusion" else None,
     )
     base.update(kw)
     return ComponentFacts(**base)  # type: ignore[arg-type]

@@ -23,12 +23,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from modhub.artifacts.details import DETAILS_VERSION, VERSION_KEY
 from modhub.artifacts.io import Artifact, as_numpy
 from modhub.artifacts.manifest import Architecture, Manifest
 from modhub.data.dataset import OfflineDataset
 from modhub.data.normstats import NormStats
 from modhub.data.sketch import DatasetSketch
+from modhub.diffusion.configs import AnySamplerConfig, AnyScheduleConfig, parse_sampler_config, parse_schedule_config
 from modhub.errors import ArtifactCorrupt, ManifestError, ShapeMismatch
+from modhub.guidance.capabilities import QStats
+from modhub.guidance.configs import AnyInferenceConfig, parse_inference_config
 from modhub.nn.base import Network
 from modhub.nn.build import build_network, network_config
 
@@ -187,7 +191,8 @@ def component_tensors(modules: Mapping[str, nn.Module], *, normstats: NormStats 
 
 
 # ---------------------------------------------------------------------------------------------- components
-#: ``details`` keys of component artifacts, written by training and read by the composer.
+#: ``details`` keys of component artifacts, written by training; readers use the typed layout
+#: (:mod:`modhub.artifacts.details`, :meth:`Manifest.diffusion_details`) rather than these keys.
 SCHEDULE_KEY = "schedule"  # diffusion: the noise-schedule config (a checkpoint means nothing without it)
 SAMPLER_KEY = "sampler"  # diffusion: the default sampler config (DDPM, DDIM, DPM-Solver)
 INFERENCE_KEY = "inference"  # diffusion: the algorithm's own inference-guidance config
@@ -199,17 +204,25 @@ SELECTION_CRITIC_KEY = "selection_critic"
 TARGET_MODULE: Final = "q_target"  # guidance: the target network of a critic trained by TD (joint/unfreeze runs)
 
 
-def diffusion_artifact_parts(denoiser: nn.Module, *, schedule: Mapping[str, Any], sampler: Mapping[str, Any],
-                             inference: Mapping[str, Any] | None, normstats: NormStats,
+def diffusion_artifact_parts(denoiser: nn.Module, *, schedule: AnyScheduleConfig | Mapping[str, Any],
+                             sampler: AnySamplerConfig | Mapping[str, Any],
+                             inference: AnyInferenceConfig | Mapping[str, Any] | None, normstats: NormStats,
                              sketch: DatasetSketch | None) -> tuple[dict[str, Any], Architecture, dict[str, Any]]:
-    """Tensors, architecture and details of a ``diffusion`` artifact (the denoiser under ``denoiser/``)."""
+    """Tensors, architecture and details of a ``diffusion`` artifact (the denoiser under ``denoiser/``).
+
+    The configs are validated here (a dict is parsed), so a run never writes a record its readers refuse;
+    the details carry :data:`~modhub.artifacts.details.DETAILS_VERSION`.
+    """
     tensors, arch, details = component_tensors({"denoiser": denoiser}, normstats=normstats, sketch=sketch)
-    details.update({SCHEDULE_KEY: dict(schedule), SAMPLER_KEY: dict(sampler), INFERENCE_KEY: dict(inference or {})})
+    details.update({VERSION_KEY: DETAILS_VERSION,
+                    SCHEDULE_KEY: parse_schedule_config(schedule).model_dump(mode="json"),
+                    SAMPLER_KEY: parse_sampler_config(sampler).model_dump(mode="json"),
+                    INFERENCE_KEY: parse_inference_config(inference).model_dump(mode="json") if inference else None})
     return tensors, arch, details
 
 
 def guidance_artifact_parts(q: nn.Module, v: nn.Module | None = None, *, normstats: NormStats,
-                            sketch: DatasetSketch | None, q_stats: Mapping[str, Any] | None,
+                            sketch: DatasetSketch | None, q_stats: QStats | Mapping[str, Any] | None,
                             differentiable: bool = True,
                             target: nn.Module | None = None) -> tuple[dict[str, Any], Architecture, dict[str, Any]]:
     """Tensors, architecture and details of a ``guidance`` artifact (``q/``, optionally ``v/`` and ``q_target/``)."""
@@ -218,5 +231,6 @@ def guidance_artifact_parts(q: nn.Module, v: nn.Module | None = None, *, normsta
         modules[TARGET_MODULE] = target
     tensors, arch, details = component_tensors(modules, normstats=normstats, sketch=sketch)
     caps = ["q", *(["q_grad"] if differentiable else []), *(["v"] if v is not None else [])]
-    details.update({CAPABILITIES_KEY: sorted(caps), Q_STATS_KEY: dict(q_stats) if q_stats is not None else None})
+    stats = QStats.model_validate(q_stats).model_dump(mode="json") if q_stats is not None else None
+    details.update({VERSION_KEY: DETAILS_VERSION, CAPABILITIES_KEY: sorted(caps), Q_STATS_KEY: stats})
     return tensors, arch, details

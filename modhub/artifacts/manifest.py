@@ -3,8 +3,11 @@
 The composer queries these fields (kind, algo, env, dims, action bounds, dataset and
 normalisation digests) without loading tensors, so they are typed here rather than buried in a
 free dict. Everything kind-specific (Q statistics, dataset return statistics...) goes in
-``details``. Registry-assigned facts (version numbers, aliases, creation time) never appear
-here: they would make identical weights hash differently and break dedup.
+``details``; for diffusion and guidance artifacts those details follow a typed, versioned layout
+(:mod:`modhub.artifacts.details`), validated here whenever a manifest is built or read and offered
+to readers as :meth:`Manifest.diffusion_details` / :meth:`Manifest.guidance_details`.
+Registry-assigned facts (version numbers, aliases, creation time) never appear here: they would
+make identical weights hash differently and break dedup.
 """
 
 from __future__ import annotations
@@ -15,8 +18,10 @@ import re
 from pathlib import Path
 from typing import Any, Literal, get_args
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
+from modhub.artifacts.details import AnyDetails, DetailsError, DiffusionDetails, GuidanceDetails, parse_details
 from modhub.config import FrozenConfig, canonical_json
 from modhub.errors import ManifestError
 
@@ -71,6 +76,19 @@ class Manifest(FrozenConfig):
             raise ValueError(f"a digest must be 64 lowercase hex characters (sha256), got {v!r}")
         return v
 
+    @field_validator("details")
+    @classmethod
+    def _typed_details(cls, v: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
+        kind = info.data.get("kind")
+        if kind is None:  # the kind itself failed: its error says so
+            return v
+        try:
+            parse_details(kind, v, _modules(info.data.get("architecture")))
+        except DetailsError as exc:
+            # a custom error type: the summary then shows this message as it is (it names the field)
+            raise PydanticCustomError("modhub_details", "{text}", {"text": f"{kind} artifact {exc}"}) from None
+        return v
+
     @field_validator("metrics")
     @classmethod
     def _finite_metrics(cls, v: dict[str, float]) -> dict[str, float]:
@@ -100,6 +118,27 @@ class Manifest(FrozenConfig):
         except (TypeError, ValueError) as exc:
             raise ValueError(f"manifest must be plain JSON (no NaN/inf, no objects): {exc}") from None
         return self
+
+    def typed_details(self) -> AnyDetails | None:
+        """The details in their typed layout (migrated from an older version); ``None`` for other kinds.
+
+        The stored dict stays what the writer wrote (its bytes, its sha256); this is the reader's view.
+        """
+        return parse_details(self.kind, self.details, _modules(self.architecture))
+
+    def diffusion_details(self, source: str) -> DiffusionDetails:
+        """The typed details of a diffusion artifact; ``source`` names it in the error for any other kind."""
+        details = self.typed_details()
+        if not isinstance(details, DiffusionDetails):
+            raise ManifestError(f"{source}: expected a diffusion artifact, got a {self.kind} artifact")
+        return details
+
+    def guidance_details(self, source: str) -> GuidanceDetails:
+        """The typed details of a guidance artifact; ``source`` names it in the error for any other kind."""
+        details = self.typed_details()
+        if not isinstance(details, GuidanceDetails):
+            raise ManifestError(f"{source}: expected a guidance artifact, got a {self.kind} artifact")
+        return details
 
     def to_json(self) -> str:
         """The canonical JSON text stored as ``modhub.manifest``: equal manifests, equal bytes."""
@@ -133,9 +172,18 @@ def load_manifest(path: str | Path) -> Manifest:
     return Manifest.parse(text, source=str(p))
 
 
+def _modules(architecture: Architecture | None) -> tuple[str, ...]:
+    """Names of the network modules a module-bundle architecture holds (none for any other)."""
+    modules = architecture.config.get("modules") if architecture is not None else None
+    return tuple(modules) if isinstance(modules, dict) else ()
+
+
 def _summarise(exc: ValidationError) -> str:
     parts = []
     for err in exc.errors():
+        if err["type"] == "modhub_details":  # already names the field (details.schedule.steps: ...)
+            parts.append(err["msg"])
+            continue
         loc = ".".join(str(x) for x in err["loc"]) or "manifest"
         parts.append(f"{loc}: {err['msg']}")
     return "; ".join(parts)

@@ -27,16 +27,19 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable, Sequence
 from enum import StrEnum
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
-from pydantic import Field
 
 from modhub.compose.distances import coverage, frechet_from_moments, mmd_rbf
 from modhub.config import FrozenConfig
 from modhub.data.domains import domain_of
+from modhub.diffusion.configs import ScheduleConfig
 from modhub.errors import ShapeMismatch
-from modhub.guidance.capabilities import CAPABILITIES, q_statistics
+from modhub.guidance.capabilities import CAPABILITIES
+
+# declared beside q_statistics, which computes it (a guidance manifest records it); re-exported
+from modhub.guidance.capabilities import QStats as QStats
 
 if TYPE_CHECKING:  # annotations only: checks read their attributes, so torch stays unimported
     from modhub.data.normstats import NormStats
@@ -69,18 +72,6 @@ class Check(FrozenConfig):
     reason: str
 
 
-class QStats(FrozenConfig):
-    """Summary of a critic's Q-values (min over the twin heads) on a set of (s, a) pairs."""
-
-    mean: float
-    std: float
-    quantiles: dict[str, float] = Field(default_factory=dict)
-
-    @classmethod
-    def of(cls, q: np.ndarray) -> QStats:
-        return cls.model_validate(q_statistics(q))
-
-
 class ComponentFacts(FrozenConfig):
     """What the composer needs to know about one side of a pairing, read from its manifest."""
 
@@ -97,7 +88,7 @@ class ComponentFacts(FrozenConfig):
     #: guidance only: subset of CAPABILITIES
     capabilities: frozenset[str] = frozenset()
     #: diffusion only: the stored noise-schedule config (a checkpoint means nothing without it)
-    schedule: dict[str, Any] | None = None
+    schedule: ScheduleConfig | None = None
     #: guidance only: Q statistics on its own training data
     q_stats: QStats | None = None
 
@@ -216,18 +207,22 @@ def _hard_checks(g: ComponentFacts, d: ComponentFacts, requires: frozenset[str],
                          value=",".join(sorted(g.capabilities)) or "none", threshold="⊇ " + ",".join(sorted(requires)),
                          reason=f"strategy needs {sorted(missing)}, which this critic does not provide" if missing
                          else "critic offers what the strategy needs"))
-    sched = d.schedule or {}
-    steps = sched.get("num_steps") or sched.get("steps") or sched.get("T")
-    if not sched:
-        out.append(Check(name="schedule", status=Status.FAIL, value=None, threshold="recorded",
-                         reason="diffusion artifact records no noise schedule; its denoising steps are undefined"))
-    elif "q_grad" in requires and not (isinstance(steps, int) and steps >= 1):
-        out.append(Check(name="schedule", status=Status.FAIL, value=str(sched.get("name")), threshold="num_steps >= 1",
-                         reason="gradient guidance shifts every denoising step, but the schedule has no step count"))
-    else:
-        out.append(Check(name="schedule", status=Status.PASS, value=f"{sched.get('name', '?')} T={steps}",
-                         threshold="recorded", reason="noise schedule recorded"))
+    out.append(_schedule_check(d))
     return out
+
+
+def _schedule_check(d: ComponentFacts) -> Check:
+    """The diffusion side's noise schedule is recorded (its typed config guarantees a step count >= 1)."""
+    if d.kind == "dataset":
+        # a dataset stands in for the diffusion side before a GFDT run: the check is about data, so there
+        # is no schedule to require (the value reads as stored reports have always recorded it)
+        return Check(name="schedule", status=Status.PASS, value="n/a (dataset) T=1", threshold="recorded",
+                     reason="noise schedule recorded")
+    if d.schedule is None:
+        return Check(name="schedule", status=Status.FAIL, value=None, threshold="recorded",
+                     reason="diffusion artifact records no noise schedule; its denoising steps are undefined")
+    return Check(name="schedule", status=Status.PASS, value=f"{d.schedule.name} T={d.schedule.steps}",
+                 threshold="recorded", reason="noise schedule recorded")
 
 
 def _normalisation_check(g: ComponentFacts, d: ComponentFacts, gn: NormStats | None, dn: NormStats | None,

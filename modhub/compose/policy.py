@@ -25,20 +25,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from modhub.artifacts.codecs import (
-    CAPABILITIES_KEY,
-    INFERENCE_KEY,
-    Q_STATS_KEY,
-    SAMPLER_KEY,
-    SCHEDULE_KEY,
-    SELECTION_CRITIC_KEY,
-    TARGET_MODULE,
-    decode_modules,
-    normstats_from_artifact,
-    sketch_from_artifact,
-)
+from modhub.artifacts.codecs import TARGET_MODULE, decode_modules, normstats_from_artifact, sketch_from_artifact
+from modhub.artifacts.details import DiffusionDetails, GuidanceDetails
 from modhub.artifacts.io import Artifact
-from modhub.compose.checks import CompatReport, ComponentFacts, QStats, Thresholds, check_alignment
+from modhub.compose.checks import CompatReport, ComponentFacts, Thresholds, check_alignment
 
 # declared without torch in modhub.compose.settings (the registry commands read them); re-exported
 from modhub.compose.settings import ComposeSettings as ComposeSettings
@@ -46,10 +36,10 @@ from modhub.compose.settings import Mode as Mode
 from modhub.compose.settings import requirements as requirements
 from modhub.data.normstats import NormStats
 from modhub.data.sketch import DatasetSketch
-from modhub.diffusion.samplers import DDPMConfig, parse_sampler_config
+from modhub.diffusion.samplers import parse_sampler_config
 from modhub.diffusion.schedules import NoiseSchedule, make_schedule
 from modhub.errors import ConfigError, ManifestError, ShapeMismatch
-from modhub.guidance.configs import AnyInferenceConfig, parse_inference_config
+from modhub.guidance.configs import AnyInferenceConfig
 from modhub.guidance.critic import Critic, CriticLike, q_on_sketch
 from modhub.guidance.fast import Backend, PreparedPolicy
 from modhub.guidance.inference import InferenceStrategy, build_inference
@@ -113,26 +103,22 @@ class GuidanceParts:
     normstats: NormStats
 
 
-def _details(art: Artifact, key: str) -> Any:
-    if key not in art.manifest.details:
-        raise ManifestError(f"{art.manifest.kind} artifact {art.sha256[:12]} has no details.{key}; it was not written "
-                            "by modhub's training")
-    return art.manifest.details[key]
+def _source(art: Artifact) -> str:
+    return f"{art.manifest.kind} artifact {art.sha256[:12]}"
 
 
 def load_diffusion(art: Artifact) -> DiffusionParts:
     """Denoiser, schedule, sampler, native inference rule and normalisation of a diffusion artifact."""
     if art.manifest.kind != "diffusion":
         raise ConfigError(f"expected a diffusion artifact, got a {art.manifest.kind} artifact ({art.sha256[:12]})")
+    details = art.manifest.diffusion_details(_source(art))
+    schedule, sampler = details.sampling(_source(art))
     denoiser = decode_modules(art, ("denoiser",))["denoiser"]
-    inference = art.manifest.details.get(INFERENCE_KEY) or None
     act_dim = art.manifest.act_dim
     if act_dim is None:
         raise ManifestError(f"diffusion artifact {art.sha256[:12]} records no act_dim")
-    return DiffusionParts(denoiser=denoiser, schedule=make_schedule(_details(art, SCHEDULE_KEY)),
-                          sampler=parse_sampler_config(art.manifest.details.get(SAMPLER_KEY) or DDPMConfig()),
-                          inference=parse_inference_config(inference) if inference else None,
-                          normstats=normstats_from_artifact(art), act_dim=act_dim)
+    return DiffusionParts(denoiser=denoiser, schedule=make_schedule(schedule), sampler=sampler,
+                          inference=details.inference, normstats=normstats_from_artifact(art), act_dim=act_dim)
 
 
 def load_guidance(art: Artifact, network: Literal["q", "q_target"] = "q") -> GuidanceParts:
@@ -151,7 +137,7 @@ def load_guidance(art: Artifact, network: Literal["q", "q_target"] = "q") -> Gui
     modules = decode_modules(art, tuple(n for n in (network, "v") if n in names))
     if network not in modules:
         raise ManifestError(f"guidance artifact {art.sha256[:12]} has no 'q' module")
-    caps = set(art.manifest.details.get(CAPABILITIES_KEY) or ["q", "q_grad"])
+    caps = art.manifest.guidance_details(_source(art)).capabilities
     critic = Critic(modules[network], modules.get("v"), differentiable="q_grad" in caps)
     for p in critic.parameters():
         p.requires_grad_(False)
@@ -205,8 +191,8 @@ def selection_network(diffusion: Artifact, guidance: Artifact) -> Literal["q", "
     (``details.selection_critic``: the target network for DQL/EDP/IDQL joint and unfreeze runs); any
     other guidance is used through its online critic ``q``, the network it was trained and frozen as.
     """
-    own = diffusion.manifest.details.get(SELECTION_CRITIC_KEY)
-    if isinstance(own, dict) and own.get("sha256") == guidance.sha256 and own.get("network") == TARGET_MODULE:
+    own = diffusion.manifest.diffusion_details(_source(diffusion)).selection_critic
+    if own is not None and own.sha256 == guidance.sha256 and own.network == TARGET_MODULE:
         return TARGET_MODULE
     return "q"
 
@@ -237,13 +223,15 @@ def facts_of(art: Artifact, ref: str) -> ComponentFacts:
     missing = [f for f in ("env_id", "obs_dim", "act_dim", "action_low", "action_high") if getattr(m, f) is None]
     if missing:
         raise ManifestError(f"{ref}: manifest lacks {', '.join(missing)}; the composer cannot check it")
-    q_stats = m.details.get(Q_STATS_KEY)
+    details = m.typed_details()
+    guidance = details if isinstance(details, GuidanceDetails) else None
     return ComponentFacts(
         ref=ref, sha256=art.sha256, kind=m.kind, env_id=m.env_id or "", obs_dim=m.obs_dim or 0, act_dim=m.act_dim or 0,
         action_low=tuple(m.action_low or ()), action_high=tuple(m.action_high or ()),
         dataset_digest=m.dataset_digest, normstats_digest=m.normstats_digest,
-        capabilities=frozenset(m.details.get(CAPABILITIES_KEY) or ()),
-        schedule=m.details.get(SCHEDULE_KEY), q_stats=QStats.model_validate(q_stats) if q_stats else None,
+        capabilities=guidance.capabilities if guidance is not None else frozenset(),
+        schedule=details.schedule if isinstance(details, DiffusionDetails) else None,
+        q_stats=guidance.q_stats if guidance is not None else None,
     )
 
 
@@ -265,9 +253,6 @@ def check_pair(guidance: Artifact, diffusion: Artifact | Any, *, guidance_ref: s
     settings = settings or ComposeSettings()
     g_facts = facts_of(guidance, guidance_ref)
     d_facts = facts_of(diffusion, diffusion_ref)
-    if diffusion.manifest.kind == "dataset":
-        # a dataset has no schedule; the check is about data, so treat the schedule as given
-        d_facts = d_facts.model_copy(update={"schedule": {"name": "n/a (dataset)", "num_steps": 1}})
     g_norm = normstats_from_artifact(guidance)
     d_norm = diffusion_normstats
     if d_norm is None:

@@ -32,80 +32,24 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from contextlib import nullcontext
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 import torch
-from pydantic import Field, TypeAdapter, ValidationError
 from torch import Tensor
 
 from modhub import rng
-from modhub.config import FrozenConfig
+
+# the configs are data (torch-free, read by the registry commands); re-exported where they have always been
+from modhub.diffusion.configs import AnySamplerConfig as AnySamplerConfig
+from modhub.diffusion.configs import DDIMConfig as DDIMConfig
+from modhub.diffusion.configs import DDPMConfig as DDPMConfig
+from modhub.diffusion.configs import DPMSolverConfig as DPMSolverConfig
+from modhub.diffusion.configs import SamplerConfig as SamplerConfig
+from modhub.diffusion.configs import parse_sampler_config as parse_sampler_config
 from modhub.diffusion.schedules import NoiseSchedule
 from modhub.diffusion.types import Denoiser, DenoiseStep, StepHook
 from modhub.errors import ConfigError, ShapeMismatch
 from modhub.rng import MemberGenerators, Source
-
-
-class DDPMConfig(FrozenConfig):
-    """Ancestral DDPM sampling over every schedule step (see the module docstring for presets)."""
-
-    name: Literal["ddpm"] = "ddpm"
-    variance: Literal["posterior", "beta"] = "posterior"
-    clip_x0: float | None = Field(1.0, gt=0)
-    clip_sample: float | None = Field(None, gt=0)
-    clip_final: float | None = Field(1.0, gt=0)
-    noise_scale: float = Field(1.0, ge=0)
-    init_scale: float = Field(1.0, ge=0)
-    repeat_last: int = Field(0, ge=0)
-
-    @classmethod
-    def dql(cls, max_action: float = 1.0) -> DDPMConfig:
-        return cls(clip_x0=max_action, clip_final=max_action)
-
-    @classmethod
-    def idql(cls, temperature: float = 1.0, repeat_last: int = 0) -> DDPMConfig:
-        return cls(variance="beta", clip_x0=None, clip_sample=1.0, clip_final=1.0, noise_scale=temperature,
-                   repeat_last=repeat_last)
-
-    @classmethod
-    def cleandiffuser(cls, init_scale: float = 0.5) -> DDPMConfig:
-        return cls(init_scale=init_scale)
-
-
-class DDIMConfig(FrozenConfig):
-    """Deterministic DDIM (η = 0) over ``steps`` of the schedule's indices."""
-
-    name: Literal["ddim"] = "ddim"
-    steps: int = Field(15, ge=1)
-    spacing: Literal["uniform", "logsnr"] = "logsnr"
-    clip_x0: float | None = Field(1.0, gt=0)
-    clip_final: float | None = Field(1.0, gt=0)
-    init_scale: float = Field(1.0, ge=0)
-
-
-class DPMSolverConfig(FrozenConfig):
-    """DPM-Solver++(2M) over ``steps`` of the schedule's indices (one denoiser call per step)."""
-
-    name: Literal["dpm_solver_2m"] = "dpm_solver_2m"
-    steps: int = Field(15, ge=1)
-    spacing: Literal["uniform", "logsnr"] = "logsnr"
-    clip_x0: float | None = Field(1.0, gt=0)
-    clip_final: float | None = Field(1.0, gt=0)
-    init_scale: float = Field(1.0, ge=0)
-
-
-SamplerConfig = Annotated[DDPMConfig | DDIMConfig | DPMSolverConfig, Field(discriminator="name")]
-_ADAPTER: TypeAdapter[Any] = TypeAdapter(SamplerConfig)
-
-
-def parse_sampler_config(config: Any) -> DDPMConfig | DDIMConfig | DPMSolverConfig:
-    """A typed sampler config from a dict (checkpoint/manifest) or an existing config."""
-    if isinstance(config, DDPMConfig | DDIMConfig | DPMSolverConfig):
-        return config
-    try:
-        return _ADAPTER.validate_python(config)
-    except ValidationError as exc:
-        raise ConfigError(f"invalid sampler config {config!r}: {exc}") from None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -146,7 +90,6 @@ def model_times(schedule: NoiseSchedule, device: torch.device | str | None = Non
 EpsFn = Callable[[Tensor, int], Tensor]
 """``denoise(x, i) -> ε̂``: the denoiser at 0-based schedule index ``i`` (the state is bound in)."""
 
-AnySamplerConfig = DDPMConfig | DDIMConfig | DPMSolverConfig
 
 
 def draw_chain_noise(config: AnySamplerConfig, n: int, act_dim: int, schedule: NoiseSchedule, *,

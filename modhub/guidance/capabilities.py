@@ -18,6 +18,9 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from pydantic import Field
+
+from modhub.config import FrozenConfig
 
 Q: str = "q"
 Q_GRAD: str = "q_grad"
@@ -38,3 +41,19 @@ def q_statistics(q: npt.ArrayLike) -> dict[str, Any]:
     arr = np.asarray(q, dtype=np.float64).reshape(-1)
     return {"mean": float(arr.mean()), "std": float(arr.std()),
             "quantiles": {f"{lv:g}": float(v) for lv, v in zip(Q_LEVELS, np.quantile(arr, Q_LEVELS), strict=True)}}
+
+
+class QStats(FrozenConfig):
+    """Summary of a critic's Q-values (min over the twin heads) on a set of (s, a) pairs.
+
+    The typed form of :func:`q_statistics`: a guidance artifact's ``details.q_stats`` and the
+    composer's Q-scale check (:mod:`modhub.compose.checks`) read the same model.
+    """
+
+    mean: float
+    std: float
+    quantiles: dict[str, float] = Field(default_factory=dict)
+
+    @classmethod
+    def of(cls, q: npt.ArrayLike) -> QStats:
+        return cls.model_validate(q_statistics(q))

@@ -76,8 +76,6 @@ from modhub.algos.policy import InferenceConfig
 from modhub.algos.tasks import task_name
 from modhub.algos.td import TD, Backup, TDConfig
 from modhub.artifacts.codecs import (
-    SAMPLER_KEY,
-    SCHEDULE_KEY,
     SELECTION_CRITIC_KEY,
     TARGET_MODULE,
     dataset_from_artifact,
@@ -94,7 +92,7 @@ from modhub.data.dataset import OfflineDataset
 from modhub.data.normstats import NormStats
 from modhub.data.sampler import BatchSampler, MemberBatchSampler
 from modhub.data.sketch import DatasetSketch
-from modhub.diffusion.samplers import parse_sampler_config, run_sampler
+from modhub.diffusion.samplers import run_sampler
 from modhub.diffusion.schedules import make_schedule
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, ShapeMismatch
 from modhub.guidance.critic import q_on_sketch, q_statistics
@@ -474,11 +472,9 @@ def _policy_next_actions(policy: Artifact, critic_stats: NormStats, act_dim: int
         raise ShapeMismatch(f"policy artifact {policy.sha256[:12]} has act_dim {m.act_dim}, the data {act_dim}")
     denoiser = decode_modules(policy, ("denoiser",))["denoiser"]
     denoiser.requires_grad_(False)
-    details = m.details
-    if SCHEDULE_KEY not in details:
-        raise ManifestError(f"diffusion artifact {policy.sha256[:12]} records no noise schedule")
-    schedule = make_schedule(details[SCHEDULE_KEY])
-    sampler = parse_sampler_config(details.get(SAMPLER_KEY))
+    source = f"diffusion artifact {policy.sha256[:12]}"
+    schedule_config, sampler = m.diffusion_details(source).sampling(source)
+    schedule = make_schedule(schedule_config)
     own = normstats_from_artifact(policy)
     same = own.digest() == critic_stats.digest()
 
