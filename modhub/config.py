@@ -11,10 +11,13 @@ import functools
 import hashlib
 import importlib
 import json
+import os
 import random
+import re
 import subprocess
 import sys
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +58,46 @@ def hash_file(path: str | Path, chunk: int = 1 << 20) -> tuple[str, int]:
 def file_sha256(path: str | Path) -> str:
     """sha256 (hex) of a file's bytes."""
     return hash_file(path)[0]
+
+
+@dataclass(frozen=True)
+class CheckpointLayout:
+    """How a kind of run names its checkpoint folders, and which file, written last, marks one complete.
+
+    A checkpoint is a folder ``<prefix><step>`` (the step zero-padded to 9 digits) built elsewhere
+    and renamed into place; it counts once its ``marker`` file exists. The offline training loop
+    (:mod:`modhub.training.checkpoint`) and the online behaviour trainer (:mod:`modhub.behaviour.trainer`)
+    keep different files in their folders, so each declares its layout, and both find and prune
+    their checkpoints with the one :func:`list_checkpoints` / :func:`latest_checkpoint`.
+    """
+
+    prefix: str
+    marker: str
+
+    def path(self, directory: str | os.PathLike[str], step: int) -> Path:
+        """Where the checkpoint of ``step`` lives under ``directory`` (whether or not it exists)."""
+        return Path(directory) / f"{self.prefix}{step:09d}"
+
+    def step_of(self, name: str) -> int | None:
+        """The step a folder name stands for, or ``None`` when it is not one of this layout's folders."""
+        m = re.fullmatch(re.escape(self.prefix) + r"(\d{9,})", name)
+        return int(m.group(1)) if m else None
+
+
+def list_checkpoints(directory: str | os.PathLike[str], layout: CheckpointLayout) -> list[Path]:
+    """The complete checkpoints of ``layout`` in ``directory``, oldest first (temp and half-written ones skipped)."""
+    root = Path(directory)
+    if not root.is_dir():
+        return []
+    found = [(step, p) for p in root.iterdir()
+             if (step := layout.step_of(p.name)) is not None and p.is_dir() and (p / layout.marker).is_file()]
+    return [p for _, p in sorted(found)]
+
+
+def latest_checkpoint(directory: str | os.PathLike[str], layout: CheckpointLayout) -> Path | None:
+    """The newest complete checkpoint of ``layout`` in ``directory``, or ``None`` when there is none yet."""
+    found = list_checkpoints(directory, layout)
+    return found[-1] if found else None
 
 
 @functools.cache

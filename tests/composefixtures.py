@@ -41,9 +41,7 @@ def hopper_random(transitions: int = 300, seed: int = 0) -> OfflineDataset:
     from modhub.eval import RandomPolicy, collect_transitions
 
     t = collect_transitions(RandomPolicy([-1.0] * 3, [1.0] * 3), "Hopper-v5", transitions, seed=seed, num_envs=2)
-    return OfflineDataset(observations=t.observations, actions=t.actions, rewards=t.rewards,
-                          next_observations=t.next_observations, terminals=t.terminals, timeouts=t.timeouts,
-                          env_id="Hopper-v5", metadata={"source": "random rollouts", "seed": seed})
+    return t.dataset.replace(metadata={"source": "random rollouts", "seed": seed})
 
 
 def _common(data: OfflineDataset, norm: NormStats) -> dict[str, Any]:

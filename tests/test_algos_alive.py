@@ -28,7 +28,7 @@ import torch
 from modhub.algos.dql import DQL, DQLConfig
 from modhub.algos.edp import EDP, EDPConfig
 from modhub.data.dataset import OfflineDataset
-from modhub.training.checkpoint import latest_checkpoint, load_checkpoint
+from modhub.training.checkpoint import CHECKPOINTS, latest_checkpoint, load_checkpoint
 from modhub.training.run import train_diffusion
 
 RING = 8
@@ -79,7 +79,7 @@ def test_alive_bonus_policy_keeps_walking(algo: str, tmp_path: Path) -> None:
     assert recipe_cfg["data"]["reward"] == "raw"
     cls = {"dql": (DQLConfig, DQL), "edp": (EDPConfig, EDP)}[algo]
     recipe = cls[1](cls[0].model_validate(recipe_cfg))
-    ckpt = latest_checkpoint(tmp_path / algo / "checkpoints")
+    ckpt = latest_checkpoint(tmp_path / algo / "checkpoints", CHECKPOINTS)
     assert ckpt is not None
     load_checkpoint(ckpt, modules=recipe.modules, emas=recipe.emas)
 

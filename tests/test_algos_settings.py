@@ -27,7 +27,7 @@ from modhub.artifacts.codecs import decode_modules
 from modhub.compose.policy import compose, load_guidance
 from modhub.data.synthetic import toy_dataset
 from modhub.errors import ConfigError, ManifestError
-from modhub.training.checkpoint import latest_checkpoint, load_checkpoint
+from modhub.training.checkpoint import CHECKPOINTS, latest_checkpoint, load_checkpoint
 from modhub.training.run import train_diffusion, train_guidance
 
 OBS, ACT = 3, 2
@@ -183,7 +183,7 @@ def test_artifact_policy_acts_exactly_as_the_recipe(algo: str, tmp_path: Path) -
 
     cls = {"dql": (DQLConfig, DQL), "edp": (EDPConfig, EDP), "idql": (IDQLConfig, IDQL)}[algo]
     recipe = cls[1](cls[0].model_validate(diff.manifest.training["recipe"]))
-    ckpt = latest_checkpoint(out / "checkpoints")
+    ckpt = latest_checkpoint(out / "checkpoints", CHECKPOINTS)
     assert ckpt is not None
     load_checkpoint(ckpt, modules=recipe.modules, emas=recipe.emas)
     online = recipe.critic

@@ -51,7 +51,8 @@ def test_reaching_the_target_pays_the_bonus_and_moves_the_target() -> None:
 def test_training_command_starts_checkpoints_and_resumes_exactly(tmp_path: Path) -> None:
     """The LAUNCH.md command on a tiny budget: stopped at 300 steps and resumed equals one straight run."""
     from modhub.behaviour.sac import load_actor
-    from modhub.behaviour.trainer import latest_checkpoint, main, snapshot_steps
+    from modhub.behaviour.trainer import CHECKPOINT_DIR, CHECKPOINTS, main, snapshot_steps
+    from modhub.config import latest_checkpoint
 
     small = ["--set", "hidden=[16,16]", "--set", "start_steps=100", "--set", "batch_size=16",
              "--set", "eval_every=300", "--set", "eval_episodes=1", "--set", "snapshot_every=200",
@@ -60,7 +61,7 @@ def test_training_command_starts_checkpoints_and_resumes_exactly(tmp_path: Path)
     main([*base, "--steps", "600", "--root", str(tmp_path / "straight")])
     main([*base, "--steps", "300", "--root", str(tmp_path / "split")])
     run = tmp_path / "split" / "ModhubAntGoal-v0-seed0"
-    assert latest_checkpoint(run) is not None and (run / "curve.csv").exists()
+    assert latest_checkpoint(run / CHECKPOINT_DIR, CHECKPOINTS) is not None and (run / "curve.csv").exists()
     main([*base, "--steps", "600", "--root", str(tmp_path / "split")])
     a = dict(snapshot_steps(tmp_path / "straight" / "ModhubAntGoal-v0-seed0"))
     b = dict(snapshot_steps(run))

@@ -50,11 +50,11 @@ def _fake_antgoal_assets(root: Path) -> Path:
     import torch
 
     from modhub.behaviour import antmaze, collect
-    from modhub.behaviour.sac import ActorConfig, TanhGaussianActor
+    from modhub.behaviour.sac import SACActorConfig, TanhGaussianActor
 
     root.mkdir()
     torch.manual_seed(0)
-    actor = TanhGaussianActor(ActorConfig(obs_dim=29, act_dim=8, hidden=(16,), action_low=(-1.0,) * 8,
+    actor = TanhGaussianActor(SACActorConfig(obs_dim=29, act_dim=8, hidden=(16,), action_low=(-1.0,) * 8,
                                           action_high=(1.0,) * 8))
     path = root / f"{antmaze.FAMILY}.safetensors"
     actor.save(path, {"level": antmaze.POLICY_LEVEL, "family": antmaze.FAMILY, "step": "100"})

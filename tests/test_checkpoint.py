@@ -15,6 +15,7 @@ from torch import nn
 from modhub.errors import ArtifactCorrupt, ConfigError, NotFound, UnsafeFormat
 from modhub.nn.ema import EMA, EMAConfig
 from modhub.training.checkpoint import (
+    CHECKPOINTS,
     INDEX_FILE,
     STATE_FILE,
     TENSORS_FILE,
@@ -145,8 +146,8 @@ def test_keep_last_two_and_ignore_half_written(tmp_path: Path) -> None:
         save_checkpoint(tmp_path, step, modules={"net": net}, keep=2)
     (tmp_path / ".tmp-crashed").mkdir()  # a save that died before its rename
     (tmp_path / "step-000000040").mkdir()  # no index: not a checkpoint
-    assert [p.name for p in list_checkpoints(tmp_path)] == ["step-000000020", "step-000000030"]
-    assert latest_checkpoint(tmp_path) == tmp_path / "step-000000030"
+    assert [p.name for p in list_checkpoints(tmp_path, CHECKPOINTS)] == ["step-000000020", "step-000000030"]
+    assert latest_checkpoint(tmp_path, CHECKPOINTS) == tmp_path / "step-000000030"
     # re-saving an existing step replaces it
     with torch.no_grad():
         net[0].weight.add_(1.0)
@@ -167,3 +168,17 @@ def test_name_mismatches_and_unstorable_values_are_clear(tmp_path: Path) -> None
         save_checkpoint(tmp_path, 2, extra_state={"fn": object()})
     with pytest.raises(ConfigError, match="name"):
         save_checkpoint(tmp_path, 2, modules={"a/b": net})
+
+
+def test_each_layout_finds_only_its_own_complete_folders(tmp_path: Path) -> None:
+    """The offline loop's and the behaviour trainer's checkpoints, found by the one finder, never mixed up."""
+    from modhub.behaviour.trainer import CHECKPOINTS as BEHAVIOUR
+
+    for name, marker in (("step-000000010", INDEX_FILE), ("step000000020", "state.json"),
+                         ("step-000000030", STATE_FILE), ("step000000040", INDEX_FILE), ("step-12", INDEX_FILE)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / marker).write_text("{}")
+    assert [p.name for p in list_checkpoints(tmp_path, CHECKPOINTS)] == ["step-000000010"]
+    assert latest_checkpoint(tmp_path, BEHAVIOUR) == tmp_path / "step000000020"
+    assert BEHAVIOUR.path(tmp_path, 7).name == "step000000007" and CHECKPOINTS.step_of("step-000001000") == 1000
+    assert latest_checkpoint(tmp_path / "none", CHECKPOINTS) is None

@@ -12,7 +12,8 @@ import pytest
 pytest.importorskip("gymnasium")
 
 from modhub.behaviour import collect
-from modhub.behaviour.trainer import BehaviourConfig, BehaviourRun, latest_checkpoint
+from modhub.behaviour.trainer import CHECKPOINT_DIR, CHECKPOINTS, BehaviourConfig, BehaviourRun
+from modhub.config import latest_checkpoint
 from modhub.data.scores import normalized_score
 from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, NotFound
 
@@ -213,7 +214,9 @@ def test_ship_writes_nothing_when_a_level_cannot_be_shipped(shipped: dict[str, P
     run, assets = tmp_path / "run", tmp_path / "assets"
     shutil.copytree(shipped["run"], run, ignore=shutil.ignore_patterns("LOCK"))
     shutil.copytree(shipped["assets"], assets)
-    state_path = latest_checkpoint(run) / "state.json"
+    ckpt = latest_checkpoint(run / CHECKPOINT_DIR, CHECKPOINTS)
+    assert ckpt is not None
+    state_path = ckpt / "state.json"
     state = json.loads(state_path.read_text())
     state_path.write_text(json.dumps(state | {"step": 300}))  # as if the run died after its 300-step checkpoint
     before = {f.name: (f.stat().st_mtime_ns, f.read_bytes()) for f in assets.iterdir()}

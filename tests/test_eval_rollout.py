@@ -79,61 +79,61 @@ def test_returns_do_not_depend_on_num_envs(spec, policy_kind: str) -> None:
 def test_episode_matches_a_plain_gymnasium_loop(spec) -> None:
     """Engine episode == hand-written single-env loop with the same seed and actions (true final obs)."""
     tr = collect_transitions(_random(spec), ENV, 60, seed=3, num_envs=4)
-    first_len = int(tr.episode_lengths[0])
+    first_len = int(tr.dataset.episode_lengths[0])
     env = make_env(ENV)
     obs, _ = env.reset(seed=3)
     for t in range(first_len):
-        np.testing.assert_array_equal(tr.observations[t], obs.astype(np.float32))
-        obs, rew, term, trunc, _ = env.step(tr.actions[t])
-        np.testing.assert_array_equal(tr.next_observations[t], obs.astype(np.float32))
-        assert tr.rewards[t] == np.float32(rew)
-        assert (tr.terminals[t], tr.timeouts[t]) == (term, trunc and not term)
+        np.testing.assert_array_equal(tr.dataset.observations[t], obs.astype(np.float32))
+        obs, rew, term, trunc, _ = env.step(tr.dataset.actions[t])
+        np.testing.assert_array_equal(tr.dataset.next_observations[t], obs.astype(np.float32))
+        assert tr.dataset.rewards[t] == np.float32(rew)
+        assert (tr.dataset.terminals[t], tr.dataset.timeouts[t]) == (term, trunc and not term)
     assert term or trunc
     env.close()
     # the next episode starts from its own reset, not from the final observation
-    assert not np.array_equal(tr.observations[first_len], tr.next_observations[first_len - 1])
+    assert not np.array_equal(tr.dataset.observations[first_len], tr.dataset.next_observations[first_len - 1])
 
 
 def test_transition_structure_terminals_timeouts_and_cut(spec) -> None:
     tr = collect_transitions(_random(spec), ENV, 400, seed=0, num_envs=5, env_kwargs={"max_episode_steps": 18},
                              record_physics=True)
+    d = tr.dataset  # the transitions: one OfflineDataset, nothing to convert
     n = len(tr)
     assert n == 400 and tr.env.kwargs == {"max_episode_steps": 18}
-    assert tr.observations.shape == (n, 11) and tr.next_observations.shape == (n, 11)
-    assert tr.actions.shape == (n, 3) and tr.observations.dtype == np.float32
+    assert d.observations.shape == (n, 11) and d.next_observations.shape == (n, 11)
+    assert d.actions.shape == (n, 3) and d.observations.dtype == np.float32
     assert tr.qpos is not None and tr.qpos.shape == (n, 6) and tr.qvel is not None and tr.qvel.shape == (n, 6)
-    assert not np.any(tr.terminals & tr.timeouts), "a timeout is never a terminal"
-    ends = tr.terminals | tr.timeouts
-    assert int(ends.sum()) == tr.episode_starts.size
-    assert tr.episode_lengths.sum() == n and np.all(tr.episode_lengths <= 18)
+    assert not np.any(d.terminals & d.timeouts), "a timeout is never a terminal"
+    ends = d.terminals | d.timeouts
+    assert int(ends.sum()) == d.episode_starts.size
+    assert d.episode_lengths.sum() == n and np.all(d.episode_lengths <= 18)
     # shorter complete episodes end in a terminal; at the limit, a timeout unless it also fell then
-    last = (tr.episode_starts + tr.episode_lengths - 1)[:-1]
-    full = tr.episode_lengths[:-1] == 18
+    last = (d.episode_starts + d.episode_lengths - 1)[:-1]
+    full = d.episode_lengths[:-1] == 18
     assert full.any() and (~full).any(), "this seed range should give both outcomes"
-    assert np.all(tr.terminals[last][~full]) and not np.any(tr.timeouts[last][~full])
-    assert np.all(tr.timeouts[last][full] ^ tr.terminals[last][full]) and tr.timeouts[last][full].any()
+    assert np.all(d.terminals[last][~full]) and not np.any(d.timeouts[last][~full])
+    assert np.all(d.timeouts[last][full] ^ d.terminals[last][full]) and d.timeouts[last][full].any()
     # continuity: inside an episode next_obs[t] == obs[t+1]; across a boundary, not
     inside = ~ends[:-1]
-    np.testing.assert_array_equal(tr.next_observations[:-1][inside], tr.observations[1:][inside])
-    np.testing.assert_allclose(tr.episode_returns, np.add.reduceat(tr.rewards.astype(np.float64), tr.episode_starts),
-                               rtol=1e-5)
+    np.testing.assert_array_equal(d.next_observations[:-1][inside], d.observations[1:][inside])
+    assert d.env_id == tr.env.env_id and d.num_episodes == tr.episode_seeds.size and d.tail_length == 0
     # the recorded physical state is the observation's state (Hopper obs = qpos[1:], clip(qvel))
-    np.testing.assert_allclose(tr.observations[:, :5], tr.qpos[:, 1:], atol=1e-6)
-    assert tr.episode_seeds.tolist() == list(range(tr.episode_starts.size))
+    np.testing.assert_allclose(d.observations[:, :5], tr.qpos[:, 1:], atol=1e-6)
+    assert tr.episode_seeds.tolist() == list(range(d.episode_starts.size))
     # vectorisation-independent dataset
     solo = collect_transitions(_random(spec), ENV, 400, seed=0, num_envs=1, env_kwargs={"max_episode_steps": 18})
-    np.testing.assert_array_equal(solo.actions, tr.actions)
-    np.testing.assert_array_equal(solo.next_observations, tr.next_observations)
-    np.testing.assert_array_equal(solo.timeouts, tr.timeouts)
+    np.testing.assert_array_equal(solo.dataset.actions, d.actions)
+    np.testing.assert_array_equal(solo.dataset.next_observations, d.next_observations)
+    np.testing.assert_array_equal(solo.dataset.timeouts, d.timeouts)
 
 
 def test_cut_last_episode_is_a_timeout(spec) -> None:
     full = collect_transitions(_random(spec), ENV, 100, seed=1, num_envs=2)
-    k = int(full.episode_starts[1]) + 3  # stop 3 steps into the second episode
+    k = int(full.dataset.episode_starts[1]) + 3  # stop 3 steps into the second episode
     cut = collect_transitions(_random(spec), ENV, k, seed=1, num_envs=2)
-    assert cut.last_episode_cut and cut.timeouts[-1] and not cut.terminals[-1]
-    assert cut.episode_lengths.tolist() == [int(full.episode_lengths[0]), 3]
-    np.testing.assert_array_equal(cut.observations, full.observations[:k])
+    assert cut.last_episode_cut and cut.dataset.timeouts[-1] and not cut.dataset.terminals[-1]
+    assert cut.dataset.episode_lengths.tolist() == [int(full.dataset.episode_lengths[0]), 3]
+    np.testing.assert_array_equal(cut.dataset.observations, full.dataset.observations[:k])
 
 
 def test_bad_policies_get_clear_errors(spec) -> None:
@@ -149,7 +149,7 @@ def test_bad_policies_get_clear_errors(spec) -> None:
 
 def test_actions_are_clipped_to_bounds(spec) -> None:
     tr = collect_transitions(lambda obs: np.full((obs.shape[0], 3), 5.0), ENV, 20, num_envs=2)
-    assert np.all(tr.actions == 1.0)
+    assert np.all(tr.dataset.actions == 1.0)
 
 
 def test_random_policy_stream_is_per_episode_and_chunk_independent() -> None:

@@ -178,14 +178,14 @@ def _fake_assets(root: Path, levels: tuple[str, ...]) -> Path:
     import torch
 
     from modhub.behaviour import collect
-    from modhub.behaviour.sac import ActorConfig, TanhGaussianActor
+    from modhub.behaviour.sac import SACActorConfig, TanhGaussianActor
 
     root.mkdir()
     torch.manual_seed(0)
     recipe = {"format": collect.RECIPE_FORMAT, "env_id": "Hopper-v5", "train": {"seed": 7}, "sac": {},
               "command": "test", "versions": {}, "policies": {}}
     for i, level in enumerate(levels):
-        actor = TanhGaussianActor(ActorConfig(obs_dim=11, act_dim=3, hidden=(8,), action_low=(-1.0,) * 3,
+        actor = TanhGaussianActor(SACActorConfig(obs_dim=11, act_dim=3, hidden=(8,), action_low=(-1.0,) * 3,
                                               action_high=(1.0,) * 3))
         path = root / f"hopper-{level}.safetensors"
         actor.save(path, {"level": level, "family": "hopper", "step": str(100 * (i + 1))})
@@ -205,9 +205,9 @@ def test_make_medium_expert_links_both_sac_policies(hub: Hub, tmp_path: Path) ->
     m = pol.manifest
     assert m.algo == "sac" and m.details["role"] == "behaviour" and m.details["level"] == "expert"
     assert m.seed == 7 and m.metrics["sampled_return_mean"] == 11.0 and m.architecture is not None
-    from modhub.behaviour.sac import ActorConfig, TanhGaussianActor, load_actor
+    from modhub.behaviour.sac import SACActorConfig, TanhGaussianActor, load_actor
 
-    rebuilt = TanhGaussianActor(ActorConfig.model_validate(m.architecture.config))
+    rebuilt = TanhGaussianActor(SACActorConfig.model_validate(m.architecture.config))
     rebuilt.load_state_dict(pol.tensors)  # the artifact alone rebuilds the actor
     shipped = load_actor(assets / "hopper-expert.safetensors")
     for k, t in shipped.state_dict().items():

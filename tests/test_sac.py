@@ -11,20 +11,20 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from modhub.behaviour.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor, load_actor, read_actor_metadata
+from modhub.behaviour.sac import SAC, SACActorConfig, SACConfig, TanhGaussianActor, load_actor, read_actor_metadata
 from modhub.errors import ArtifactCorrupt, ConfigError, NotFound
 
 
-def _actor_cfg(obs_dim: int = 4, act_dim: int = 2, hidden: tuple[int, ...] = (32, 32)) -> ActorConfig:
-    return ActorConfig(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden,
+def _actor_cfg(obs_dim: int = 4, act_dim: int = 2, hidden: tuple[int, ...] = (32, 32)) -> SACActorConfig:
+    return SACActorConfig(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden,
                        action_low=(-2.0,) * act_dim, action_high=(1.0,) * act_dim)
 
 
 def test_actor_config_rejects_bad_bounds() -> None:
     with pytest.raises(ConfigError, match="act_dim"):
-        ActorConfig(obs_dim=3, act_dim=2, action_low=(-1.0,), action_high=(1.0,))
+        SACActorConfig(obs_dim=3, act_dim=2, action_low=(-1.0,), action_high=(1.0,))
     with pytest.raises(ConfigError, match="low < high"):
-        ActorConfig(obs_dim=3, act_dim=1, action_low=(1.0,), action_high=(1.0,))
+        SACActorConfig(obs_dim=3, act_dim=1, action_low=(1.0,), action_high=(1.0,))
 
 
 def test_log_prob_matches_torch_transformed_distribution() -> None:
@@ -79,7 +79,7 @@ def test_sac_improves_on_a_contextual_bandit() -> None:
     def target(obs: np.ndarray) -> np.ndarray:
         return 0.8 * np.tanh(obs @ w)
 
-    cfg = SACConfig(actor=ActorConfig(obs_dim=4, act_dim=2, hidden=(64, 64), action_low=(-1.0,) * 2,
+    cfg = SACConfig(actor=SACActorConfig(obs_dim=4, act_dim=2, hidden=(64, 64), action_low=(-1.0,) * 2,
                                       action_high=(1.0,) * 2),
                     critic_hidden=(64, 64), gamma=0.0, alpha=0.01, batch_size=128)
     sac = SAC(cfg, init_seed=0)
@@ -149,7 +149,8 @@ def _small_run_config(**kw: object) -> object:
 
 @pytest.mark.gym
 def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
-    from modhub.behaviour.trainer import BehaviourRun, latest_checkpoint
+    from modhub.behaviour.trainer import CHECKPOINT_DIR, CHECKPOINTS, BehaviourRun
+    from modhub.config import latest_checkpoint
 
     cfg = _small_run_config()
     logs: list[str] = []
@@ -187,13 +188,14 @@ def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
     # the curve is on disk, and timeouts are not terminals in the buffer
     assert (tmp_path / "b" / "curve.csv").read_text().count("\n") == 4
     assert not np.any(straight.buffer.terminated & straight.buffer.truncated)
-    assert latest_checkpoint(tmp_path / "b") is not None
+    assert latest_checkpoint(tmp_path / "b" / CHECKPOINT_DIR, CHECKPOINTS) is not None
     assert any("eval step 600" in line for line in logs)
 
 
 @pytest.mark.gym
 def test_checkpoints_keep_last_two_and_ignore_incomplete(tmp_path: Path) -> None:
-    from modhub.behaviour.trainer import BehaviourRun, latest_checkpoint
+    from modhub.behaviour.trainer import CHECKPOINT_DIR, CHECKPOINTS, BehaviourRun
+    from modhub.config import latest_checkpoint
 
     run = BehaviourRun.open(tmp_path / "r", _small_run_config(checkpoint_every=100), log=lambda s: None)
     run.train(450)
@@ -203,7 +205,7 @@ def test_checkpoints_keep_last_two_and_ignore_incomplete(tmp_path: Path) -> None
     partial = tmp_path / "r" / "checkpoints" / "step999999999"
     partial.mkdir()
     (partial / "learner.safetensors").write_bytes(b"")
-    latest = latest_checkpoint(tmp_path / "r")
+    latest = latest_checkpoint(tmp_path / "r" / CHECKPOINT_DIR, CHECKPOINTS)
     assert latest is not None and latest.name == ckpts[-1]
     run.close()
     again = BehaviourRun.open(tmp_path / "r", log=lambda s: None)

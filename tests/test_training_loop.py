@@ -19,7 +19,7 @@ from modhub.errors import ConfigError, TrainingDiverged
 from modhub.nn.algorithm import Algorithm, StatefulAlgorithm
 from modhub.nn.ema import EMA, EMAConfig
 from modhub.nn.mlp import mlp
-from modhub.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from modhub.training.checkpoint import CHECKPOINTS, latest_checkpoint, list_checkpoints, load_checkpoint
 from modhub.training.loop import METRICS_FILE, LoopConfig, module_digest, train
 
 OBS, ACT, BS = 3, 2, 8
@@ -140,7 +140,7 @@ def test_resume_after_crash_equals_uninterrupted_run_bit_for_bit(tmp_path: Path)
     crashed = ToyActorCritic(0, fail_at=17)
     with pytest.raises(Interrupted):
         train(crashed, _sampler(), _cfg(), checkpoint_dir=tmp_path / "run", hooks=[_eval_hook])
-    assert latest_checkpoint(tmp_path / "run").name == "step-000000015"
+    assert latest_checkpoint(tmp_path / "run", CHECKPOINTS).name == "step-000000015"
 
     torch.manual_seed(999)  # the resumed process starts from other weights and other RNG states
     np.random.seed(999)
@@ -162,7 +162,7 @@ def test_resume_after_crash_equals_uninterrupted_run_bit_for_bit(tmp_path: Path)
     assert ref.checkpoint is not None
     ref_sampler = load_checkpoint(ref.checkpoint).extra_state["loop"]["sampler"]
     assert torch.equal(sampler.state_dict()["generator"], ref_sampler["generator"])
-    assert [p.name for p in list_checkpoints(tmp_path / "ref")] == ["step-000000020", "step-000000023"]
+    assert [p.name for p in list_checkpoints(tmp_path / "ref", CHECKPOINTS)] == ["step-000000020", "step-000000023"]
     metrics = json.loads((tmp_path / "run" / METRICS_FILE).read_text())
     assert metrics["steps"] == 23 and len(metrics["history"]) == 6
 
@@ -198,7 +198,7 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path: Path) -> None:
     with pytest.raises(TrainingDiverged, match=r"step 12: critic_loss = nan is not finite") as info:
         train(ToyActorCritic(0, nan_at=12), _sampler(), _cfg(steps=20), checkpoint_dir=tmp_path / "bad")
     assert "step-000000010" in str(info.value)
-    assert [p.name for p in list_checkpoints(tmp_path / "bad")] == ["step-000000005", "step-000000010"]
+    assert [p.name for p in list_checkpoints(tmp_path / "bad", CHECKPOINTS)] == ["step-000000005", "step-000000010"]
     diverged = json.loads((tmp_path / "bad" / METRICS_FILE).read_text())["diverged"]
     assert diverged["step"] == 12 and diverged["metric"] == "critic_loss"
 
@@ -267,7 +267,7 @@ def test_frozen_guidance_is_bit_identical_and_guarded(tmp_path: Path) -> None:
         assert torch.equal(algo.guide.state_dict()[k], v)
     assert module_digest(algo.actor) != actor_before  # the actor did learn through the frozen guide
     assert not algo.guide.training and not any(p.requires_grad for p in algo.guide.parameters())
-    ck = load_checkpoint(latest_checkpoint(tmp_path / "g"))
+    ck = load_checkpoint(latest_checkpoint(tmp_path / "g", CHECKPOINTS))
     assert ck.module_names == ("actor", "critic")  # frozen weights come from the hub, not the checkpoint
 
     leaky = ToyActorCritic(0, frozen_guide=True)

@@ -40,14 +40,15 @@ import torch
 from modhub.behaviour.collect import ASSETS_DIR, BENCH_DIR, RECIPE_FORMAT, _remake_commands, load_recipe
 from modhub.behaviour.sac import TanhGaussianActor, load_actor
 from modhub.behaviour.trainer import (
+    CHECKPOINT_DIR,
+    CHECKPOINTS,
     BehaviourConfig,
     derived_seed,
-    latest_checkpoint,
     library_versions,
     save_figure,
     snapshot_steps,
 )
-from modhub.config import file_sha256
+from modhub.config import file_sha256, latest_checkpoint
 from modhub.data.dataset import OfflineDataset
 from modhub.data.domains import (
     ANTMAZE_TASKS,
@@ -277,7 +278,7 @@ def ship(run_dir: str | Path, *, step: int | None = None, tries: int = 4, episod
     cfg = BehaviourConfig.model_validate_json((run_dir / "config.json").read_text())
     if cfg.env_id != ANT_GOAL_ID:
         raise ConfigError(f"{run_dir} trained {cfg.env_id}, not {ANT_GOAL_ID}")
-    ckpt = latest_checkpoint(run_dir)
+    ckpt = latest_checkpoint(run_dir / CHECKPOINT_DIR, CHECKPOINTS)
     if ckpt is None:
         raise NotFound(f"{run_dir} has no checkpoint")
     state = json.loads((ckpt / "state.json").read_text())

@@ -44,23 +44,24 @@ import torch
 
 from modhub.behaviour.sac import TanhGaussianActor, load_actor, read_actor_metadata
 from modhub.behaviour.trainer import (
+    CHECKPOINT_DIR,
+    CHECKPOINTS,
     BehaviourConfig,
     ReplayBuffer,
     derived_seed,
     episode_seed,
-    latest_checkpoint,
     library_versions,
     load_curve,
     plot_curve,
     snapshot_path,
     snapshot_steps,
 )
-from modhub.config import file_sha256
+from modhub.config import file_sha256, latest_checkpoint
 from modhub.data.dataset import OfflineDataset, concat
 from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, NotFound
 from modhub.eval.envs import EnvSpec, env_spec, make_env
 from modhub.eval.policy import RandomPolicy, TorchPolicy
-from modhub.eval.rollout import Transitions, collect_transitions, run_episodes
+from modhub.eval.rollout import collect_transitions, run_episodes
 
 FAMILIES: dict[str, str] = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 LEVELS: tuple[str, ...] = ("random", "medium", "medium-replay", "expert", "medium-expert")
@@ -171,14 +172,6 @@ def _policy_identity(family: str, level: str, entry: dict[str, Any], recipe: dic
     }
 
 
-def _from_transitions(tr: Transitions, metadata: dict[str, Any]) -> OfflineDataset:
-    return OfflineDataset(
-        observations=tr.observations, actions=tr.actions, rewards=tr.rewards,
-        next_observations=tr.next_observations, terminals=tr.terminals, timeouts=tr.timeouts,
-        env_id=tr.env.env_id, metadata=metadata,
-    )
-
-
 def _base_metadata(name: str, spec: EnvSpec, seed: int) -> dict[str, Any]:
     return {
         "name": name, "recipe": "d4rl", "env": spec.model_dump(mode="json"), "seed": seed,
@@ -210,7 +203,7 @@ def _rollout_level(family: str, level: str, size: int, seed: int, num_envs: int,
         "level": level, "behaviour_policy": behaviour, "episode_seed_base": base, "num_envs": num_envs,
         "rollout_wall_s": tr.wall_s,
     }
-    return _with_stats(_from_transitions(tr, meta))
+    return _with_stats(tr.dataset.replace(metadata=meta))
 
 
 def make_dataset(name: str, size: int | None = None, seed: int = 0, *, num_envs: int = 8, progress: bool = False,
@@ -347,7 +340,7 @@ def buffer_dataset(run_dir: Path, upto: int) -> tuple[OfflineDataset, np.ndarray
     Read from the run's latest checkpoint (which must be at or past ``upto``).
     """
     cfg = BehaviourConfig.model_validate_json((Path(run_dir) / "config.json").read_text())
-    ckpt = latest_checkpoint(Path(run_dir))
+    ckpt = latest_checkpoint(Path(run_dir) / CHECKPOINT_DIR, CHECKPOINTS)
     if ckpt is None:
         raise NotFound(f"{run_dir} has no checkpoint yet")
     buf = ReplayBuffer.load(ckpt / "replay.npz", cfg.buffer_capacity)
@@ -524,7 +517,7 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
     cfg = BehaviourConfig.model_validate_json((run_dir / "config.json").read_text())
     if cfg.env_id != FAMILIES[family]:
         raise ConfigError(f"{run_dir} trained {cfg.env_id}, not {FAMILIES[family]}")
-    ckpt = latest_checkpoint(run_dir)
+    ckpt = latest_checkpoint(run_dir / CHECKPOINT_DIR, CHECKPOINTS)
     if ckpt is None:
         raise NotFound(f"{run_dir} has no checkpoint")
     state = json.loads((ckpt / "state.json").read_text())

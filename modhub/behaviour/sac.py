@@ -9,13 +9,12 @@ All randomness goes through an explicit ``torch.Generator`` handed in by the cal
 global RNG, so a training run can checkpoint the generator and resume bit-exactly.
 
 The actor is exportable on its own (:meth:`TanhGaussianActor.save` / :func:`load_actor`): a
-safetensors file whose metadata carries the :class:`ActorConfig`, so a shipped behaviour policy is
+safetensors file whose metadata carries the :class:`SACActorConfig`, so a shipped behaviour policy is
 rebuilt from its file alone, never from code defaults.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -23,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationError, model_validator
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
@@ -35,8 +34,12 @@ from modhub.nn.mlp import mlp
 ACTOR_FORMAT = "modhub.sac.actor/1"
 
 
-class ActorConfig(FrozenConfig):
-    """Everything needed to rebuild a tanh-Gaussian actor from its weights."""
+class SACActorConfig(FrozenConfig):
+    """Everything needed to rebuild a tanh-Gaussian SAC actor from its weights.
+
+    Not :class:`modhub.algos.actor.ActorConfig`, which configures a diffusion actor (denoiser,
+    schedule, sampler, EMA): the two share a word, not a meaning.
+    """
 
     obs_dim: int = Field(gt=0)
     act_dim: int = Field(gt=0)
@@ -48,7 +51,7 @@ class ActorConfig(FrozenConfig):
     action_high: tuple[float, ...]
 
     @model_validator(mode="after")
-    def _check_bounds(self) -> ActorConfig:
+    def _check_bounds(self) -> SACActorConfig:
         if len(self.action_low) != self.act_dim or len(self.action_high) != self.act_dim:
             raise ConfigError(
                 f"action bounds must have act_dim={self.act_dim} entries, got "
@@ -65,7 +68,7 @@ class ActorConfig(FrozenConfig):
 class SACConfig(FrozenConfig):
     """SAC hyperparameters. Defaults: Tianshou's MuJoCo SAC (2×256, batch 256, τ 0.005, γ 0.99, lr 1e-3, α 0.2)."""
 
-    actor: ActorConfig
+    actor: SACActorConfig
     critic_hidden: tuple[int, ...] = (256, 256)
     critic_activation: str = "relu"
     actor_lr: float = Field(1e-3, gt=0)
@@ -82,7 +85,7 @@ class SACConfig(FrozenConfig):
 class TanhGaussianActor(nn.Module):
     """π(a|s) = tanh(N(μ(s), σ(s))) rescaled to the action bounds."""
 
-    def __init__(self, config: ActorConfig) -> None:
+    def __init__(self, config: SACActorConfig) -> None:
         super().__init__()
         self.config = config
         self.net = mlp(config.obs_dim, 2 * config.act_dim, config.hidden, config.activation)
@@ -166,13 +169,22 @@ def read_actor_metadata(path: str | Path) -> dict[str, str]:
         raise ArtifactCorrupt(f"{path} is not a readable safetensors file: {exc}") from exc
 
 
+def actor_config_of(meta: Mapping[str, str], source: str | Path) -> SACActorConfig:
+    """The config a saved actor's safetensors metadata records (its format checked first).
+
+    The one reader of that metadata: :func:`load_actor` and the hub's behaviour-policy import both use it.
+    """
+    if meta.get("format") != ACTOR_FORMAT or "actor_config" not in meta:
+        raise ArtifactCorrupt(f"{source} is not a modhub SAC actor (metadata format={meta.get('format')!r})")
+    try:
+        return SACActorConfig.model_validate_json(meta["actor_config"])
+    except ValidationError as exc:
+        raise ArtifactCorrupt(f"{source}: its recorded actor config is invalid: {exc}") from None
+
+
 def load_actor(path: str | Path) -> TanhGaussianActor:
     """Rebuild an actor saved by :meth:`TanhGaussianActor.save` (safetensors only, nothing unpickled)."""
-    meta = read_actor_metadata(path)
-    if meta.get("format") != ACTOR_FORMAT or "actor_config" not in meta:
-        raise ArtifactCorrupt(f"{path} is not a modhub SAC actor (metadata format={meta.get('format')!r})")
-    config = ActorConfig.model_validate(json.loads(meta["actor_config"]))
-    actor = TanhGaussianActor(config)
+    actor = TanhGaussianActor(actor_config_of(read_actor_metadata(path), path))
     try:
         state = load_file(str(path))
         actor.load_state_dict(state, strict=True)

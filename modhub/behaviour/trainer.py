@@ -52,12 +52,24 @@ import torch
 from pydantic import Field
 from safetensors.torch import load_file, save_file
 
-from modhub.behaviour.sac import SAC, ActorConfig, SACConfig, TanhGaussianActor
-from modhub.config import FrozenConfig, code_version, file_sha256, set_threads
+from modhub.behaviour.sac import SAC, SACActorConfig, SACConfig, TanhGaussianActor
+from modhub.config import (
+    CheckpointLayout,
+    FrozenConfig,
+    code_version,
+    file_sha256,
+    latest_checkpoint,
+    list_checkpoints,
+    set_threads,
+)
 from modhub.errors import ArtifactCorrupt, ConfigError, MissingDependency, NotFound
 from modhub.eval.envs import make_env
 
 CHECKPOINT_FORMAT = "modhub.behaviour.checkpoint/1"
+#: a run's checkpoints live in ``<run_dir>/checkpoints/``, one folder ``step000480000/`` each, complete once its
+#: ``state.json`` is written (the name has no dash, unlike the offline loop's: runs on disk must keep resuming)
+CHECKPOINT_DIR = "checkpoints"
+CHECKPOINTS = CheckpointLayout(prefix="step", marker="state.json")
 DEFAULT_RUNS_ROOT = Path.home() / ".cache" / "modhub" / "behaviour-runs"
 
 
@@ -102,7 +114,7 @@ class BehaviourConfig(FrozenConfig):
     keep_checkpoints: int = Field(2, ge=1)
     parent: ParentRun | None = None
 
-    def sac_config(self, actor: ActorConfig) -> SACConfig:
+    def sac_config(self, actor: SACActorConfig) -> SACConfig:
         return SACConfig(
             actor=actor, critic_hidden=self.hidden, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
             gamma=self.gamma, tau=self.tau, batch_size=self.batch_size, alpha=self.alpha, auto_alpha=self.auto_alpha,
@@ -129,11 +141,11 @@ def episode_seed(seed: int, episode: int) -> int:
     return derived_seed(seed, _TRAIN_RESET, episode)
 
 
-def actor_config_for(env: Any, hidden: Sequence[int]) -> ActorConfig:
+def actor_config_for(env: Any, hidden: Sequence[int]) -> SACActorConfig:
     space_o, space_a = env.observation_space, env.action_space
     if len(space_o.shape) != 1 or len(space_a.shape) != 1:
         raise ConfigError(f"SAC needs flat Box spaces, got observation {space_o} and action {space_a}")
-    return ActorConfig(
+    return SACActorConfig(
         obs_dim=int(space_o.shape[0]), act_dim=int(space_a.shape[0]), hidden=tuple(hidden),
         action_low=tuple(float(x) for x in space_a.low), action_high=tuple(float(x) for x in space_a.high),
     )
@@ -347,7 +359,7 @@ class BehaviourRun:
                     f"stored: {stored.model_dump()}\ngiven:  {config.model_dump()}"
                 )
             run = cls(run_dir, stored, **kw)
-            ckpt = latest_checkpoint(run_dir)
+            ckpt = latest_checkpoint(run_dir / CHECKPOINT_DIR, CHECKPOINTS)
             if ckpt is not None:
                 run._restore(ckpt)
             return run
@@ -499,9 +511,9 @@ class BehaviourRun:
         self.timing.wall_s += t0 - self._wall_mark
         self._wall_mark = t0
         p = self.progress
-        root = self.run_dir / "checkpoints"
-        final = root / f"step{p.step:09d}"
-        tmp = root / f".tmp-step{p.step:09d}"
+        root = self.run_dir / CHECKPOINT_DIR
+        final = CHECKPOINTS.path(root, p.step)
+        tmp = root / f".tmp-{final.name}"
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir(parents=True)
@@ -525,8 +537,7 @@ class BehaviourRun:
         if final.exists():
             shutil.rmtree(final)
         tmp.rename(final)
-        done = sorted(d for d in root.iterdir() if d.name.startswith("step") and (d / "state.json").exists())
-        for old in done[: -self.config.keep_checkpoints]:
+        for old in list_checkpoints(root, CHECKPOINTS)[: -self.config.keep_checkpoints]:
             shutil.rmtree(old)
         self.log(f"checkpoint {final.name} ({_dir_mb(final):.1f} MB, {time.monotonic() - t0:.1f}s)")
         return final
@@ -598,7 +609,7 @@ def fork_run(parent_dir: str | Path, child_dir: str | Path, changes: Mapping[str
     if not cfg_path.exists():
         raise NotFound(f"{parent_dir} holds no behaviour run (no config.json)")
     parent_cfg = BehaviourConfig.model_validate_json(cfg_path.read_text())
-    ckpt = latest_checkpoint(parent_dir)
+    ckpt = latest_checkpoint(parent_dir / CHECKPOINT_DIR, CHECKPOINTS)
     if ckpt is None:
         raise NotFound(f"{parent_dir} has no checkpoint to fork from")
     state = json.loads((ckpt / "state.json").read_text())
@@ -669,14 +680,6 @@ def snapshot_steps(run_dir: Path) -> list[tuple[int, Path]]:
     """Every actor snapshot a run holds, as (step, path), in step order."""
     found = (Path(run_dir) / "snapshots").glob(f"{_SNAPSHOT_PREFIX}*.safetensors")
     return sorted((int(p.stem.removeprefix(_SNAPSHOT_PREFIX)), p) for p in found)
-
-
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    root = Path(run_dir) / "checkpoints"
-    if not root.is_dir():
-        return None
-    done = sorted(d for d in root.iterdir() if d.name.startswith("step") and (d / "state.json").exists())
-    return done[-1] if done else None
 
 
 def _write_json(path: Path, obj: Any) -> None:

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from modhub.data.dataset import OfflineDataset
 from modhub.errors import ConfigError, RolloutError, ShapeMismatch
 from modhub.eval.envs import EnvSpec, import_gymnasium, make_env, resolve_env
 from modhub.eval.policy import Policy
@@ -56,27 +57,26 @@ class EpisodeStats:
 
 @dataclass(frozen=True)
 class Transitions:
-    """D4RL-style flat transitions, episodes concatenated in seed order.
+    """What :func:`collect_transitions` recorded: the transitions, in the one container, plus the rollout's own facts.
 
-    ``observations[t+1] == next_observations[t]`` inside an episode; at an episode end
-    ``next_observations[t]`` is the true final observation and ``terminals[t] or timeouts[t]`` holds.
-    If the target size cut the last episode short, its last transition has ``timeouts`` set and
-    ``last_episode_cut`` is True. Observations, actions and rewards are float32 (D4RL's dtypes);
-    ``episode_returns`` are float64 sums of the raw rewards. ``qpos``/``qvel`` (the MuJoCo state
-    *before* each step, D4RL's ``infos/qpos``) are present when ``record_physics`` was asked for.
+    ``dataset`` *is* the transitions: an :class:`~modhub.data.dataset.OfflineDataset` (D4RL's flat
+    layout and dtypes, validated, identified by its digest), so a rollout needs no conversion to
+    become a dataset (``tr.dataset.replace(metadata=...)`` adds a caller's metadata) and its episode
+    structure (``episode_starts``, ``episode_lengths``, ``episode_returns``) is the dataset's.
+    Episodes are concatenated in seed order; ``observations[t+1] == next_observations[t]`` inside an
+    episode, and at an episode end ``next_observations[t]`` is the true final observation with
+    ``terminals[t] or timeouts[t]``. If the target size cut the last episode short, its last
+    transition has ``timeouts`` set and ``last_episode_cut`` is True.
+
+    The rest is what only the rollout knows: the environment as built (``env``, with its kwargs),
+    each episode's reset seed, the steps the engine took (``env_steps``, spare slots included) and
+    its wall time; ``qpos``/``qvel`` (the MuJoCo state *before* each step, D4RL's ``infos/qpos``),
+    row-aligned with the dataset, when ``record_physics`` was asked for.
     """
 
+    dataset: OfflineDataset
     env: EnvSpec
-    observations: np.ndarray
-    actions: np.ndarray
-    rewards: np.ndarray
-    next_observations: np.ndarray
-    terminals: np.ndarray
-    timeouts: np.ndarray
-    episode_starts: np.ndarray  # (E,) int64 index of each episode's first transition
-    episode_seeds: np.ndarray
-    episode_returns: np.ndarray
-    episode_lengths: np.ndarray
+    episode_seeds: np.ndarray  # (E,) int64, episode i reset with seed + i
     last_episode_cut: bool
     env_steps: int
     wall_s: float
@@ -84,7 +84,7 @@ class Transitions:
     qvel: np.ndarray | None = None
 
     def __len__(self) -> int:
-        return int(self.rewards.shape[0])
+        return len(self.dataset)
 
 
 def _vector_env(env_id: str, num_envs: int, env_kwargs: dict[str, Any]) -> tuple[Any, EnvSpec]:
@@ -333,32 +333,26 @@ def _assemble(rec: dict[str, list[np.ndarray]], eng: _Engine, target: int, seed:
     order = np.argsort(ep, kind="stable")[:target]
 
     def take(key: str, dtype: Any) -> np.ndarray:
-        return np.concatenate(rec[key]).astype(dtype, copy=False)[order]
+        out: np.ndarray = np.concatenate(rec[key]).astype(dtype, copy=False)[order]
+        out.setflags(write=False)  # read-only and contiguous: the dataset adopts it without a copy
+        return out
 
-    rew64 = take("rew", np.float64)
-    terminals = take("term", bool)
-    timeouts = take("tout", bool)
+    terminals = np.concatenate(rec["term"]).astype(bool, copy=False)[order]
+    timeouts = np.concatenate(rec["tout"]).astype(bool, copy=False)[order]
     ep_sorted = ep[order]
     cut = not (terminals[-1] or timeouts[-1])
     if cut:
         timeouts[-1] = True
     starts = np.flatnonzero(np.r_[True, ep_sorted[1:] != ep_sorted[:-1]])
-    lengths = np.diff(np.r_[starts, ep_sorted.size])
-    returns = np.add.reduceat(rew64, starts)
     # guard the invariants the docstring promises; a failure here is a bug, not a user error
     assert np.array_equal(ep_sorted[starts], np.arange(starts.size)), "episodes must be contiguous from 0"
+    dataset = OfflineDataset(
+        observations=take("obs", np.float32), actions=take("act", np.float32), rewards=take("rew", np.float32),
+        next_observations=take("nobs", np.float32), terminals=terminals, timeouts=timeouts, env_id=eng.spec.env_id)
     return Transitions(
+        dataset=dataset,
         env=eng.spec,
-        observations=take("obs", np.float32),
-        actions=take("act", np.float32),
-        rewards=rew64.astype(np.float32),
-        next_observations=take("nobs", np.float32),
-        terminals=terminals,
-        timeouts=timeouts,
-        episode_starts=starts.astype(np.int64),
         episode_seeds=seed + np.arange(starts.size, dtype=np.int64),
-        episode_returns=returns,
-        episode_lengths=lengths.astype(np.int64),
         last_episode_cut=cut,
         env_steps=eng.env_steps,
         wall_s=wall_s,

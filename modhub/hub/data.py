@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict
 from modhub.artifacts import Architecture, Artifact, ArtifactHeader, Manifest, read_safetensors
 from modhub.data.dataset import OfflineDataset
 from modhub.data.scores import normalized_score
-from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, ManifestError, NotFound
+from modhub.errors import ConfigError, InvalidRef, ManifestError, NotFound
 from modhub.registry import ArtifactDetails, ArtifactVersion, Earlier, LineageSpec, NewVersion, Ref
 from modhub.registry.refs import NAME_RE, parse_ref, validate_name
 
@@ -397,7 +397,7 @@ def _sac_behaviour_source(ident: Mapping[str, Any], family: str,
                           assets: Path | None) -> tuple[dict[str, Any], Manifest]:
     """Tensors and manifest of a shipped SAC actor as a ``policy`` artifact (its file re-hashed first)."""
     from modhub.behaviour.collect import ASSETS_DIR, load_recipe
-    from modhub.behaviour.sac import ACTOR_FORMAT, ActorConfig
+    from modhub.behaviour.sac import ACTOR_FORMAT, actor_config_of
 
     root = assets or ASSETS_DIR
     path = root / str(ident.get("file"))
@@ -406,9 +406,7 @@ def _sac_behaviour_source(ident: Mapping[str, Any], family: str,
                        f"ship {family} RUN_DIR`")
     tensors, meta, _ = read_safetensors(path, expected_sha256=str(ident.get("sha256")),
                                         source=f"behaviour policy {path}")
-    if meta.get("format") != ACTOR_FORMAT or "actor_config" not in meta:
-        raise ArtifactCorrupt(f"{path} is not a modhub SAC actor (metadata format={meta.get('format')!r})")
-    config = ActorConfig.model_validate_json(meta["actor_config"])
+    config = actor_config_of(meta, path)
     recipe = load_recipe(family, assets)
     returns = ident.get("measured_returns") or {}
     metrics = {f"{how}_return_{stat}": float(returns[how][stat]) for how in ("sampled", "deterministic")

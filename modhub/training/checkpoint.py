@@ -48,7 +48,11 @@ from torch import Tensor, nn
 from torch.optim import Optimizer
 from torch.optim.lr_scheduler import LRScheduler
 
-from modhub.config import code_version, hash_file
+from modhub.config import CheckpointLayout, code_version, hash_file
+
+# the one finder of complete checkpoints (shared with the behaviour trainer), re-exported beside the layout
+from modhub.config import latest_checkpoint as latest_checkpoint
+from modhub.config import list_checkpoints as list_checkpoints
 from modhub.errors import ArtifactCorrupt, ConfigError, NotFound, UnsafeFormat
 from modhub.nn.ema import EMA
 
@@ -56,7 +60,8 @@ SCHEMA_VERSION = 1
 TENSORS_FILE = "tensors.safetensors"
 STATE_FILE = "state.json"
 INDEX_FILE = "index.json"
-_STEP_DIR = re.compile(r"^step-(\d{9,})$")
+#: ``<dir>/step-000001000/``, complete once its index is written (find them with :func:`latest_checkpoint`)
+CHECKPOINTS = CheckpointLayout(prefix="step-", marker=INDEX_FILE)
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
 _MARKERS = ("__tensor__", "__ndarray__", "__tuple__", "__items__", "__float__")
 
@@ -238,22 +243,7 @@ def _refuse_non_safetensors(data: bytes, where: Path) -> None:
 
 def checkpoint_path(directory: str | os.PathLike[str], step: int) -> Path:
     """Where the checkpoint of ``step`` completed updates lives (whether or not it exists)."""
-    return Path(directory) / f"step-{step:09d}"
-
-
-def list_checkpoints(directory: str | os.PathLike[str]) -> list[Path]:
-    """Complete checkpoints in ``directory``, oldest first (temp and half-written ones are skipped)."""
-    root = Path(directory)
-    if not root.is_dir():
-        return []
-    found = [(int(m.group(1)), p) for p in root.iterdir() if (m := _STEP_DIR.match(p.name)) and p.is_dir()
-             and (p / INDEX_FILE).is_file()]
-    return [p for _, p in sorted(found)]
-
-
-def latest_checkpoint(directory: str | os.PathLike[str]) -> Path | None:
-    found = list_checkpoints(directory)
-    return found[-1] if found else None
+    return CHECKPOINTS.path(directory, step)
 
 
 # --------------------------------------------------------------------------- save
@@ -347,7 +337,7 @@ def save_checkpoint(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     if keep is not None:
-        for old_ckpt in list_checkpoints(root)[:-keep]:
+        for old_ckpt in list_checkpoints(root, CHECKPOINTS)[:-keep]:
             shutil.rmtree(old_ckpt, ignore_errors=True)
     return final
 

@@ -66,6 +66,7 @@ from modhub.config import FrozenConfig, seed_everything, set_threads
 from modhub.errors import ConfigError, TrainingDiverged
 from modhub.nn.algorithm import Algorithm
 from modhub.training.checkpoint import (
+    CHECKPOINTS,
     capture_rng_state,
     latest_checkpoint,
     load_checkpoint,
@@ -419,7 +420,7 @@ def train(
     stopped: dict[int, dict[str, Any]] = {}  # members run: member -> the step and metric that stopped it
     start = 0
     resumed_from: int | None = None
-    last_ckpt = latest_checkpoint(ckpt_dir) if ckpt_dir is not None else None
+    last_ckpt = latest_checkpoint(ckpt_dir, CHECKPOINTS) if ckpt_dir is not None else None
     if last_ckpt is not None:
         if not resume:
             raise ConfigError(f"{ckpt_dir} already holds checkpoints (newest {last_ckpt.name}); pass resume=True "
@@ -680,7 +681,7 @@ def _nonfinite_members(modules: Mapping[str, nn.Module], members: int) -> list[i
 def _last_good(ckpt_dir: Path | None) -> str:
     if ckpt_dir is None:
         return "no checkpoint_dir was given, so there is no checkpoint to resume from"
-    last = latest_checkpoint(ckpt_dir)
+    last = latest_checkpoint(ckpt_dir, CHECKPOINTS)
     if last is None:
         return f"no checkpoint had been written yet in {ckpt_dir}"
     return (f"the last good checkpoint is kept at {last}; lower the learning rate, set grad_clip or "
