@@ -19,10 +19,14 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, TypeAdapter, ValidationError
+
+from modhub.errors import ConfigError
+
+_T = TypeVar("_T")
 
 
 class FrozenConfig(BaseModel):
@@ -33,6 +37,19 @@ class FrozenConfig(BaseModel):
     def digest(self) -> str:
         """sha256 of the canonical JSON form: equal configs give equal digests."""
         return canonical_digest(self.model_dump(mode="json"))
+
+
+def parse_config(adapter: TypeAdapter[_T], config: Any, what: str) -> _T:
+    """A config of a tagged union from its dict form (a manifest, a checkpoint) or the config itself.
+
+    The one parser behind ``parse_schedule_config``, ``parse_sampler_config`` and
+    ``parse_inference_config``: an existing config comes back as it is, a dict is validated, and a
+    bad one is a :class:`ConfigError` naming ``what`` it should have been.
+    """
+    try:
+        return adapter.validate_python(config)
+    except ValidationError as exc:
+        raise ConfigError(f"invalid {what} config {config!r}: {exc}") from None
 
 
 def canonical_json(obj: Any) -> str:

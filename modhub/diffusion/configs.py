@@ -13,9 +13,9 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, TypeAdapter, ValidationError, model_validator
+from pydantic import Field, TypeAdapter, model_validator
 
-from modhub.config import FrozenConfig
+from modhub.config import FrozenConfig, parse_config
 from modhub.errors import ConfigError
 
 
@@ -103,12 +103,7 @@ _SCHEDULE_ADAPTER: TypeAdapter[AnyScheduleConfig] = TypeAdapter(ScheduleConfig)
 
 def parse_schedule_config(config: Any) -> AnyScheduleConfig:
     """A typed schedule config from a dict (checkpoint manifest) or an existing config."""
-    if isinstance(config, VPScheduleConfig | LinearScheduleConfig | CosineScheduleConfig | CleanDiffuserCosineConfig):
-        return config
-    try:
-        return _SCHEDULE_ADAPTER.validate_python(config)
-    except ValidationError as exc:
-        raise ConfigError(f"invalid noise schedule config {config!r}: {exc}") from None
+    return parse_config(_SCHEDULE_ADAPTER, config, "noise schedule")
 
 
 # ---------------------------------------------------------------------------------------------- samplers
@@ -138,26 +133,26 @@ class DDPMConfig(FrozenConfig):
         return cls(init_scale=init_scale)
 
 
-class DDIMConfig(FrozenConfig):
+class _FewStepConfig(FrozenConfig):
+    """What the few-step samplers share: ``steps`` of the schedule's indices, their spacing, the clamps."""
+
+    steps: int = Field(15, ge=1)
+    spacing: Literal["uniform", "logsnr"] = "logsnr"
+    clip_x0: float | None = Field(1.0, gt=0)
+    clip_final: float | None = Field(1.0, gt=0)
+    init_scale: float = Field(1.0, ge=0)
+
+
+class DDIMConfig(_FewStepConfig):
     """Deterministic DDIM (η = 0) over ``steps`` of the schedule's indices."""
 
     name: Literal["ddim"] = "ddim"
-    steps: int = Field(15, ge=1)
-    spacing: Literal["uniform", "logsnr"] = "logsnr"
-    clip_x0: float | None = Field(1.0, gt=0)
-    clip_final: float | None = Field(1.0, gt=0)
-    init_scale: float = Field(1.0, ge=0)
 
 
-class DPMSolverConfig(FrozenConfig):
+class DPMSolverConfig(_FewStepConfig):
     """DPM-Solver++(2M) over ``steps`` of the schedule's indices (one denoiser call per step)."""
 
     name: Literal["dpm_solver_2m"] = "dpm_solver_2m"
-    steps: int = Field(15, ge=1)
-    spacing: Literal["uniform", "logsnr"] = "logsnr"
-    clip_x0: float | None = Field(1.0, gt=0)
-    clip_final: float | None = Field(1.0, gt=0)
-    init_scale: float = Field(1.0, ge=0)
 
 
 AnySamplerConfig = DDPMConfig | DDIMConfig | DPMSolverConfig
@@ -167,9 +162,4 @@ _SAMPLER_ADAPTER: TypeAdapter[AnySamplerConfig] = TypeAdapter(SamplerConfig)
 
 def parse_sampler_config(config: Any) -> AnySamplerConfig:
     """A typed sampler config from a dict (checkpoint/manifest) or an existing config."""
-    if isinstance(config, DDPMConfig | DDIMConfig | DPMSolverConfig):
-        return config
-    try:
-        return _SAMPLER_ADAPTER.validate_python(config)
-    except ValidationError as exc:
-        raise ConfigError(f"invalid sampler config {config!r}: {exc}") from None
+    return parse_config(_SAMPLER_ADAPTER, config, "sampler")

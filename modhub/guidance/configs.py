@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, TypeAdapter, ValidationError, model_validator
+from pydantic import Field, TypeAdapter, model_validator
 
-from modhub.config import FrozenConfig
+from modhub.config import FrozenConfig, parse_config
 from modhub.errors import ConfigError
 from modhub.guidance.capabilities import Q_GRAD, Q, V
 
@@ -88,12 +88,7 @@ _ADAPTER: TypeAdapter[AnyInferenceConfig] = TypeAdapter(InferenceConfig)
 
 def parse_inference_config(config: Any) -> AnyInferenceConfig:
     """A typed inference-guidance config from a dict (e.g. an eval manifest) or a config."""
-    if isinstance(config, NoGuidanceConfig | SelectionConfig | GradientShiftConfig | DoubleGuidanceConfig):
-        return config
-    try:
-        return _ADAPTER.validate_python(config)
-    except ValidationError as exc:
-        raise ConfigError(f"invalid inference guidance config {config!r}: {exc}") from None
+    return parse_config(_ADAPTER, config, "inference guidance")
 
 
 def _selection_requires(config: SelectionConfig | None) -> frozenset[str]:
