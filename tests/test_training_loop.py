@@ -179,7 +179,7 @@ def test_time_based_checkpoints_fall_on_log_windows_and_resume_exactly(tmp_path:
     crashed = ToyActorCritic(0, fail_at=18)
     with pytest.raises(Interrupted):
         train(crashed, _sampler(), cfg, checkpoint_dir=tmp_path / "run", hooks=[_eval_hook])
-    assert latest_checkpoint(tmp_path / "run").name == "step-000000016"  # log_every 4, not step 17
+    assert latest_checkpoint(tmp_path / "run", CHECKPOINTS).name == "step-000000016"  # log_every 4, not step 17
     resumed = ToyActorCritic(5)
     res = train(resumed, _sampler(), cfg, checkpoint_dir=tmp_path / "run", hooks=[_eval_hook])
     assert res.summary["resumed_from"] == 16
@@ -188,7 +188,7 @@ def test_time_based_checkpoints_fall_on_log_windows_and_resume_exactly(tmp_path:
     assert _curves(res.history) == _curves(ref.history) and res.evals == ref.evals
     # the default (600 s) never fires in a run this short: only the final checkpoint
     train(ToyActorCritic(0), _sampler(), _cfg(ckpt_every=None), checkpoint_dir=tmp_path / "default")
-    assert [p.name for p in list_checkpoints(tmp_path / "default")] == ["step-000000023"]
+    assert [p.name for p in list_checkpoints(tmp_path / "default", CHECKPOINTS)] == ["step-000000023"]
 
 
 def test_evaluation_frequency_does_not_change_training() -> None:
