@@ -20,6 +20,7 @@ from modhub.guidance.configs import (
     GradientShiftConfig,
     NoGuidanceConfig,
     SelectionConfig,
+    parse_inference_config,
     requires_of,
 )
 
@@ -63,20 +64,21 @@ def requirements(settings: ComposeSettings, n_guidance: int) -> list[frozenset[s
     return list(requires_of(settings.inference_config(n_guidance)))
 
 
-def native_settings(inference: Mapping[str, Any] | None) -> dict[str, Any]:
+def native_settings(inference: AnyInferenceConfig | Mapping[str, Any] | None) -> dict[str, Any]:
     """A diffusion model's stored inference rule (``details.inference``) as :class:`ComposeSettings` fields.
 
     So a swapped-in critic is used the way the diffusion model's own critic was (its candidates,
-    selection rule and temperature, or its gradient shift), not with the composer's defaults.
+    selection rule and temperature, or its gradient shift), not with the composer's defaults. The
+    rule is read as its typed config (a stored dict is validated, never probed with defaults); no
+    rule recorded (``None``, or the empty record of version-1 details) is plain gradient guidance.
     """
-    inf = dict(inference or {})
-    sel = inf.get("select") if inf.get("name") == "gradient_shift" else inf
+    rule = parse_inference_config(inference) if inference else None
+    sel = rule.select if isinstance(rule, GradientShiftConfig) else rule
     out: dict[str, Any] = {}
-    if isinstance(sel, Mapping) and sel.get("name") == "select":
-        out.update(candidates=int(sel.get("n_candidates", 16)), selection=sel.get("mode", "argmax"),
-                   temperature=float(sel.get("temperature", 1.0)))
-    if inf.get("name") == "gradient_shift":
-        out.update(mode="both" if "candidates" in out else "gradient", lam=float(inf.get("scale", 0.05)))
+    if isinstance(sel, SelectionConfig):
+        out.update(candidates=sel.n_candidates, selection=sel.mode, temperature=sel.temperature)
+    if isinstance(rule, GradientShiftConfig):
+        out.update(mode="both" if "candidates" in out else "gradient", lam=rule.scale)
     elif "candidates" in out:
         out["mode"] = "select"
     else:

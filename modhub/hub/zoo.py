@@ -830,7 +830,7 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
     plans.append(("DQL joint", "own critic (the published baseline)", demo.refs[joint.name], joint.score))
     if iqls:
         jv = hub.resolve(demo.refs[joint.name])
-        settings = ComposeSettings.model_validate(native_settings(jv.manifest.details.get("inference")))
+        settings = ComposeSettings.model_validate(native_settings(jv.manifest.diffusion_details(jv.ref).inference))
         try:
             swapped = hub.compose(demo.refs[iqls[0].name], jv.ref, settings=settings)
         except IncompatibleComposition as exc:
