@@ -85,7 +85,8 @@ def test_training_command_starts_checkpoints_and_resumes_exactly(tmp_path: Path)
     import json
 
     from modhub.behaviour.sac import load_actor
-    from modhub.behaviour.trainer import PRESETS, BehaviourConfig, latest_checkpoint, main, snapshot_steps
+    from modhub.behaviour.trainer import CHECKPOINT_DIR, CHECKPOINTS, PRESETS, BehaviourConfig, main, snapshot_steps
+    from modhub.config import latest_checkpoint
 
     small = ["--set", "hidden=[16,16]", "--set", "start_steps=100", "--set", "batch_size=16",
              "--set", "eval_every=300", "--set", "eval_episodes=1", "--set", "snapshot_every=200",
@@ -94,12 +95,13 @@ def test_training_command_starts_checkpoints_and_resumes_exactly(tmp_path: Path)
     main([*base, "--steps", "600", "--root", str(tmp_path / "straight")])
     main([*base, "--steps", "300", "--root", str(tmp_path / "split")])
     run = tmp_path / "split" / "ModhubAntGoal-v1-seed0"
-    assert latest_checkpoint(run) is not None and (run / "curve.csv").exists()
+    last = latest_checkpoint(run / CHECKPOINT_DIR, CHECKPOINTS)
+    assert last is not None and (run / "curve.csv").exists()
     cfg = BehaviourConfig.model_validate_json((run / "config.json").read_text())
     assert cfg.hidden == (16, 16) and cfg.start_steps == 100  # --set wins over the preset
     assert (cfg.env_steps_per_update, cfg.action_noise, cfg.gamma, cfg.tau, cfg.auto_alpha, cfg.alpha) == (
         8, 0.3, 0.991, 0.03, True, 0.1) and PRESETS["antgoal"]["hidden"] == (256,) * 4
-    state = json.loads((latest_checkpoint(run) / "state.json").read_text())
+    state = json.loads((last / "state.json").read_text())
     assert state["timing"]["updates"] == cfg.updates_at(state["step"]) == (state["step"] - 100) // 8 + 1
     main([*base, "--steps", "600", "--root", str(tmp_path / "split")])
     a = dict(snapshot_steps(tmp_path / "straight" / "ModhubAntGoal-v1-seed0"))

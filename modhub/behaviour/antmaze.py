@@ -41,14 +41,15 @@ import torch
 from modhub.behaviour.collect import ASSETS_DIR, BENCH_DIR, RECIPE_FORMAT, _remake_commands, load_recipe
 from modhub.behaviour.sac import TanhGaussianActor, load_actor
 from modhub.behaviour.trainer import (
+    CHECKPOINT_DIR,
+    CHECKPOINTS,
     BehaviourConfig,
     derived_seed,
-    latest_checkpoint,
     library_versions,
     save_figure,
     snapshot_steps,
 )
-from modhub.config import file_sha256
+from modhub.config import file_sha256, latest_checkpoint
 from modhub.data.dataset import OfflineDataset
 from modhub.data.domains import (
     ANTMAZE_TASKS,
@@ -287,7 +288,7 @@ def ship(run_dir: str | Path, *, step: int | None = None, tries: int = 4, episod
     if cfg.env_id not in ANT_GOAL_VERSIONS:  # an older version's run still ships, and says which it is
         raise ConfigError(f"{run_dir} trained {cfg.env_id}, not the goal-reaching ant ({ANT_GOAL_ID}; "
                           f"known versions: {', '.join(ANT_GOAL_VERSIONS)})")
-    ckpt = latest_checkpoint(run_dir)
+    ckpt = latest_checkpoint(run_dir / CHECKPOINT_DIR, CHECKPOINTS)
     if ckpt is None:
         raise NotFound(f"{run_dir} has no checkpoint")
     state = json.loads((ckpt / "state.json").read_text())
