@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 import torch
 
+from modhub.algos.domains import domain_settings
 from modhub.algos.dql import DQL, DQLConfig
 from modhub.algos.edp import EDP, EDPConfig
 from modhub.algos.idql import IDQL, IDQLConfig
-from modhub.algos.tasks import DQL_TASKS, edp_reward, reward_domain, task_name
+from modhub.algos.tasks import DQL_TASKS, reward_domain, task_name
 from modhub.algos.td import TDConfig
 from modhub.artifacts import read_artifact
 from modhub.artifacts.codecs import decode_modules
@@ -62,7 +63,12 @@ def test_task_name_and_domain() -> None:
     assert reward_domain("hopper-medium") == "locomotion" and reward_domain(None, "Walker2d-v5") == "locomotion"
     assert reward_domain("kitchen-mixed") == "kitchen" and reward_domain("pen-human") == "adroit"
     assert reward_domain("antmaze-umaze") == "antmaze" and reward_domain(None, "AdroitHandDoor-v1") == "adroit"
-    assert reward_domain(None, "Toy-v0") == "locomotion" and edp_reward("antmaze-large-play") == "raw"
+    assert reward_domain(None, "Toy-v0") == "locomotion"
+
+    def edp_reward(task: str | None, env_id: str = "") -> str | None:
+        return domain_settings("edp", env_id, task)[1].reward or "raw"
+
+    assert edp_reward("antmaze-large-play") == "center_x4"  # EDP's (r - 0.5) * 4 for its TD3 loss
     assert edp_reward("hopper-medium") == "raw" and edp_reward(None, "Hopper-v5") == "raw"
     assert edp_reward("kitchen-partial") == "minmax" and edp_reward("door-cloned") == "minmax"
 

@@ -64,10 +64,10 @@ def test_dql_q_loss_value_and_detached_normaliser() -> None:
     q = TwinQ(TwinQConfig(obs_dim=3, act_dim=2, hidden=(16,)))
     critic = Critic(q)
     s, a = torch.randn(32, 3), torch.randn(32, 2, requires_grad=True)
-    loss_fn = DQLQLoss(DQLQLossConfig(eta=2.5))
+    loss_fn = DQLQLoss(DQLQLossConfig())
     g = torch.Generator().manual_seed(7)
     i = int(torch.randint(0, 2, (), generator=torch.Generator().manual_seed(7)))
-    loss = loss_fn.loss_on(critic, s, a, generator=g)
+    loss = 2.5 * loss_fn.loss_on(critic, s, a, generator=g)  # unweighted: the recipe weighs it by its eta
     qs = q(s, a)
     expected = -2.5 * qs[i].mean() / qs[1 - i].abs().mean()
     assert torch.allclose(loss, expected)
@@ -98,15 +98,7 @@ def test_dql_q_loss_through_the_chain_trains_actor_not_frozen_critic() -> None:
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
     assert all(p.grad is None for p in q.parameters())
     assert all(torch.equal(before[k], v) for k, v in q.state_dict().items())
-    # eta = 0 (stage-1 BC) skips the chain entirely
-    calls: list[int] = []
-
-    def counting(x: Tensor, t: Tensor, s: Tensor) -> Tensor:
-        calls.append(1)
-        return actor(x, t, s)
-
-    zero = DQLQLoss(DQLQLossConfig(eta=0.0))(counting, sched, Critic(q), torch.randn(4, 3), generator=None)
-    assert float(zero) == 0.0 and not calls and not DQLQLoss(DQLQLossConfig(eta=0.0)).needs_chain
+    assert DQLQLoss().needs_chain  # eta = 0 skips the chain in the recipe, which holds the weight
 
 
 def test_edp_q_loss_uses_one_step_estimate() -> None:
@@ -123,7 +115,7 @@ def test_edp_q_loss_uses_one_step_estimate() -> None:
     a0 = sched.predict_x0(terms.a_t, terms.t, terms.eps_hat, clip=1.0)
     k = int(torch.randint(0, 2, (), generator=torch.Generator().manual_seed(3)))
     qk = critic.q(s, a0)[k]
-    assert torch.allclose(loss, -2.0 * qk.mean() / qk.abs().mean())
+    assert torch.allclose(2.0 * loss, -2.0 * qk.mean() / qk.abs().mean())  # unweighted: EDP's recipe holds α
     loss.backward()
     assert actor.net[0].weight.grad is not None and actor.net[0].weight.grad.abs().sum() > 0
     with pytest.raises(TypeError, match="bc_terms"):
@@ -137,13 +129,13 @@ def test_edp_q_loss_cross_head_form_and_any_chain_for_dql() -> None:
     s, a = torch.randn(32, 3), torch.randn(32, 2)
     k = int(torch.randint(0, 2, (), generator=torch.Generator().manual_seed(4)))
     qs = q(s, a)
-    other = EDPQLoss(EDPQLossConfig(alpha=1.0, denominator="other"))
+    other = EDPQLoss(EDPQLossConfig(denominator="other"))
     got = other.loss_on(Critic(q), s, a, generator=torch.Generator().manual_seed(4))
     assert torch.allclose(got, -qs[k].mean() / qs[1 - k].abs().mean())
     # with the same head drawn, DQL's loss is that form too: one normalisation for both recipes
     dql = DQLQLoss().loss_on(Critic(q), s, a, generator=torch.Generator().manual_seed(4))
     assert torch.allclose(got, dql)
-    same = EDPQLoss(EDPQLossConfig(alpha=1.0)).loss_on(Critic(q), s, a, generator=torch.Generator().manual_seed(4))
+    same = EDPQLoss(EDPQLossConfig()).loss_on(Critic(q), s, a, generator=torch.Generator().manual_seed(4))
     assert torch.allclose(same, -qs[k].mean() / qs[k].abs().mean())
     # DQL through a DDIM chain: still differentiable in the actor's parameters
     sched = make_schedule(VPScheduleConfig(steps=5))

@@ -279,10 +279,12 @@ def test_short_budget_ema_acts_with_trained_weights(algo: str) -> None:
 
 def test_default_precision_leaves_run_identities_unchanged() -> None:
     """Runs interrupted under a modhub without ``precision`` resume: fp32 is absent from both identities."""
-    from modhub.hub.training import _run_options
+    from modhub.training.request import TrainRequest
     from modhub.training.run import RunOptions
 
     assert "precision" not in RunOptions(steps=5).identity()
     assert RunOptions(steps=5, precision="bf16").identity()["precision"] == "bf16"
-    assert _run_options({"hidden": 8, "precision": "fp32"}) == {"hidden": 8}
-    assert _run_options({"hidden": 8, "precision": "bf16"}) == {"hidden": 8, "precision": "bf16"}
+    fp32 = TrainRequest.of(algo="iql", steps=5, hidden=8, precision="fp32").identity()
+    assert fp32 == {"recipe": {"algo": "iql", "hidden": 8}, "options": {"steps": 5}}
+    bf16 = TrainRequest.of(algo="iql", steps=5, hidden=8, precision="bf16").identity()
+    assert bf16["options"] == {"steps": 5, "precision": "bf16"}

@@ -1,10 +1,9 @@
 """The mode logic shared by the diffusion recipes (``dql``, ``edp``, ``idql``): which critic exists, who trains it.
 
-Why a base: DQL and EDP differ only in *how* the Q-loss reaches the denoiser (through the T-step
-chain vs. through EDP's one-step estimate, both :mod:`modhub.guidance.losses`) and in a few
-defaults; IDQL shares the actor, the checks on a given critic and the inference rule
-(:class:`DiffusionRecipe`). What a mode means must not differ between them, so it is decided
-once, here, by construction:
+Why a base: DQL, EDP and IDQL share the actor, the checks on a given critic, the inference
+rule and how a request becomes a config (:class:`DiffusionRecipe`); DQL and EDP also share how
+their critic exists and trains in each mode (:class:`GuidedDiffusion`). What a mode means must
+not differ between them, so it is decided once, here, by construction:
 
 - ``joint``: a fresh critic (``config.critic``) with a :class:`CriticTrainer` (optimiser + target).
 - ``gfdt``: the given critic is frozen once (eval, ``requires_grad=False``) and listed in
@@ -13,14 +12,17 @@ once, here, by construction:
 - ``unfreeze``: the given critic gets a trainer (its target starts as a copy of it).
 - ``bc``: no critic at all. ``gai``: trained as ``bc``; a given critic is held frozen for inference.
 
-The actor step is ``L = L_BC + η_t·L_Q`` with ``η_t = η·warmup(t)``; when ``η_t = 0`` (or no critic
-guides training) the differentiable guidance pass is skipped entirely: it would only add 0·L_Q.
+Each recipe's own update is in its own file and reads top to bottom (:meth:`modhub.algos.dql.DQL.update`:
+critic step, BC term, chain Q-loss): this module holds the primitives it is written with
+(:meth:`GuidedDiffusion.critic_step`, the actor's ``bc_terms`` and ``step``). The guidance weight
+η lives in one place, the config's ``eta`` (with its warm-up ramp, :meth:`GuidedConfig.eta_at`);
+the Q-loss objects of :mod:`modhub.guidance.losses` compute the loss, the recipe weighs it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import torch
 from pydantic import Field, model_validator
@@ -39,17 +41,25 @@ from modhub.algos.common import (
     check_dims,
 )
 from modhub.algos.policy import DiffusionPolicy, InferenceConfig
+from modhub.algos.recipes import Domain, GivenCritic, RecipeSpec, RunFacts, apply_overrides
 from modhub.algos.td import CriticTrainConfig, CriticTrainer
 from modhub.config import FrozenConfig
-from modhub.diffusion.losses import BCTerms
 from modhub.errors import ConfigError
+from modhub.guidance.capabilities import Q_GRAD, Q
 from modhub.guidance.critic import CriticLike, as_critic
-from modhub.guidance.losses import DQLQLossConfig, EDPQLossConfig, build_q_loss
-from modhub.nn.critics import TwinQ, TwinQConfig
+from modhub.guidance.losses import DQLQLossConfig, EDPQLossConfig
+from modhub.nn.critics import TwinQ, TwinQConfig, VNetworkConfig
 from modhub.nn.ema import EMA
 from modhub.rng import Source
 
 QLossConfig = DQLQLossConfig | EDPQLossConfig
+#: What a given guidance must offer in each mode of DQL and EDP (None: the mode takes no guidance): the
+#: Q-loss back-propagates through the critic (``q_grad``) in gfdt and unfreeze; gai only ranks candidates by Q.
+GUIDED_MODES: dict[str, frozenset[str] | None] = {
+    "joint": None, "gfdt": frozenset({Q, Q_GRAD}), "unfreeze": frozenset({Q, Q_GRAD}), "bc": None,
+    "gai": frozenset({Q})}
+#: The training cases ``bench speed`` measures for a diffusion recipe.
+BENCH_MODES: tuple[str, ...] = ("joint", "gfdt", "unfreeze", "bc")
 
 
 class DiffusionRecipeConfig(FrozenConfig):
@@ -64,6 +74,21 @@ class DiffusionRecipeConfig(FrozenConfig):
     inference: InferenceConfig = Field(default_factory=InferenceConfig)
     data: DataConventions = Field(default_factory=DataConventions)
     batch_size: int = Field(256, ge=1, description="the reference's batch size; the run's unless it gives one")
+    domain: Domain = Field("locomotion", description="whose published settings were applied "
+                                                     "(modhub.algos.domains)")
+
+    @property
+    def guidance_weight(self) -> float | None:
+        """η, for the recipes whose actor loss the critic enters; None for those it never enters (IDQL)."""
+        return None
+
+    def with_guidance(self, critic: TwinQConfig, value: VNetworkConfig | None,
+                      frame: DataConventions | None) -> Any:
+        """This config recording a given guidance: its critic's architecture, and the frame the run trains in."""
+        update: dict[str, Any] = {"critic": critic.model_dump(mode="json")}
+        if frame is not None:
+            update["data"] = frame.model_dump(mode="json")
+        return apply_overrides(self, update)
 
     @model_validator(mode="after")
     def _critic_matches_mode(self) -> DiffusionRecipeConfig:
@@ -100,6 +125,16 @@ class GuidedConfig(DiffusionRecipeConfig):
             raise ValueError(f"mode {self.mode!r} does not train a critic: critic_training must be unset")
         return self
 
+    @property
+    def guidance_weight(self) -> float | None:
+        return self.eta
+
+    def eta_at(self, step: int) -> float:
+        """η at 0-based ``step``: 0 unless the mode guides training; ramped by the warm-up."""
+        if self.mode not in GUIDED_TRAINING_MODES:
+            return 0.0
+        return self.eta * self.warmup.scale(step)
+
     def q_loss(self) -> QLossConfig:
         """The :mod:`modhub.guidance.losses` config of this recipe's Q-loss (each recipe says which)."""
         raise NotImplementedError
@@ -110,18 +145,34 @@ G = TypeVar("G", bound=GuidedConfig)
 
 def assemble(cls: type[G], obs_dim: int, act_dim: int, *, mode: Mode, conventions: Conventions,
              actor: ActorConfig, eta: float, data: DataConventions, critic: TwinQConfig, training: CriticTrainConfig,
-             inference: InferenceConfig, task: str | None, overrides: Mapping[str, object]) -> G:
+             inference: InferenceConfig, task: str | None, domain: Domain, warmup_steps: int,
+             overrides: Mapping[str, object]) -> G:
     """The end of every Q-guided recipe's ``create``: drop what the mode has no use for, apply overrides.
 
-    ``bc`` has no critic (and one unselected sample); only ``joint``/``unfreeze`` train theirs.
+    ``bc`` has no critic (and one unselected sample); only ``joint``/``unfreeze`` train theirs; a
+    warm-up ramps η, so it belongs to the modes whose actor loss has a Q term.
     """
+    if warmup_steps and mode not in GUIDED_TRAINING_MODES:
+        raise ConfigError(f"mode {mode!r} trains by BC alone; a guidance warm-up ramps η, which only "
+                          "joint, gfdt and unfreeze use")
     fields: dict[str, Any] = {"obs_dim": obs_dim, "act_dim": act_dim, "mode": mode, "conventions": conventions,
                               "actor": actor, "eta": eta, "data": data, "critic": critic,
                               "critic_training": training if mode in CRITIC_TRAINING_MODES else None,
-                              "inference": inference, "task": task}
+                              "inference": inference, "task": task, "domain": domain}
+    if warmup_steps:
+        fields["warmup"] = WarmupConfig(steps=warmup_steps)
     if mode == "bc":
         fields.update(critic=None, inference=inference.without_critic())
     return cls.model_validate({**fields, **overrides})
+
+
+def create_kwargs(spec: RecipeSpec, facts: RunFacts) -> dict[str, Any]:
+    """The ``create`` keywords every diffusion recipe takes, from a request's recipe spec and the data's facts."""
+    kw: dict[str, Any] = {"mode": spec.mode, "conventions": spec.conventions, "hidden": spec.hidden,
+                          "total_steps": facts.total_steps, "env_id": facts.env_id, "domain": spec.domain}
+    if spec.diffusion_steps is not None:
+        kw["steps"] = spec.diffusion_steps
+    return kw
 
 
 class DiffusionRecipe(Parts):
@@ -133,7 +184,52 @@ class DiffusionRecipe(Parts):
     """
 
     config: DiffusionRecipeConfig
+    recipe_name: ClassVar[str]
+    config_class: ClassVar[type[FrozenConfig]]
 
+    # ---------------------------------------------------------------- the registry's three ways in
+    @classmethod
+    def create_config(cls, spec: RecipeSpec, facts: RunFacts) -> DiffusionRecipeConfig:
+        """The recipe's reference config for ``spec`` (its ``create``), before the run's facts are recorded."""
+        raise NotImplementedError
+
+    @classmethod
+    def configure(cls, spec: RecipeSpec, facts: RunFacts) -> DiffusionRecipeConfig:
+        """The run's config: the recipe's ``create``, the run's batch and a given guidance recorded, then overrides."""
+        spec.refuse("backup", why=f"--backup is a TD target of the td guidance recipe; {cls.recipe_name} "
+                                  "trains its critic by its own rule")
+        config = cls.create_config(spec, facts)
+        if facts.batch_size is not None:  # the run's batch, recorded as the recipe's
+            config = apply_overrides(config, {"batch_size": facts.batch_size})
+        if facts.critic is not None:  # the recipe records the architecture of the critic it is given
+            config = config.with_guidance(facts.critic, facts.value, facts.frame)
+        return apply_overrides(config, spec.overrides)
+
+    @classmethod
+    def build(cls, config: Any, critic: GivenCritic | None = None, *, policy: Any = None) -> DiffusionRecipe:
+        """The algorithm of ``config``, with a given pretrained guidance for gfdt/unfreeze/gai."""
+        if policy is not None:
+            raise ConfigError(f"{cls.recipe_name} samples its own actions; a policy is for the td guidance recipe")
+        return cls(config, critic=critic.q if critic is not None else None)
+
+    @classmethod
+    def example(cls, obs_dim: int, act_dim: int, *, case: str | None, hidden: int | None = None,
+                steps: int | None = None) -> DiffusionRecipe:
+        """Freshly initialised, in mode ``case``; a guidance it needs is a random one of the recorded architecture."""
+        create = cls.config_class.create  # type: ignore[attr-defined]
+        config = create(obs_dim, act_dim, mode=case or "joint", hidden=hidden, **({"steps": steps} if steps else {}))
+        return cls.build(config, cls.random_guidance(config) if case in PRETRAINED_CRITIC_MODES else None)
+
+    @classmethod
+    def random_guidance(cls, config: Any) -> GivenCritic:
+        """A freshly initialised critic of the recorded architecture (benchmarks: costs do not depend on weights)."""
+        return GivenCritic(TwinQ(config.critic))
+
+    def trained_critic(self) -> GivenCritic | None:
+        """The critic this run trained alongside (joint, unfreeze), written as its own guidance artifact."""
+        return None
+
+    # ---------------------------------------------------------------- construction
     def __init__(self, config: DiffusionRecipeConfig, *, critic: TwinQ | None = None) -> None:
         super().__init__()
         self.config = config
@@ -159,7 +255,7 @@ class DiffusionRecipe(Parts):
         self.critic = critic
         self.add_frozen("critic", critic)
 
-    def _target_critic(self) -> TwinQ | None:
+    def target_critic(self) -> TwinQ | None:
         """The critic's target network, when this recipe trains one (``critic_target``, set by subclasses)."""
         if self.critic_target is None:
             return None
@@ -175,7 +271,7 @@ class DiffusionRecipe(Parts):
 
     def inference_critic(self) -> TwinQ | None:
         """The critic ``act`` selects or shifts with: the target network when one exists and is asked for."""
-        target = self._target_critic() if self.config.inference.q_network == "target" else None
+        target = self.target_critic() if self.config.inference.q_network == "target" else None
         return target if target is not None else self.critic
 
     def policy(self, critic: TwinQ | None = None, inference: InferenceConfig | None = None) -> DiffusionPolicy:
@@ -206,19 +302,25 @@ class DiffusionRecipe(Parts):
 
 
 class GuidedDiffusion(DiffusionRecipe):
-    """A diffusion actor plus the critic its mode prescribes, trained by ``L_BC + η_t·L_Q``.
+    """A diffusion actor plus the critic its mode prescribes, trained by ``L_BC + η_t·L_Q`` (DQL, EDP).
 
-    The Q-loss is :mod:`modhub.guidance.losses`' (the recipe's config says which,
-    :meth:`GuidedConfig.q_loss`): DQL's through the chain, EDP's on the one-step estimate.
+    The subclass's ``update`` is the step (its own file); this class provides the critic per
+    mode and the primitives the step is written with: :meth:`critic_step`, :attr:`guide` (the
+    critic the Q-loss is taken through) and :meth:`next_actions`.
     """
 
     config: GuidedConfig
 
+    @classmethod
+    def create_config(cls, spec: RecipeSpec, facts: RunFacts) -> GuidedConfig:
+        create = cls.config_class.create  # type: ignore[attr-defined]
+        return create(facts.obs_dim, facts.act_dim, task=facts.task, eta=spec.eta,  # type: ignore[no-any-return]
+                      warmup_steps=spec.warmup_steps, **create_kwargs(spec, facts))
+
     def __init__(self, config: GuidedConfig, *, critic: TwinQ | None = None) -> None:
         super().__init__(config, critic=critic)
         self.trainer: CriticTrainer | None = None
-        self._guide: CriticLike | None = None
-        self.guidance_loss = build_q_loss(config.q_loss())
+        self.guide: CriticLike | None = None
         if config.mode == "joint":
             assert config.critic is not None
             critic = TwinQ(config.critic)
@@ -233,7 +335,7 @@ class GuidedDiffusion(DiffusionRecipe):
                              ("critic_target", self.critic_target))
         else:
             self._hold_frozen(critic)
-        self._guide = as_critic(critic)
+        self.guide = as_critic(critic)
 
     @property
     def grad_clip(self) -> dict[str, float]:
@@ -242,45 +344,17 @@ class GuidedDiffusion(DiffusionRecipe):
             out["critic"] = self.trainer.config.optim.grad_clip
         return out
 
-    def q_loss(self, obs: Tensor, terms: BCTerms) -> Tensor:
-        """The guidance term of the actor loss, unweighted (η is applied by :meth:`update`)."""
-        assert self._guide is not None  # every mode that guides training has a critic
-        if self.guidance_loss.needs_chain:  # DQL: the actor's own sampler with gradients (= DQLQLoss.policy_action)
-            a_pi = self.actor.sample(obs, ema=False, grad=True)
-        else:  # EDP: â_0 from this step's BC terms
-            a_pi = self.guidance_loss.policy_action(self.actor.model, self.actor.schedule, obs,
-                                                    generator=self.actor.rng, act_dim=self.config.act_dim,
-                                                    bc_terms=terms)
-        return self.guidance_loss.loss_on(self._guide, obs, a_pi, generator=self.actor.rng, weight=1.0)
+    def trained_critic(self) -> GivenCritic | None:
+        return GivenCritic(self.critic) if self.trainer is not None and self.critic is not None else None
 
     def next_actions(self, next_obs: Tensor) -> Tensor:
         """``a' ~ π_EMA(·|s')`` for the TD target, without gradients (the full sampler)."""
         return self.actor.sample(next_obs, ema=True)
 
+    def critic_step(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor | float]:
+        """The critic's TD step (:class:`modhub.algos.td.CriticTrainer`) in joint/unfreeze; nothing otherwise."""
+        return dict(self.trainer.update(batch, self.next_actions)) if self.trainer is not None else {}
+
     def eta_at(self, step: int) -> float:
-        """η at ``step``: 0 unless the mode guides training; ramped by the warm-up."""
-        if self.config.mode not in GUIDED_TRAINING_MODES:
-            return 0.0
-        return self.config.eta * self.config.warmup.scale(step)
-
-    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, Tensor | float]:
-        """Critic TD step (joint/unfreeze only), then ``L_BC + η_t·L_Q`` on the actor.
-
-        Metrics are detached tensors (the loop reads them all in one conversion), ``(S,)`` for members.
-        """
-        metrics: dict[str, Tensor | float] = {}
-        if self.trainer is not None:
-            metrics.update(self.trainer.update(batch, self.next_actions))
-        obs = batch["obs"]
-        terms = self.actor.bc_terms(obs, batch["act"])
-        loss = terms.loss
-        metrics["bc_loss"] = terms.loss.detach()
-        eta = self.eta_at(step)
-        if eta > 0.0:
-            q_loss = self.q_loss(obs, terms)
-            loss = loss + eta * q_loss
-            metrics["q_loss"] = q_loss.detach()
-            metrics["eta"] = eta
-        self.actor.step(loss)
-        metrics["actor_loss"] = loss.detach()
-        return metrics
+        """η at ``step`` (the config's: :meth:`GuidedConfig.eta_at`)."""
+        return self.config.eta_at(step)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from typing import Literal, TypeVar, get_args
+from typing import Literal, TypeVar
 
 import torch
 from pydantic import Field, model_validator
@@ -33,15 +33,15 @@ from torch import Tensor, nn
 from torch.optim import Optimizer
 from torch.optim.lr_scheduler import CosineAnnealingLR, LRScheduler
 
+from modhub.algos.recipes import MODES as MODES
+from modhub.algos.recipes import Conventions as Conventions
+from modhub.algos.recipes import Mode as Mode
 from modhub.config import FrozenConfig
 from modhub.data.normstats import ObsConvention, RewardConvention
 from modhub.errors import ConfigError, ShapeMismatch
 from modhub.nn.ema import EMA
 from modhub.rng import Source
 
-Mode = Literal["joint", "gfdt", "unfreeze", "bc", "gai"]
-MODES: tuple[str, ...] = get_args(Mode)
-Conventions = Literal["original", "cleandiffuser"]
 #: learning-rate schedule of a recipe's optimisers: the references' constant rate, or cosine to 0 over the run
 LRSchedule = Literal["constant", "cosine"]
 #: Modes whose training step uses a critic (the others train the diffusion model by BC alone).

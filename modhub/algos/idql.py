@@ -17,9 +17,11 @@ critic (and value); ``bc`` has no critic (one sample); ``gai`` as ``gfdt`` with 
 for inference only (its training is the same BC).
 
 Data and batch (IDQL's launcher): rewards × 1000 / (max − min episode return) (``data.reward =
-"return_range"``, over the dataset's complete episodes) and batch 512 (``batch_size``, the run's
-batch unless one is given). Greedy argmax selection is scale-invariant, but the critic's learning
-(its targets' scale against Adam's step and the expectile loss) is not. In ``gfdt``/``gai`` the run
+"return_range"``, over the dataset's complete episodes) on locomotion, ``r − 1`` with the expectile
+0.9 on AntMaze and raw rewards elsewhere (:mod:`modhub.algos.domains`, ``domain`` recorded), and
+batch 512 (``batch_size``, the run's batch unless one is given). Greedy argmax selection is
+scale-invariant, but the critic's learning (its targets' scale against Adam's step and the
+expectile loss) is not. In ``gfdt``/``gai`` the run
 trains in the given guidance's frame instead (:mod:`modhub.training.run`).
 
 Deviations: the budget is the run's ``steps`` (IDQL: 3M); PyTorch default initialisation; the
@@ -36,20 +38,23 @@ shared with DQL and EDP.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
 from torch import Tensor
 
 from modhub.algos.actor import ActorConfig
-from modhub.algos.base import DiffusionRecipe, DiffusionRecipeConfig
+from modhub.algos.base import BENCH_MODES, DiffusionRecipe, DiffusionRecipeConfig, create_kwargs
 from modhub.algos.common import CRITIC_TRAINING_MODES, Conventions, DataConventions, Mode, OptimConfig
+from modhub.algos.domains import domain_settings
 from modhub.algos.iql import IQL, IQLConfig
 from modhub.algos.policy import InferenceConfig
+from modhub.algos.recipes import GivenCritic, RecipeSpec, RunFacts, apply_overrides, recipe
 from modhub.diffusion.samplers import DDPMConfig
 from modhub.diffusion.schedules import VPScheduleConfig
 from modhub.errors import ConfigError
-from modhub.nn.critics import TwinQ, VNetwork
+from modhub.guidance.capabilities import Q, V
+from modhub.nn.critics import TwinQ, TwinQConfig, VNetwork, VNetworkConfig
 from modhub.nn.denoisers import IDQLDenoiserConfig
 from modhub.nn.ema import EMAConfig
 
@@ -57,6 +62,10 @@ from modhub.nn.ema import EMAConfig
 #: rewards scaled by 1000 / (max − min episode return)
 IDQL_BATCH = 512
 IDQL_DATA = DataConventions(reward="return_range")
+#: What a given guidance must offer per mode: candidates are ranked by Q; unfreeze continues IQL training,
+#: which needs the value network V(s) too. None: the mode takes no guidance.
+IDQL_MODES: dict[str, frozenset[str] | None] = {
+    "joint": None, "gfdt": frozenset({Q}), "unfreeze": frozenset({Q, V}), "bc": None, "gai": frozenset({Q})}
 
 
 class IDQLConfig(DiffusionRecipeConfig):
@@ -76,14 +85,37 @@ class IDQLConfig(DiffusionRecipeConfig):
             raise ValueError("iql.critic must equal critic")
         return self
 
+    def with_guidance(self, critic: TwinQConfig, value: VNetworkConfig | None,
+                      frame: DataConventions | None) -> Any:
+        """Also records the given guidance in the IQL settings when the run continues training it (unfreeze)."""
+        out = super().with_guidance(critic, value, frame)
+        if out.iql is None:
+            return out
+        if value is None:
+            raise ConfigError("IDQL unfreeze continues IQL training, which needs the guidance's value network; "
+                              "this guidance has no 'v/' module (train it with --algo iql)")
+        return apply_overrides(out, {"iql": {"critic": critic.model_dump(mode="json"),
+                                             "value": value.model_dump(mode="json"),
+                                             **({"data": frame.model_dump(mode="json")} if frame else {})}})
+
     @classmethod
     def create(cls, obs_dim: int, act_dim: int, *, mode: Mode = "joint", conventions: Conventions = "original",
                hidden: int | None = None, steps: int = 5, total_steps: int | None = None,
-               candidates: int = 64, **overrides: object) -> IDQLConfig:
-        """Reference settings (``candidates`` ∈ {16, 64, 256} in the paper); overrides win."""
+               candidates: int = 64, env_id: str = "", task: str | None = None, domain: str | None = None,
+               **overrides: object) -> IDQLConfig:
+        """Reference settings (``candidates`` ∈ {16, 64, 256} in the paper); overrides win.
+
+        ``env_id`` / ``task`` (or ``domain``) pick IDQL's settings for the data's domain (``original`` only,
+        :mod:`modhub.algos.domains`): the reward transform and the IQL expectile.
+        """
         sched = "cosine" if total_steps else "constant"
-        iql = IQLConfig.create(obs_dim, act_dim, conventions=conventions, hidden=hidden,
-                               **({"data": IDQL_DATA} if conventions == "original" else {}))
+        where, dom = domain_settings("idql", env_id, task, domain)
+        own: dict[str, Any] = {}
+        if conventions == "original":
+            own["data"] = DataConventions(reward=dom.reward) if dom.reward is not None else IDQL_DATA
+            if dom.expectile is not None:
+                own["expectile"] = dom.expectile
+        iql = IQLConfig.create(obs_dim, act_dim, conventions=conventions, hidden=hidden, domain=where, **own)
         if conventions == "original":
             denoiser = IDQLDenoiserConfig.original(obs_dim, act_dim)
             optim = OptimConfig(kind="adamw", weight_decay=1e-4, schedule=sched, decay_steps=total_steps)
@@ -102,7 +134,7 @@ class IDQLConfig(DiffusionRecipeConfig):
                             bc_reduction="sum_actions", optim=optim, ema=ema)
         fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "mode": mode, "conventions": conventions,
                                      "actor": actor, "data": iql.data, "inference": inference,
-                                     "batch_size": IDQL_BATCH if conventions == "original" else 256}
+                                     "batch_size": IDQL_BATCH if conventions == "original" else 256, "domain": where}
         if mode == "bc":
             fields["inference"] = inference.without_critic()
         else:
@@ -113,10 +145,37 @@ class IDQLConfig(DiffusionRecipeConfig):
         return cls.model_validate(fields)
 
 
+@recipe("idql", config=IDQLConfig, writes="diffusion", modes=IDQL_MODES, critic="iql", guidance="iql",
+        cases=BENCH_MODES, summary="IDQL: a BC diffusion actor and an IQL critic, joined at inference by selection")
 class IDQL(DiffusionRecipe):
     """IDQL in any mode; ``critic``/``value`` are the pretrained IQL guidance for gfdt/unfreeze/gai."""
 
     config: IDQLConfig
+
+    @classmethod
+    def create_config(cls, spec: RecipeSpec, facts: RunFacts) -> IDQLConfig:
+        """IDQL's reference config; η and its warm-up are refused: the critic never enters the actor loss."""
+        why = ("IDQL's critic never enters the actor loss (guidance is selection at inference), so there is no η "
+               "to {}")
+        spec.refuse("eta", why=why.format("set"))
+        spec.refuse("warmup_steps", why=why.format("warm up"))
+        return IDQLConfig.create(facts.obs_dim, facts.act_dim, task=facts.task, **create_kwargs(spec, facts))
+
+    @classmethod
+    def build(cls, config: Any, critic: GivenCritic | None = None, *, policy: Any = None) -> IDQL:
+        """IDQL with a given IQL guidance; unfreeze continues training its value network too."""
+        if policy is not None:
+            raise ConfigError("idql samples its own actions; a policy is for the td guidance recipe")
+        value = critic.v if critic is not None and config.mode == "unfreeze" else None
+        return cls(config, critic=critic.q if critic is not None else None, value=value)
+
+    @classmethod
+    def random_guidance(cls, config: Any) -> GivenCritic:
+        """Unfreeze continues IQL training: a random value network of the recorded architecture too."""
+        return GivenCritic(TwinQ(config.critic), VNetwork(config.iql.value) if config.iql is not None else None)
+
+    def trained_critic(self) -> GivenCritic | None:
+        return GivenCritic(self.iql.critic, self.iql.value) if self.iql is not None else None
 
     def __init__(self, config: IDQLConfig, *, critic: TwinQ | None = None, value: VNetwork | None = None) -> None:
         if config.mode in ("joint", "bc") and value is not None:

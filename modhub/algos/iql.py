@@ -33,7 +33,10 @@ from pydantic import Field
 from torch import Tensor
 
 from modhub.algos.common import Conventions, DataConventions, OptimConfig, Parts, check_dims, flat, widen
+from modhub.algos.domains import domain_settings
+from modhub.algos.recipes import Domain, GivenCritic, RecipeSpec, RunFacts, apply_overrides, recipe
 from modhub.config import FrozenConfig
+from modhub.errors import ConfigError
 from modhub.nn.critics import TwinQ, TwinQConfig, VNetwork, VNetworkConfig
 from modhub.nn.ema import EMA, EMAConfig
 
@@ -60,25 +63,39 @@ class IQLConfig(FrozenConfig):
     critic_optim: OptimConfig = Field(default_factory=OptimConfig)
     value_optim: OptimConfig = Field(default_factory=OptimConfig)
     data: DataConventions = Field(default_factory=DataConventions)
+    domain: Domain = Field("locomotion", description="whose published settings were applied "
+                                                     "(modhub.algos.domains)")
 
     @classmethod
     def create(cls, obs_dim: int, act_dim: int, *, conventions: Conventions = "original", hidden: int | None = None,
+               env_id: str = "", task: str | None = None, domain: str | None = None,
                **overrides: object) -> IQLConfig:
-        """Reference settings for ``conventions``; ``hidden`` rescales both networks' widths; overrides win."""
+        """Reference settings for ``conventions``; ``hidden`` rescales both networks' widths; overrides win.
+
+        ``env_id`` / ``task`` (or ``domain``) pick IQL's settings for the data's domain (``original`` only,
+        :mod:`modhub.algos.domains`): on AntMaze rewards ``r − 1`` and the expectile 0.9.
+        """
+        where, dom = domain_settings("iql", env_id, task, domain)
         if conventions == "original":
             critic, value = TwinQConfig.idql(obs_dim, act_dim), VNetworkConfig.idql(obs_dim)
             base: dict[str, object] = {}
+            if dom.reward is not None:
+                base["data"] = DataConventions(reward=dom.reward)
+            if dom.expectile is not None:
+                base["expectile"] = dom.expectile
         else:
             critic, value = TwinQConfig.cleandiffuser_idql(obs_dim, act_dim), VNetworkConfig.cleandiffuser_idql(obs_dim)
             base = {"target": EMAConfig.cleandiffuser_critic(every=2), "update_every": 2,
                     "critic_optim": OptimConfig.cleandiffuser(), "value_optim": OptimConfig.cleandiffuser(),
                     "data": DataConventions.cleandiffuser()}
         fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "conventions": conventions,
-                                     "critic": widen(critic, hidden), "value": widen(value, hidden), **base,
-                                     **overrides}
+                                     "critic": widen(critic, hidden), "value": widen(value, hidden), "domain": where,
+                                     **base, **overrides}
         return cls.model_validate(fields)
 
 
+@recipe("iql", config=IQLConfig, writes="guidance",
+        summary="IQL: an in-sample expectile critic (twin Q and V) that never queries an action outside the data")
 class IQL(Parts):
     """An ``Algorithm`` for the shared loop: ``critic``, ``value``, their optimisers, the target critic.
 
@@ -99,6 +116,38 @@ class IQL(Parts):
                          ("critic_target", self.critic_target))
         value_opt = config.value_optim.build(self.value.parameters())
         self.add_trained("value", self.value, value_opt, config.value_optim.build_scheduler(value_opt))
+
+    @classmethod
+    def configure(cls, spec: RecipeSpec, facts: RunFacts) -> IQLConfig:
+        """IQL's reference config for the data, overrides last; diffusion and TD settings are refused."""
+        spec.refuse("backup", why=f"--backup {spec.backup} is a TD target; IQL backs up its value network V(s'), "
+                                  "use --algo td")
+        spec.refuse("mode", "diffusion_steps", "eta", "warmup_steps")
+        if facts.policy:
+            raise ConfigError("IQL is an in-sample critic and needs no policy; a policy is for --algo td")
+        config = IQLConfig.create(facts.obs_dim, facts.act_dim, conventions=spec.conventions, hidden=spec.hidden,
+                                  env_id=facts.env_id, task=facts.task, domain=spec.domain)
+        return apply_overrides(config, spec.overrides)
+
+    @classmethod
+    def build(cls, config: IQLConfig, critic: GivenCritic | None = None, *, policy: object = None) -> IQL:
+        """A fresh IQL critic (``critic``: pretrained weights to continue from)."""
+        if policy is not None:
+            raise ConfigError("IQL is an in-sample critic and needs no policy; a policy is for --algo td")
+        return cls(config, critic=critic.q if critic else None, value=critic.v if critic else None)
+
+    @classmethod
+    def example(cls, obs_dim: int, act_dim: int, *, case: str | None, hidden: int | None = None,
+                steps: int | None = None) -> IQL:
+        """A freshly initialised IQL critic at the given sizes (its one benchmark case)."""
+        return cls(IQLConfig.create(obs_dim, act_dim, hidden=hidden))
+
+    #: IQL never samples an action: its targets come from V(s'), not from a policy
+    next_actions_source: str | None = None
+
+    def guidance_modules(self) -> GivenCritic:
+        """What its guidance artifact holds: the twin Q and the value network."""
+        return GivenCritic(self.critic, self.value)
 
     @property
     def grad_clip(self) -> dict[str, float]:

@@ -4,7 +4,7 @@ Why a table here: DQL's ``main.py`` (Zhendong-Wang/Diffusion-Policies-for-Offlin
 ``hyperparameters``) and EDP's ``diffusion/hps.py`` (sail-sg/edp @b019648, the same table copied)
 set the gradient-norm limit per task, and DQL also η, the actor's learning rate and the max-Q
 backup; EDP's ``trainer.py`` picks the reward transform by the task's *domain* (min-max to
-[−1, 1] only for Kitchen and Adroit, AntMaze its own shift, locomotion raw). A recipe that ignores
+[−1, 1] for Kitchen and Adroit, AntMaze its own shift, locomotion raw). A recipe that ignores
 these trains differently from the published runs, so the recipes (:mod:`modhub.algos.dql`,
 :mod:`modhub.algos.edp`) read them from here by the dataset's task name, and record what they
 applied in their config (``task``, ``actor.optim.grad_clip``, ``critic_training.optim.grad_clip``,
@@ -37,9 +37,9 @@ kitchen-*               9-10  0.005  3e-4     no
 
 Neither file has an ``expert`` or ``random`` row (the papers report neither): those tasks get no
 clipping and the recipes' defaults, and the config says ``task=None`` for a dataset the table does
-not know. Deviations: DQL's ``reward_tune`` (AntMaze ``cql_antmaze``, Adroit ``normalize``) is not
-applied here (modhub makes only locomotion datasets, whose tune is ``no``); EDP clips each critic
-head's gradient separately (one optax chain per head), modhub clips the twin critic's global norm.
+not know. DQL's ``reward_tune`` (AntMaze ``cql_antmaze``, Adroit ``normalize``) is per domain, so it
+is applied from :mod:`modhub.algos.domains`. Deviation: EDP clips each critic head's gradient
+separately (one optax chain per head), modhub clips the twin critic's global norm.
 """
 
 from __future__ import annotations
@@ -50,7 +50,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from modhub.data.domains import domain_of
-from modhub.data.normstats import RewardConvention
 
 
 @dataclass(frozen=True)
@@ -105,8 +104,11 @@ def task_name(metadata: Mapping[str, Any]) -> str | None:
 
 
 def reward_domain(task: str | None, env_id: str = "") -> str:
-    """The domain EDP's reward rule reads: :func:`modhub.data.domains.domain_of` of the environment or the
-    task name (locomotion, antmaze, adroit), plus ``kitchen``, which EDP and DQL know and modhub does not make."""
+    """The domain whose published settings a run gets (:mod:`modhub.algos.domains`).
+
+    :func:`modhub.data.domains.domain_of` of the environment or the task name (locomotion, antmaze,
+    adroit), plus ``kitchen``, which EDP and DQL know and modhub does not make.
+    """
     if "kitchen" in (task or "") or "kitchen" in env_id.lower():
         return "kitchen"
     for key in (env_id, task or ""):
@@ -119,10 +121,3 @@ def dql_task(task: str | None) -> TaskSettings | None:
     """DQL's (and EDP's) row for ``task``, or None when the table has none (expert, random, unknown)."""
     return DQL_TASKS.get(task) if task else None
 
-
-def edp_reward(task: str | None, env_id: str = "") -> RewardConvention:
-    """EDP ``trainer.py``'s reward transform: min-max to [−1, 1] for Kitchen and Adroit, raw otherwise.
-
-    (AntMaze's ``(r − 0.5)·4`` is not a modhub convention; AntMaze gets raw rewards here.)
-    """
-    return "minmax" if reward_domain(task, env_id) in ("kitchen", "adroit") else "raw"

@@ -25,6 +25,9 @@ Backups (``TDConfig.create(backup=...)``, ``modhub train-guidance --algo td --ba
 (default, DQL's ``max_q_backup=False`` on locomotion) or ``max-q``, the stage-1 target the GFDT
 paper's Algorithm 1 writes (max over a'), recorded as ``training.max_q_backup``.
 
+Per domain (:mod:`modhub.algos.domains`, ``domain`` recorded): the critic DQL's stage 1 trains, so
+DQL's reward transforms (AntMaze ``(r − 0.5)·4``, Adroit z-scored) and its 10 max-Q samples.
+
 Deviations: none in the update; PyTorch default initialisation; ``cleandiffuser`` conventions
 switch to CD's LayerNorm critic, swapped target rule every 5 steps and AdamW wd 0.01.
 """
@@ -41,6 +44,10 @@ from torch.optim.lr_scheduler import LRScheduler
 
 from modhub.algos.actor import ActorConfig, DiffusionActor
 from modhub.algos.common import Conventions, DataConventions, OptimConfig, Parts, check_dims, flat, widen
+from modhub.algos.domains import domain_settings
+from modhub.algos.recipes import BACKUPS as BACKUPS
+from modhub.algos.recipes import Backup as Backup
+from modhub.algos.recipes import Domain, GivenCritic, RecipeSpec, RunFacts, apply_overrides, recipe
 from modhub.config import FrozenConfig
 from modhub.errors import ConfigError, ShapeMismatch
 from modhub.nn.critics import TwinQ, TwinQConfig
@@ -49,10 +56,6 @@ from modhub.nn.ema import EMA, EMAConfig
 from modhub.rng import Source
 
 NextActions = Callable[[Tensor], Tensor]
-#: named TD backups: ``policy`` = ``min_i Q'_i(s', a')`` at one ``a' ~ π`` (DQL's default); ``max-q`` = the
-#: paper's Algorithm 1 (max over sampled a', DQL's ``max_q_backup``: 10 samples, max per head, then min)
-Backup = Literal["policy", "max-q"]
-BACKUPS: tuple[str, ...] = ("policy", "max-q")
 
 
 class CriticTrainConfig(FrozenConfig):
@@ -129,20 +132,26 @@ class TDConfig(FrozenConfig):
     training: CriticTrainConfig = Field(default_factory=CriticTrainConfig)
     behaviour: ActorConfig | None = Field(None, description="stage 1: a BC diffusion actor whose EMA gives a'")
     data: DataConventions = Field(default_factory=DataConventions)
+    domain: Domain = Field("locomotion", description="whose published settings were applied "
+                                                     "(modhub.algos.domains)")
 
     @classmethod
     def create(cls, obs_dim: int, act_dim: int, *, conventions: Conventions = "original", stage1: bool = True,
-               hidden: int | None = None, backup: Backup = "policy", **overrides: object) -> TDConfig:
+               hidden: int | None = None, backup: Backup = "policy", env_id: str = "", task: str | None = None,
+               domain: str | None = None, **overrides: object) -> TDConfig:
         """DQL-style settings; ``stage1`` adds the BC DQL actor (the paper's behaviour critic).
 
         ``backup="max-q"`` is the named preset for the paper's Algorithm 1 stage-1 target (max over a'):
-        ``training.max_q_backup = True`` with DQL's 10 samples.
+        ``training.max_q_backup = True`` with DQL's 10 samples. ``env_id`` / ``task`` (or ``domain``) pick
+        the domain's settings (``original`` only, :mod:`modhub.algos.domains`).
         """
         if backup not in BACKUPS:
             raise ConfigError(f"unknown TD backup {backup!r}; choose one of {', '.join(BACKUPS)}")
+        where, dom = domain_settings("td", env_id, task, domain)
         if conventions == "original":
             critic = TwinQConfig.dql(obs_dim, act_dim)
-            training, data = CriticTrainConfig(), DataConventions()
+            training = CriticTrainConfig(**({"backup_samples": dom.backup_samples} if dom.backup_samples else {}))
+            data = DataConventions(reward=dom.reward or "raw")
             denoiser = DQLDenoiserConfig.original(obs_dim, act_dim)
             actor_optim = OptimConfig()
         else:
@@ -155,10 +164,12 @@ class TDConfig(FrozenConfig):
         behaviour = ActorConfig(denoiser=widen(denoiser, hidden), optim=actor_optim) if stage1 else None
         fields: dict[str, object] = {"obs_dim": obs_dim, "act_dim": act_dim, "conventions": conventions,
                                      "critic": widen(critic, hidden), "training": training, "behaviour": behaviour,
-                                     "data": data, **overrides}
+                                     "data": data, "domain": where, **overrides}
         return cls.model_validate(fields)
 
 
+@recipe("td", config=TDConfig, writes="guidance", cases=("stage1", "policy"),
+        summary="TD critic of a BC behaviour actor trained alongside (GFDT's stage 1) or of a given policy")
 class TD(Parts):
     """An ``Algorithm``: a TD critic of a given policy, or of a BC diffusion actor trained alongside.
 
@@ -186,6 +197,42 @@ class TD(Parts):
         else:
             assert policy is not None
             self._next_actions = policy
+
+    @classmethod
+    def configure(cls, spec: RecipeSpec, facts: RunFacts) -> TDConfig:
+        """TD's reference config for the data (stage 1 unless a policy was given), overrides last."""
+        spec.refuse("mode", "diffusion_steps", "eta", "warmup_steps")
+        config = TDConfig.create(facts.obs_dim, facts.act_dim, conventions=spec.conventions, stage1=not facts.policy,
+                                 hidden=spec.hidden, backup=spec.backup or "policy", env_id=facts.env_id,
+                                 task=facts.task, domain=spec.domain)
+        return apply_overrides(config, spec.overrides)
+
+    @classmethod
+    def build(cls, config: TDConfig, critic: GivenCritic | None = None, *, policy: NextActions | None = None) -> TD:
+        """The critic of ``policy`` (a callable ``obs -> actions``), or of the stage-1 BC actor when none is given."""
+        return cls(config, policy=policy, critic=critic.q if critic is not None else None)
+
+    @classmethod
+    def example(cls, obs_dim: int, act_dim: int, *, case: str | None, hidden: int | None = None,
+                steps: int | None = None) -> TD:
+        """``stage1``: with its BC actor; ``policy``: the critic of a frozen diffusion policy of that architecture."""
+        config = TDConfig.create(obs_dim, act_dim, stage1=case == "stage1", hidden=hidden)
+        if case == "stage1":
+            return cls(config)
+        behaviour = TDConfig.create(obs_dim, act_dim, stage1=True, hidden=hidden).behaviour
+        assert behaviour is not None
+        actor = DiffusionActor(behaviour)
+        actor.model.requires_grad_(False)
+        return cls(config, policy=lambda s: actor.sample(s, ema=False))
+
+    @property
+    def next_actions_source(self) -> str:
+        """Where a' comes from, as the guidance artifact records it: the stage-1 BC actor, or the given policy."""
+        return "stage1_bc_actor" if self.actor is not None else "policy"
+
+    def guidance_modules(self) -> GivenCritic:
+        """What its guidance artifact holds: the twin Q (a TD critic has no value network)."""
+        return GivenCritic(self.critic)
 
     @property
     def grad_clip(self) -> dict[str, float]:

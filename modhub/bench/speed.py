@@ -80,6 +80,7 @@ import torch
 from pydantic import Field
 from torch import Tensor, nn
 
+from modhub.algos.recipes import Recipe, get_recipe, recipes
 from modhub.config import FrozenConfig, code_version, resolve_device, set_threads
 from modhub.data import BatchSampler, OfflineDataset
 from modhub.errors import ConfigError, ModhubError
@@ -90,17 +91,28 @@ Section = Literal["limit", "sampling", "train", "profile", "members", "latency",
 SECTIONS: tuple[str, ...] = ("limit", "sampling", "train", "profile", "members", "latency", "eval")
 #: The single steps whose operators ``profile`` lists (issue 12, section 2).
 PROFILE_CASES: tuple[tuple[str, str], ...] = (("dql", "joint"), ("dql", "gfdt"))
-ALGOS: tuple[str, ...] = ("dql", "edp", "idql", "iql", "td")
-#: Every training case: (algo, mode). ``td``'s modes are the two sources of next actions.
-TRAIN_CASES: tuple[tuple[str, str | None], ...] = (
-    *((a, m) for a in ("dql", "edp", "idql") for m in ("joint", "gfdt", "unfreeze", "bc")),
-    ("iql", None), ("td", "stage1"), ("td", "policy"),
-)
+
+
+def _registered() -> list[Recipe]:
+    """The registered recipes, diffusion recipes first, each kind by name (the order of every table here)."""
+    return sorted(recipes().values(), key=lambda r: (r.writes != "diffusion", r.name))
+
+
+#: Every recipe measured (the registry's, :mod:`modhub.algos.recipes`).
+ALGOS: tuple[str, ...] = tuple(r.name for r in _registered())
+#: Every training case: (algo, mode), each recipe's own ``cases`` (``td``'s are its two sources of next actions).
+TRAIN_CASES: tuple[tuple[str, str | None], ...] = tuple((r.name, case) for r in _registered() for case in r.cases)
 #: The members cases (issue 12): S seeds as one stacked model against one single-seed run.
 MEMBER_CASES: tuple[tuple[str, str | None], ...] = (
     ("dql", "joint"), ("dql", "gfdt"), ("edp", "joint"), ("edp", "gfdt"), ("idql", "joint"), ("iql", None),
     ("td", "stage1"),
 )
+#: Latency rules timed on one recipe's networks beyond its own inference rule (issue 12: BC sampling and the
+#: composer's gradient shift on DQL's denoiser), the recipe whose selection rule is timed at N candidates, and
+#: the recipes issue 12's four targets are defined on.
+EXTRA_LATENCY_RULES: dict[str, tuple[str, ...]] = {"dql": ("bc", "compose")}
+SELECTION_RECIPE = "idql"
+TARGET_RECIPES: tuple[str, str] = ("dql", "idql")
 #: The matmul shape a training step is made of: (rows, in, out) = (batch, hidden, hidden).
 STEP_SHAPE = "step"
 
@@ -283,55 +295,18 @@ def hopper_shaped_dataset(size: int, obs_dim: int = 11, act_dim: int = 3, *, see
 
 
 def build_algorithm(algo: str, mode: str | None, cfg: SpeedConfig) -> Any:
-    """The recipe of ``modhub.algos`` for one case, at the configured sizes, via its own ``create``."""
-    from modhub.algos.actor import DiffusionActor
-    from modhub.nn.critics import TwinQ, VNetwork
+    """The registered recipe's algorithm for one case, at the configured sizes (``Recipe.example``).
 
-    o, a, h, t = cfg.obs_dim, cfg.act_dim, cfg.hidden, cfg.diffusion_steps
-    if algo in ("dql", "edp"):
-        from modhub.algos.dql import DQL, DQLConfig
-        from modhub.algos.edp import EDP, EDPConfig
-
-        cls, config_cls = (DQL, DQLConfig) if algo == "dql" else (EDP, EDPConfig)
-        config = config_cls.create(o, a, mode=mode or "joint", hidden=h, steps=t)
-        given = TwinQ(config.critic) if mode in ("gfdt", "unfreeze") else None
-        return cls(config, critic=given)  # type: ignore[arg-type]
-    if algo == "idql":
-        from modhub.algos.idql import IDQL, IDQLConfig
-
-        iconfig = IDQLConfig.create(o, a, mode=mode or "joint", hidden=h, steps=t)
-        critic = TwinQ(iconfig.critic) if mode in ("gfdt", "unfreeze") and iconfig.critic else None
-        value = VNetwork(iconfig.iql.value) if mode == "unfreeze" and iconfig.iql else None
-        return IDQL(iconfig, critic=critic, value=value)
-    if algo == "iql":
-        from modhub.algos.iql import IQL, IQLConfig
-
-        return IQL(IQLConfig.create(o, a, hidden=h))
-    if algo == "td":
-        from modhub.algos.td import TD, TDConfig
-
-        if mode not in ("stage1", "policy"):
-            raise ConfigError(f"td modes are 'stage1' and 'policy', got {mode!r}")
-        tconfig = TDConfig.create(o, a, stage1=mode == "stage1", hidden=h)
-        if mode == "stage1":
-            return TD(tconfig)
-        # The critic of a given, frozen diffusion policy: the stage-1 actor's architecture, sampled under no_grad.
-        behaviour = TDConfig.create(o, a, stage1=True, hidden=h).behaviour
-        assert behaviour is not None
-        actor = DiffusionActor(behaviour)
-        actor.model.requires_grad_(False)
-        return TD(tconfig, policy=lambda s: actor.sample(s, ema=False))
-    raise ConfigError(f"unknown algo {algo!r}; expected one of {', '.join(ALGOS)}")
+    A guidance a mode needs is a freshly initialised one of the recorded architecture.
+    """
+    return get_recipe(algo).example(cfg.obs_dim, cfg.act_dim, case=mode, hidden=cfg.hidden,
+                                    steps=cfg.diffusion_steps)
 
 
 def _import_recipes() -> None:
     """Load the recipes' code and torch's lazily imported parts (the first optimiser imports ``torch._dynamo``)."""
     torch.optim.Adam([nn.Parameter(torch.zeros(1))])
-    import modhub.algos.dql
-    import modhub.algos.edp
-    import modhub.algos.idql
-    import modhub.algos.iql
-    import modhub.algos.td
+    recipes()
     import modhub.training.loop  # noqa: F401
 
 
@@ -756,7 +731,7 @@ def _latency_policies(cfg: SpeedConfig) -> list[tuple[str, str, Callable[[Tensor
 
     out: list[tuple[str, str, Callable[[Tensor], Tensor]]] = []
     gen = torch.Generator().manual_seed(0)
-    for algo in ("dql", "edp", "idql"):
+    for algo in (r.name for r in _registered() if r.writes == "diffusion"):
         if algo not in cfg.algos:
             continue
         rec = build_algorithm(algo, "joint", cfg)
@@ -764,9 +739,11 @@ def _latency_policies(cfg: SpeedConfig) -> list[tuple[str, str, Callable[[Tensor
         inf = rec.config.inference
         rule = f"{inf.candidates} candidates, {inf.selection}"
         out.append((algo, rule, lambda s, r=rec: r.act(s, gen)))
-        if algo == "dql":
+        extra = EXTRA_LATENCY_RULES.get(algo, ())
+        if "bc" in extra:
             bc = rec.policy(inference=inf.without_critic())
             out.append((algo, "bc: 1 sample", lambda s, p=bc: p.act(s, gen)))
+        if "compose" in extra:
             settings = ComposeSettings(mode="gradient")
             parts = DiffusionParts(denoiser=rec.actor.ema.module, schedule=rec.actor.schedule,
                                    sampler=rec.config.actor.sampler, inference=None,
@@ -793,8 +770,8 @@ def _target_policies(cfg: SpeedConfig, backend: str) -> dict[str, tuple[Any, Ten
     from modhub.algos.policy import DiffusionPolicy, InferenceConfig
 
     torch.manual_seed(0)
-    dql = build_algorithm("dql", "joint", cfg)
-    idql = build_algorithm("idql", "joint", cfg)
+    dql = build_algorithm(TARGET_RECIPES[0], "joint", cfg)
+    idql = build_algorithm(TARGET_RECIPES[1], "joint", cfg)
     place(dql, cfg.device)
     place(idql, cfg.device)
     gen = torch.Generator().manual_seed(1)
@@ -871,10 +848,10 @@ def measure_latency(cfg: SpeedConfig) -> list[Record]:
             with torch.no_grad():
                 t = time_calls(lambda a=act, s=states: a(s), cfg)
             records.append(t.ms_record("latency", "act_ms", algo=algo, params={"batch": b, "rule": rule}))
-    if "idql" in cfg.algos:
+    if SELECTION_RECIPE in cfg.algos:
         from modhub.algos.policy import InferenceConfig
 
-        idql = build_algorithm("idql", "joint", cfg)
+        idql = build_algorithm(SELECTION_RECIPE, "joint", cfg)
         place(idql, cfg.device)
         state = torch.randn(1, cfg.obs_dim, generator=gen).to(cfg.device)
         for n in cfg.candidates:
@@ -882,9 +859,9 @@ def measure_latency(cfg: SpeedConfig) -> list[Record]:
                                                         actor_network="ema"))
             with torch.no_grad():
                 t = time_calls(lambda p=pol: p.act(state, gen), cfg)
-            records.append(t.ms_record("latency", "select_ms", algo="idql",
+            records.append(t.ms_record("latency", "select_ms", algo=SELECTION_RECIPE,
                                        params={"batch": 1, "candidates": n, "rule": "argmax min Q"}))
-    if "dql" in cfg.algos and "idql" in cfg.algos:
+    if all(a in cfg.algos for a in TARGET_RECIPES):
         records += measure_latency_targets(cfg)
     return records
 

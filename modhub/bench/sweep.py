@@ -58,24 +58,50 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import AfterValidator, Field, ValidationError, model_validator
 
+from modhub.algos.recipes import Mode, get_recipe, recipes
 from modhub.config import FrozenConfig, canonical_digest, code_version
 from modhub.errors import ConfigError, MissingDependency, ModhubError
 
 Family = Literal["hopper", "halfcheetah", "walker2d"]
 Level = Literal["random", "medium", "medium-replay", "expert", "medium-expert"]
-DiffAlgo = Literal["dql", "edp", "idql"]
-TrainMode = Literal["joint", "gfdt", "unfreeze", "bc", "gai"]
+TrainMode = Mode
 Backend = Literal["local", "ray"]
 TASK_KINDS: tuple[str, ...] = ("dataset", "members", "guidance", "diffusion", "eval")
 SWEEPS_DIR = "sweeps"
-#: modes whose diffusion training starts from (or attaches) a pretrained guidance
-_NEEDS_GUIDANCE = frozenset({"gfdt", "unfreeze", "gai"})
-#: the guidance each diffusion recipe is paired with by default (the paper's stage 1 for DQL/EDP, IQL for IDQL)
-DEFAULT_GUIDANCE_ALGO: dict[str, str] = {"dql": "td", "edp": "td", "idql": "iql"}
+
+
+def _recipe_of(kind: Literal["guidance", "diffusion"]) -> Any:
+    """A validator: the name of a registered recipe of ``kind`` (the registry's error names the known ones)."""
+
+    def check(name: str) -> str:
+        try:
+            get_recipe(name, kind)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return name
+
+    return AfterValidator(check)
+
+
+#: a registered diffusion recipe's name (dql, edp, idql, ...)
+DiffAlgo = Annotated[str, _recipe_of("diffusion")]
+#: a registered guidance recipe's name (td, iql, ...)
+GuidanceAlgo = Annotated[str, _recipe_of("guidance")]
+
+
+def needs_guidance(algo: str, mode: str) -> bool:
+    """Whether ``algo``'s ``mode`` starts from (or attaches) a pretrained guidance: its registry entry says."""
+    return get_recipe(algo).needs(mode) is not None
+
+
+def default_guidance_algo() -> dict[str, str]:
+    """The guidance each diffusion recipe pairs with by default (its registry entry: the paper's stage 1 TD critic
+    for DQL/EDP, IQL for IDQL)."""
+    return {name: r.guidance for name, r in recipes("diffusion").items() if r.guidance is not None}
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -86,8 +112,8 @@ class GuidanceSpec(FrozenConfig):
     batch_size: int = Field(256, ge=1)
     hidden: int | None = Field(None, ge=1)
     conventions: Literal["original", "cleandiffuser"] = "original"
-    algo: dict[str, Literal["td", "iql"]] = Field(default_factory=lambda: dict(DEFAULT_GUIDANCE_ALGO),
-                                                  description="guidance recipe per diffusion algorithm")
+    algo: dict[DiffAlgo, GuidanceAlgo] = Field(default_factory=default_guidance_algo,
+                                               description="guidance recipe per diffusion algorithm")
 
 
 class TrainSpec(FrozenConfig):
@@ -99,6 +125,8 @@ class TrainSpec(FrozenConfig):
     diffusion_steps: int | None = Field(None, ge=1)
     conventions: Literal["original", "cleandiffuser"] = "original"
     warmup: int = Field(0, ge=0, description="η warm-up steps (DQL/EDP guided modes only)")
+    eta: float | None = Field(None, ge=0.0, description="guidance weight η of every guided cell (None: each "
+                                                        "recipe's published value)")
     eval_every: int | None = Field(None, ge=1, description="learning-curve period (None: no curve)")
     eval_episodes: int = Field(5, ge=1)
     eval_envs: int = Field(5, ge=1)
@@ -124,10 +152,12 @@ class CellRef(FrozenConfig):
 
     @model_validator(mode="after")
     def _known(self) -> CellRef:
-        if self.mode is None and self.algo not in ("td", "iql"):
-            raise ValueError(f"a pretrained guidance is named by its recipe, td or iql; got {self.algo!r}")
-        if self.mode is not None and self.algo not in get_args(DiffAlgo):
-            raise ValueError(f"a grid cell's algo is one of {', '.join(get_args(DiffAlgo))}; got {self.algo!r}")
+        kind = "guidance" if self.mode is None else "diffusion"
+        try:
+            get_recipe(self.algo, kind)
+        except ConfigError as exc:
+            what = "a pretrained guidance is named by its recipe" if self.mode is None else "a grid cell's algo"
+            raise ValueError(f"{what}: {exc}") from None
         return self
 
 
@@ -177,7 +207,7 @@ class ExtraGuided(FrozenConfig):
 
     algo: DiffAlgo
     mode: Literal["gfdt", "unfreeze", "gai"] = "gfdt"
-    guidance: Literal["td", "iql"]
+    guidance: GuidanceAlgo
 
     @property
     def label(self) -> str:
@@ -248,7 +278,12 @@ class SweepConfig(FrozenConfig):
                 raise ValueError(f"algos.{algo} lists no modes")
             if len(set(modes)) != len(modes):
                 raise ValueError(f"algos.{algo} lists a mode twice: {modes}")
-            if algo not in self.guidance.algo and _NEEDS_GUIDANCE & set(modes):
+            for m in modes:
+                try:
+                    get_recipe(algo).check_mode(m)
+                except ConfigError as exc:
+                    raise ValueError(str(exc)) from None
+            if algo not in self.guidance.algo and any(needs_guidance(algo, m) for m in modes):
                 raise ValueError(f"guidance.algo has no recipe for {algo}, which modes {modes} need")
         names = [s.name for s in self.swaps]
         if len(set(names)) != len(names):
@@ -409,16 +444,16 @@ def plan(config: SweepConfig) -> Plan:
                           recipe: str | None = None, _env: str = env, _ds: Mapping[str, str] = ds_keys) -> str:
             spec = {"algo": algo, "mode": mode, "seed": seed, **t_spec.model_dump(mode="json"),
                     "force": guidance_level is not None and guidance_level != level}
-            for later, default in (("overrides", {}), ("precision", "fp32")):  # fields added after release:
+            for later, default in (("overrides", {}), ("precision", "fp32"), ("eta", None)):  # added after release:
                 if spec[later] == default:  # at their defaults they leave the keys what they were
                     del spec[later]
             deps = {"dataset": _ds[level]}
-            if mode in _NEEDS_GUIDANCE:
+            if needs_guidance(algo, mode):
                 deps["guidance"] = guidance_key(guidance_level or level, recipe or config.guidance.algo[algo], seed)
             label = f"{_dataset_name(_env, level)} {algo} {mode}{f' ({recipe} guidance)' if recipe else ''} s{seed}"
             if guidance_level is not None and guidance_level != level:
                 label += f" (guidance from {guidance_level})"
-            if mode not in _NEEDS_GUIDANCE:
+            if not needs_guidance(algo, mode):
                 deps = grouped("diffusion", spec, deps, f"{_dataset_name(_env, level)} {algo} {mode}")
             return add(Task.make("diffusion", spec, deps, label))
 
@@ -631,6 +666,8 @@ def _diffusion_options(s: Mapping[str, Any]) -> dict[str, Any]:
         options["ckpt_every"] = s["ckpt_every"]
     if s.get("overrides"):
         options["overrides"] = s["overrides"]
+    if s.get("eta") is not None:
+        options["eta"] = s["eta"]
     options["precision"] = s.get("precision", "fp32")
     return options
 

@@ -1,95 +1,53 @@
-"""Training commands: ``train-guidance``, ``train-diffusion`` and ``train`` (joint).
+"""Training commands: ``train-guidance``, ``train-diffusion``, ``train`` (joint) and ``recipes``.
 
-Each parses its options, calls one Hub method (``train_guidance``, ``train_diffusion``,
-``train``) and prints what was stored; the last line holds the resolved ref(s), space-separated
-(diffusion first, then a critic the run trained). A progress bar with the latest losses goes to
-stderr when it is a terminal. Re-running an interrupted command resumes from its last checkpoint.
+Each training command builds one :class:`~modhub.training.request.TrainRequest` and calls
+:meth:`modhub.Hub.train_request`, then prints what was stored; the last line holds the resolved
+ref(s), space-separated (diffusion first, then a critic the run trained). A progress bar with the
+latest losses goes to stderr when it is a terminal. Re-running an interrupted command resumes
+from its last checkpoint.
+
+Why the options are generated: the loop's options are declared once, as the fields of
+:class:`~modhub.training.request.RunOptions`, and the recipe's as those of
+:class:`~modhub.algos.recipes.RecipeSpec`; each field carries its flag and help text. A command
+names the fields it offers and :func:`_train_command` turns them into typer options (through the
+standard ``__signature__`` protocol that typer reads), so a new loop option is one field, not
+one edit per command. Recipes are looked up by name in the registry when the command runs, so
+``--algo`` accepts every registered recipe (``modhub recipes`` lists them) and the registry
+commands still start without torch.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
-from enum import StrEnum
-from typing import Annotated, Any
+import types
+from collections.abc import Sequence
+from enum import Enum, StrEnum
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
+import annotated_types
 import typer
+from pydantic import BaseModel
 
+from modhub.algos.recipes import RecipeSpec
 from modhub.cli.app import Home, Json, command, console, emit_json, hub, human_size
-from modhub.config import resolve_device
 from modhub.errors import ConfigError
-
-
-class GuidanceAlgo(StrEnum):
-    iql = "iql"
-    td = "td"
-
-
-class DiffusionAlgo(StrEnum):
-    dql = "dql"
-    edp = "edp"
-    idql = "idql"
-
-
-class TrainMode(StrEnum):
-    joint = "joint"
-    gfdt = "gfdt"
-    unfreeze = "unfreeze"
-    bc = "bc"
-    gai = "gai"
-
-
-class ConventionsOpt(StrEnum):
-    original = "original"
-    cleandiffuser = "cleandiffuser"
-
-
-class BackupOpt(StrEnum):
-    policy = "policy"
-    max_q = "max-q"
-
-
-class PrecisionOpt(StrEnum):
-    fp32 = "fp32"
-    bf16 = "bf16"
-
+from modhub.training.request import RunOptions, TrainRequest
 
 DatasetRef = Annotated[str, typer.Option("--dataset", metavar="REF", help="The dataset to train on.",
                                          show_default=False)]
-Steps = Annotated[int, typer.Option("--steps", min=1, help="Gradient steps.", show_default=False)]
-Seed = Annotated[int, typer.Option("--seed", min=0, help="Seed (network init, batches, noise).")]
-SeedList = Annotated[str | None, typer.Option("--seeds", metavar="S,S,...", help="Train these seeds as one stacked "
-                                              "model in one process (one stored version per seed; overrides "
-                                              "--seed).", show_default=False)]
 Name = Annotated[str | None, typer.Option("--name", help="Artifact name (default: derived from dataset, algo, mode).",
                                           show_default=False)]
-BatchSize = Annotated[int, typer.Option("--batch-size", min=1, help="Batch size.")]
-DiffusionBatch = Annotated[int | None, typer.Option("--batch-size", min=1, help="Batch size (default: the "
-                                                    "algorithm's published one: 256, IDQL 512).",
-                                                    show_default=False)]
-DiffusionSteps = Annotated[int | None, typer.Option("--diffusion-steps", min=1, help="Denoising steps T (default: "
-                                                   "the algorithm's).", show_default=False)]
-Warmup = Annotated[int, typer.Option("--warmup", min=0, help="Ramp the guidance weight η linearly from 0 over this "
-                                     "many steps (DQL, EDP; 0 = off).")]
-Hidden = Annotated[int | None, typer.Option("--hidden", min=1, help="Width of every hidden layer (default: the "
-                                            "algorithm's published sizes).", show_default=False)]
-Conventions = Annotated[ConventionsOpt, typer.Option("--conventions", help="original: the algorithm authors' code; "
-                                                     "cleandiffuser: the paper's framework.")]
-Sets = Annotated[list[str] | None, typer.Option("--set", metavar="KEY=VALUE", help="Override a recipe config key "
-                                                "(dotted path, JSON value), e.g. --set expectile=0.9 (repeatable).")]
-PrecisionArg = Annotated[PrecisionOpt, typer.Option("--precision", help="bf16: CPU bf16 autocast with fp32 master "
-                                                    "weights (faster matmuls on CPUs with AMX/AVX512-BF16).")]
-DeviceArg = Annotated[str, typer.Option("--device", help="Where the networks and batches live: auto (CUDA if "
-                                         "torch sees a GPU), cpu, cuda or cuda:N.")]
-CudaGraphs = Annotated[bool, typer.Option("--cuda-graphs", help="CUDA only: compile each network with CUDA graphs "
-                                          "(torch.compile mode reduce-overhead).")]
 Alias = Annotated[str | None, typer.Option("--alias", help="Point this alias at the stored version.")]
 KeepRun = Annotated[bool, typer.Option("--keep-run", help="Keep the run folder (checkpoints) after pushing.")]
-EvalEvery = Annotated[int | None, typer.Option("--eval-every", min=1, help="Learning curve: roll the policy out "
-                                              "in the dataset's environment every N steps (and at the end); the "
-                                              "points go to the artifact's details.evals.", show_default=False)]
-EvalEpisodes = Annotated[int, typer.Option("--eval-episodes", min=1, help="Episodes per learning-curve point.")]
 Progress = Annotated[bool | None, typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr "
                                                "is a terminal).", show_default=False)]
+GuidanceRef = Annotated[str | None, typer.Option("--guidance", metavar="REF", help="Pretrained guidance (gfdt, "
+                                                 "unfreeze, gai).", show_default=False)]
+PolicyRef = Annotated[str | None, typer.Option("--policy", metavar="REF", help="td only: the diffusion policy whose "
+                                               "critic to learn.", show_default=False)]
+Force = Annotated[bool, typer.Option("--force", help="Train even when the guidance/dataset alignment check FAILs "
+                                     "(recorded as forced).")]
 
 
 def parse_sets(items: list[str] | None) -> dict[str, Any]:
@@ -106,17 +64,109 @@ def parse_sets(items: list[str] | None) -> dict[str, Any]:
     return out
 
 
-def parse_seeds(text: str | None) -> list[int] | None:
-    """``"0,1,2"`` -> ``[0, 1, 2]``; ``None`` when not given. Seeds are non-negative integers, all different."""
-    if text is None:
-        return None
-    try:
-        seeds = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise ConfigError(f"--seeds expects comma-separated integers (e.g. --seeds 0,1,2), got {text!r}") from None
-    if not seeds or any(x < 0 for x in seeds) or len(set(seeds)) != len(seeds):
-        raise ConfigError(f"--seeds needs distinct non-negative integers (e.g. --seeds 0,1,2), got {text!r}")
-    return seeds
+# ---------------------------------------------------------------------------------------------- generated options
+_ENUMS: dict[tuple[str, ...], type[Enum]] = {}
+
+
+def _choices(values: tuple[str, ...]) -> type[Enum]:
+    """One typer choice type per set of literal values (typer shows the values: ``[fp32|bf16]``)."""
+    if values not in _ENUMS:
+        _ENUMS[values] = StrEnum("Choice_" + "_".join(v.replace("-", "_") for v in values),  # type: ignore[misc]
+                                 {v.replace("-", "_"): v for v in values})
+    return _ENUMS[values]
+
+
+def _strip_none(annotation: Any) -> tuple[Any, bool]:
+    if get_origin(annotation) in (Union, types.UnionType):
+        args = [a for a in get_args(annotation) if a is not type(None)]
+        return (args[0] if len(args) == 1 else annotation), len(args) < len(get_args(annotation))
+    return annotation, False
+
+
+def _option(model: type[BaseModel], name: str, *, help: str | None = None, required: bool = False) -> inspect.Parameter:
+    """The typer option of one model field, from the field's ``cli`` entry (flag, help, default, bounds).
+
+    ``required``: the command needs the field though the model does not (``--mode`` of ``train-diffusion``).
+    """
+    info = model.model_fields[name]
+    meta = dict((info.json_schema_extra or {}).get("cli") or {})  # type: ignore[union-attr]
+    if not meta:
+        raise ConfigError(f"{model.__name__}.{name} declares no command-line option; this is a modhub bug")
+    base, optional = _strip_none(info.annotation)
+    kind = meta.get("cli_type")
+    choice: type[Enum] | None = None
+    if kind == "str":
+        typ: Any = str
+    elif kind == "sets":
+        typ = list[str]
+        optional = True
+    elif get_origin(base) is Literal:
+        choice = _choices(tuple(str(v) for v in get_args(base)))
+        typ = choice
+    else:
+        typ = base
+    if optional:
+        typ = typ | None
+    opts: dict[str, Any] = {"help": help or meta["help"], "show_default": meta["show_default"]}
+    if "metavar" in meta:
+        opts["metavar"] = meta["metavar"]
+    for bound in info.metadata:
+        if isinstance(bound, annotated_types.Ge) and typ in (int, int | None):
+            opts["min"] = bound.ge
+    if info.is_required() or required:
+        default: Any = inspect.Parameter.empty
+        typ = _strip_none(typ)[0]
+    else:
+        default = meta.get("cli_default", info.get_default(call_default_factory=True))
+        if kind == "sets" or default == {}:
+            default = None
+        elif choice is not None and default is not None:
+            default = choice(default)
+    return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=default,
+                             annotation=Annotated[typ, typer.Option(meta["flag"], **opts)])
+
+
+def _plain(name: str, annotation: Any, default: Any = inspect.Parameter.empty) -> inspect.Parameter:
+    return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation)
+
+
+def _value(model: type[BaseModel], name: str, value: Any) -> Any:
+    """A command-line value as the model field takes it (choices by value, ``--set`` items as a dict)."""
+    meta = (model.model_fields[name].json_schema_extra or {}).get("cli") or {}  # type: ignore[union-attr]
+    if meta.get("cli_type") == "sets":  # type: ignore[union-attr]
+        return parse_sets(value)
+    return value.value if isinstance(value, Enum) else value
+
+
+def _train_command(name: str, doc: str, *, recipe: Sequence[str], options: Sequence[str],
+                   inputs: Sequence[inspect.Parameter], helps: dict[str, str] | None = None,
+                   fixed: dict[str, Any] | None = None, default_name: str | None = None,
+                   required: Sequence[str] = ()) -> None:
+    """Register command ``name``: ``inputs`` first, then the named RecipeSpec and RunOptions fields as options.
+
+    The command collects those fields into one :class:`TrainRequest` (plus ``fixed`` fields, e.g. the
+    joint mode) and hands it to :meth:`modhub.Hub.train_request`.
+    """
+    helps = helps or {}
+    owned = [(RecipeSpec, n) for n in recipe] + [(RunOptions, n) for n in options]
+    params = [*inputs[:1], *(_option(m, n, help=helps.get(n), required=n in required) for m, n in owned), *inputs[1:],
+              _plain("name", Name, None), _plain("alias", Alias, None), _plain("keep_run", KeepRun, False),
+              _plain("progress", Progress, None), _plain("as_json", Json, False), _plain("home", Home, None)]
+
+    def run(**kw: Any) -> None:
+        fields = {n: _value(m, n, kw.pop(n)) for m, n in owned}
+        fields = {k: v for k, v in fields.items() if v is not None}
+        refs = {k: kw.pop(k) for k in ("dataset", "guidance", "policy", "force") if k in kw}
+        request = TrainRequest.of(**refs, **fields, **(fixed or {}))
+        with hub(kw["home"]) as h:
+            versions = h.train_request(request, name=kw["name"], alias=kw["alias"], keep_run=kw["keep_run"],
+                                       progress=kw["progress"], default_name=default_name)
+        _render(versions, kw["as_json"])
+
+    run.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    run.__doc__ = doc
+    run.__name__ = run.__qualname__ = name.replace("-", "_")
+    command(name=name)(run)
 
 
 def _render(versions: list[Any], as_json: bool) -> None:
@@ -135,141 +185,49 @@ def _render(versions: list[Any], as_json: bool) -> None:
     print(" ".join(v.ref for v in versions))
 
 
-def _evals(eval_every: int | None, eval_episodes: int) -> dict[str, Any]:
-    """Curve options, passed only when asked for (so a run without a curve keeps its run folder)."""
-    if eval_every is None:
-        return {}
-    return {"eval_every": eval_every, "eval_episodes": eval_episodes, "eval_envs": min(eval_episodes, 5)}
+_LOOP = ("steps", "seed", "seeds", "batch_size")
+_DEVICE = ("precision", "device", "cuda_graphs")
+_CURVE = ("eval_every", "eval_episodes")
+_DIFFUSION = ("diffusion_steps", "eta", "warmup_steps", "hidden", "conventions", "domain", "overrides")
+
+_train_command(
+    "train-guidance", "Train a guidance module (critic) on a hub dataset and store it as guidance/NAME.",
+    recipe=("algo", "backup", "hidden", "conventions", "domain", "overrides"), options=(*_LOOP, *_DEVICE),
+    inputs=[_plain("dataset", DatasetRef), _plain("policy", PolicyRef, None)],
+    helps={"algo": "A registered guidance recipe, e.g. an in-sample expectile critic or a TD critic of a BC "
+                   "behaviour actor (or of --policy); `modhub recipes` lists them.",
+           "batch_size": "Batch size (default: the recipe's published one, 256)."})
+_train_command(
+    "train-diffusion", "Train a diffusion policy on a hub dataset in one mode; store it (and a critic it trained) "
+    "with lineage.",
+    recipe=("algo", "mode", *_DIFFUSION), options=(*_LOOP, *_CURVE, *_DEVICE),
+    inputs=[_plain("dataset", DatasetRef), _plain("guidance", GuidanceRef, None), _plain("force", Force, False)],
+    helps={"algo": "A registered diffusion recipe (`modhub recipes` lists them)."}, required=("mode",))
+_train_command(
+    "train", "The published baseline: critic and diffusion trained together; both stored (the critic as "
+    "NAME-critic).",
+    recipe=("algo", *_DIFFUSION), options=(*_LOOP, *_CURVE, *_DEVICE), inputs=[_plain("dataset", DatasetRef)],
+    helps={"algo": "A registered diffusion recipe (`modhub recipes` lists them)."}, fixed={"mode": "joint"},
+    default_name="{dataset}-{algo}")
 
 
-def _common(batch_size: int | None, hidden: int | None, conventions: ConventionsOpt, sets: list[str] | None,
-            progress: bool | None, precision: PrecisionOpt, device: str, cuda_graphs: bool) -> dict[str, Any]:
-    out = {"batch_size": batch_size, "hidden": hidden, "conventions": conventions.value,
-           "overrides": parse_sets(sets) or None, "progress": progress, "precision": precision.value,
-           "device": resolve_device(device)}
-    if cuda_graphs:
-        out["cuda_graphs"] = True
-    return out
+@command(name="recipes")
+def list_recipes(as_json: Json = False, home: Home = None) -> None:
+    """List the registered training recipes: what each writes, its modes and what a given guidance must offer."""
+    from modhub.algos.recipes import recipes
+
+    del home  # every command takes --home; this one needs no hub
+    rows = [{"name": r.name, "writes": r.writes, "summary": r.summary,
+             "modes": {m: sorted(c) if c is not None else None for m, c in r.modes.items()},
+             "critic": r.critic, "guidance": r.guidance}
+            for r in sorted(recipes().values(), key=lambda r: (r.writes != "diffusion", r.name))]
+    if as_json:
+        emit_json({"recipes": rows})
+        return
+    for row in rows:
+        modes = ", ".join(f"{m}{'(' + '+'.join(c) + ')' if c else ''}" for m, c in row["modes"].items())
+        console.print(f"{row['name']:<6} {row['writes']:<9} {row['summary']}" + (f"\n       modes: {modes}"
+                                                                                 if modes else ""))
 
 
-@command(name="train-guidance")
-def train_guidance(
-    dataset: DatasetRef,
-    algo: Annotated[GuidanceAlgo, typer.Option("--algo", help="iql: in-sample expectile critic; td: TD critic of a "
-                                               "BC behaviour actor (or of --policy).", show_default=False)],
-    steps: Steps,
-    seed: Seed = 0,
-    seeds: SeedList = None,
-    name: Name = None,
-    policy: Annotated[str | None, typer.Option("--policy", metavar="REF", help="td only: the diffusion policy whose "
-                                               "critic to learn.", show_default=False)] = None,
-    backup: Annotated[BackupOpt | None, typer.Option("--backup", help="td only: the TD target. policy: min of the "
-                                                     "twin Q at one a' ~ π (DQL's default); max-q: max over 10 "
-                                                     "sampled a' (the paper's Algorithm 1).",
-                                                     show_default=False)] = None,
-    batch_size: BatchSize = 256,
-    hidden: Hidden = None,
-    conventions: Conventions = ConventionsOpt.original,
-    sets: Sets = None,
-    precision: PrecisionArg = PrecisionOpt.fp32,
-    device: DeviceArg = "auto",
-    cuda_graphs: CudaGraphs = False,
-    alias: Alias = None,
-    keep_run: KeepRun = False,
-    progress: Progress = None,
-    as_json: Json = False,
-    home: Home = None,
-) -> None:
-    """Train a guidance module (critic) on a hub dataset and store it as guidance/NAME."""
-    seed_list = parse_seeds(seeds)
-    with hub(home) as h:
-        extra = {"backup": backup.value} if backup is not None else {}
-        common = _common(batch_size, hidden, conventions, sets, progress, precision, device, cuda_graphs)
-        if seed_list is not None:
-            if policy is not None:
-                raise ConfigError("--seeds trains IQL or stage-1 TD critics; a TD critic of --policy takes one --seed")
-            versions = h.train_guidance_members(dataset, algo=algo.value, steps=steps, seeds=seed_list, name=name,
-                                                alias=alias, keep_run=keep_run, **extra, **common)
-        else:
-            versions = [h.train_guidance(dataset, algo=algo.value, steps=steps, seed=seed, name=name,
-                                         policy_ref=policy, alias=alias, keep_run=keep_run, **extra, **common)]
-    _render(versions, as_json)
-
-
-@command(name="train-diffusion")
-def train_diffusion(
-    algo: Annotated[DiffusionAlgo, typer.Option("--algo", help="Diffusion algorithm.", show_default=False)],
-    mode: Annotated[TrainMode, typer.Option("--mode", help="joint: critic trained alongside; gfdt: frozen --guidance; "
-                                            "unfreeze: --guidance keeps training; bc: no guidance; gai: BC, "
-                                            "--guidance at inference only.", show_default=False)],
-    dataset: DatasetRef,
-    steps: Steps,
-    guidance: Annotated[str | None, typer.Option("--guidance", metavar="REF", help="Pretrained guidance (gfdt, "
-                                                 "unfreeze, gai).", show_default=False)] = None,
-    seed: Seed = 0,
-    seeds: SeedList = None,
-    force: Annotated[bool, typer.Option("--force", help="Train even when the guidance/dataset alignment check "
-                                        "FAILs (recorded as forced).")] = False,
-    name: Name = None,
-    diffusion_steps: DiffusionSteps = None,
-    warmup: Warmup = 0,
-    batch_size: DiffusionBatch = None,
-    hidden: Hidden = None,
-    conventions: Conventions = ConventionsOpt.original,
-    sets: Sets = None,
-    precision: PrecisionArg = PrecisionOpt.fp32,
-    eval_every: EvalEvery = None,
-    eval_episodes: EvalEpisodes = 5,
-    device: DeviceArg = "auto",
-    cuda_graphs: CudaGraphs = False,
-    alias: Alias = None,
-    keep_run: KeepRun = False,
-    progress: Progress = None,
-    as_json: Json = False,
-    home: Home = None,
-) -> None:
-    """Train a diffusion policy on a hub dataset in one mode; store it (and a critic it trained) with lineage."""
-    with hub(home) as h:
-        versions = h.train_diffusion(dataset, algo=algo.value, mode=mode.value, steps=steps, seed=seed,
-                                     guidance_ref=guidance, name=name, force=force, alias=alias, keep_run=keep_run,
-                                     diffusion_steps=diffusion_steps, warmup_steps=warmup, seeds=parse_seeds(seeds),
-                                     **_evals(eval_every, eval_episodes),
-                                     **_common(batch_size, hidden, conventions, sets, progress, precision, device,
-                                               cuda_graphs))
-    _render(versions, as_json)
-
-
-@command(name="train")
-def train_joint(
-    algo: Annotated[DiffusionAlgo, typer.Option("--algo", help="Diffusion algorithm.", show_default=False)],
-    dataset: DatasetRef,
-    steps: Steps,
-    seed: Seed = 0,
-    seeds: SeedList = None,
-    name: Name = None,
-    diffusion_steps: DiffusionSteps = None,
-    warmup: Warmup = 0,
-    batch_size: DiffusionBatch = None,
-    hidden: Hidden = None,
-    conventions: Conventions = ConventionsOpt.original,
-    sets: Sets = None,
-    precision: PrecisionArg = PrecisionOpt.fp32,
-    eval_every: EvalEvery = None,
-    eval_episodes: EvalEpisodes = 5,
-    device: DeviceArg = "auto",
-    cuda_graphs: CudaGraphs = False,
-    alias: Alias = None,
-    keep_run: KeepRun = False,
-    progress: Progress = None,
-    as_json: Json = False,
-    home: Home = None,
-) -> None:
-    """The published baseline: critic and diffusion trained together; both stored (the critic as NAME-critic)."""
-    with hub(home) as h:
-        versions = h.train(dataset, algo=algo.value, steps=steps, seed=seed, name=name, alias=alias,
-                           keep_run=keep_run, diffusion_steps=diffusion_steps, warmup_steps=warmup,
-                           seeds=parse_seeds(seeds),
-                           **_evals(eval_every, eval_episodes),
-                           **_common(batch_size, hidden, conventions, sets, progress, precision, device,
-                                     cuda_graphs))
-    _render(versions, as_json)
+__all__ = ["parse_sets"]

@@ -29,8 +29,11 @@ from modhub.errors import ConfigError, DatasetFormatError, ShapeMismatch
 ObsConvention = Literal["raw", "zscore"]
 #: ``raw``: r' = r (DQL, IDQL); ``return_range``: r' = 1000 r / (max - min episode return)
 #: (CleanDiffuser, also CORL's IQL for locomotion); ``minmax``: r' in [-1, 1] by the reward
-#: min/max (EDP / DQL's min-max option).
-RewardConvention = Literal["raw", "return_range", "minmax"]
+#: min/max (EDP on Adroit and Kitchen). AntMaze's sparse 0/1 rewards: ``minus_one``: r' = r - 1
+#: (IQL's and IDQL's AntMaze rule: every step before the goal costs -1); ``center_x4``:
+#: r' = 4 (r - 0.5) (CQL's AntMaze rule, DQL's ``reward_tune='cql_antmaze'``, EDP's TD3 loss).
+#: ``zscore``: r' = (r - mean) / std with the unbiased std (DQL's ``reward_tune='normalize'``, Adroit).
+RewardConvention = Literal["raw", "return_range", "minmax", "minus_one", "center_x4", "zscore"]
 NORMSTATS_FORMAT = "modhub.normstats/1"
 DEFAULT_STD_FLOOR = 1e-3
 _TENSOR_FIELDS = ("obs_mean", "obs_std", "act_low", "act_high", "reward_affine")
@@ -240,5 +243,16 @@ def _reward_affine(dataset: OfflineDataset, convention: str) -> tuple[float, flo
             raise ConfigError(f"normstats: reward convention 'minmax' needs rewards that vary; all equal {lo:.6g}")
         scale = 2.0 / (hi - lo)
         return scale, -1.0 - lo * scale
+    if convention == "minus_one":
+        return 1.0, -1.0
+    if convention == "center_x4":
+        return 4.0, -2.0
+    if convention == "zscore":
+        r = dataset.rewards.astype(np.float64)
+        std = float(r.std(ddof=1)) if r.size > 1 else 0.0  # torch's reward.std(), as DQL's data sampler takes it
+        if not std > 0:
+            raise ConfigError(f"normstats: reward convention 'zscore' needs rewards that vary; all equal "
+                              f"{float(r[0]) if r.size else float('nan'):.6g}")
+        return 1.0 / std, -float(r.mean()) / std
     raise ConfigError(f"normstats: reward convention {convention!r} unknown; choose one of "
                       f"{', '.join(get_args(RewardConvention))}")

@@ -6,22 +6,24 @@ paper's reason why a pretrained guidance can be swapped between policies).
 
 DQL (Wang et al. 2023; Zhendong-Wang/Diffusion-Policies-for-Offline-RL ``agents/ql_diffusion.py``
 L141-148): ``a_π`` is sampled with gradients through all T reverse steps; with ``i`` a random
-head and ``j`` the other, ``L_Q = −η · Q_i(s, a_π).mean() / |Q_j(s, a_π)|.mean().detach()``.
+head and ``j`` the other, ``L_Q = −Q_i(s, a_π).mean() / |Q_j(s, a_π)|.mean().detach()``.
 Deviations: the head is drawn from the caller's ``torch.Generator`` (DQL uses ``np.random``); with
 more than two heads ``j = (i + 1) mod n``.
 
 EDP (Kang et al. 2023; sail-sg/edp ``diffusion/dql.py`` ``_train_step_td3``): ``a_π`` is the
 one-step estimate ``â_0`` from the BC loss's own ``a_t`` and ``ε̂`` (no chain), and
-``L_Q = −α · Q_k(s, â_0).mean() / |Q_k(s, â_0)|.mean().detach()`` with one random head ``k`` and
-``α = 2`` (sail-sg/edp draws ``k`` uniformly from the two heads, numerator and denominator alike).
+``L_Q = −Q_k(s, â_0).mean() / |Q_k(s, â_0)|.mean().detach()`` with one random head ``k``
+(sail-sg/edp draws ``k`` uniformly from the two heads, numerator and denominator alike).
 CleanDiffuser trains EDP with DQL's cross-head form instead (``EDPQLossConfig(denominator="other")``).
 
 Both losses share one normalisation (:func:`normalised_q_loss`); they differ only in where the
 action comes from and which head normalises. A strategy computes the policy action it needs
 (:meth:`DQLQLoss.policy_action` runs the differentiable chain, :meth:`EDPQLoss.policy_action` takes
-``â_0`` from the BC terms) and the loss on it (:meth:`~DQLQLoss.loss_on`); the recipe adds the
-result to its BC loss. With a frozen
-critic (GFDT) nothing changes here: its parameters need no gradient, the action still gets one.
+``â_0`` from the BC terms) and the loss on it (:meth:`~DQLQLoss.loss_on`). The losses are
+unweighted: the recipe weighs them by its guidance weight (η for DQL, α = 2 for EDP, both the
+recipe config's ``eta``, with its warm-up) and adds the result to its BC loss, so the weight is
+stored in one place. With a frozen critic (GFDT) nothing changes here: its parameters need no
+gradient, the action still gets one.
 """
 
 from __future__ import annotations
@@ -81,39 +83,32 @@ def normalised_q_loss(qs: Tensor, *, denominator: Denominator, normalise: bool =
 
 
 class DQLQLossConfig(FrozenConfig):
-    """DQL's normalised Q-loss through the reverse chain, weight ``eta`` (η).
+    """DQL's normalised Q-loss through the reverse chain (unweighted: the recipe holds η).
 
     ``sampler`` is the chain the gradient runs through (DQL: DDPM over all T steps); a recipe passes
     its actor's own sampler so training and inference sample the same process.
     """
 
     name: Literal["dql_q_loss"] = "dql_q_loss"
-    eta: float = Field(1.0, ge=0)
     normalise: bool = True
     sampler: SamplerConfig = Field(default_factory=DDPMConfig.dql)
 
 
 class EDPQLossConfig(FrozenConfig):
-    """EDP's normalised Q-loss on the one-step action estimate, weight ``alpha`` (α)."""
+    """EDP's normalised Q-loss on the one-step action estimate (unweighted: the recipe holds α)."""
 
     name: Literal["edp_q_loss"] = "edp_q_loss"
-    alpha: float = Field(2.0, ge=0)
     normalise: bool = True
     clip: float | None = Field(1.0, gt=0)
     denominator: Denominator = Field("same", description="'other': DQL's cross-head form (CleanDiffuser's EDP)")
 
 
 class _NormalisedQLoss(ABC):
-    """What DQL's and EDP's losses share: the weight, the normalised loss on an action, the η = 0 short cut."""
+    """What DQL's and EDP's losses share: the normalised loss on a differentiable policy action."""
 
     requires: tuple[frozenset[str], ...] = (frozenset({Q_GRAD}),)
     config: DQLQLossConfig | EDPQLossConfig
     denominator: Denominator
-
-    @property
-    @abstractmethod
-    def weight(self) -> float:
-        """The configured weight (η or α)."""
 
     @property
     @abstractmethod
@@ -126,25 +121,20 @@ class _NormalisedQLoss(ABC):
                       bc_terms: BCTerms | None = None) -> Tensor:
         """The differentiable policy action the Q-loss is taken at."""
 
-    def loss_on(self, critic: CriticLike, state: Tensor, action: Tensor, *, generator: Source,
-                weight: float | None = None) -> Tensor:
-        """The weighted Q-loss at a given (differentiable) action; ``weight`` overrides η/α (warm-up)."""
-        loss = normalised_q_loss(critic.q(state, action), denominator=self.denominator,
+    def loss_on(self, critic: CriticLike, state: Tensor, action: Tensor, *, generator: Source) -> Tensor:
+        """The (unweighted) Q-loss at a given differentiable action: :func:`normalised_q_loss` of the critic's Q."""
+        return normalised_q_loss(critic.q(state, action), denominator=self.denominator,
                                  normalise=self.config.normalise, generator=generator)
-        return (self.weight if weight is None else weight) * loss
 
     def __call__(self, model: Denoiser, schedule: NoiseSchedule, critic: CriticLike, state: Tensor, *,
-                 generator: Source, act_dim: int | None = None, bc_terms: BCTerms | None = None,
-                 weight: float | None = None) -> Tensor:
-        w = self.weight if weight is None else weight
-        if w == 0:
-            return torch.zeros((), device=state.device)
+                 generator: Source, act_dim: int | None = None, bc_terms: BCTerms | None = None) -> Tensor:
+        """The policy action (:meth:`policy_action`) and the Q-loss on it, in one call."""
         action = self.policy_action(model, schedule, state, generator=generator, act_dim=act_dim, bc_terms=bc_terms)
-        return self.loss_on(critic, state, action, generator=generator, weight=w)
+        return self.loss_on(critic, state, action, generator=generator)
 
 
 class DQLQLoss(_NormalisedQLoss):
-    """``−η·Q_i/|Q_j|`` on a differentiable sample through the chain (see the module docstring)."""
+    """``−Q_i/|Q_j|`` on a differentiable sample through the chain (see the module docstring)."""
 
     config: DQLQLossConfig
     denominator: Denominator = "other"
@@ -153,13 +143,8 @@ class DQLQLoss(_NormalisedQLoss):
         self.config = config or DQLQLossConfig()
 
     @property
-    def weight(self) -> float:
-        return self.config.eta
-
-    @property
     def needs_chain(self) -> bool:
-        """False at η = 0: stage-1 BC skips the chain."""
-        return self.config.eta > 0
+        return True
 
     def policy_action(self, model: Denoiser, schedule: NoiseSchedule, state: Tensor, *,
                       generator: Source, act_dim: int | None = None,
@@ -170,17 +155,13 @@ class DQLQLoss(_NormalisedQLoss):
 
 
 class EDPQLoss(_NormalisedQLoss):
-    """``−α·Q_k/|Q_k|`` on EDP's one-step ``â_0`` (see the module docstring)."""
+    """``−Q_k/|Q_k|`` on EDP's one-step ``â_0`` (see the module docstring)."""
 
     config: EDPQLossConfig
 
     def __init__(self, config: EDPQLossConfig | None = None) -> None:
         self.config = config or EDPQLossConfig()
         self.denominator = self.config.denominator
-
-    @property
-    def weight(self) -> float:
-        return self.config.alpha
 
     @property
     def needs_chain(self) -> bool:

@@ -9,10 +9,13 @@ and the verdict, forced or not, is stored in the trained artifact's manifest. Th
 stored with the composer's (``compat_reports``, keyed by guidance and dataset sha256, checker
 version and requirements), so ``modhub compat ls`` lists it and a rerun does not recompute it.
 
-Every run works in ``$MODHUB_HOME/runs/<kind>-<name>-<digest>``, the digest taken over
-everything that decides the result (input sha256s, algorithm, mode, steps, seed, settings):
-an interrupted run continues from its last checkpoint when the same call is made again, and a
-finished run's folder is removed once its artifacts are in the hub (``keep_run=True`` keeps it).
+A run is one :class:`~modhub.training.request.TrainRequest` (:meth:`TrainingHubMixin.train_request`;
+``train_guidance``, ``train_diffusion`` and ``train`` build one from keywords). It works in
+``$MODHUB_HOME/runs/<kind>-<name>-<digest>``, the digest taken over the request's canonical JSON
+with its refs pinned to sha256 (:meth:`TrainRequest.identity`): everything that decides the
+result. An interrupted run continues from its last checkpoint when the same request is made
+again, and a finished run's folder is removed once its artifacts are in the hub
+(``keep_run=True`` keeps it).
 """
 
 from __future__ import annotations
@@ -23,11 +26,13 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
+from modhub.algos.recipes import get_recipe
 from modhub.artifacts import Artifact
 from modhub.config import canonical_digest, resolve_device
 from modhub.errors import ConfigError, InvalidRef
 from modhub.registry import ArtifactVersion, LineageSpec, Ref
 from modhub.registry.refs import parse_ref, validate_name
+from modhub.training.request import TrainRequest
 
 if TYPE_CHECKING:
     from modhub.compose.checks import CompatReport
@@ -37,19 +42,6 @@ if TYPE_CHECKING:
 
 RUNS_DIR = "runs"
 
-
-
-_LATER_DEFAULTS: dict[str, Any] = {"precision": "fp32", "device": "cpu", "cuda_graphs": False}
-
-
-def _run_options(options: dict[str, Any]) -> dict[str, Any]:
-    """Options as they name a run folder. Options added after release are left out at their
-    defaults, so a run interrupted under an older modhub resumes in the same folder; the device
-    is named as resolved (``auto`` on a CPU machine is the CPU)."""
-    named = dict(options)
-    if "device" in named:
-        named["device"] = resolve_device(named["device"])
-    return {k: v for k, v in named.items() if not (k in _LATER_DEFAULTS and v == _LATER_DEFAULTS[k])}
 
 class _HubCore(Protocol):
     """The part of :class:`modhub.hub.Hub` this mixin builds on."""
@@ -94,8 +86,9 @@ class TrainingHubMixin(_Base):
         version = self.resolve(_typed(ref, kind, what))
         return version, self.load(version.pinned_ref)
 
-    def _run_dir(self, kind: str, name: str, run: Mapping[str, Any]) -> Path:
-        return self.home / RUNS_DIR / f"{kind}-{name}-{canonical_digest(dict(run))[:16]}"
+    def _run_dir(self, kind: str, name: str, request: TrainRequest) -> Path:
+        """The folder a request trains in: named by the digest of its canonical JSON (refs pinned)."""
+        return self.home / RUNS_DIR / f"{kind}-{name}-{canonical_digest(request.identity())[:16]}"
 
     def _publish(self, outputs: list[TrainedArtifact], names: Mapping[str, str],
                  parents: Mapping[str, ArtifactVersion], alias: str | None) -> list[ArtifactVersion]:
@@ -138,55 +131,79 @@ class TrainingHubMixin(_Base):
         if not keep_run:
             shutil.rmtree(run_dir, ignore_errors=True)
 
+    # ------------------------------------------------------------------ one request
+    def train_request(self, request: TrainRequest, *, name: str | None = None, alias: str | None = None,
+                      keep_run: bool = False, progress: bool | None = False,
+                      default_name: str | None = None) -> list[ArtifactVersion]:
+        """Train what ``request`` asks for and push every artifact it wrote, with lineage; the pushed versions.
+
+        A guidance recipe's run returns its one version (one per member with ``seeds``); a diffusion
+        recipe's returns the diffusion version first, then (``joint``, ``unfreeze``) the critic it
+        trained, pushed as ``guidance/<name>-critic``, member by member in seed order. ``name``
+        defaults to ``default_name`` filled in (``{dataset}``, ``{algo}``, ``{mode}``), else
+        ``<dataset name>-<algo>`` (diffusion: ``-<mode>`` too). With a guidance
+        (``gfdt``, ``unfreeze``, ``gai``) the pairing is checked first and a FAIL raises
+        :class:`~modhub.errors.IncompatibleComposition` unless ``request.force``; the diffusion
+        model's ``guided_by`` edge names that exact guidance version with ``frozen``.
+        """
+        from modhub.training.run import run_request
+
+        recipe = get_recipe(request.recipe.algo)
+        if request.dataset is None:
+            raise ConfigError("a training request through the hub names its dataset (--dataset REF)")
+        dv, dart = self._load_kind(request.dataset, "dataset", "the dataset")
+        parents: dict[str, ArtifactVersion] = {"dataset": dv}
+        guidance: Artifact | None = None
+        policy: Artifact | None = None
+        report = None
+        if request.guidance is not None:
+            if recipe.writes != "diffusion":
+                raise ConfigError(f"{recipe.name} trains a guidance and takes no --guidance")
+            parents["guidance"], guidance = self._load_kind(request.guidance, "guidance", "--guidance")
+            report = self._alignment(parents["guidance"], guidance, dv, dart)
+        if request.policy is not None:
+            parents["policy"], policy = self._load_kind(request.policy, "diffusion", "the policy")
+        pinned = request.pinned({k: v.pinned_ref for k, v in parents.items()}).model_copy(
+            update={"options": request.options.model_copy(update={"device": resolve_device(request.options.device)})})
+        template = default_name or ("{dataset}-{algo}-{mode}" if request.recipe.mode else "{dataset}-{algo}")
+        name = validate_name(name or template.format(dataset=dv.name, algo=recipe.name, mode=request.recipe.mode))
+        run_dir = self._run_dir(recipe.writes, name, pinned)
+        outs = run_request(pinned, dart, out_dir=run_dir, guidance=guidance, policy=policy, alignment=report,
+                           progress=progress)
+        flat = [o for member in outs for o in member]
+        names = {"guidance": name, "diffusion": name, "critic": validate_name(f"{name}-critic")}
+        versions = self._publish(flat, names, parents, alias)
+        self._finish(run_dir, keep_run)
+        return versions
+
     # ------------------------------------------------------------------ guidance
     def train_guidance_members(self, dataset_ref: str | Ref, *, algo: str, steps: int, seeds: Sequence[int],
                                name: str | None = None, alias: str | None = None, keep_run: bool = False,
-                               **options: Any) -> list[ArtifactVersion]:
+                               progress: bool | None = False, **options: Any) -> list[ArtifactVersion]:
         """S seeds of :meth:`train_guidance` trained as one stacked model; one pushed version per member, in seed order.
 
         Each member is an ordinary ``guidance/NAME`` version (its own seed, lineage and manifest,
         ``details.members`` naming the members run); ``alias`` ends on the last member pushed.
         """
-        from modhub.training.run import check_seeds, train_guidance_members
-
-        seeds = check_seeds(seeds)
-        dv, dart = self._load_kind(dataset_ref, "dataset", "the dataset")
-        name = validate_name(name or f"{dv.name}-{algo}")
-        run = {"entry": "guidance-members", "dataset": dv.sha256, "algo": algo, "steps": steps, "seeds": list(seeds),
-               "options": _run_options(options)}
-        run_dir = self._run_dir("guidance", name, run)
-        outs = train_guidance_members(dart, algo=algo, steps=steps, seeds=seeds, seed=seeds[0], out_dir=run_dir,
-                                      **options)
-        versions = self._publish(outs, {"guidance": name}, {"dataset": dv}, alias)
-        self._finish(run_dir, keep_run)
-        return versions
+        options.pop("seed", None)
+        request = TrainRequest.of(dataset=str(dataset_ref), algo=algo, steps=steps, seeds=seeds, **options)
+        get_recipe(algo, "guidance")
+        return self.train_request(request, name=name, alias=alias, keep_run=keep_run, progress=progress)
 
     def train_guidance(self, dataset_ref: str | Ref, *, algo: str, steps: int, seed: int = 0,
                        name: str | None = None, policy_ref: str | Ref | None = None, alias: str | None = None,
-                       keep_run: bool = False, **options: Any) -> ArtifactVersion:
+                       keep_run: bool = False, progress: bool | None = False, **options: Any) -> ArtifactVersion:
         """Train a guidance module (``iql`` or ``td``) on a hub dataset and push it as ``guidance/NAME``.
 
         ``name`` defaults to ``<dataset name>-<algo>``; ``policy_ref`` (a diffusion ref) makes a TD
-        critic of that policy instead of the behaviour policy. ``options`` go to
-        :func:`modhub.training.run.train_guidance` (``batch_size``, ``hidden``, ``conventions``,
-        ``overrides``, ``progress``, ...). Returns the pushed version.
+        critic of that policy instead of the behaviour policy. ``options`` are the request's fields
+        (:meth:`TrainRequest.of`: ``batch_size``, ``hidden``, ``conventions``, ``backup``, ``overrides``, ...).
+        Returns the pushed version.
         """
-        from modhub.training.run import train_guidance
-
-        dv, dart = self._load_kind(dataset_ref, "dataset", "the dataset")
-        name = validate_name(name or f"{dv.name}-{algo}")
-        parents = {"dataset": dv}
-        policy = None
-        if policy_ref is not None:
-            pv, policy = self._load_kind(policy_ref, "diffusion", "the policy")
-            parents["policy"] = pv
-        run = {"entry": "guidance", "dataset": dv.sha256, "algo": algo, "steps": steps, "seed": seed,
-               "policy": parents["policy"].sha256 if policy is not None else None,
-               "options": _run_options(options)}
-        run_dir = self._run_dir("guidance", name, run)
-        out = train_guidance(dart, algo=algo, steps=steps, seed=seed, policy=policy, out_dir=run_dir, **options)
-        (version,) = self._publish([out], {"guidance": name}, parents, alias)
-        self._finish(run_dir, keep_run)
+        get_recipe(algo, "guidance")
+        request = TrainRequest.of(dataset=str(dataset_ref), algo=algo, steps=steps, seed=seed,
+                                  policy=str(policy_ref) if policy_ref is not None else None, **options)
+        (version,) = self.train_request(request, name=name, alias=alias, keep_run=keep_run, progress=progress)
         return version
 
     # ------------------------------------------------------------------ diffusion
@@ -215,48 +232,21 @@ class TrainingHubMixin(_Base):
     def train_diffusion(self, dataset_ref: str | Ref, *, algo: str, mode: str, steps: int, seed: int = 0,
                         guidance_ref: str | Ref | None = None, name: str | None = None, force: bool = False,
                         alias: str | None = None, keep_run: bool = False, seeds: Sequence[int] | None = None,
-                        **options: Any) -> list[ArtifactVersion]:
+                        progress: bool | None = False, **options: Any) -> list[ArtifactVersion]:
         """Train a diffusion policy on a hub dataset; push it (and a critic it trained) with lineage.
 
-        Returns the diffusion version first, then (``joint``, ``unfreeze``) the critic, pushed as
-        ``guidance/<name>-critic``. ``name`` defaults to ``<dataset name>-<algo>-<mode>``. With
-        ``guidance_ref`` (``gfdt``, ``unfreeze``, ``gai``) the pairing is checked first and a FAIL
-        raises :class:`~modhub.errors.IncompatibleComposition` unless ``force``; the diffusion
-        model's ``guided_by`` edge names that exact guidance version with ``frozen``.
-        ``options`` go to :func:`modhub.training.run.train_diffusion`. ``seeds`` trains those seeds
-        as one stacked model (:func:`modhub.training.run.train_diffusion_members`) and returns every
-        member's versions, member by member in seed order (diffusion, then its critic).
+        The keyword form of :meth:`train_request`: ``options`` are the request's fields
+        (:meth:`TrainRequest.of`: ``hidden``, ``diffusion_steps``, ``eta``, ``warmup_steps``,
+        ``batch_size``, ``eval_every``, ``overrides``, ...). ``name`` defaults to
+        ``<dataset name>-<algo>-<mode>``. ``seeds`` trains those seeds as one stacked model and
+        returns every member's versions, member by member in seed order (diffusion, then its critic).
         """
-        from modhub.training.run import check_seeds, train_diffusion, train_diffusion_members
-
-        dv, dart = self._load_kind(dataset_ref, "dataset", "the dataset")
-        name = validate_name(name or f"{dv.name}-{algo}-{mode}")
-        critic_name = validate_name(f"{name}-critic")
-        parents: dict[str, ArtifactVersion] = {"dataset": dv}
-        guidance: Artifact | None = None
-        report = None
-        if guidance_ref is not None:
-            gv, guidance = self._load_kind(guidance_ref, "guidance", "--guidance")
-            parents["guidance"] = gv
-            report = self._alignment(gv, guidance, dv, dart)
-        run = {"entry": "diffusion", "dataset": dv.sha256, "algo": algo, "mode": mode, "steps": steps, "seed": seed,
-               "guidance": parents["guidance"].sha256 if guidance is not None else None, "force": force,
-               "options": _run_options(options)}
-        if seeds is not None:
-            seeds = check_seeds(seeds)
-            run.update(entry="diffusion-members", seed=None, seeds=list(seeds))
-        run_dir = self._run_dir("diffusion", name, run)
-        if seeds is not None:
-            per_member = train_diffusion_members(dart, algo=algo, mode=mode, steps=steps, seeds=seeds, seed=seeds[0],
-                                                 guidance=guidance, alignment=report, force=force, out_dir=run_dir,
-                                                 **options)
-            outs = [o for member in per_member for o in member]
-        else:
-            outs = train_diffusion(dart, algo=algo, mode=mode, steps=steps, seed=seed, guidance=guidance,
-                                   alignment=report, force=force, out_dir=run_dir, **options)
-        versions = self._publish(outs, {"diffusion": name, "critic": critic_name}, parents, alias)
-        self._finish(run_dir, keep_run)
-        return versions
+        get_recipe(algo, "diffusion")
+        request = TrainRequest.of(dataset=str(dataset_ref), algo=algo, mode=mode, steps=steps,
+                                  **({"seeds": seeds} if seeds is not None else {"seed": seed}),
+                                  guidance=str(guidance_ref) if guidance_ref is not None else None, force=force,
+                                  **options)
+        return self.train_request(request, name=name, alias=alias, keep_run=keep_run, progress=progress)
 
     def train(self, dataset_ref: str | Ref, *, algo: str, steps: int, seed: int = 0, name: str | None = None,
               alias: str | None = None, keep_run: bool = False, **options: Any) -> list[ArtifactVersion]:

@@ -53,7 +53,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 from pydantic import Field, field_validator
@@ -73,13 +73,13 @@ from modhub.training.checkpoint import (
     save_checkpoint,
     write_json_atomic,
 )
+from modhub.training.request import Precision as Precision
 
 METRICS_FILE = "metrics.json"
 # Config fields that change the numbers: a resume must use the same values.
 _RESUME_FIELDS = ("seed", "batch_size", "grad_clip")
 
 
-Precision = Literal["fp32", "bf16"]
 
 
 def precision_context(precision: Precision) -> contextlib.AbstractContextManager[Any]:

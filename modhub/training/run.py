@@ -1,10 +1,13 @@
-"""Training entry points: a dataset in, versionable safetensors artifacts out (no database).
+"""Training entry points: a typed request and a dataset in, versionable safetensors artifacts out (no database).
 
-``train_guidance`` trains a critic (IQL expectile critic, or a TD critic of a BC behaviour actor or
-of a given diffusion policy) and writes one ``guidance`` artifact. ``train_diffusion`` trains a
-DQL, EDP or IDQL diffusion policy in one of the modes of :mod:`modhub.algos.common` and writes the
-``diffusion`` artifact, plus, when the run trained a critic (``joint``, ``unfreeze``), that critic
-as its own ``guidance`` artifact, so the joint critic can be swapped or reused later.
+:func:`run_request` trains what a :class:`~modhub.training.request.TrainRequest` asks for with the
+recipe it names (:mod:`modhub.algos.recipes`): a guidance recipe (``iql``, ``td``) writes one
+``guidance`` artifact; a diffusion recipe (``dql``, ``edp``, ``idql``) trains in one of the modes of
+:mod:`modhub.algos.common` and writes the ``diffusion`` artifact, plus, when the run trained a
+critic (``joint``, ``unfreeze``), that critic as its own ``guidance`` artifact, so the joint critic
+can be swapped or reused later. Nothing here names a recipe: what a recipe writes, which modes
+it trains and what a given guidance must offer in each are its registry entry's.
+:func:`train_guidance` and :func:`train_diffusion` are the same with the request's fields as keywords.
 
 Why this layer exists: the recipes (:mod:`modhub.algos`) know the maths, the loop
 (:mod:`modhub.training.loop`) knows seeding, resume and divergence; someone must turn a dataset
@@ -17,12 +20,15 @@ Decisions (recorded in every manifest's ``training``/``details``):
 
 - **Frame.** Batches are normalised by a :class:`NormStats` computed on the training data under
   the recipe's data conventions (raw for DQL, EDP on locomotion, IQL and TD; rewards ×
-  1000/(max − min episode return) for IDQL; EDP min-max on Kitchen/Adroit; ``zscore`` +
-  ``return_range`` for ``conventions="cleandiffuser"``). Modes that start from a given guidance
-  (``gfdt``, ``unfreeze``, ``gai``) train in the *guidance's own* normalisation instead (its
-  stored numbers, and the recipe's ``data`` is set to its conventions), because the frozen
-  critic only understands states in its frame; on the guidance's own dataset the two are the
-  same statistics (same digest).
+  1000/(max − min episode return) for IDQL; the domain's reward rule on AntMaze and Adroit,
+  :mod:`modhub.algos.domains`; ``zscore`` + ``return_range`` for ``conventions="cleandiffuser"``).
+  Modes that start from a given guidance (``gfdt``, ``unfreeze``, ``gai``) train in the
+  *guidance's own* normalisation instead (its stored numbers, and the recipe's ``data`` is set to
+  its conventions), because the frozen critic only understands states in its frame; on the
+  guidance's own dataset the two are the same statistics (same digest).
+- **Capabilities.** A given guidance must offer what the recipe's mode needs (its registry
+  entry: Q differentiable in the action for a Q-loss through it, V for IQL training to continue);
+  anything less is refused before training, naming what is missing.
 - **Weights that leave.** A guidance artifact holds the *online* critic (``q/``, plus ``v/`` for
   IQL), the network the gradient trained and the one GFDT freezes. The critic a joint/unfreeze
   run trained also holds its *target* network (``q_target/``, ``details.target_network``). A
@@ -41,13 +47,13 @@ Decisions (recorded in every manifest's ``training``/``details``):
   so not importable here); the caller runs it and passes the report as ``alignment=``. A FAIL
   verdict raises :class:`IncompatibleComposition` unless ``force=True``; a missing report is
   refused too unless forced. Either way the verdict and ``forced`` are recorded.
-- **Published settings per task.** The dataset's D4RL task name (``metadata["name"]`` or the
-  imported file's name, :func:`modhub.algos.tasks.task_name`) picks DQL ``main.py``'s row for DQL
-  and EDP (gradient clipping on actor and critic, recorded in ``training.loop.grad_clip`` and the
-  recipe) and EDP's reward transform; the batch is the recipe's (``batch_size``: IDQL 512) unless
-  the caller gives one.
+- **Published settings per task and domain.** The dataset's D4RL task name (``metadata["name"]`` or
+  the imported file's name, :func:`modhub.algos.tasks.task_name`) and its environment's domain
+  pick the recipe's published rows (gradient clipping, η, learning rate, max-Q backup, reward
+  rule, expectile), recorded in ``training.recipe`` and ``training.domain``; the batch is the
+  recipe's (``batch_size``: IDQL 512) unless the request gives one.
 - **Resume.** ``out_dir/checkpoints`` holds the loop's checkpoints; calling again with the same
-  ``out_dir`` and the same arguments resumes exactly (``out_dir/run.json`` pins the run's full
+  ``out_dir`` and the same request resumes exactly (``out_dir/run.json`` pins the run's full
   configuration, so a different run never continues another's checkpoints).
 """
 
@@ -59,22 +65,19 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol, get_args
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
 from pydantic import Field
 from torch import Tensor
 
-from modhub.algos.common import MODES, PRETRAINED_CRITIC_MODES, Conventions, DataConventions, Mode, WarmupConfig
-from modhub.algos.dql import DQL, DQLConfig
-from modhub.algos.edp import EDP, EDPConfig
-from modhub.algos.idql import IDQL, IDQLConfig
-from modhub.algos.iql import IQL, IQLConfig
+from modhub.algos.common import CRITIC_TRAINING_MODES, GUIDED_TRAINING_MODES, DataConventions
+from modhub.algos.domains import domain_settings
 from modhub.algos.members import Members
 from modhub.algos.policy import InferenceConfig
+from modhub.algos.recipes import DEFAULT_BATCH, GivenCritic, Recipe, RunFacts, apply_overrides, get_recipe
 from modhub.algos.tasks import task_name
-from modhub.algos.td import TD, Backup, TDConfig
 from modhub.artifacts.codecs import (
     SAMPLER_KEY,
     SCHEDULE_KEY,
@@ -97,18 +100,20 @@ from modhub.data.sketch import DatasetSketch
 from modhub.diffusion.samplers import parse_sampler_config, run_sampler
 from modhub.diffusion.schedules import make_schedule
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, ShapeMismatch
-from modhub.guidance.critic import q_on_sketch, q_statistics
+from modhub.guidance.capabilities import Q_GRAD, Q, V
+from modhub.guidance.critic import Critic, q_on_sketch, q_statistics
 from modhub.nn.critics import TwinQ, VNetwork
 from modhub.training.device import place
-from modhub.training.loop import EvalHook, LoopConfig, Precision, TrainResult, module_digest, train
+from modhub.training.loop import EvalHook, LoopConfig, TrainResult, module_digest, train
+from modhub.training.request import DEFAULT_CKPT_EVERY, RunOptions, TrainRequest
 
-GuidanceAlgo = Literal["iql", "td"]
-DiffusionAlgo = Literal["dql", "edp", "idql"]
-GUIDANCE_ALGOS: tuple[str, ...] = get_args(GuidanceAlgo)
-DIFFUSION_ALGOS: tuple[str, ...] = get_args(DiffusionAlgo)
 RUN_FILE = "run.json"
-DEFAULT_CKPT_EVERY = 10_000  # an interrupted long run loses at most this many steps (a few MB per checkpoint)
 CURVE_POINTS = 50  # training-curve records kept in an artifact's details (evenly spaced windows)
+#: what each critic capability means, for the error that names a missing one
+_MEANING = {Q: "Q(s, a) values", Q_GRAD: "Q differentiable in the action",
+            V: "a value network V(s), which IQL-style critics have"}
+#: how a run is handed its inputs besides the request (everything else is the request's)
+_CALL_KEYS = ("out_dir", "guidance", "policy", "alignment", "progress", "resume")
 
 
 class AlignmentReport(Protocol):
@@ -189,62 +194,8 @@ class TrainingData:
                                  action_low=self.action_low, action_high=self.action_high)
 
 
-class RunOptions(FrozenConfig):
-    """Loop-level settings shared by both entry points (the recipe's own settings are its config)."""
-
-    steps: int
-    seed: int = 0
-    batch_size: int = 256
-    ckpt_every: int | None = None
-    log_every: int = 100
-    threads: int | None = None
-    eval_every: int | None = None
-    precision: Precision = "fp32"
-    device: str = Field("cpu", description="where the networks and the batches live (resolved: cpu, cuda, cuda:N)")
-    cuda_graphs: bool = Field(False, description="CUDA only: each network compiled with CUDA graphs")
-
-    def identity(self) -> dict[str, Any]:
-        """These options as they pin a run directory. Fields added later are left out at their
-        defaults, so a run interrupted under an older modhub still resumes under this one."""
-        out = self.model_dump(mode="json")
-        for key, default in (("precision", "fp32"), ("device", "cpu"), ("cuda_graphs", False)):
-            if out[key] == default:
-                del out[key]
-        return out
-
-    def loop(self) -> LoopConfig:
-        return LoopConfig(steps=self.steps, batch_size=self.batch_size, seed=self.seed, ckpt_every=self.ckpt_every,
-                          log_every=min(self.log_every, self.steps), threads=self.threads, eval_every=self.eval_every,
-                          precision=self.precision)
-
 
 # ---------------------------------------------------------------------------------------------- helpers
-def apply_overrides(config: FrozenConfig, overrides: Mapping[str, Any] | None) -> Any:
-    """``config`` with ``overrides`` merged in and re-validated; keys may be dotted paths (``actor.optim.lr``).
-
-    Unknown keys are rejected by the config itself (every config forbids extras), so a typo
-    fails loudly instead of training with the default.
-    """
-    if not overrides:
-        return config
-    data = config.model_dump(mode="json")
-    for key, value in overrides.items():
-        parts = key.split(".")
-        node = data
-        for i, part in enumerate(parts[:-1]):
-            child = node.get(part)
-            if not isinstance(child, dict):
-                raise ConfigError(f"override {key!r}: {'.'.join(parts[:i + 1])} is not a section of the "
-                                  f"{type(config).__name__} config")
-            node = child
-        leaf = parts[-1]
-        node[leaf] = _merge(node.get(leaf), value)
-    try:
-        return type(config).model_validate(data)
-    except ValueError as exc:
-        raise ConfigError(f"invalid override(s) {dict(overrides)!r} for {type(config).__name__}: {exc}") from None
-
-
 def short_budget_ema(window: int = 100) -> dict[str, Any]:
     """Overrides giving the acting (EMA) policy a ``window``-step average from step 0, for short runs.
 
@@ -259,14 +210,6 @@ def short_budget_ema(window: int = 100) -> dict[str, Any]:
     return {"actor.ema.decay": 1.0 - 1.0 / window, "actor.ema.every": 1, "actor.ema.start": 0,
             "actor.ema.before_start": "copy"}
 
-
-def _merge(old: Any, new: Any) -> Any:
-    if isinstance(old, dict) and isinstance(new, Mapping):
-        out = dict(old)
-        for k, v in new.items():
-            out[k] = _merge(out.get(k), v)
-        return out
-    return new
 
 
 def _q_on_own_sketch(critic: TwinQ, normstats: NormStats, sketch: DatasetSketch) -> dict[str, Any]:
@@ -333,10 +276,12 @@ def _base_manifest(kind: str, algo: str, data: TrainingData, stats: NormStats, o
             "action_low": data.action_low, "action_high": data.action_high, "dataset_digest": ds.digest(),
             "normstats_digest": stats.digest(), "code_version": code_version(), "seed": opts.seed}
 
-
-def _loop_config(algorithm: Any, opts: RunOptions) -> LoopConfig:
+def loop_config(algorithm: Any, opts: RunOptions) -> LoopConfig:
     """The loop's settings: the run's options plus the recipe's per-optimiser clipping (recorded in manifests)."""
-    loop = opts.loop()
+    assert opts.batch_size is not None  # resolved to the recipe's before the loop
+    loop = LoopConfig(steps=opts.steps, batch_size=opts.batch_size, seed=opts.seed, ckpt_every=opts.ckpt_every,
+                      log_every=min(opts.log_every, opts.steps), threads=opts.threads, eval_every=opts.eval_every,
+                      precision=opts.precision)
     if getattr(algorithm, "grad_clip", None):
         loop = loop.model_copy(update={"grad_clip": dict(algorithm.grad_clip)})
     return loop
@@ -346,13 +291,14 @@ def _run_loop(algorithm: Any, data: TrainingData, stats: NormStats, opts: RunOpt
               run: Mapping[str, Any], *, progress: bool | None, resume: bool, description: str,
               hooks: Sequence[EvalHook] = (), seeds: Sequence[int] | None = None) -> TrainResult:
     _check_run_dir(out_dir, run)
+    assert opts.batch_size is not None
     sampler: BatchSampler | MemberBatchSampler
     if seeds is not None:
         sampler = MemberBatchSampler(data.dataset, opts.batch_size, seeds=list(seeds), normstats=stats,
                                      device=opts.device)
     else:
         sampler = BatchSampler(data.dataset, opts.batch_size, seed=opts.seed, normstats=stats, device=opts.device)
-    loop = _loop_config(algorithm, opts)
+    loop = loop_config(algorithm, opts)
     place(algorithm, opts.device, graphs=opts.cuda_graphs)
     try:
         return train(algorithm, sampler, loop, checkpoint_dir=out_dir / "checkpoints", resume=resume,
@@ -464,7 +410,8 @@ def _guidance_artifact(*, role: str, algo: str, critic: TwinQ, value: VNetwork |
     return _write(out_dir, role, tensors, manifest, "guidance", lineage)
 
 
-# ---------------------------------------------------------------------------------------------- guidance
+
+# ---------------------------------------------------------------------------------------------- policies of TD critics
 def _policy_next_actions(policy: Artifact, critic_stats: NormStats, act_dim: int) -> Callable[[Tensor], Tensor]:
     """``a' ~ π(·|s')`` from a diffusion artifact, states mapped from the critic's frame into the policy's."""
     m = policy.manifest
@@ -491,14 +438,60 @@ def _policy_next_actions(policy: Artifact, critic_stats: NormStats, act_dim: int
     return next_actions
 
 
-def train_guidance(dataset: OfflineDataset | Artifact | TrainingData, **kwargs: Any) -> TrainedArtifact:
-    """Train an in-sample IQL critic or a TD critic; write ``out_dir/guidance.safetensors``.
 
-    The arguments are :func:`_train_guidance`'s (``algo``, ``steps``, ``out_dir``, ``seed``, ...).
+
+# ---------------------------------------------------------------------------------------------- the entry points
+def run_request(request: TrainRequest, dataset: OfflineDataset | Artifact | TrainingData, *, out_dir: str | Path,
+                guidance: Artifact | None = None, policy: Artifact | None = None,
+                alignment: AlignmentReport | None = None, progress: bool | None = False,
+                resume: bool = True) -> list[list[TrainedArtifact]]:
+    """Train what ``request`` asks for on ``dataset``; per member (one list for one seed), its artifacts.
+
+    ``guidance`` (gfdt, unfreeze, gai) is the verified guidance artifact the request names, with
+    ``alignment``, its compatibility report against this dataset (see the module docstring);
+    ``policy`` (td) the diffusion artifact whose critic to learn. A diffusion run returns the
+    diffusion artifact first, then the critic it trained (joint, unfreeze).
     """
-    if kwargs.get("seeds") is not None:
+    recipe = get_recipe(request.recipe.algo)
+    recipe.check_mode(request.recipe.mode)
+    if request.options.seeds is not None:
+        check_seeds(request.options.seeds)
+    if recipe.writes == "guidance":
+        if guidance is not None or request.guidance is not None:
+            raise ConfigError(f"{recipe.name} trains a guidance and takes no --guidance")
+        return _train_guidance(recipe, request, dataset, policy=policy, out_dir=Path(out_dir), progress=progress,
+                               resume=resume)
+    if policy is not None or request.policy is not None:
+        raise ConfigError(f"{recipe.name} samples its own actions; a policy is for the td guidance recipe")
+    return _train_diffusion(recipe, request, dataset, guidance=guidance, alignment=alignment,
+                            out_dir=Path(out_dir), progress=progress, resume=resume)
+
+
+def _keywords(kwargs: dict[str, Any], **fixed: Any) -> tuple[TrainRequest, dict[str, Any]]:
+    """Split the keyword API's arguments into the request and the call's inputs (artifacts, folder, switches)."""
+    call = {k: kwargs.pop(k) for k in _CALL_KEYS if k in kwargs}
+    for key in ("guidance", "policy"):
+        art = call.get(key)
+        if art is not None:
+            kwargs[key] = art.sha256  # the request names what the run was handed
+    if "out_dir" not in call:
+        raise ConfigError("a training run needs out_dir (its checkpoints and artifacts go there)")
+    return TrainRequest.of(**kwargs, **fixed), call
+
+
+def train_guidance(dataset: OfflineDataset | Artifact | TrainingData, **kwargs: Any) -> TrainedArtifact:
+    """Train a guidance recipe (IQL, TD); write ``out_dir/guidance.safetensors``.
+
+    Keywords: the request's fields (:meth:`TrainRequest.of`: ``algo``, ``steps``, ``seed``, ``hidden``,
+    ``backup``, ``overrides``, ...) and the call's inputs (``out_dir``, ``policy``: a diffusion artifact
+    for a TD critic of that policy, ``progress``, ``resume``).
+    """
+    request, call = _keywords(kwargs)
+    if request.options.seeds is not None:
         raise ConfigError("train_guidance trains one seed; use train_guidance_members for --seeds")
-    return _train_guidance(dataset, **kwargs)[0]
+    if get_recipe(request.recipe.algo).writes != "guidance":
+        get_recipe(request.recipe.algo, "guidance")  # names the guidance recipes
+    return run_request(request, dataset, **call)[0][0]
 
 
 def train_guidance_members(dataset: OfflineDataset | Artifact | TrainingData, *, seeds: Sequence[int],
@@ -509,102 +502,136 @@ def train_guidance_members(dataset: OfflineDataset | Artifact | TrainingData, *,
     of the same tensors, shapes and manifest schema as the single-seed run's, with ``seed`` its own
     and ``details.members`` naming the run; a member that diverged writes nothing.
     """
-    return _train_guidance(dataset, seeds=check_seeds(seeds), **kwargs)
+    kwargs.pop("seed", None)
+    request, call = _keywords(kwargs, seeds=check_seeds(seeds))
+    get_recipe(request.recipe.algo, "guidance")
+    return [member[0] for member in run_request(request, dataset, **call)]
 
 
-def _train_guidance(
-    dataset: OfflineDataset | Artifact | TrainingData,
-    *,
-    algo: GuidanceAlgo,
-    steps: int,
-    out_dir: str | Path,
-    seed: int = 0,
-    batch_size: int = 256,
-    conventions: Conventions = "original",
-    hidden: int | None = None,
-    overrides: Mapping[str, Any] | None = None,
-    policy: Artifact | None = None,
-    backup: Backup | None = None,
-    ckpt_every: int | None = DEFAULT_CKPT_EVERY,
-    log_every: int = 100,
-    threads: int | None = None,
-    precision: Precision = "fp32",
-    device: str = "cpu",
-    cuda_graphs: bool = False,
-    progress: bool | None = False,
-    resume: bool = True,
-    seeds: Sequence[int] | None = None,
-) -> list[TrainedArtifact]:
-    """Train an in-sample IQL critic or a TD critic; write ``out_dir/guidance.safetensors``.
+def train_diffusion(dataset: OfflineDataset | Artifact | TrainingData, **kwargs: Any) -> list[TrainedArtifact]:
+    """Train a diffusion recipe in ``mode``; the diffusion artifact first, then a critic the run trained.
 
-    ``td`` without ``policy`` is the paper's stage 1 (a BC diffusion actor trains alongside and
-    gives the next actions, with no pass through the chain); with ``policy`` (a diffusion
-    artifact) it is that policy's critic. ``backup`` (td only) names the TD target: ``policy``
-    (default) or ``max-q`` (the paper's Algorithm 1). ``overrides`` are config keys (dotted paths
-    allowed) applied to the recipe's reference settings.
+    Keywords: the request's fields (:meth:`TrainRequest.of`: ``algo``, ``mode``, ``steps``, ``seed``,
+    ``hidden``, ``diffusion_steps``, ``eta``, ``warmup_steps``, ``eval_every``, ``overrides``, ``force``,
+    ...) and the call's inputs (``out_dir``, ``guidance``: a verified guidance artifact for gfdt/unfreeze/gai,
+    ``alignment``: its report against this dataset, ``progress``, ``resume``).
     """
-    if algo not in GUIDANCE_ALGOS:
-        raise ConfigError(f"unknown guidance algorithm {algo!r}; choose one of {', '.join(GUIDANCE_ALGOS)}")
-    if algo == "iql" and policy is not None:
-        raise ConfigError("IQL is an in-sample critic and needs no policy; a policy is for --algo td")
-    if algo == "iql" and backup is not None:
-        raise ConfigError(f"--backup {backup} is a TD target; IQL backs up its value network V(s'), use --algo td")
+    request, call = _keywords(kwargs)
+    if request.options.seeds is not None:
+        raise ConfigError("train_diffusion trains one seed; use train_diffusion_members for --seeds")
+    get_recipe(request.recipe.algo, "diffusion")
+    return run_request(request, dataset, **call)[0]
+
+
+def train_diffusion_members(dataset: OfflineDataset | Artifact | TrainingData, *, seeds: Sequence[int],
+                            **kwargs: Any) -> list[list[TrainedArtifact]]:
+    """S seeds of one diffusion run trained as one stacked model; per member, its outputs (diffusion first).
+
+    Member ``seed`` writes to ``out_dir/members/seed-<seed>/`` what the single-seed run writes to
+    ``out_dir`` (byte-compatible artifacts, ``seed`` its own, ``details.members`` naming the run);
+    a member that diverged writes nothing. Periodic evaluation (``eval_every``) evaluates each
+    member as its own single-seed recipe, with the single run's episode and noise seeds.
+    """
+    kwargs.pop("seed", None)
+    request, call = _keywords(kwargs, seeds=check_seeds(seeds))
+    get_recipe(request.recipe.algo, "diffusion")
+    return run_request(request, dataset, **call)
+
+
+def _resolved(opts: RunOptions, batch_size: int) -> RunOptions:
+    """The run's options with its batch (the request's, else the recipe's) and device resolved, seed first member's."""
+    return opts.model_copy(update={"batch_size": opts.batch_size or batch_size, "device": resolve_device(opts.device),
+                                   "seed": opts.seeds[0] if opts.seeds is not None else opts.seed})
+
+
+def _domain_record(recipe: Recipe, config: Any) -> dict[str, Any]:
+    """``training.domain``: the domain whose published settings the recipe applied, what they are and their source."""
+    where, settings = domain_settings(recipe.name, domain=config.domain)
+    return {**settings.record(where), "applied": config.conventions == "original"}
+
+
+def _eval_options(opts: RunOptions) -> EvalOptions | None:
+    if opts.eval_every is None:
+        return None
+    return EvalOptions(every=opts.eval_every, episodes=opts.eval_episodes, seed=opts.eval_seed,
+                       num_envs=opts.eval_envs or min(opts.eval_episodes, 5))
+
+
+# ---------------------------------------------------------------------------------------------- guidance
+def _train_guidance(recipe: Recipe, request: TrainRequest, dataset: OfflineDataset | Artifact | TrainingData, *,
+                    policy: Artifact | None, out_dir: Path, progress: bool | None,
+                    resume: bool) -> list[list[TrainedArtifact]]:
+    """Train a guidance recipe; ``policy`` (a diffusion artifact) makes a TD critic of that policy."""
+    if request.options.eval_every is not None:
+        raise ConfigError(f"{recipe.name} trains a critic: there is no policy to roll out for --eval-every")
+    seeds = request.options.seeds
+    if seeds is not None and policy is not None:
+        raise ConfigError("a members run (--seeds) trains stage-1 TD and IQL critics; a TD critic of a given "
+                          "policy is trained one seed at a time")
     data = TrainingData.of(dataset)
-    opts = RunOptions(steps=steps, seed=seed, batch_size=batch_size, ckpt_every=ckpt_every, log_every=log_every,
-                      threads=threads, precision=precision, device=resolve_device(device), cuda_graphs=cuda_graphs)
     obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
-    config: IQLConfig | TDConfig
-    if algo == "iql":
-        config = apply_overrides(IQLConfig.create(obs_dim, act_dim, conventions=conventions, hidden=hidden), overrides)
-    else:
-        config = apply_overrides(TDConfig.create(obs_dim, act_dim, conventions=conventions, stage1=policy is None,
-                                                 hidden=hidden, backup=backup or "policy"), overrides)
+    facts = RunFacts(obs_dim, act_dim, total_steps=request.options.steps, env_id=data.dataset.env_id,
+                     task=task_name(data.dataset.metadata), policy=policy is not None)
+    config = recipe.configure(request.recipe, facts)
+    opts = _resolved(request.options, DEFAULT_BATCH)
     stats = data.normstats(config.data)
     next_actions = _policy_next_actions(policy, stats, act_dim) if policy is not None else None
 
-    def build(s: int) -> IQL | TD:
+    def build(s: int) -> Any:
         seed_everything(s)  # network initialisation is part of the seeded run
-        if isinstance(config, IQLConfig):
-            return IQL(config)
-        return TD(config, policy=next_actions)
+        return recipe.build(config, policy=next_actions)
 
-    out = Path(out_dir)
-    run = {"entry": "train_guidance", "algo": algo, "recipe": config.model_dump(mode="json"),
+    run = {"entry": "train_guidance", "algo": recipe.name, "recipe": config.model_dump(mode="json"),
            "options": opts.identity(), "dataset": data.dataset.digest(), "normstats": stats.digest(),
            "policy": policy.sha256 if policy is not None else None}
+
+    def write(algorithm: Any, res: TrainResult, o: RunOptions, d: Path, extra: dict[str, Any]) -> list[TrainedArtifact]:
+        return [_guidance_outputs(recipe, config, algorithm, data, stats, o, res, d, policy, extra)]
+
+    return _train(run, build, seeds, data, stats, opts, out_dir, write, progress=progress, resume=resume,
+                  description=f"{recipe.name} guidance")
+
+
+def _train(run: dict[str, Any], build: Callable[[int], Any], seeds: Sequence[int] | None, data: TrainingData,
+           stats: NormStats, opts: RunOptions, out: Path,
+           write: Callable[[Any, TrainResult, RunOptions, Path, dict[str, Any]], list[TrainedArtifact]], *,
+           progress: bool | None, resume: bool, description: str, hooks: Sequence[EvalHook] = (),
+           after: Callable[[], None] | None = None) -> list[list[TrainedArtifact]]:
+    """The loop for one seed, or for S seeds stacked (:class:`Members`); then every member's artifacts."""
     if seeds is not None:
         run["seeds"] = list(check_seeds(seeds))
-        if policy is not None:
-            raise ConfigError("a members run (--seeds) trains stage-1 TD and IQL critics; a TD critic of a given "
-                              "policy is trained one seed at a time")
         members = Members([build(s) for s in run["seeds"]], run["seeds"])
         result = _run_loop(members, data, stats, opts, out, run, progress=progress, resume=resume,
-                           description=f"{algo} guidance x{members.members}", seeds=run["seeds"])
-        return [_guidance_outputs(algo, config, one, data, stats, o, res, d, policy,
-                                  {"members": _members_record(run, run["seeds"], sd)})
+                           description=f"{description} x{members.members}", seeds=run["seeds"], hooks=hooks)
+        if after is not None:
+            after()
+        return [write(one, res, o, d, {"members": _members_record(run, run["seeds"], sd)})
                 for one, res, o, d, sd in _each_member(members, result, run["seeds"], opts, out)]
-    algorithm = build(seed)
+    algorithm = build(opts.seed)
     result = _run_loop(algorithm, data, stats, opts, out, run, progress=progress, resume=resume,
-                       description=f"{algo} guidance")
-    return [_guidance_outputs(algo, config, algorithm, data, stats, opts, result, out, policy, {})]
+                       description=description, hooks=hooks)
+    if after is not None:
+        after()
+    return [write(algorithm, result, opts, out, {})]
 
 
-def _guidance_outputs(algo: str, config: IQLConfig | TDConfig, algorithm: Any, data: TrainingData, stats: NormStats,
+def _guidance_outputs(recipe: Recipe, config: Any, algorithm: Any, data: TrainingData, stats: NormStats,
                       opts: RunOptions, result: TrainResult, out: Path, policy: Artifact | None,
                       extra: dict[str, Any]) -> TrainedArtifact:
     """The guidance artifact of one trained (single-seed or member) critic recipe."""
-    source = "stage1_bc_actor" if algo == "td" and policy is None else ("policy" if policy is not None else None)
-    training = {"recipe": config.model_dump(mode="json"), "loop": _loop_config(algorithm, opts).model_dump(mode="json"),
+    training = {"recipe": config.model_dump(mode="json"), "loop": loop_config(algorithm, opts).model_dump(mode="json"),
                 "conventions": config.conventions, "normaliser": _frame_record(stats),
-                "critic_architecture": config.critic.model_dump(mode="json")}
+                "critic_architecture": config.critic.model_dump(mode="json"),
+                "domain": _domain_record(recipe, config)}
+    source = algorithm.next_actions_source
     if source is not None:
         training["next_actions"] = source
     lineage = [Parent("trained_on", "dataset")]
     if policy is not None:
         lineage.append(Parent("composed_of", "policy", policy.sha256, {"role": "td_next_actions"}))
-    value = algorithm.value if isinstance(algorithm, IQL) else None
+    modules: GivenCritic = algorithm.guidance_modules()
     out.mkdir(parents=True, exist_ok=True)
-    return _guidance_artifact(role="guidance", algo=algo, critic=algorithm.critic, value=value, data=data,
+    return _guidance_artifact(role="guidance", algo=recipe.name, critic=modules.q, value=modules.v, data=data,
                               stats=stats, opts=opts, result=result, training=training,
                               details={"role": "guidance", **extra}, out_dir=out, lineage=lineage)
 
@@ -619,7 +646,8 @@ def guidance_inference(inf: InferenceConfig) -> dict[str, Any]:
     return inf.guidance().model_dump(mode="json")
 
 
-def _guidance_modules(guidance: Artifact) -> tuple[TwinQ, VNetwork | None]:
+
+def _guidance_modules(guidance: Artifact) -> GivenCritic:
     m = guidance.manifest
     if m.kind != "guidance":
         raise ConfigError(f"--guidance must name a guidance artifact, got a {m.kind} artifact "
@@ -630,47 +658,18 @@ def _guidance_modules(guidance: Artifact) -> tuple[TwinQ, VNetwork | None]:
     q, v = modules.get("q"), modules.get("v")
     if not isinstance(q, TwinQ):
         raise ManifestError(f"guidance artifact {guidance.sha256[:12]} holds no twin-Q critic under 'q/'")
-    return q, v if isinstance(v, VNetwork) else None
+    return GivenCritic(q, v if isinstance(v, VNetwork) else None)
 
 
-def _diffusion_config(algo: str, obs_dim: int, act_dim: int, *, mode: Mode, conventions: Conventions,
-                      hidden: int | None, diffusion_steps: int | None, total_steps: int, critic: TwinQ | None,
-                      value: VNetwork | None, data: DataConventions | None, warmup_steps: int,
-                      task: str | None, env_id: str, batch_size: int | None,
-                      overrides: Mapping[str, Any] | None) -> DQLConfig | EDPConfig | IDQLConfig:
-    kw: dict[str, Any] = {"mode": mode, "conventions": conventions, "hidden": hidden, "total_steps": total_steps}
-    if diffusion_steps is not None:
-        kw["steps"] = diffusion_steps
-    config: DQLConfig | EDPConfig | IDQLConfig
-    if algo == "dql":
-        config = DQLConfig.create(obs_dim, act_dim, task=task, **kw)
-    elif algo == "edp":
-        config = EDPConfig.create(obs_dim, act_dim, task=task, env_id=env_id, **kw)
-    else:
-        config = IDQLConfig.create(obs_dim, act_dim, **kw)
-    update: dict[str, Any] = {}
-    if batch_size is not None:  # the run's batch, recorded as the recipe's
-        update["batch_size"] = batch_size
-    if critic is not None:  # the recipe records the architecture of the critic it is given
-        update["critic"] = critic.config.model_dump(mode="json")
-    if data is not None:
-        update["data"] = data.model_dump(mode="json")
-    if isinstance(config, IDQLConfig) and config.iql is not None and critic is not None:
-        if value is None:
-            raise ConfigError("IDQL unfreeze continues IQL training, which needs the guidance's value network; "
-                              "this guidance has no 'v/' module (train it with --algo iql)")
-        update["iql"] = {"critic": critic.config.model_dump(mode="json"), "value": value.config.model_dump(mode="json"),
-                         **({"data": data.model_dump(mode="json")} if data is not None else {})}
-    if warmup_steps:
-        if isinstance(config, IDQLConfig):
-            raise ConfigError("IDQL's critic never enters the actor loss (guidance is selection at inference), so "
-                              "there is no η to warm up")
-        if mode not in ("joint", "gfdt", "unfreeze"):
-            raise ConfigError(f"mode {mode!r} trains by BC alone; a guidance warm-up ramps η, which only "
-                              "joint, gfdt and unfreeze use")
-        update["warmup"] = WarmupConfig(steps=warmup_steps).model_dump(mode="json")
-    config = apply_overrides(config, update)
-    return apply_overrides(config, overrides)  # type: ignore[no-any-return]
+def _check_capabilities(recipe: Recipe, mode: str, given: GivenCritic, guidance: Artifact) -> None:
+    """The given guidance offers every capability the recipe's mode needs (its registry entry), or a clear refusal."""
+    needs = recipe.needs(mode) or frozenset()
+    have = Critic(given.q, given.v).capabilities
+    missing = sorted(needs - have)
+    if missing:
+        raise ConfigError(f"{recipe.name} {mode} needs a guidance critic offering {sorted(needs)}; guidance "
+                          f"{guidance.sha256[:12]} offers {sorted(have)}, missing "
+                          + "; ".join(f"{c} ({_MEANING.get(c, c)})" for c in missing))
 
 
 def _alignment_record(alignment: AlignmentReport | None, force: bool, guidance: Artifact) -> dict[str, Any]:
@@ -689,196 +688,115 @@ def _alignment_record(alignment: AlignmentReport | None, force: bool, guidance: 
     return {"verdict": verdict, "forced": forced, "summary": summary}
 
 
-def train_diffusion(dataset: OfflineDataset | Artifact | TrainingData, **kwargs: Any) -> list[TrainedArtifact]:
-    """Train a DQL/EDP/IDQL diffusion policy in ``mode``; the arguments are :func:`_train_diffusion`'s."""
-    if kwargs.get("seeds") is not None:
-        raise ConfigError("train_diffusion trains one seed; use train_diffusion_members for --seeds")
-    return _train_diffusion(dataset, **kwargs)[0]
 
 
-def train_diffusion_members(dataset: OfflineDataset | Artifact | TrainingData, *, seeds: Sequence[int],
-                            **kwargs: Any) -> list[list[TrainedArtifact]]:
-    """S seeds of one diffusion run trained as one stacked model; per member, its outputs (diffusion first).
-
-    Member ``seed`` writes to ``out_dir/members/seed-<seed>/`` what the single-seed run writes to
-    ``out_dir`` (byte-compatible artifacts, ``seed`` its own, ``details.members`` naming the run);
-    a member that diverged writes nothing. Periodic evaluation (``eval_every``) evaluates each
-    member as its own single-seed recipe, with the single run's episode and noise seeds.
-    """
-    return _train_diffusion(dataset, seeds=check_seeds(seeds), **kwargs)
-
-
-def _train_diffusion(
-    dataset: OfflineDataset | Artifact | TrainingData,
-    *,
-    algo: DiffusionAlgo,
-    mode: Mode,
-    steps: int,
-    out_dir: str | Path,
-    guidance: Artifact | None = None,
-    seed: int = 0,
-    batch_size: int | None = None,
-    conventions: Conventions = "original",
-    hidden: int | None = None,
-    diffusion_steps: int | None = None,
-    warmup_steps: int = 0,
-    overrides: Mapping[str, Any] | None = None,
-    alignment: AlignmentReport | None = None,
-    force: bool = False,
-    ckpt_every: int | None = DEFAULT_CKPT_EVERY,
-    log_every: int = 100,
-    threads: int | None = None,
-    precision: Precision = "fp32",
-    device: str = "cpu",
-    cuda_graphs: bool = False,
-    progress: bool | None = False,
-    resume: bool = True,
-    eval_every: int | None = None,
-    eval_episodes: int = 5,
-    eval_seed: int = 10_000,
-    eval_envs: int = 5,
-    seeds: Sequence[int] | None = None,
-) -> list[list[TrainedArtifact]]:
-    """Train a DQL/EDP/IDQL diffusion policy in ``mode``; per member (one list for one seed), diffusion first.
+def _train_diffusion(recipe: Recipe, request: TrainRequest, dataset: OfflineDataset | Artifact | TrainingData, *,
+                     guidance: Artifact | None, alignment: AlignmentReport | None, out_dir: Path,
+                     progress: bool | None, resume: bool) -> list[list[TrainedArtifact]]:
+    """Train a diffusion recipe in the request's mode; per member (one list for one seed), diffusion first.
 
     ``joint`` and ``unfreeze`` also return the critic they trained (role ``critic``), so it can be
     swapped or reused; ``gfdt``/``unfreeze``/``gai`` need ``guidance`` (a verified guidance
     artifact) and an ``alignment`` report of it against this dataset (see the module docstring).
-    ``diffusion_steps`` is T (each recipe's reference T when None); ``warmup_steps`` ramps η
-    linearly from 0 (DQL and EDP in the guided modes; off by default). ``batch_size=None`` takes the
-    recipe's published batch (256; IDQL 512). ``eval_every`` rolls the recipe's
-    policy out periodically (:class:`EvalOptions`); the points go to ``details.evals`` of the diffusion artifact.
     """
-    if algo not in DIFFUSION_ALGOS:
-        raise ConfigError(f"unknown diffusion algorithm {algo!r}; choose one of {', '.join(DIFFUSION_ALGOS)}")
-    if mode not in MODES:
-        raise ConfigError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
-    needs_guidance = mode in (*PRETRAINED_CRITIC_MODES, "gai")
-    if needs_guidance and guidance is None:
+    spec, mode = request.recipe, str(request.recipe.mode)
+    needs = recipe.needs(mode)
+    if needs is not None and guidance is None:
         raise ConfigError(f"mode {mode!r} needs a pretrained guidance (--guidance REF)")
-    if not needs_guidance and guidance is not None:
+    if needs is None and guidance is not None:
         raise ConfigError(f"mode {mode!r} takes no guidance ("
-                          f"{'it trains its own critic' if mode == 'joint' else 'it trains by BC alone'}); "
-                          "a given guidance belongs to gfdt, unfreeze or gai")
+                          f"{'it trains its own critic' if mode in CRITIC_TRAINING_MODES else 'it trains by BC alone'}"
+                          "); a given guidance belongs to "
+                          + ", ".join(m for m, caps in recipe.modes.items() if caps is not None))
     data = TrainingData.of(dataset)
-    ev = EvalOptions(every=eval_every, episodes=eval_episodes, seed=eval_seed, num_envs=eval_envs) \
-        if eval_every is not None else None
+    ev = _eval_options(request.options)
     obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
-    critic: TwinQ | None = None
-    value: VNetwork | None = None
+    given: GivenCritic | None = None
     frame: NormStats | None = None
     checked: dict[str, Any] | None = None
     if guidance is not None:
-        critic, value = _guidance_modules(guidance)
+        given = _guidance_modules(guidance)
         gm = guidance.manifest
         if (gm.obs_dim, gm.act_dim) != (obs_dim, act_dim):
             raise ShapeMismatch(f"guidance {guidance.sha256[:12]} has (obs_dim, act_dim) = ({gm.obs_dim}, "
                                 f"{gm.act_dim}), the dataset ({obs_dim}, {act_dim})")
-        checked = _alignment_record(alignment, force, guidance)
+        _check_capabilities(recipe, mode, given, guidance)
+        checked = _alignment_record(alignment, request.force, guidance)
         frame = normstats_from_artifact(guidance)
-    data_conv = DataConventions(obs=frame.obs_convention, reward=frame.reward_convention) if frame else None
-    config = _diffusion_config(algo, obs_dim, act_dim, mode=mode, conventions=conventions, hidden=hidden,
-                               diffusion_steps=diffusion_steps, total_steps=steps, critic=critic, value=value,
-                               data=data_conv, warmup_steps=warmup_steps, task=task_name(data.dataset.metadata),
-                               env_id=data.dataset.env_id, batch_size=batch_size, overrides=overrides)
-    opts = RunOptions(steps=steps, seed=seed, batch_size=config.batch_size, ckpt_every=ckpt_every,
-                      log_every=log_every, threads=threads, eval_every=eval_every, precision=precision,
-                      device=resolve_device(device), cuda_graphs=cuda_graphs)
+    facts = RunFacts(obs_dim, act_dim, total_steps=request.options.steps, batch_size=request.options.batch_size,
+                     env_id=data.dataset.env_id, task=task_name(data.dataset.metadata),
+                     critic=given.q.config if given is not None else None,
+                     value=given.v.config if given is not None and given.v is not None else None,
+                     frame=DataConventions(obs=frame.obs_convention, reward=frame.reward_convention) if frame else None)
+    config = recipe.configure(spec, facts)
+    opts = _resolved(request.options, config.batch_size)
     stats = frame if frame is not None else data.normstats(config.data)
+    seeds = request.options.seeds
 
-    def build(s: int) -> DQL | EDP | IDQL:
+    def build(s: int) -> Any:
         seed_everything(s)  # network initialisation is part of the seeded run
-        # unfreeze trains the given critic: each member (and each call) continues its own copy of it
-        given, given_v = (copy.deepcopy(critic), copy.deepcopy(value)) if mode == "unfreeze" and seeds is not None \
-            else (critic, value)
-        if isinstance(config, IDQLConfig):
-            return IDQL(config, critic=given, value=given_v if mode == "unfreeze" else None)
-        if isinstance(config, EDPConfig):
-            return EDP(config, critic=given)
-        return DQL(config, critic=given)
+        # a mode that trains the given critic: each member (and each call) continues its own copy of it
+        own = copy.deepcopy(given) if given is not None and mode in CRITIC_TRAINING_MODES and seeds is not None \
+            else given
+        return recipe.build(config, own)
 
-    frozen_digest = module_digest(critic) if critic is not None and mode in ("gfdt", "gai") else None
-    out = Path(out_dir)
-    run = {"entry": "train_diffusion", "algo": algo, "mode": mode, "recipe": config.model_dump(mode="json"),
+    frozen_digest = module_digest(given.q) if given is not None and mode not in CRITIC_TRAINING_MODES else None
+    run = {"entry": "train_diffusion", "algo": recipe.name, "mode": mode, "recipe": config.model_dump(mode="json"),
            "options": opts.identity(), "dataset": data.dataset.digest(), "normstats": stats.digest(),
-           "guidance": guidance.sha256 if guidance is not None else None, "force": force,
+           "guidance": guidance.sha256 if guidance is not None else None, "force": request.force,
            **({"eval": ev.model_dump(mode="json")} if ev is not None else {})}
     hooks = [_eval_hook(data.dataset.env_id, stats, ev)] if ev is not None else []
-    _write_outputs = _diffusion_writer(algo=algo, mode=mode, config=config, data=data, stats=stats, guidance=guidance,
-                                       checked=checked, frozen_digest=frozen_digest, ev=ev, warmup_steps=warmup_steps)
+
+    def write(algorithm: Any, res: TrainResult, o: RunOptions, d: Path, extra: dict[str, Any]) -> list[TrainedArtifact]:
+        d.mkdir(parents=True, exist_ok=True)
+        return _diffusion_outputs(algorithm, res, o, d, extra, recipe=recipe, mode=mode, config=config, data=data,
+                                  stats=stats, guidance=guidance, checked=checked, frozen_digest=frozen_digest,
+                                  ev=ev, warmup_steps=spec.warmup_steps)
 
     def check_frozen() -> None:
-        if frozen_digest is not None and module_digest(critic) != frozen_digest:  # the loop checks too; say it here
-            raise ConfigError(f"the frozen guidance changed during {algo} {mode} training; this is a modhub bug")
+        if frozen_digest is not None and given is not None and module_digest(given.q) != frozen_digest:
+            raise ConfigError(f"the frozen guidance changed during {recipe.name} {mode} training; this is a modhub bug")
 
-    if seeds is not None:
-        run["seeds"] = list(check_seeds(seeds))
-        members = Members([build(s) for s in run["seeds"]], run["seeds"])
-        result = _run_loop(members, data, stats, opts, out, run, progress=progress, resume=resume,
-                           description=f"{algo} {mode} x{members.members}", seeds=run["seeds"], hooks=hooks)
-        check_frozen()
-        return [_write_outputs(one, res, o, d, {"members": _members_record(run, run["seeds"], sd)})
-                for one, res, o, d, sd in _each_member(members, result, run["seeds"], opts, out)]
-    algorithm = build(seed)
-    result = _run_loop(algorithm, data, stats, opts, out, run, progress=progress, resume=resume,
-                       description=f"{algo} {mode}", hooks=hooks)
-    check_frozen()
-    return [_write_outputs(algorithm, result, opts, out, {})]
+    return _train(run, build, seeds, data, stats, opts, out_dir, write, progress=progress, resume=resume,
+                  description=f"{recipe.name} {mode}", hooks=hooks, after=check_frozen)
 
 
-def _diffusion_writer(*, algo: str, mode: str, config: DQLConfig | EDPConfig | IDQLConfig, data: TrainingData,
-                      stats: NormStats, guidance: Artifact | None, checked: dict[str, Any] | None,
-                      frozen_digest: str | None, ev: EvalOptions | None,
-                      warmup_steps: int) -> Callable[..., list[TrainedArtifact]]:
-    """The function that writes one trained recipe's outputs (critic first, then diffusion); see its body."""
-
-    def write(algorithm: DQL | EDP | IDQL, result: TrainResult, opts: RunOptions, out: Path,
-              extra: dict[str, Any]) -> list[TrainedArtifact]:
-        out.mkdir(parents=True, exist_ok=True)
-        return _diffusion_outputs(algorithm, result, opts, out, extra, algo=algo, mode=mode, config=config, data=data,
-                                  stats=stats, guidance=guidance, checked=checked, frozen_digest=frozen_digest,
-                                  ev=ev, warmup_steps=warmup_steps)
-
-    return write
-
-
-def _diffusion_outputs(algorithm: DQL | EDP | IDQL, result: TrainResult, opts: RunOptions, out: Path,
-                       extra: dict[str, Any], *, algo: str, mode: str, config: DQLConfig | EDPConfig | IDQLConfig,
-                       data: TrainingData, stats: NormStats, guidance: Artifact | None,
-                       checked: dict[str, Any] | None, frozen_digest: str | None, ev: EvalOptions | None,
-                       warmup_steps: int) -> list[TrainedArtifact]:
+def _diffusion_outputs(algorithm: Any, result: TrainResult, opts: RunOptions, out: Path, extra: dict[str, Any], *,
+                       recipe: Recipe, mode: str, config: Any, data: TrainingData, stats: NormStats,
+                       guidance: Artifact | None, checked: dict[str, Any] | None, frozen_digest: str | None,
+                       ev: EvalOptions | None, warmup_steps: int) -> list[TrainedArtifact]:
     """A diffusion run's artifacts for one trained recipe: the critic it trained (joint, unfreeze), then the model."""
 
     # the critic the run trained (joint, unfreeze): its own artifact, written first
     outputs: list[TrainedArtifact] = []
-    trained_critic: TwinQ | None = None
-    trained_value: VNetwork | None = None
-    if isinstance(algorithm, IDQL) and algorithm.iql is not None:
-        trained_critic, trained_value = algorithm.iql.critic, algorithm.iql.value
-    elif not isinstance(algorithm, IDQL) and algorithm.trainer is not None:
-        trained_critic = algorithm.critic
+    trained = algorithm.trained_critic()
     # the network act() ranks with: the target when the recipe trained one and its rule asks for it
     selecting = algorithm.inference_critic()
-    own_target = algorithm._target_critic()
+    own_target = algorithm.target_critic()
     selects_target = own_target is not None and selecting is own_target
     base_training = {"recipe": config.model_dump(mode="json"),
-                     "loop": _loop_config(algorithm, opts).model_dump(mode="json"),
-                     "algo": algo, "mode": mode, "conventions": config.conventions, "normaliser": _frame_record(stats),
-                     "critic_architecture": config.critic.model_dump(mode="json") if config.critic else None}
+                     "loop": loop_config(algorithm, opts).model_dump(mode="json"),
+                     "algo": recipe.name, "mode": mode, "conventions": config.conventions,
+                     "normaliser": _frame_record(stats),
+                     "critic_architecture": config.critic.model_dump(mode="json") if config.critic else None,
+                     "domain": _domain_record(recipe, config)}
     if checked is not None:
         base_training["alignment"] = checked
     guidance_parent: dict[str, Any] = {}
     if guidance is not None:
-        guidance_parent = {"frozen": mode != "unfreeze", **({"inference_only": True} if mode == "gai" else {})}
-    if trained_critic is not None:
+        guidance_parent = {"frozen": mode not in CRITIC_TRAINING_MODES,
+                           **({"inference_only": True} if mode not in GUIDED_TRAINING_MODES else {})}
+    if trained is not None:
         lineage = [Parent("trained_on", "dataset")]
         if guidance is not None:
             lineage.append(Parent("init_from", "guidance", guidance.sha256, {"mode": mode}))
+        if recipe.critic is None:
+            raise ConfigError(f"recipe {recipe.name} trained a critic but names no recipe for it (critic=)")
         critic_art = _guidance_artifact(
-            role="critic", algo="iql" if algo == "idql" else "td", critic=trained_critic, value=trained_value,
+            role="critic", algo=recipe.critic, critic=trained.q, value=trained.v,
             data=data, stats=stats, opts=opts, result=result, training=base_training,
-            details={"role": "critic", "trained_with": f"{algo} {mode}", **extra}, out_dir=out, lineage=lineage,
-            target=own_target)
+            details={"role": "critic", "trained_with": f"{recipe.name} {mode}", **extra}, out_dir=out,
+            lineage=lineage, target=own_target)
         outputs.append(critic_art)
 
     # the diffusion model
@@ -900,10 +818,10 @@ def _diffusion_outputs(algorithm: DQL | EDP | IDQL, result: TrainResult, opts: R
                                **({"module_digest": frozen_digest} if frozen_digest else {})}
     training = {**base_training, "schedule": config.actor.schedule.model_dump(mode="json"),
                 "warmup_steps": warmup_steps}
-    if not isinstance(config, IDQLConfig):
-        training["eta"] = config.eta
-    manifest = Manifest(**_base_manifest("diffusion", algo, data, stats, opts), architecture=arch, training=training,
-                        metrics=_metrics(result), details=details)
+    if config.guidance_weight is not None:
+        training["eta"] = config.guidance_weight
+    manifest = Manifest(**_base_manifest("diffusion", recipe.name, data, stats, opts), architecture=arch,
+                        training=training, metrics=_metrics(result), details=details)
     lineage = [Parent("trained_on", "dataset")]
     if guidance is not None:
         lineage.append(Parent("guided_by", "guidance", guidance.sha256, guidance_parent))
@@ -914,17 +832,20 @@ def _diffusion_outputs(algorithm: DQL | EDP | IDQL, result: TrainResult, opts: R
 
 
 __all__ = [
-    "DIFFUSION_ALGOS",
-    "GUIDANCE_ALGOS",
+    "DEFAULT_CKPT_EVERY",
     "AlignmentReport",
     "EvalOptions",
     "Parent",
+    "RunOptions",
+    "TrainRequest",
     "TrainedArtifact",
     "TrainingData",
     "apply_overrides",
     "check_seeds",
     "guidance_inference",
+    "loop_config",
     "member_dir",
+    "run_request",
     "short_budget_ema",
     "train_diffusion",
     "train_diffusion_members",
