@@ -84,7 +84,7 @@ class DiffusionRecipeConfig(FrozenConfig):
 
     def with_guidance(self, critic: TwinQConfig, value: VNetworkConfig | None,
                       frame: DataConventions | None) -> Any:
-        """This config recording a given guidance: its critic's architecture, and the frame the run trains in."""
+        """The config with a given guidance recorded: its critic's architecture, and the frame the run trains in."""
         update: dict[str, Any] = {"critic": critic.model_dump(mode="json")}
         if frame is not None:
             update["data"] = frame.model_dump(mode="json")
@@ -275,7 +275,7 @@ class DiffusionRecipe(Parts):
         return target if target is not None else self.critic
 
     def policy(self, critic: TwinQ | None = None, inference: InferenceConfig | None = None) -> DiffusionPolicy:
-        """This recipe's inference rule as an object (``critic`` overrides, e.g. a GAI guidance attached later)."""
+        """The recipe's inference rule as an object (``critic`` overrides, e.g. a GAI guidance attached later)."""
         inf = inference if inference is not None else self.config.inference
         model = self.actor.ema.module if inf.actor_network == "ema" else self.actor.model
         return DiffusionPolicy(model, self.actor.schedule, self.config.actor.sampler, inf,

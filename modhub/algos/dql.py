@@ -151,9 +151,9 @@ class DQL(GuidedDiffusion):
         eta = self.config.eta_at(step)  # η with its warm-up; 0 in bc/gai, where no Q term exists
         if eta > 0.0:
             assert self.guide is not None  # every mode that guides training has a critic
-            # a_π through all T reverse steps with gradients (the chain), then −Q_i(s, a_π) / |Q_j(s, a_π)|
-            a_pi = self.q_loss.policy_action(self.actor.model, self.actor.schedule, obs, generator=self.actor.rng,
-                                             act_dim=self.config.act_dim)
+            # a_π through all T reverse steps of the actor's own sampler with gradients (the chain, as
+            # DQLQLoss.policy_action with the sampler config.q_loss() records), then −Q_i(s, a_π) / |Q_j(s, a_π)|
+            a_pi = self.actor.sample(obs, ema=False, grad=True)
             q_loss = self.q_loss.loss_on(self.guide, obs, a_pi, generator=self.actor.rng)
             loss = loss + eta * q_loss
             metrics["q_loss"] = q_loss.detach()

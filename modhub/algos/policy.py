@@ -69,7 +69,7 @@ class InferenceConfig(FrozenConfig):
         return self.model_copy(update={"candidates": 1, "selection": "none", "grad_shift": 0.0})
 
     def guidance(self) -> AnyInferenceConfig:
-        """This rule as a :mod:`modhub.guidance.inference` config (what ``act`` runs and artifacts record)."""
+        """The rule as a :mod:`modhub.guidance.inference` config (what ``act`` runs and artifacts record)."""
         select = None
         if self.candidates > 1 and self.selection != "none":
             select = SelectionConfig(n_candidates=self.candidates, mode=self.selection,

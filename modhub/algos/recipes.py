@@ -37,6 +37,7 @@ from pydantic import Field
 
 from modhub.config import FrozenConfig
 from modhub.errors import ConfigError
+from modhub.guidance.capabilities import CAPABILITIES
 
 if TYPE_CHECKING:
     from modhub.algos.common import DataConventions
@@ -123,7 +124,7 @@ class RecipeSpec(FrozenConfig):
         """Raise :class:`ConfigError` if any of ``names`` was asked for: this recipe has no use for it."""
         for name in names:
             value = getattr(self, name)
-            if value is not None and value != type(self).model_fields[name].default:
+            if value is not None and value != type(self).model_fields[name].get_default(call_default_factory=True):
                 raise ConfigError(why or f"recipe {self.algo!r} takes no {name.replace('_', '-')} "
                                          f"(got {value!r})")
 
@@ -167,7 +168,7 @@ class Recipe:
     cases: tuple[str | None, ...] = (None,)
 
     def configure(self, spec: RecipeSpec, facts: RunFacts) -> Any:
-        """This recipe's config for ``spec`` on data with ``facts`` (overrides applied last)."""
+        """The recipe's config for ``spec`` on data with ``facts`` (overrides applied last)."""
         if spec.algo != self.name:
             raise ConfigError(f"a {spec.algo!r} request was handed to recipe {self.name!r}")
         self.check_mode(spec.mode)
@@ -257,6 +258,10 @@ def recipe(name: str, *, config: type[FrozenConfig], writes: Writes, summary: st
         bad = sorted(set(modes or {}) - set(MODES))
         if bad:
             raise ConfigError(f"recipe {name!r} declares unknown mode(s) {bad}; modes are {', '.join(MODES)}")
+        caps = sorted({c for need in (modes or {}).values() if need for c in need} - CAPABILITIES)
+        if caps:
+            raise ConfigError(f"recipe {name!r} needs unknown critic capabilities {caps}; a critic offers "
+                              f"{', '.join(sorted(CAPABILITIES))}")
         cls.recipe_name = name  # type: ignore[attr-defined]  # the class knows its registered name
         cls.config_class = config  # type: ignore[attr-defined]
         entry = Recipe(name=name, cls=cls, config=config, writes=writes, summary=summary, modes=dict(modes or {}),
@@ -288,9 +293,10 @@ def _discover() -> None:
 
 
 def recipes(writes: Writes | None = None) -> dict[str, Recipe]:
-    """Every registered recipe by name (only those writing ``writes`` when given), in registration order."""
+    """Every registered recipe by name (only those writing ``writes`` when given): diffusion recipes first, by name."""
     _discover()
-    return {k: r for k, r in _REGISTRY.items() if writes is None or r.writes == writes}
+    found = sorted(_REGISTRY.values(), key=lambda r: (r.writes != "diffusion", r.name))
+    return {r.name: r for r in found if writes is None or r.writes == writes}
 
 
 def get_recipe(name: str, writes: Writes | None = None) -> Recipe:

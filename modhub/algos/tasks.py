@@ -90,8 +90,11 @@ _VERSION = re.compile(r"-v\d+$")
 
 
 def task_name(metadata: Mapping[str, Any]) -> str | None:
-    """The D4RL task a dataset is, without version: ``metadata["name"]`` (``modhub data make``), else the
-    imported file's stem (``hopper-medium-v2.hdf5`` -> ``hopper-medium``); None when neither names one."""
+    """The D4RL task a dataset is, without its version suffix; None when nothing names one.
+
+    ``metadata["name"]`` (``modhub data make``), else the imported file's stem
+    (``hopper-medium-v2.hdf5`` -> ``hopper-medium``).
+    """
     name = metadata.get("name")
     if not isinstance(name, str) or not name:
         source = metadata.get("source")

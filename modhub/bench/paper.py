@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
+from modhub.algos.recipes import recipes
 from modhub.bench.sweep import Cell, Plan, SweepConfig, cell_results, parse_config, plan, run_sweep
 from modhub.config import FrozenConfig, code_version
 from modhub.errors import ConfigError, MissingDependency
@@ -549,7 +550,7 @@ def figure2(res: Results, out: Path, command: str) -> list[Path]:
             from None
     files = []
     for ds in res.datasets():
-        algos = [a for a in ("dql", "edp", "idql") if any(c.algo == a and c.dataset == ds and c.kind == "grid"
+        algos = [a for a in recipes("diffusion") if any(c.algo == a and c.dataset == ds and c.kind == "grid"
                                                           for c, _, _ in res.cells)]
         fig, axes = plt.subplots(1, len(algos), figsize=(5 * len(algos), 4), squeeze=False)
         for ax, algo in zip(axes[0], algos, strict=True):

@@ -95,7 +95,7 @@ PROFILE_CASES: tuple[tuple[str, str], ...] = (("dql", "joint"), ("dql", "gfdt"))
 
 def _registered() -> list[Recipe]:
     """The registered recipes, diffusion recipes first, each kind by name (the order of every table here)."""
-    return sorted(recipes().values(), key=lambda r: (r.writes != "diffusion", r.name))
+    return list(recipes().values())
 
 
 #: Every recipe measured (the registry's, :mod:`modhub.algos.recipes`).

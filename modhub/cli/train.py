@@ -220,7 +220,7 @@ def list_recipes(as_json: Json = False, home: Home = None) -> None:
     rows = [{"name": r.name, "writes": r.writes, "summary": r.summary,
              "modes": {m: sorted(c) if c is not None else None for m, c in r.modes.items()},
              "critic": r.critic, "guidance": r.guidance}
-            for r in sorted(recipes().values(), key=lambda r: (r.writes != "diffusion", r.name))]
+            for r in recipes().values()]
     if as_json:
         emit_json({"recipes": rows})
         return

@@ -121,8 +121,9 @@ class TrainRequest(FrozenConfig):
 
     @classmethod
     def of(cls, **fields: Any) -> TrainRequest:
-        """A request from flat keywords (``algo=``, ``mode=``, ``steps=``, ``hidden=``, ...), each routed to the model
-        that declares it; an unknown keyword is refused with the ones that exist (the Python API's entry).
+        """A request from flat keywords (``algo=``, ``mode=``, ``steps=``, ``hidden=``, ...): the Python API's entry.
+
+        Each keyword goes to the model that declares it; an unknown one is refused, naming the ones that exist.
         """
         parts: dict[str, dict[str, Any]] = {"recipe": {}, "options": {}, "request": {}}
         owners = (("recipe", RecipeSpec), ("options", RunOptions), ("request", cls))
@@ -142,7 +143,7 @@ class TrainRequest(FrozenConfig):
             raise ConfigError("invalid training request: " + "; ".join(lines)) from None
 
     def pinned(self, refs: Mapping[str, str | None]) -> TrainRequest:
-        """This request with ``dataset``/``guidance``/``policy`` replaced by the given (pinned) refs."""
+        """The request with ``dataset``/``guidance``/``policy`` replaced by the given (pinned) refs."""
         return self.model_copy(update=dict(refs))
 
     def identity(self) -> dict[str, Any]:

@@ -766,7 +766,6 @@ def _diffusion_outputs(algorithm: Any, result: TrainResult, opts: RunOptions, ou
                        guidance: Artifact | None, checked: dict[str, Any] | None, frozen_digest: str | None,
                        ev: EvalOptions | None, warmup_steps: int) -> list[TrainedArtifact]:
     """A diffusion run's artifacts for one trained recipe: the critic it trained (joint, unfreeze), then the model."""
-
     # the critic the run trained (joint, unfreeze): its own artifact, written first
     outputs: list[TrainedArtifact] = []
     trained = algorithm.trained_critic()
