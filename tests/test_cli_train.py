@@ -195,3 +195,19 @@ def test_td_backup_preset_and_idql_batch_through_the_cli(hub_home: Path) -> None
     assert code == 0, err
     with Hub(home=hub_home) as h:
         assert h.load("diffusion/toy-idql-b:v1").manifest.training["loop"]["batch_size"] == 512
+
+
+def test_eta_is_a_first_class_option_and_set_eta_still_works(hub_home: Path) -> None:
+    """``--eta`` reaches the recipe config's one ``eta`` (recorded twice: the recipe and ``training.eta``)."""
+    code, out, err = _run(hub_home, "train", "--algo", "edp", "--dataset", "toy", "--name", "toy-eta", "--eta", "0.25",
+                          "--diffusion-steps", "3", *TINY)
+    assert code == 0, err
+    code, out2, err = _run(hub_home, "train", "--algo", "edp", "--dataset", "toy", "--name", "toy-set-eta",
+                           "--set", "eta=0.4", "--diffusion-steps", "3", *TINY)
+    assert code == 0, err
+    with Hub(home=hub_home) as h:
+        for ref, eta in ((out.strip().split()[-2], 0.25), (out2.strip().split()[-2], 0.4)):
+            training = h.load(ref).manifest.training
+            assert training["recipe"]["eta"] == eta and training["eta"] == eta
+    code, _, err = _run(hub_home, "train", "--algo", "idql", "--dataset", "toy", "--eta", "1", *TINY)
+    assert code == 2 and "no η to set" in err
