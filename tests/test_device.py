@@ -115,13 +115,14 @@ def test_place_moves_networks_and_optimiser_state_and_refuses_missing_cuda() -> 
 
 def test_run_identity_names_a_device_only_off_the_cpu() -> None:
     """A CPU run keeps the run folder it had before --device existed (resume across the upgrade)."""
-    from modhub.hub.training import _run_options
+    from modhub.hub.training import resolved
+    from modhub.training.request import TrainRequest
     from modhub.training.run import RunOptions
 
     assert "device" not in RunOptions(steps=1, device="cpu").identity()
     assert RunOptions(steps=1, device="cuda", cuda_graphs=True).identity()["device"] == "cuda"
-    assert _run_options({"device": "auto", "seed": 0}) == ({"seed": 0} if not torch.cuda.is_available()
-                                                          else {"seed": 0, "device": "cuda"})
+    auto = resolved(TrainRequest.of(algo="iql", steps=1, seed=0, device="auto")).identity()
+    assert auto["options"] == ({"steps": 1} if not torch.cuda.is_available() else {"steps": 1, "device": "cuda"})
 
 
 def test_placing_on_the_cpu_drops_a_compiled_forward() -> None:

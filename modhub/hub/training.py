@@ -43,6 +43,15 @@ if TYPE_CHECKING:
 RUNS_DIR = "runs"
 
 
+def resolved(request: TrainRequest) -> TrainRequest:
+    """``request`` with its device named as resolved (``auto`` on a CPU machine is the CPU, the default).
+
+    So a CPU run's folder is the one it had before ``--device`` existed: the identity leaves defaults out.
+    """
+    return request.model_copy(update={"options": request.options.model_copy(
+        update={"device": resolve_device(request.options.device)})})
+
+
 class _HubCore(Protocol):
     """The part of :class:`modhub.hub.Hub` this mixin builds on."""
 
@@ -163,8 +172,7 @@ class TrainingHubMixin(_Base):
             report = self._alignment(parents["guidance"], guidance, dv, dart)
         if request.policy is not None:
             parents["policy"], policy = self._load_kind(request.policy, "diffusion", "the policy")
-        pinned = request.pinned({k: v.pinned_ref for k, v in parents.items()}).model_copy(
-            update={"options": request.options.model_copy(update={"device": resolve_device(request.options.device)})})
+        pinned = resolved(request.pinned({k: v.pinned_ref for k, v in parents.items()}))
         template = default_name or ("{dataset}-{algo}-{mode}" if request.recipe.mode else "{dataset}-{algo}")
         name = validate_name(name or template.format(dataset=dv.name, algo=recipe.name, mode=request.recipe.mode))
         run_dir = self._run_dir(recipe.writes, name, pinned)
