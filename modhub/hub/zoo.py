@@ -590,7 +590,7 @@ def retrain_command(v: ArtifactVersion, dataset: str, guidance: Sequence[Artifac
         width = _width((recipe.get("critic") or {}).get("hidden"))
         args = ["modhub", "train-guidance", "--algo", str(m.algo), *common,
                 "--batch-size", str(loop.get("batch_size"))]
-        if m.algo == "td" and (recipe.get("training") or {}).get("max_q_backup"):
+        if (recipe.get("training") or {}).get("max_q_backup"):  # recorded only by critics that offer it
             args += ["--backup", "max-q"]
     else:
         mode = _training_mode(v) or "joint"

@@ -194,8 +194,9 @@ class _FusedMishFunction(torch.autograd.Function):
 
 
 def _fusable(x: torch.Tensor) -> bool:
-    return (x.numel() >= CHUNK and x.device.type == "cpu" and x.dtype == torch.float32 and x.is_contiguous()
-            and not torch.jit.is_tracing() and not torch.compiler.is_compiling())
+    # tracing first: a traced graph must not record the size test (it would bake in this input's size)
+    return (not torch.jit.is_tracing() and not torch.compiler.is_compiling() and x.numel() >= CHUNK
+            and x.device.type == "cpu" and x.dtype == torch.float32 and x.is_contiguous())
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
