@@ -116,6 +116,7 @@ def test_mid_preset_plan() -> None:
     assert preset.dataset_size is None and preset.seeds == (0, 1, 2) and "provisional" in preset.budget_note
     cfg = pp.sweep_config(preset)
     assert cfg.train.batch_size is None  # each recipe's own: 256, IDQL 512
+    assert cfg.members is True  # issue 12: the campaign trains each cell's seeds as one stacked run
     p = plan(cfg)
     order = ["hopper-medium", "hopper-medium-replay", "walker2d-medium", "walker2d-medium-replay",
              "hopper-medium-expert"]

@@ -131,7 +131,8 @@ PRESETS: dict[str, PaperPreset] = {
                                       "walker2d-medium-replay", "hopper-medium-expert"),
                        only_on={"idql": ("hopper-medium",), "dgid": ("hopper-medium",), "igdd": ("hopper-medium",)},
                        budget_note="Budget 300k steps: provisional, until the budget probe (DQL joint and GFDT, "
-                                   "hopper-medium, one seed, curve every 10k) shows where the curve flattens."),
+                                   "hopper-medium, one seed, curve every 10k) shows where the curve flattens.",
+                       members=True),  # issue 12: a cell's 3 seeds as one stacked run (the campaign has not started)
     # micro's medium-replay needs several complete episodes with different returns: IDQL scales its rewards by
     # 1000 / (max − min episode return), and 400 transitions of the replay buffer held one episode
     "micro": PaperPreset(name="micro", envs=("hopper",), datasets=("medium", "medium-replay"), dataset_size=1000,
