@@ -10,6 +10,9 @@ environment variable > default.
   must then be a filesystem every writer shares).
 - ``MODHUB_THREADS``: torch intra-op threads for modhub's small networks; default 1 (on small
   CPUs two threads collapse 30-60x when anything else runs on the other core).
+- ``MODHUB_KERNEL_CACHE``: where modhub's compiled CPU kernels (the fused Mish) are kept; default
+  ``$XDG_CACHE_HOME/modhub/kernels`` (``~/.cache/modhub/kernels``). Per machine, not per hub: a
+  kernel is built for the CPU it runs on.
 """
 
 from __future__ import annotations
@@ -66,3 +69,12 @@ def get_settings(home: str | os.PathLike[str] | None = None, db_url: str | None 
     if threads < 1:
         raise ConfigError(f"MODHUB_THREADS must be a positive integer, got {threads}")
     return Settings(home=root, db_url=url, threads=threads)
+
+
+def kernel_cache_dir() -> Path:
+    """Where compiled CPU kernels live (``MODHUB_KERNEL_CACHE``, else the XDG cache): per machine."""
+    env = os.environ.get("MODHUB_KERNEL_CACHE")
+    if env:
+        return Path(env).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg).expanduser() if xdg else Path.home() / ".cache") / "modhub" / "kernels"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -10,8 +11,10 @@ import pytest
 
 os.environ.setdefault("MODHUB_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-# the fused Mish compiles for seconds per process; tests/test_fused_mish.py switches it on
+# the suite's pinned values were computed with ATen's Mish; tests/test_fused_mish.py switches the
+# fused kernel on, built into a kernel cache of this session's own (never the user's)
 os.environ.setdefault("MODHUB_FUSED_MISH", "off")
+os.environ.setdefault("MODHUB_KERNEL_CACHE", tempfile.mkdtemp(prefix="modhub-test-kernels-"))
 
 # session fixtures shared across modules must be defined here to be built once
 from zoofixtures import tiny_zoo  # noqa: F401

@@ -31,7 +31,7 @@ def _values_and_grads(x: torch.Tensor, f) -> tuple[torch.Tensor, torch.Tensor]:
 
 @pytest.mark.usefixtures("fused_on")
 def test_fused_matches_aten_in_value_and_gradient() -> None:
-    x = torch.cat([EDGES, torch.randn(fused.CHUNK - EDGES.numel(), generator=torch.Generator().manual_seed(0)) * 6])
+    x = torch.cat([EDGES, torch.randn(256 * 256 - EDGES.numel(), generator=torch.Generator().manual_seed(0)) * 6])
     y, g = _values_and_grads(x, fused.mish)
     y_ref, g_ref = _values_and_grads(x, nn.functional.mish)
     assert fused.fused_mish_status()["compiled"] is True
@@ -44,8 +44,8 @@ def test_fused_matches_aten_in_value_and_gradient() -> None:
 
 @pytest.mark.usefixtures("fused_on")
 def test_member_shaped_and_odd_sized_tensors() -> None:
-    """Members run Mish on (S, batch, width); a length past whole chunks takes ATen for its tail."""
-    for shape in [(3, 256, 256), (fused.CHUNK + 13,), (1, 7)]:
+    """Members run Mish on (S, batch, width); odd lengths work; tiny tensors take ATen's kernel."""
+    for shape in [(3, 256, 256), (fused.MIN_NUMEL + 13,), (50, 256), (1, 7)]:
         x = torch.randn(*shape, generator=torch.Generator().manual_seed(1)) * 4
         y, g = _values_and_grads(x, fused.mish)
         y_ref, g_ref = _values_and_grads(x, nn.functional.mish)
@@ -95,7 +95,7 @@ def test_falls_back_to_aten_where_fusing_does_not_apply() -> None:
     module = fused.Mish()
     traced = torch.jit.trace(module, (torch.randn(256, 256),), check_trace=False)
     assert "aten::mish" in str(traced.graph)
-    x16 = torch.randn(fused.CHUNK, dtype=torch.bfloat16)
+    x16 = torch.randn(256 * 256, dtype=torch.bfloat16)
     assert torch.equal(module(x16), nn.functional.mish(x16))
     assert module(torch.empty(256, 256, device="meta")).device.type == "meta"
     strided = torch.randn(256, 512)[:, ::2]  # not contiguous: ATen's kernel, the same values
@@ -104,7 +104,7 @@ def test_falls_back_to_aten_where_fusing_does_not_apply() -> None:
 
 @pytest.mark.usefixtures("fused_on")
 def test_double_backward_fails_loudly() -> None:
-    x = torch.randn(fused.CHUNK, requires_grad=True)
+    x = torch.randn(256 * 256, requires_grad=True)
     (g,) = torch.autograd.grad(fused.mish(x).sum(), x, create_graph=True)
     with pytest.raises(RuntimeError, match="element 0 of tensors does not require grad"):
         g.sum().backward()
@@ -113,7 +113,7 @@ def test_double_backward_fails_loudly() -> None:
 def test_bad_mode_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MODHUB_FUSED_MISH", "fast")
     with pytest.raises(ConfigError, match=r"MODHUB_FUSED_MISH must be one of \['auto', 'on', 'off'\], got 'fast'"):
-        fused.mish(torch.randn(fused.CHUNK))
+        fused.mish(torch.randn(256 * 256))
     with pytest.raises(ConfigError, match="fused Mish mode must be one of"):
         fused.set_fused_mish("always")
 
@@ -125,7 +125,7 @@ def test_compile_failure_auto_warns_and_on_refuses(monkeypatch: pytest.MonkeyPat
     monkeypatch.setattr(fused, "_KERNELS", fused._Kernels())
     monkeypatch.setattr(fused, "_compile", broken)
     monkeypatch.setenv("MODHUB_FUSED_MISH", "auto")
-    x = torch.randn(fused.CHUNK)
+    x = torch.randn(256 * 256)
     with pytest.warns(RuntimeWarning, match="fused Mish unavailable, using ATen's .RuntimeError: no C.. compiler here"):
         y = fused.mish(x)
     assert torch.equal(y, nn.functional.mish(x))
@@ -139,6 +139,88 @@ def test_first_call_inside_inference_mode_still_compiles(monkeypatch: pytest.Mon
     """The kernels are built by whichever Mish runs first, which may be an evaluation's."""
     monkeypatch.setattr(fused, "_KERNELS", fused._Kernels())
     with torch.inference_mode():
-        y = fused.mish(torch.linspace(-3.0, 3.0, fused.CHUNK))
+        y = fused.mish(torch.linspace(-3.0, 3.0, 256 * 256))
     assert fused.fused_mish_status() == {"mode": "on", "compiled": True, "failed": None}
-    assert torch.allclose(y, nn.functional.mish(torch.linspace(-3.0, 3.0, fused.CHUNK)), atol=2e-6)
+    assert torch.allclose(y, nn.functional.mish(torch.linspace(-3.0, 3.0, 256 * 256)), atol=2e-6)
+
+
+@pytest.mark.usefixtures("fused_on")
+def test_no_graph_calls_skip_autograd_and_agree() -> None:
+    """Inference (no grad) calls the kernel directly: the same values as the recorded path."""
+    x = torch.randn(50, 256, generator=torch.Generator().manual_seed(3)) * 5
+    with torch.inference_mode():
+        y_inf = fused.mish(x)
+    y_grad = fused.mish(x.clone().requires_grad_(True))
+    assert y_grad.grad_fn is not None and type(y_grad.grad_fn).__name__ == "_FusedMishFunctionBackward"
+    assert torch.equal(y_inf, y_grad.detach())
+    assert not torch.equal(y_inf, nn.functional.mish(x))  # the built kernel, not ATen's
+
+
+@pytest.mark.usefixtures("fused_on")
+def test_more_than_one_thread_takes_aten() -> None:
+    x = torch.randn(256, 256, generator=torch.Generator().manual_seed(4))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert torch.equal(fused.mish(x), nn.functional.mish(x))
+    finally:
+        torch.set_num_threads(before)
+    assert not torch.equal(fused.mish(x), nn.functional.mish(x))
+
+
+def test_build_is_cached_per_machine(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    """The second build loads the cached object: no compile, the same file."""
+    monkeypatch.setenv("MODHUB_KERNEL_CACHE", str(tmp_path / "kernels"))
+    first = fused._build_library()
+    assert first.parent == tmp_path / "kernels" and first.name.startswith("mish-") and first.suffix == ".so"
+    stamp = first.stat().st_mtime_ns
+    calls: list[list[str]] = []
+    real_run = fused.subprocess.run
+
+    def spy(cmd: list[str], **kwargs: object):  # type: ignore[no-untyped-def]
+        calls.append(cmd)
+        return real_run(cmd, **kwargs)
+
+    monkeypatch.setattr(fused.subprocess, "run", spy)
+    assert fused._build_library() == first
+    assert first.stat().st_mtime_ns == stamp
+    assert [c[1] for c in calls] == ["--version"]  # only the cache key's compiler version
+    assert [p.name for p in (tmp_path / "kernels").iterdir()] == [first.name]  # no build leftovers
+
+
+def test_failing_compiler_is_named(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    monkeypatch.setenv("MODHUB_KERNEL_CACHE", str(tmp_path / "kernels"))
+    monkeypatch.setenv("CC", "false")
+    monkeypatch.setattr(fused, "_KERNELS", fused._Kernels())
+    monkeypatch.setenv("MODHUB_FUSED_MISH", "on")
+    expected = "did not compile: RuntimeError: false could not build the Mish kernel: exit 1"
+    with pytest.raises(ConfigError, match=expected):
+        fused.mish(torch.randn(256 * 256))
+
+
+def test_a_kernel_that_loses_nan_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Fast-math may drop NaN: the build check must catch it, or a NaN loss would vanish."""
+
+    def nan_to_zero() -> tuple[object, object]:
+        return (lambda x: torch.nan_to_num(nn.functional.mish(x), nan=0.0),
+                lambda x, g: torch.ops.aten.mish_backward(g, x))
+
+    monkeypatch.setattr(fused, "_KERNELS", fused._Kernels())
+    monkeypatch.setattr(fused, "_compile", nan_to_zero)
+    monkeypatch.setenv("MODHUB_FUSED_MISH", "auto")
+    x = torch.randn(256 * 256)
+    with pytest.warns(RuntimeWarning, match="built Mish forward turns NaN into a number"):
+        assert torch.equal(fused.mish(x), nn.functional.mish(x))
+
+
+@pytest.mark.usefixtures("fused_on")
+def test_nan_stays_nan_through_the_built_kernels() -> None:
+    """The divergence guard sees NaN losses: the real build keeps NaN in value and gradient."""
+    x = torch.randn(256 * 256, generator=torch.Generator().manual_seed(5))
+    x[[0, 777, 65_000]] = float("nan")
+    x.requires_grad_(True)
+    y = fused.mish(x)
+    y.sum().backward()
+    assert x.grad is not None
+    assert torch.equal(y.detach().isnan().nonzero().flatten(), torch.tensor([0, 777, 65_000]))
+    assert torch.equal(x.grad.isnan().nonzero().flatten(), torch.tensor([0, 777, 65_000]))

@@ -6,32 +6,52 @@ development CPUs (``bench/results/speed.md``): ATen evaluates ``x·tanh(log1p(e�
 transcendental functions per element, and a 256×256 call costs as much as the 256×256×256 matmul
 beside it. Algebraically ``tanh(softplus(x)) = n / (n + 2)`` with ``n = eˣ(eˣ + 2)``, so one
 ``exp`` serves the forward, and with ``σ(x) = eˣ / (1 + eˣ)`` the derivative
-``tanh(sp) + x·σ(x)·(1 − tanh(sp)²)`` needs only one more. Composed from eager ops that would
-make several passes over memory (``bench/probes/mish_ab.py``: slower than ATen), so both are
-compiled by inductor (torch's C++ code generator: one vectorised loop each), for one flat length
-(``CHUNK``) so that calling them needs no shape guards.
+``tanh(sp) + x·σ(x)·(1 − tanh(sp)²)`` needs the same one. Composed from eager ops these would make
+several passes over memory (``bench/probes/mish_ab.py``: slower than ATen), so each is one C loop.
+
+Why a C loop built here and not inductor (which generated the first version of this kernel):
+measured on the development CPU (AMD EPYC, AVX2, one thread, 2¹⁶ elements), the C loop takes 88 µs
+forward and 107 µs backward against inductor's 130 and 162, called through ``ctypes`` for a few
+µs against inductor's guard-free 17, at any length (inductor's was compiled for one length); and
+importing inductor costs about 146 MB of resident memory per process (a 1M-transition training
+run's budget is 450 MB) and seconds of start-up. The loop is plain C compiled by the system
+compiler with ``-O3 -march=native -fno-math-errno -fno-trapping-math``, which vectorises ``expf``
+through glibc's ``libmvec`` while keeping IEEE NaN semantics (``-ffast-math`` would vectorise too,
+but it assumes no NaN and, measured, turned a NaN input's gradient into a finite one: a NaN loss
+must stay visible to the divergence guard). Every build is checked against ATen before it is used,
+NaN inputs included.
+The shared object is cached per machine (:func:`modhub.settings.kernel_cache_dir`), keyed by the
+source, the flags, the compiler's version and the CPU's feature flags, and written atomically, so
+concurrent first calls cannot load a half-written file.
 
 The module is a drop-in ``nn.Mish`` (same class hierarchy, no parameters, same state dict), so
 artifacts do not record whether a run used the fused kernel; the values agree with ATen's to
-about 2e-6 absolute (float rounding of a different formula).
+about 4e-6 absolute (float rounding of a different formula).
 
-``MODHUB_FUSED_MISH`` chooses: ``auto`` (default: fused where it applies, if the first compile
-succeeds on this machine), ``on`` (fused, and a compile failure is an error), ``off`` (ATen's).
-The fused path applies to contiguous float32 CPU tensors of at least ``CHUNK`` elements (a
-training batch of 256 through a 256-wide layer; smaller calls are dominated by per-call costs,
-where ATen is as good) outside ``torch.jit`` tracing and outside an enclosing ``torch.compile``
-(which fuses ATen's Mish itself); everything else (CUDA, bf16, ``meta``) takes ATen's kernel.
-Its backward is first-order only (``once_differentiable``): nothing in modhub differentiates
-twice, and the gradient it returns has no graph, so a double backward raises instead of
-silently returning zeros.
+``MODHUB_FUSED_MISH`` chooses: ``auto`` (default: fused where it applies, if the kernel builds and
+passes its check on this machine), ``on`` (fused, and a build failure is an error), ``off``
+(ATen's). The fused path applies to contiguous float32 CPU tensors of at least ``MIN_NUMEL``
+elements (below it ATen's per-call cost is as low) when torch runs one intra-op thread (the loop
+is single-threaded; with more threads ATen's parallel kernel is the better choice), outside
+``torch.jit`` tracing and outside an enclosing ``torch.compile`` (which fuses ATen's Mish itself);
+everything else (CUDA, bf16, ``meta``) takes ATen's kernel. Its backward is first-order only
+(``once_differentiable``): nothing in modhub differentiates twice, and the gradient it returns
+has no graph, so a double backward raises instead of silently returning zeros.
 """
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
 import os
+import platform
+import shutil
+import subprocess
+import tempfile
 import threading
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Literal
 
 import torch
@@ -39,43 +59,61 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from modhub.errors import ConfigError
+from modhub.settings import kernel_cache_dir
 
 Mode = Literal["auto", "on", "off"]
 MODES: tuple[str, ...] = ("auto", "on", "off")
 
-#: above this, Mish(x) = x to float32 precision, and e^x·e^x would overflow
-_LINEAR_ABOVE = 20.0
+#: below this many elements ATen's kernel is used: its per-call cost is then as low as the ctypes
+#: call's (a DQL inference candidate batch, 50 × 256 = 12,800 elements, is above it)
+MIN_NUMEL = 2048
 
+#: above 20, Mish(x) = x to float32 precision, and e^x·e^x would overflow; the loops keep ``x`` there
+_SOURCE = r"""
+#include <math.h>
+#include <stddef.h>
 
-def _forward(x: torch.Tensor) -> torch.Tensor:
-    """Mish through one exp: ``x · n / (n + 2)``, ``n = eˣ(eˣ + 2)``."""
-    e = torch.exp(torch.clamp(x, max=_LINEAR_ABOVE))
-    n = e * (e + 2.0)
-    return torch.where(x > _LINEAR_ABOVE, x, x * n / (n + 2.0))
+/* glibc's vector expf (libmvec) for the vectoriser; <math.h> declares it only under -ffast-math */
+float expf(float) __attribute__((__simd__("notinbranch")));
 
+void modhub_mish_forward(const float *restrict x, float *restrict y, ptrdiff_t n) {
+  for (ptrdiff_t i = 0; i < n; ++i) {
+    float xi = x[i];
+    float e = expf(xi < 20.0f ? xi : 20.0f);
+    float m = e * (e + 2.0f);
+    y[i] = xi > 20.0f ? xi : xi * m / (m + 2.0f);
+  }
+}
 
-def _backward(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
-    """``grad · (tanh(sp) + x·σ(x)·(1 − tanh(sp)²))`` from one exp (``tanh(sp) = n/(n+2)``)."""
-    e = torch.exp(torch.clamp(x, max=_LINEAR_ABOVE))
-    n = e * (e + 2.0)
-    t = n / (n + 2.0)
-    sigmoid = e / (1.0 + e)
-    return torch.where(x > _LINEAR_ABOVE, grad, grad * (t + x * sigmoid * (1.0 - t * t)))
+void modhub_mish_backward(const float *restrict x, const float *restrict g, float *restrict out,
+                          ptrdiff_t n) {
+  for (ptrdiff_t i = 0; i < n; ++i) {
+    float xi = x[i];
+    float e = expf(xi < 20.0f ? xi : 20.0f);
+    float m = e * (e + 2.0f);
+    float t = m / (m + 2.0f);
+    float s = e / (1.0f + e);
+    out[i] = xi > 20.0f ? g[i] : g[i] * (t + xi * s * (1.0f - t * t));
+  }
+}
+"""
 
+#: IEEE arithmetic (NaN in, NaN out), minus errno and traps, which alone keep the loop scalar
+_FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-shared", "-fPIC")
+#: libmvec (glibc's vectorised libm) first; a libc without it still builds, with scalar expf
+_LINK_CHOICES: tuple[tuple[str, ...], ...] = (("-lmvec", "-lm"), ("-lm",))
 
-#: the fused kernels are compiled for one flat length (static shapes: guard-free calls, about 17 µs
-#: each, against 70-200 µs per call through ``torch.compile``'s guards); longer tensors are walked
-#: in chunks of it, shorter ones and the tail take ATen's kernel. 2¹⁶ = one member's batch 256 × 256.
-CHUNK = 1 << 16
+Forward = Callable[[torch.Tensor], torch.Tensor]
+Backward = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 class _Kernels:
-    """The compiled pair, built once per process on first use (compiling costs seconds)."""
+    """The built pair, loaded once per process on first use."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.forward: Callable[[torch.Tensor], torch.Tensor] | None = None
-        self.backward: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
+        self.forward: Forward | None = None
+        self.backward: Backward | None = None
         self.failed: str | None = None
         self.override: str | None = None
 
@@ -86,7 +124,7 @@ class _Kernels:
         return raw
 
     def ready(self) -> bool:
-        """Whether the fused kernels are usable now, compiling them on the first call."""
+        """Whether the fused kernels are usable now, building them on the first call."""
         mode = self.mode()
         if mode == "off":
             return False
@@ -105,13 +143,8 @@ class _Kernels:
         try:
             with torch.inference_mode(False), torch.no_grad():  # the first Mish may run in any mode
                 forward, backward = _compile()
-                probe = torch.linspace(-30.0, 30.0, CHUNK)
-                grad = torch.linspace(-1.0, 1.0, CHUNK)
-                err_f = (forward(probe) - nn.functional.mish(probe)).abs().max().item()
-                err_b = (backward(probe, grad) - torch.ops.aten.mish_backward(grad, probe)).abs().max().item()
-            if not (err_f <= 1e-5 and err_b <= 1e-5):
-                raise RuntimeError(f"compiled Mish disagrees with ATen (forward {err_f:.3g}, backward {err_b:.3g})")
-        except Exception as exc:  # any compiler failure means: use ATen's kernel
+                _check(forward, backward)
+        except Exception as exc:  # any build or check failure means: use ATen's kernel
             self.failed = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
             if self.mode() == "auto":
                 warnings.warn(f"fused Mish unavailable, using ATen's ({self.failed}); set MODHUB_FUSED_MISH=off "
@@ -120,45 +153,90 @@ class _Kernels:
         self.forward, self.backward = forward, backward
 
 
-def _compile() -> tuple[Callable[[torch.Tensor], torch.Tensor], Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]:
-    """Inductor kernels for one ``CHUNK``-long float32 vector, compiled straight from FX graphs.
+def _check(forward: Forward, backward: Backward) -> None:
+    """The built loops against ATen: 1e-5 on a wide grid of finite inputs, and NaN in gives NaN out.
 
-    ``torch._inductor.compile`` returns the compiled graph's callable without dynamo's guards
-    (the inputs are always contiguous ``CHUNK`` vectors, so there is nothing to guard). Inductor
-    caches the generated code on disk, so later processes pay about a second, not a compile.
+    At ±inf the loops return Mish's limits (the backward gives 1 at +inf where ATen's gives NaN),
+    so infinite inputs are not compared.
     """
-    import torch._inductor
-    import torch._inductor.config as inductor_config
-    import torch.fx
-
-    # one compile worker: a pool of compile subprocesses is no help on 2 cores and does not
-    # survive the sweep's forked workers
-    inductor_config.compile_threads = 1
-    x, g = torch.zeros(CHUNK), torch.zeros(CHUNK)
-    forward = torch._inductor.compile(torch.fx.symbolic_trace(_forward), [x])
-    backward = torch._inductor.compile(torch.fx.symbolic_trace(_backward), [x, g])
-    return forward, backward  # type: ignore[return-value]
-
-
-def _aten_backward(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
-    """ATen's Mish derivative with the fused kernel's argument order (ATen's is ``(grad, x)``)."""
-    return torch.ops.aten.mish_backward(grad, x)
+    grid = torch.linspace(-30.0, 30.0, 4096)
+    special = torch.tensor([float("nan"), float("inf"), -float("inf"), 1e30, -1e30, 0.0, 88.0, -104.0, 20.0])
+    probe = torch.cat([grid, special, special.flip(0)])
+    grad = torch.linspace(-1.0, 1.0, probe.numel())
+    nan_in, finite_in = probe.isnan(), probe.isfinite()
+    got_f, want_f = forward(probe), nn.functional.mish(probe)
+    got_b, want_b = backward(probe, grad), torch.ops.aten.mish_backward(grad, probe)
+    for name, got, want in (("forward", got_f, want_f), ("backward", got_b, want_b)):
+        if not got[nan_in].isnan().all():
+            raise RuntimeError(f"built Mish {name} turns NaN into a number (the compiler's fast-math?)")
+        err = (got[finite_in] - want[finite_in]).abs().max().item()
+        if not err <= 1e-5:
+            raise RuntimeError(f"built Mish {name} disagrees with ATen's by {err:.3g}")
 
 
-def _chunked(kernel: Callable[..., torch.Tensor], aten: Callable[..., torch.Tensor],
-             *args: torch.Tensor) -> torch.Tensor:
-    """``kernel`` over whole ``CHUNK``s of the flattened (contiguous) inputs, ``aten`` over the tail."""
-    flat = [a.reshape(-1) for a in args]
-    n = flat[0].numel()
-    whole = n - n % CHUNK
-    if whole == n == CHUNK:
-        return kernel(*flat).view(args[0].shape)
-    out = torch.empty_like(flat[0])
-    for i in range(0, whole, CHUNK):
-        out[i:i + CHUNK] = kernel(*(f[i:i + CHUNK] for f in flat))
-    if whole < n:
-        out[whole:] = aten(*(f[whole:] for f in flat))
-    return out.view(args[0].shape)
+def _cpu_flags() -> str:
+    """The CPU's feature flags (``-march=native`` builds for them): part of the cache key."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _compiler() -> str:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if not cc:
+        raise RuntimeError("no C compiler found (set CC, or install gcc)")
+    return cc
+
+
+def _build_library() -> Path:
+    """The shared object for this machine: from the cache, else compiled and published atomically."""
+    cc = _compiler()
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
+    key = hashlib.sha256("\0".join([_SOURCE, " ".join(_FLAGS), version, _cpu_flags()]).encode()).hexdigest()[:24]
+    cache = kernel_cache_dir()
+    target = cache / f"mish-{key}.so"
+    if target.is_file():
+        return target
+    cache.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=cache, prefix=".build-") as tmp:
+        src = Path(tmp) / "mish.c"
+        src.write_text(_SOURCE)
+        out = Path(tmp) / "mish.so"
+        errors = []
+        for link in _LINK_CHOICES:
+            done = subprocess.run([cc, *_FLAGS, str(src), "-o", str(out), *link],
+                                  capture_output=True, text=True, check=False)
+            if done.returncode == 0:
+                os.replace(out, target)  # atomic: a concurrent builder publishes the same bytes
+                return target
+            errors.append(done.stderr.strip().splitlines()[-1] if done.stderr.strip() else f"exit {done.returncode}")
+    raise RuntimeError(f"{cc} could not build the Mish kernel: {errors[-1]}")
+
+
+def _compile() -> tuple[Forward, Backward]:
+    """The two loops as tensor functions (contiguous float32 CPU in, a new tensor out)."""
+    path = _build_library()
+    lib = ctypes.CDLL(str(path))
+    fwd, bwd = lib.modhub_mish_forward, lib.modhub_mish_backward
+    fwd.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_ssize_t]
+    bwd.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_ssize_t]
+    fwd.restype = bwd.restype = None
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        y = torch.empty_like(x)
+        fwd(x.data_ptr(), y.data_ptr(), x.numel())
+        return y
+
+    def backward(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+        out = torch.empty_like(x)
+        bwd(x.data_ptr(), grad.data_ptr(), out.data_ptr(), x.numel())
+        return out
+
+    return forward, backward
 
 
 _KERNELS = _Kernels()
@@ -177,32 +255,36 @@ def fused_mish_status() -> dict[str, Any]:
 
 
 class _FusedMishFunction(torch.autograd.Function):
-    """Compiled forward; the backward recomputes from ``x`` (saving ``x`` only, as ATen does)."""
+    """Built forward; the backward recomputes from ``x`` (saving ``x`` only, as ATen does)."""
 
     @staticmethod
     def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(x)
         assert _KERNELS.forward is not None
-        return _chunked(_KERNELS.forward, nn.functional.mish, x)
+        return _KERNELS.forward(x)
 
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
         (x,) = ctx.saved_tensors
         assert _KERNELS.backward is not None
-        return _chunked(_KERNELS.backward, _aten_backward, x, grad.contiguous())
+        return _KERNELS.backward(x, grad.contiguous())
 
 
 def _fusable(x: torch.Tensor) -> bool:
     # tracing first: a traced graph must not record the size test (it would bake in this input's size)
-    return (not torch.jit.is_tracing() and not torch.compiler.is_compiling() and x.numel() >= CHUNK
-            and x.device.type == "cpu" and x.dtype == torch.float32 and x.is_contiguous())
+    return (not torch.jit.is_tracing() and not torch.compiler.is_compiling() and x.numel() >= MIN_NUMEL
+            and x.device.type == "cpu" and x.dtype == torch.float32 and x.is_contiguous()
+            and torch.get_num_threads() == 1)
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish through the fused kernels where they apply (see the module docstring), else ATen's."""
     if _fusable(x) and _KERNELS.ready():
-        return _FusedMishFunction.apply(x)  # type: ignore[no-any-return]
+        if x.requires_grad and torch.is_grad_enabled():
+            return _FusedMishFunction.apply(x)  # type: ignore[no-any-return]
+        assert _KERNELS.forward is not None
+        return _KERNELS.forward(x)  # no graph to record: skip autograd's per-call cost
     return nn.functional.mish(x)
 
 
