@@ -232,7 +232,9 @@ def test_latency_targets_time_each_backend_and_check_identical_actions() -> None
         (f, b) for f in ("dql_rule", "one_action", "batch_256", "idql_rule") for b in ("reference", "auto", "eager")}
     assert all(r["params"]["identical"] for r in recs)
     assert all(r["params"]["top_ops"] and r["params"]["top_ops"][0][0].startswith("aten::") for r in recs)
-    assert {r["params"]["resolved"] for r in recs if r["params"]["backend"] == "auto"} == {"trace"}
+    # auto traces the small chains (50 candidates, one action) and runs the 256-row ones eagerly
+    assert {r["params"]["figure"]: r["params"]["resolved"] for r in recs if r["params"]["backend"] == "auto"} == {
+        "dql_rule": "trace", "one_action": "trace", "batch_256": "eager", "idql_rule": "eager"}
     targets = {r["params"]["figure"]: r["params"]["target_ms"] for r in recs}
     assert targets == {"dql_rule": 1.5, "one_action": 0.4, "batch_256": 5.0, "idql_rule": 10.0}
     with pytest.raises(ConfigError, match="unknown latency backend jit"):

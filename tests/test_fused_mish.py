@@ -93,8 +93,9 @@ def test_training_with_fused_mish_tracks_aten() -> None:
 @pytest.mark.usefixtures("fused_on")
 def test_falls_back_to_aten_where_fusing_does_not_apply() -> None:
     module = fused.Mish()
-    traced = torch.jit.trace(module, (torch.randn(256, 256),), check_trace=False)
-    assert "aten::mish" in str(traced.graph)
+    x = torch.randn(256, 256, requires_grad=True)
+    traced = torch.jit.trace(module, (x,), check_trace=False)  # gradients: the op has no backward
+    assert "aten::mish" in str(traced.graph) and "modhub::mish" not in str(traced.graph)
     x16 = torch.randn(256 * 256, dtype=torch.bfloat16)
     assert torch.equal(module(x16), nn.functional.mish(x16))
     assert module(torch.empty(256, 256, device="meta")).device.type == "meta"
@@ -224,3 +225,22 @@ def test_nan_stays_nan_through_the_built_kernels() -> None:
     assert x.grad is not None
     assert torch.equal(y.detach().isnan().nonzero().flatten(), torch.tensor([0, 777, 65_000]))
     assert torch.equal(x.grad.isnan().nonzero().flatten(), torch.tensor([0, 777, 65_000]))
+
+
+@pytest.mark.usefixtures("fused_on")
+def test_traced_inference_records_the_fused_op_and_follows_the_mode() -> None:
+    """PreparedPolicy's trace backend: the traced graph runs the built kernel, and only while it is on."""
+    module = fused.Mish()
+    x = torch.randn(50, 256, generator=torch.Generator().manual_seed(6)) * 4
+    with torch.inference_mode():
+        traced = torch.jit.trace(module, (x,), check_trace=False)
+        assert "modhub::mish" in str(traced.graph)
+        assert torch.equal(traced(x), fused.mish(x))
+        assert not torch.equal(traced(x), nn.functional.mish(x))
+        fused.set_fused_mish("off")
+        try:
+            assert torch.equal(traced(x), nn.functional.mish(x))
+        finally:
+            fused.set_fused_mish(None)
+        small = torch.randn(1, 256)  # below MIN_NUMEL: the op takes ATen's kernel
+        assert torch.equal(torch.ops.modhub.mish(small), nn.functional.mish(small))

@@ -41,8 +41,12 @@ def _recipes() -> dict[str, object]:
             "idql": IDQL(IDQLConfig.create(OBS, ACT, hidden=HIDDEN, candidates=16))}
 
 
+@pytest.mark.parametrize("fused_mish", ["off", "on"])
 @pytest.mark.parametrize("backend", FAST)
-def test_every_recipe_rule_gives_identical_actions(backend: str) -> None:
+def test_every_recipe_rule_gives_identical_actions(backend: str, fused_mish: str,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the fused Mish on, DQL's 3 x 50 candidates x 32 wide layers (4,800 elements) take it on every path."""
+    monkeypatch.setenv("MODHUB_FUSED_MISH", fused_mish)
     states = torch.randn(3, OBS, generator=torch.Generator().manual_seed(1))
     for name, rec in _recipes().items():
         inf = rec.config.inference  # type: ignore[attr-defined]
@@ -137,3 +141,20 @@ def test_a_deep_copied_recipe_acts_with_its_own_networks() -> None:
     moved = twin.act(states, torch.Generator().manual_seed(4))  # type: ignore[attr-defined]
     ref = _policy(twin, twin.config.inference, "reference").act(states, torch.Generator().manual_seed(4))  # type: ignore[attr-defined]
     assert torch.equal(moved, ref) and not torch.equal(moved, before)
+
+
+def test_auto_traces_small_chains_and_runs_large_ones_eagerly() -> None:
+    """``auto``: traced below TRACE_BELOW_ROWS rows (states x candidates), eager from there (measured faster)."""
+    from modhub.guidance.fast import TRACE_BELOW_ROWS
+
+    rec = _recipes()["dql"]
+    inf = rec.config.inference.without_critic()  # type: ignore[attr-defined]
+    pol = _policy(rec, inf, "auto")
+    assert TRACE_BELOW_ROWS == 128
+    assert pol.prepared.backend_for(127) == "trace" and pol.prepared.backend_for(128) == "eager"
+    small, large = torch.randn(127, OBS), torch.randn(128, OBS)
+    pol.act(small, torch.Generator().manual_seed(0))
+    pol.act(large, torch.Generator().manual_seed(0))
+    kinds = sorted(type(r).__name__ for r in pol.prepared._runners.values())
+    assert kinds == ["TopLevelTracedModule", "_Chain"]
+    assert _policy(rec, inf, "trace").prepared.backend_for(10_000) == "trace"

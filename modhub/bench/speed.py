@@ -827,8 +827,9 @@ def measure_latency_targets(cfg: SpeedConfig) -> list[Record]:
             identical = all(torch.equal(w, pol.act(st, gen)) for w in want)
             run_gen = torch.Generator().manual_seed(0)
             t = time_calls(lambda p=pol, x=st, g=run_gen: p.act(x, g), cfg)
+            resolved = pol.prepared.backend_for(st.shape[0] * pol.prepared.n)
             rec = t.ms_record("latency", "target_ms", params={"figure": key, "what": label, "backend": backend,
-                                                              "resolved": pol.prepared.backend, "target_ms": target,
+                                                              "resolved": resolved, "target_ms": target,
                                                               "identical": identical, "device": cfg.device})
             rec.params["met"] = rec.value <= target
             if not cfg.device.startswith("cuda"):  # CPU self time is what a CPU target is made of

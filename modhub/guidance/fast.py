@@ -20,10 +20,15 @@ Every step is the same sequence of ATen operations on the same shapes as the gen
 (``strategy.act``), so for a fixed generator the actions are *identical*, bit for bit
 (``tests/test_guidance.py`` checks this per backend). Backends for step 2:
 
-- ``trace`` (the default, ``auto``): ``torch.jit.trace`` of the chain module per input shape: the
-  graph runs in TorchScript's C++ interpreter, without Python per operation. It shares the
-  modules' parameters, so training updates are seen; a change of train/eval mode or of the
-  parameter objects re-traces.
+- ``trace``: ``torch.jit.trace`` of the chain module per input shape: the graph runs in
+  TorchScript's C++ interpreter, without Python per operation. It shares the modules'
+  parameters, so training updates are seen; a change of train/eval mode or of the parameter
+  objects re-traces.
+- ``auto`` (the default): ``trace`` for chains of fewer than ``TRACE_BELOW_ROWS`` rows, ``eager``
+  from there on. Measured with ``bench speed --section latency`` (AMD EPYC, one thread, quiet):
+  DQL's 50-candidate rule 3.7 ms traced vs 4.65 eager and one action 0.67 vs 1.11, but 256 states
+  9.2 traced vs 8.1 eager and IDQL's 256 candidates 79.7 vs 71.4: at large batches the work is the
+  matmuls and the fused Mish, and TorchScript's interpreter only adds its own cost.
 - ``eager``: the same module in Python (no tracing cost; what runs for a denoiser that is not a
   modhub network or a critic that is not an ``nn.Module``).
 - ``compile``: ``torch.compile`` of the module (inductor; on CUDA ``mode="reduce-overhead"``,
@@ -64,6 +69,9 @@ from modhub.guidance.inference import (
 )
 
 Backend = Literal["auto", "trace", "eager", "compile", "reference"]
+
+#: ``auto`` runs chains of this many rows (states × candidates) and more in eager mode, fewer traced
+TRACE_BELOW_ROWS = 128
 BACKENDS: tuple[str, ...] = ("auto", "trace", "eager", "compile", "reference")
 
 
@@ -140,6 +148,8 @@ class PreparedPolicy:
             self.selection, self.n = strategy.config, strategy.config.n_candidates
         fast = isinstance(strategy, NoGuidance | CandidateSelection)
         modules = isinstance(model, nn.Module) and all(isinstance(c, nn.Module) for c in self.critics)
+        #: ``auto`` traces only chains of fewer than TRACE_BELOW_ROWS rows (see the module docstring)
+        self.auto = backend == "auto" and bool(modules)
         if backend == "auto":
             backend = "trace" if modules else "eager"
         if backend in ("trace", "compile") and not modules:
@@ -206,7 +216,7 @@ class PreparedPolicy:
         run = self._runners.get(full)
         if run is not None:
             return run
-        if self.backend == "trace":
+        if self.backend_for(x.shape[0]) == "trace":
             # Tracing runs the module once: keep its draws (dropout in train mode) off the global generators.
             devices = [state.device] if state.device.type == "cuda" else []
             with warnings.catch_warnings(), torch.random.fork_rng(devices=devices):
@@ -228,6 +238,12 @@ class PreparedPolicy:
             self._runners.pop(next(iter(self._runners)))
         self._runners[full] = run
         return run
+
+    def backend_for(self, rows: int) -> str:
+        """The backend a chain of ``rows`` rows (states × candidates) runs on: ``auto`` resolved by size."""
+        if self.auto and rows >= TRACE_BELOW_ROWS:
+            return "eager"
+        return self.backend
 
     # ------------------------------------------------------------------ acting
     def act(self, state: Tensor, generator: torch.Generator | None = None) -> Tensor:

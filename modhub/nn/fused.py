@@ -32,9 +32,11 @@ about 4e-6 absolute (float rounding of a different formula).
 passes its check on this machine), ``on`` (fused, and a build failure is an error), ``off``
 (ATen's). The fused path applies to contiguous float32 CPU tensors of at least ``MIN_NUMEL``
 elements (below it ATen's per-call cost is as low) when torch runs one intra-op thread (the loop
-is single-threaded; with more threads ATen's parallel kernel is the better choice), outside
-``torch.jit`` tracing and outside an enclosing ``torch.compile`` (which fuses ATen's Mish itself);
-everything else (CUDA, bf16, ``meta``) takes ATen's kernel. Its backward is first-order only
+is single-threaded; with more threads ATen's parallel kernel is the better choice) and outside an
+enclosing ``torch.compile`` (which fuses ATen's Mish itself); a ``torch.jit.trace`` without
+gradients records it as the dispatcher op ``modhub::mish`` (which decides again at every call, so
+a graph traced with it follows the mode and the thread count of the moment it runs); everything
+else (CUDA, bf16, ``meta``) takes ATen's kernel. Its backward is first-order only
 (``once_differentiable``): nothing in modhub differentiates twice, and the gradient it returns
 has no graph, so a double backward raises instead of silently returning zeros.
 """
@@ -272,15 +274,36 @@ class _FusedMishFunction(torch.autograd.Function):
 
 
 def _fusable(x: torch.Tensor) -> bool:
-    # tracing first: a traced graph must not record the size test (it would bake in this input's size)
-    return (not torch.jit.is_tracing() and not torch.compiler.is_compiling() and x.numel() >= MIN_NUMEL
-            and x.device.type == "cpu" and x.dtype == torch.float32 and x.is_contiguous()
-            and torch.get_num_threads() == 1)
+    return (not torch.compiler.is_compiling() and x.numel() >= MIN_NUMEL and x.device.type == "cpu"
+            and x.dtype == torch.float32 and x.is_contiguous() and torch.get_num_threads() == 1)
+
+
+@torch.library.custom_op("modhub::mish", mutates_args=())
+def _traced_mish(x: torch.Tensor) -> torch.Tensor:
+    """The fused forward as a dispatcher op, so that a ``torch.jit.trace`` graph records and replays it.
+
+    Why: ``PreparedPolicy``'s ``trace`` backend runs the inference chain as a TorchScript graph,
+    which cannot call ``ctypes``; through this op the traced chain uses the same kernel as eager
+    calls, so its actions stay identical to the generic path's. Forward only: traced graphs run
+    under ``inference_mode``; a graph that needs gradients is traced with ATen's Mish instead.
+    """
+    if _fusable(x) and _KERNELS.mode() != "off" and _KERNELS.forward is not None:
+        return _KERNELS.forward(x)
+    return nn.functional.mish(x)
+
+
+@_traced_mish.register_fake
+def _(x: torch.Tensor) -> torch.Tensor:
+    return torch.empty_like(x)
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish through the fused kernels where they apply (see the module docstring), else ATen's."""
     if _fusable(x) and _KERNELS.ready():
+        if torch.jit.is_tracing():
+            if x.requires_grad and torch.is_grad_enabled():
+                return nn.functional.mish(x)  # the op has no backward: record ATen's
+            return torch.ops.modhub.mish(x)  # type: ignore[no-any-return]
         if x.requires_grad and torch.is_grad_enabled():
             return _FusedMishFunction.apply(x)  # type: ignore[no-any-return]
         assert _KERNELS.forward is not None
