@@ -247,3 +247,49 @@ def test_top_ops_name_the_arithmetic_of_a_matmul_loop() -> None:
     a, b = torch.randn(64, 64), torch.randn(64, 64)
     ops = top_ops(lambda: torch.mm(a, b), calls=3, k=2)
     assert ops[0][0] == "aten::mm" and 0.5 < ops[0][1] <= 1.0
+
+
+def test_issue_targets_say_what_stands_in_the_way() -> None:
+    """Facts in, rows out: the bound is FLOPs at the measured rate; a met target gives no reason."""
+    R = speed.Record
+    recs = [
+        R("limit", "matmul_gflops", 60.0, "GFLOP/s", params={"shape": "step", "dtype": "fp32"}),
+        R("train", "train_steps_per_s", 15.0, "steps/s", algo="dql", mode="joint",
+          params={"precision": "fp32", "gflop_per_step": 2.4, "achieved_gflops": 36.0}),
+        R("train", "train_steps_per_s", 31.0, "steps/s", algo="dql", mode="gfdt",
+          params={"precision": "fp32", "gflop_per_step": 1.2, "achieved_gflops": 37.2}),
+        R("profile", "matmul_share_of_step", 0.6, "share", algo="dql", mode="joint", params={}),
+        R("profile", "op_self_ms_per_step", 20.0, "ms", algo="dql", mode="joint",
+          params={"op": "aten::mm", "share_of_step": 0.3}),
+        R("profile", "op_self_ms_per_step", 6.0, "ms", algo="dql", mode="joint",
+          params={"op": "aten::copy_", "share_of_step": 0.09}),
+        R("members", "member_steps_per_s", 10.0, "member-steps/s", algo="iql", mode=None,
+          params={"members": 1, "precision": "fp32", "achieved_gflops": 24.0, "ratio_vs_single": 1.0}),
+        R("members", "member_steps_per_s", 21.0, "member-steps/s", algo="iql", mode=None,
+          params={"members": 8, "precision": "fp32", "achieved_gflops": 50.4, "ratio_vs_single": 2.1}),
+        R("latency", "target_ms", 3.7, "ms", params={"what": "rule", "backend": "auto", "target_ms": 1.5,
+                                                     "met": False, "matmul_floor_ms": 1.6,
+                                                     "top_ops": [["aten::addmm", 0.6]]}),
+        R("memory", "rss_peak_mb", 500.0, "MiB", algo="dql", mode="joint",
+          params={"precision": "fp32", "dataset_size": 1_000_000}),
+        R("memory", "rss_delta_mb", 60.0, "MiB", algo="dql", mode="joint", params={"precision": "fp32"}),
+    ]
+    speed._add_limit_shares(recs)
+    rows = {r[0]: r[1:] for r in speed.issue_targets(recs)}
+    assert rows["dql joint steps/s"] == [
+        "15", "≥ 20", "no", "25 steps/s",
+        "matmuls are 60% of the profiled step, the largest other op aten::copy_ 9%"]
+    assert rows["dql gfdt steps/s"] == ["31", "≥ 30", "yes", "50 steps/s", ""]
+    assert rows["dql joint share of the matmul rate"][:3] == ["60%", "≥ 55%", "yes"]
+    assert rows["iql members S = 8"][:4] == ["2.1×", "≥ 2×", "yes", "2.5× (S = 1 at the rate)"]
+    assert rows["rule [auto]"] == ["3.7 ms", "≤ 1.5 ms", "no", "1.6 ms",
+                                   "the goal is below the arithmetic floor (1.6 ms); top ops addmm 60%"]
+    assert rows["peak RSS, worst training case (dql joint)"] == [
+        "500 MiB", "≤ 450 MiB", "no", "",
+        "before the case the process already holds 440 MiB (torch and modhub imported, the 1,000,000-transition "
+        "dataset and the sampler's copy of it); the case adds 60 MiB"]
+    # a goal above the bound says so first
+    recs[1].params["gflop_per_step"] = 4.0
+    why = {r[0]: r[-1] for r in speed.issue_targets(recs)}["dql joint steps/s"]
+    assert why.startswith("the goal is above the arithmetic bound: its 4 GFLOP at the measured 60 GFLOP/s alone "
+                          "take 66.7 ms; matmuls are 60%")

@@ -51,7 +51,12 @@ T = 5, batch 256, Hopper dimensions obs 11 / act 3, one torch thread unless told
   1 action ≤ 0.4 ms, 256 states ≤ 5 ms, IDQL's 256-candidate rule ≤ 10 ms), each timed on every
   backend of ``latency_backends`` (:mod:`modhub.guidance.fast`: ``reference`` is the generic
   path, ``auto`` the default) with policies built once, and each backend's actions checked
-  identical to the reference's for a fixed generator (``identical``).
+  identical to the reference's for a fixed generator (``identical``). Each target also records its
+  matmul FLOPs (``gflop_per_call``, counted on the generic path) and, with ``limit``, the
+  arithmetic floor ``matmul_floor_ms`` those FLOPs take at the measured rate.
+- the ``Targets`` table (:func:`issue_targets`, computed, not measured): issue 12's step,
+  share-of-rate, members, latency and memory targets against the records above, each missed one
+  with what stands in its way (a goal beyond the arithmetic bound, the profile's non-matmul share).
 - ``device`` (``--device``): networks, batches and the matmul limit on that device, every
   timing synchronised on CUDA; ``cuda_graphs`` compiles the training cases' networks with CUDA
   graphs (:mod:`modhub.training.device`). ``eval`` stays on the CPU (its cost is the simulator).
@@ -542,7 +547,7 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
     with precision_context(precision), torch.autograd.graph.saved_tensors_hooks(tracker.pack, tracker.unpack):
         algorithm.update(sampler.sample(), cfg.warmup + steps * cfg.repeats + 1)
     rss_after = peak_rss_mb()
-    mem = {"isolated": cfg.isolate, "precision": precision}
+    mem = {"isolated": cfg.isolate, "precision": precision, "dataset_size": len(dataset)}
     return [
         train_rec,
         Record("memory", "state_mb", state_bytes(algorithm) / 2**20, "MiB", params=mem, **common),
@@ -630,6 +635,10 @@ def measure_members_case(algo: str, mode: str | None, cfg: SpeedConfig,
     return out
 
 
+#: the operators the matmul limit bounds (``matmul_share_of_step`` sums their self time)
+MATMUL_OPS = frozenset({"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm"})
+
+
 def measure_profile(cfg: SpeedConfig, dataset: OfflineDataset) -> list[Record]:
     """The top operators (self CPU time) of the single-seed DQL joint and GFDT steps, per step."""
     from torch.profiler import ProfilerActivity, profile
@@ -656,6 +665,10 @@ def measure_profile(cfg: SpeedConfig, dataset: OfflineDataset) -> list[Record]:
         events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
         total = sum(e.self_cpu_time_total for e in events)
         events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
+        matmul = sum(e.self_cpu_time_total for e in events if e.key in MATMUL_OPS)
+        out.append(Record("profile", "matmul_share_of_step", matmul / total if total else 0.0, "share", algo=algo,
+                          mode=mode, params={"ops": sorted(MATMUL_OPS), "steps": cfg.profile_steps,
+                                             "step_ms": total / 1e3 / cfg.profile_steps, "threads": cfg.threads}))
         for rank, e in enumerate(events[:cfg.profile_top], start=1):
             out.append(Record("profile", "op_self_ms_per_step", e.self_cpu_time_total / 1e3 / cfg.profile_steps,
                               "ms", algo=algo, mode=mode,
@@ -817,10 +830,15 @@ def measure_latency_targets(cfg: SpeedConfig) -> list[Record]:
     records = []
     built = {b: _target_policies(cfg, b) for b in cfg.latency_backends}
     reference = built.get("reference") or _target_policies(cfg, "reference")
+    from torch.utils.flop_counter import FlopCounterMode
+
     for key, label, target in LATENCY_TARGETS:
         ref_pol, states = reference[key]
         gen = torch.Generator().manual_seed(7)
         want = [ref_pol.act(states, gen) for _ in range(3)]
+        with FlopCounterMode(display=False) as counter:  # the generic path runs every product in Python's view
+            ref_pol.act(states, torch.Generator().manual_seed(7))
+        flops = int(counter.get_total_flops())
         for backend, pols in built.items():
             pol, st = pols[key]
             gen = torch.Generator().manual_seed(7)
@@ -830,6 +848,7 @@ def measure_latency_targets(cfg: SpeedConfig) -> list[Record]:
             resolved = pol.prepared.backend_for(st.shape[0] * pol.prepared.n)
             rec = t.ms_record("latency", "target_ms", params={"figure": key, "what": label, "backend": backend,
                                                               "resolved": resolved, "target_ms": target,
+                                                              "gflop_per_call": flops / 1e9,
                                                               "identical": identical, "device": cfg.device})
             rec.params["met"] = rec.value <= target
             if not cfg.device.startswith("cuda"):  # CPU self time is what a CPU target is made of
@@ -959,6 +978,102 @@ def _add_limit_shares(records: Sequence[Record]) -> None:
     for r in records:
         if r.metric in ("train_steps_per_s", "member_steps_per_s") and r.params["precision"] in limit:
             r.params["share_of_limit"] = r.params["achieved_gflops"] / limit[r.params["precision"]]
+        if r.metric == "target_ms" and "fp32" in limit and r.params.get("gflop_per_call") is not None:
+            r.params["matmul_floor_ms"] = r.params["gflop_per_call"] / limit["fp32"] * 1e3
+
+
+#: issue 12's single-step targets on one thread (steps/s), and the share of the matmul rate they ask for
+STEP_TARGETS: dict[tuple[str, str], float] = {("dql", "joint"): 20.0, ("dql", "gfdt"): 30.0}
+STEP_SHARE_TARGET = 0.55
+#: issue 12's members targets: member-steps/s of S members over the single-seed run's steps/s
+MEMBER_TARGETS: dict[int, float] = {3: 1.6, 8: 2.0}
+#: issue 12's memory target: peak RSS of a training run on a 1M-transition dataset
+RSS_TARGET_MB = 450.0
+
+
+def _eager_fp32(r: Record) -> bool:
+    return r.params.get("precision") == "fp32" and not r.params.get("compiled")
+
+
+def issue_targets(records: Sequence[Record]) -> list[list[str]]:
+    """Issue 12's targets against this report's measurements, each missed one with what stands in its way.
+
+    Computed from the records only (nothing is measured here): the arithmetic bound is the step's
+    (or call's) matmul FLOPs at the measured matmul rate, and the profile says what else the
+    step spends its time on. Rows: target, measured, goal, met, bound, what stands in the way.
+    """
+    limit = next((r.value for r in records if r.metric == "matmul_gflops" and r.params.get("shape") == STEP_SHAPE
+                  and r.params.get("dtype") == "fp32"), None)
+    profile = {(r.algo, r.mode): r for r in records if r.metric == "matmul_share_of_step"}
+    top = {}
+    for r in records:
+        if r.metric == "op_self_ms_per_step" and r.params["op"] not in MATMUL_OPS and (r.algo, r.mode) not in top:
+            top[(r.algo, r.mode)] = r
+    rows: list[list[str]] = []
+
+    def row(what: str, value: str, goal: str, met: bool, bound: str, why: str) -> None:
+        rows.append([what, value, goal, "yes" if met else "no", bound, "" if met else why])
+
+    for r in records:
+        key = (r.algo or "", r.mode or "")
+        if r.metric != "train_steps_per_s" or key not in STEP_TARGETS or not _eager_fp32(r):
+            continue
+        goal, gflop = STEP_TARGETS[key], r.params["gflop_per_step"]
+        bound = limit / gflop if limit else None
+        prof, other = profile.get(key), top.get(key)
+        why = []
+        if bound is not None and bound < goal:
+            why.append(f"the goal is above the arithmetic bound: its {_fmt(gflop)} GFLOP at the measured "
+                       f"{_fmt(limit)} GFLOP/s alone take {_fmt(1e3 / bound)} ms")
+        if prof is not None:
+            why.append(f"matmuls are {100 * prof.value:.0f}% of the profiled step"
+                       + (f", the largest other op {other.params['op']} {100 * other.params['share_of_step']:.0f}%"
+                          if other is not None else ""))
+        row(f"{key[0]} {key[1]} steps/s", _fmt(r.value), f"≥ {_fmt(goal)}", r.value >= goal,
+            f"{_fmt(bound)} steps/s" if bound else "", "; ".join(why))
+        share = r.params.get("share_of_limit")
+        if share is not None:
+            row(f"{key[0]} {key[1]} share of the matmul rate", f"{100 * share:.0f}%",
+                f"≥ {100 * STEP_SHARE_TARGET:.0f}%", share >= STEP_SHARE_TARGET, "100%",
+                "the time the profile gives to non-matmul ops (activations, copies, optimiser, dispatch)"
+                + (f": {100 * (1 - prof.value):.0f}% of the step" if prof is not None else ""))
+    singles = {(r.algo, r.mode): r for r in records if r.metric == "member_steps_per_s" and r.params["members"] == 1}
+    for r in records:
+        size = r.params.get("members") if r.metric == "member_steps_per_s" else None
+        if size not in MEMBER_TARGETS or r.params.get("ratio_vs_single") is None:
+            continue
+        goal, ratio = MEMBER_TARGETS[size], r.params["ratio_vs_single"]
+        single = singles.get((r.algo, r.mode))
+        s1 = single.params.get("share_of_limit") if single is not None else None
+        sn = r.params.get("share_of_limit")
+        why = ("stacking shares only the per-operation cost (dispatch, Python, small-kernel overhead); "
+               "every member's arithmetic and elementwise work (Mish, Adam, the losses) still runs"
+               + (f"; the matmul share goes from {100 * s1:.0f}% (S = 1) to {100 * sn:.0f}% (S = {size})"
+                  if s1 is not None and sn is not None else ""))
+        row(f"{r.algo} {r.mode or ''} members S = {size}".replace("  ", " "), f"{_fmt(ratio)}×", f"≥ {_fmt(goal)}×",
+            ratio >= goal, f"{_fmt(1 / s1)}× (S = 1 at the rate)" if s1 else "", why)
+    for r in records:
+        if r.metric != "target_ms":
+            continue
+        floor = r.params.get("matmul_floor_ms")
+        ops = ", ".join(f"{n[6:]} {100 * sh:.0f}%" for n, sh in r.params.get("top_ops", [])[:2])
+        why = (f"the goal is below the arithmetic floor ({_fmt(floor)} ms)" if floor is not None and floor > r.params[
+            "target_ms"] else f"{_fmt(r.value / floor)}× the arithmetic floor" if floor else "") + (
+            f"; top ops {ops}" if ops else "")
+        row(f"{r.params['what']} [{r.params['backend']}]", f"{_fmt(r.value)} ms", f"≤ {_fmt(r.params['target_ms'])} ms",
+            bool(r.params["met"]), f"{_fmt(floor)} ms" if floor is not None else "", why)
+    rss = [r for r in records if r.metric == "rss_peak_mb" and _eager_fp32(r)]
+    if rss:
+        worst = max(rss, key=lambda r: r.value)
+        delta = next((d.value for d in records if d.metric == "rss_delta_mb" and (d.algo, d.mode) == (worst.algo,
+                      worst.mode) and _eager_fp32(d)), None)
+        size = worst.params.get("dataset_size")
+        why = (f"before the case the process already holds {_fmt(worst.value - delta)} MiB (torch and modhub "
+               f"imported, the {_fmt(size)}-transition dataset and the sampler's copy of it); the case adds "
+               f"{_fmt(delta)} MiB" if delta is not None else "")
+        row(f"peak RSS, worst training case ({worst.algo} {worst.mode or ''})".replace(" )", ")"),
+            f"{_fmt(worst.value)} MiB", f"≤ {_fmt(RSS_TARGET_MB)} MiB", worst.value <= RSS_TARGET_MB, "", why)
+    return rows
 
 
 # --------------------------------------------------------------------------- rendering
@@ -1042,6 +1157,10 @@ def tables(report: SpeedReport) -> list[tuple[str, list[str], list[list[str]]]]:
                     [[r.algo or "", str(r.params.get("rule", "")) if r.metric == "act_ms"
                       else f"select N={r.params['candidates']} ({r.params['rule']})", str(r.params["batch"]),
                       _fmt(r.value), spread(r)] for r in lat]))
+    targets = issue_targets(recs)
+    if targets:
+        out.append(("Targets (issue 12) and what stands in the way",
+                    ["target", "measured", "goal", "met", "arithmetic bound", "what stands in the way"], targets))
     ev = [r for r in recs if r.section == "eval"]
     if ev:
         out.append(("Evaluation (run_episodes)", ["env", "envs", "episodes", "env steps/s", "min–max"],
@@ -1088,9 +1207,35 @@ def summary_line(records: Sequence[Record]) -> str | None:
 
 
 __all__ = [
-    "ALGOS", "LATENCY_TARGETS", "MEMBER_CASES", "PROFILE_CASES", "SECTIONS", "TRAIN_CASES", "Record",
-    "SavedTensorTracker", "SpeedConfig", "SpeedReport", "Timing", "build_algorithm", "build_members",
-    "hopper_shaped_dataset", "machine_info", "measure_latency_targets", "measure_members_case", "measure_train_case",
-    "records_json", "render_markdown", "run_speed", "state_bytes", "step_flops", "summary_line", "tables",
+    "ALGOS",
+    "LATENCY_TARGETS",
+    "MATMUL_OPS",
+    "MEMBER_CASES",
+    "MEMBER_TARGETS",
+    "PROFILE_CASES",
+    "RSS_TARGET_MB",
+    "SECTIONS",
+    "STEP_TARGETS",
+    "TRAIN_CASES",
+    "Record",
+    "SavedTensorTracker",
+    "SpeedConfig",
+    "SpeedReport",
+    "Timing",
+    "build_algorithm",
+    "build_members",
+    "hopper_shaped_dataset",
+    "issue_targets",
+    "machine_info",
+    "measure_latency_targets",
+    "measure_members_case",
+    "measure_train_case",
+    "records_json",
+    "render_markdown",
+    "run_speed",
+    "state_bytes",
+    "step_flops",
+    "summary_line",
+    "tables",
     "time_calls",
 ]
