@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from modhub.data import BatchSampler, NormStats, OfflineDataset
-from modhub.data.sampler import BATCH_KEYS
+from modhub.data.sampler import BATCH_KEYS, next_observation_rows
 from modhub.data.synthetic import toy_dataset
 from modhub.errors import ConfigError, ShapeMismatch
 
@@ -104,3 +104,59 @@ def test_throughput_hopper_shapes() -> None:
     rate = steps * 256 / dt
     print(f"BatchSampler: {steps / dt:.0f} batches/s, {rate:.3g} samples/s (batch 256, 1M x Hopper shapes)")
     assert rate > 1e6
+
+
+def _packed_reference(ds: OfflineDataset, batch: int, seed: int, st: NormStats | None, draws: int) -> list[dict]:
+    """What the sampler must return: the transitions its generator draws, gathered field by field."""
+    gen = torch.Generator().manual_seed(seed)
+    out = []
+    for _ in range(draws):
+        idx = torch.randint(0, len(ds), (batch,), generator=gen).numpy()
+        obs, nxt = ds.observations[idx], ds.next_observations[idx]
+        rew = ds.rewards.reshape(-1)[idx].astype(np.float32)
+        if st is not None:
+            obs, nxt = (x.copy() for x in (obs, nxt))
+            st.normalize_obs_into(ds.observations[idx], obs)
+            st.normalize_obs_into(ds.next_observations[idx], nxt)
+            st.normalize_reward_into(ds.rewards.reshape(-1)[idx], rew)
+        out.append({"obs": obs, "act": ds.actions[idx], "rew": rew[:, None], "next_obs": nxt,
+                    "not_done": (~ds.terminals[idx]).astype(np.float32)[:, None]})
+    return out
+
+
+@pytest.mark.parametrize("normalised", [False, True])
+def test_observations_stored_once_with_bit_identical_batches(normalised: bool) -> None:
+    """next_obs[i] == obs[i+1] inside episodes: one table, own rows only at episode ends."""
+    ds = toy_dataset(10, seed=1)
+    st = NormStats.compute(ds, reward="minmax") if normalised else None
+    s = BatchSampler(ds, 64, seed=5, normstats=st)
+    ends = int((ds.terminals | ds.timeouts).sum())
+    assert s._obs.shape == (len(ds) + ends, ds.obs_dim)  # one own row per episode end, nothing else
+    for got, want in zip([s.sample() for _ in range(4)], _packed_reference(ds, 64, 5, st, 4), strict=True):
+        for key in BATCH_KEYS:
+            assert np.array_equal(got[key].numpy(), want[key]), key
+    assert np.array_equal(s.column("next_obs").numpy(), ds.next_observations if st is None
+                          else st.normalize_obs(ds.next_observations))
+
+
+def test_data_in_no_order_gets_every_next_observation_its_own_row() -> None:
+    ds = toy_dataset(10, seed=1)
+    perm = np.random.default_rng(0).permutation(len(ds))
+    shuffled = OfflineDataset(observations=ds.observations[perm], actions=ds.actions[perm], rewards=ds.rewards[perm],
+                              next_observations=ds.next_observations[perm], terminals=ds.terminals[perm],
+                              timeouts=ds.timeouts[perm], env_id=ds.env_id)
+    s = BatchSampler(shuffled, 32, seed=1)
+    ends = ds.terminals | ds.timeouts
+    kept_in_order = int(sum(perm[k + 1] == perm[k] + 1 and not ends[perm[k]] for k in range(len(ds) - 1)))
+    assert kept_in_order == 2  # pairs the permutation left adjacent share their row, as they should
+    assert s._obs.shape == (2 * len(ds) - kept_in_order, ds.obs_dim)
+    for got, want in zip([s.sample() for _ in range(3)], _packed_reference(shuffled, 32, 1, None, 3), strict=True):
+        assert all(np.array_equal(got[k].numpy(), want[k]) for k in BATCH_KEYS)
+
+
+def test_signed_zero_is_not_the_same_observation() -> None:
+    """Rows are matched bit for bit: -0.0 vs 0.0 keeps its own row, so batches stay bit-identical."""
+    obs = np.array([[0.0, 1.0], [0.0, 2.0], [3.0, 4.0]], dtype=np.float32)
+    nxt = np.array([[-0.0, 2.0], [3.0, 4.0], [5.0, 6.0]], dtype=np.float32)
+    next_index, own = next_observation_rows(obs, nxt)
+    assert own.tolist() == [0, 2] and next_index.tolist() == [3, 2, 4]

@@ -4,10 +4,16 @@ Why not a ``DataLoader``: offline RL draws millions of tiny batches from a datas
 memory; per-sample ``__getitem__`` calls and worker processes cost more than the sampling itself
 (the reference notes a 4-worker DataLoader pipeline at 17 steps/s against 21.5 for the same step
 without it). Here the dataset is materialised once as contiguous float32 tensors (normalised
-once, if a :class:`~modhub.data.normstats.NormStats` is given) and packed side by side into one
-``(N, 2 obs_dim + act_dim + 2)`` tensor, so every batch is one ``torch.randint`` and one
-``index_select`` (one gather instead of five: measured ~1.7x faster), split into per-field views:
-no Python loop per sample.
+once, if a :class:`~modhub.data.normstats.NormStats` is given), so every batch is one
+``torch.randint`` and three ``index_select`` gathers: no Python loop per sample.
+
+Observations are stored once (issue 12, memory): inside an episode ``next_obs[i]`` is
+``obs[i + 1]``, as D4RL and Minari store them, so the sampler keeps one observation table and, per
+transition, the row of its next observation; only the rows where that does not hold (episode
+ends, or data stored in another order) get a row of their own after the ``N`` observations. For a
+1M-transition Hopper dataset that is 68 MB instead of the 108 MB of one packed
+``(N, 2 obs_dim + act_dim + 2)`` table, with bit-identical batches (the same values, normalised by
+the same float32 operations); data with no such order costs what the packed table did.
 
 Randomness comes only from a private ``torch.Generator`` seeded at construction, so the stream
 of batches depends on ``(dataset, seed, batch_size)`` alone, and :meth:`BatchSampler.state_dict`
@@ -31,13 +37,33 @@ from modhub.errors import ConfigError, ShapeMismatch
 BATCH_KEYS: tuple[str, ...] = ("obs", "act", "rew", "next_obs", "not_done")
 
 
+def next_observation_rows(observations: np.ndarray, next_observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where each transition's next observation lives in the sampler's observation table.
+
+    Returns ``(next_index, own_rows)``: ``next_index[i]`` is ``i + 1`` where ``next_obs[i]`` equals
+    ``obs[i + 1]`` bit for bit (compared as integers: ``-0.0`` and ``0.0`` differ), else ``N + k``
+    for the ``k``-th of ``own_rows``, the transitions whose next observation gets a row of its own.
+    """
+    n = len(observations)
+    same = np.zeros(n, dtype=bool)
+    if n > 1:
+        bits = np.dtype(f"u{observations.dtype.itemsize}")
+        obs_bits = np.ascontiguousarray(observations).view(bits)
+        next_bits = np.ascontiguousarray(next_observations, dtype=observations.dtype).view(bits)
+        same[:-1] = (next_bits[:-1] == obs_bits[1:]).all(axis=1)
+    own_rows = np.flatnonzero(~same)
+    next_index = np.arange(1, n + 1, dtype=np.int64)
+    next_index[own_rows] = n + np.arange(len(own_rows), dtype=np.int64)
+    return next_index, own_rows
+
+
 class BatchSampler:
     """Seeded with-replacement sampler of ``(obs, act, rew, next_obs, not_done)`` batches.
 
     ``not_done = 1 - terminal``: a timeout still bootstraps. ``rew`` and ``not_done`` are
-    ``(B, 1)`` so they broadcast against a critic's ``(B, 1)`` output without reshapes. The five
-    tensors of a batch are column views of one fresh ``(B, D)`` tensor: safe to modify, not
-    contiguous (``nn.Linear`` accepts them as they are).
+    ``(B, 1)`` so they broadcast against a critic's ``(B, 1)`` output without reshapes. Every
+    batch tensor is fresh (safe to modify): ``obs`` and ``next_obs`` contiguous, ``act``, ``rew``
+    and ``not_done`` column views of one ``(B, act_dim + 2)`` tensor.
     With ``normstats``, observations (both ``obs`` and ``next_obs``) and rewards are transformed
     once at construction, so batches are already in the networks' frame.
     """
@@ -57,24 +83,26 @@ class BatchSampler:
             raise ShapeMismatch(f"sampler: normstats dims ({normstats.obs_dim}, {normstats.act_dim}) differ from "
                                 f"dataset ({dataset.obs_dim}, {dataset.act_dim})")
         self._device = torch.device(device)
-        self._widths = [dataset.obs_dim, dataset.act_dim, 1, dataset.obs_dim, 1]
-        # Filled column by column into one preallocated array, normalised in place: the peak memory is
-        # the dataset plus this one copy (no normalised or concatenated temporaries).
-        packed = np.empty((self.size, sum(self._widths)), dtype=np.float32)
         o, a = dataset.obs_dim, dataset.act_dim
-        obs_col, act_col, rew_col = packed[:, :o], packed[:, o:o + a], packed[:, o + a]
-        next_col, done_col = packed[:, o + a + 1:2 * o + a + 1], packed[:, 2 * o + a + 1]
-        act_col[:] = dataset.actions
-        np.logical_not(dataset.terminals, out=done_col)
+        self._rest_widths = [a, 1, 1]
+        next_index, own_rows = next_observation_rows(dataset.observations, dataset.next_observations)
+        # Filled in place, normalised in place: the peak memory is the dataset plus these tables.
+        obs = np.empty((self.size + len(own_rows), o), dtype=np.float32)
+        rest = np.empty((self.size, a + 2), dtype=np.float32)
+        rest[:, :a] = dataset.actions
+        np.logical_not(dataset.terminals, out=rest[:, a + 1])
+        own_next = dataset.next_observations[own_rows]
         if normstats is not None:
-            normstats.normalize_obs_into(dataset.observations, obs_col)
-            normstats.normalize_obs_into(dataset.next_observations, next_col)
-            normstats.normalize_reward_into(dataset.rewards.reshape(-1), rew_col)
+            normstats.normalize_obs_into(dataset.observations, obs[:self.size])
+            normstats.normalize_obs_into(own_next, obs[self.size:])
+            normstats.normalize_reward_into(dataset.rewards.reshape(-1), rest[:, a])
         else:
-            obs_col[:] = dataset.observations
-            next_col[:] = dataset.next_observations
-            rew_col[:] = dataset.rewards.reshape(-1)
-        self._packed = torch.from_numpy(packed).to(self._device)
+            obs[:self.size] = dataset.observations
+            obs[self.size:] = own_next
+            rest[:, a] = dataset.rewards.reshape(-1)
+        self._obs = torch.from_numpy(obs).to(self._device)
+        self._rest = torch.from_numpy(rest).to(self._device)
+        self._next = torch.from_numpy(next_index).to(self._device)
         # The generator lives on the CPU: its state is portable and device-independent.
         self._generator = torch.Generator(device="cpu")
         self._generator.manual_seed(seed)
@@ -86,16 +114,30 @@ class BatchSampler:
         if self._device.type != "cpu":
             idx = idx.to(self._device)
         self.batches_drawn += 1
-        rows = torch.index_select(self._packed, 0, idx)
-        return dict(zip(BATCH_KEYS, torch.split(rows, self._widths, dim=1), strict=True))
+        return self._gather(idx, (self.batch_size,))
+
+    def _gather(self, idx: torch.Tensor, lead: tuple[int, ...]) -> dict[str, torch.Tensor]:
+        """The batch of rows ``idx``, shaped ``(*lead, width)`` per key."""
+        obs = torch.index_select(self._obs, 0, idx).view(*lead, -1)
+        next_obs = torch.index_select(self._obs, 0, torch.index_select(self._next, 0, idx)).view(*lead, -1)
+        act, rew, not_done = torch.split(torch.index_select(self._rest, 0, idx).view(*lead, -1), self._rest_widths,
+                                         dim=-1)
+        return {"obs": obs, "act": act, "rew": rew, "next_obs": next_obs, "not_done": not_done}
 
     def column(self, key: str) -> torch.Tensor:
-        """The whole materialised column ``key`` (a view, in the sampler's frame), e.g. for full-data statistics."""
+        """The whole column ``key`` in the sampler's frame, e.g. for full-data statistics.
+
+        A view, except ``next_obs``, which is gathered into a new ``(N, obs_dim)`` tensor.
+        """
         if key not in BATCH_KEYS:
             raise ConfigError(f"sampler: unknown column {key!r}; columns are {', '.join(BATCH_KEYS)}")
-        i = BATCH_KEYS.index(key)
-        start = sum(self._widths[:i])
-        return self._packed[:, start:start + self._widths[i]]
+        if key == "obs":
+            return self._obs[:self.size]
+        if key == "next_obs":
+            return torch.index_select(self._obs, 0, self._next)
+        i = ("act", "rew", "not_done").index(key)
+        start = sum(self._rest_widths[:i])
+        return self._rest[:, start:start + self._rest_widths[i]]
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         """Endless stream of batches (offline RL counts gradient steps, not epochs)."""
@@ -140,7 +182,7 @@ class MemberBatchSampler:
         for seed in seeds[1:]:
             if not isinstance(seed, int) or seed < 0:
                 raise ConfigError(f"sampler: seed must be a non-negative integer, got {seed!r}")
-            other = copy.copy(first)  # shares the packed tensor
+            other = copy.copy(first)  # shares the tables
             other.seed = seed
             other._generator = torch.Generator(device="cpu")
             other._generator.manual_seed(seed)
@@ -157,8 +199,7 @@ class MemberBatchSampler:
             s.batches_drawn += 1
         if first._device.type != "cpu":
             idx = idx.to(first._device)
-        rows = torch.index_select(first._packed, 0, idx).view(len(self.samplers), self.batch_size, -1)
-        return dict(zip(BATCH_KEYS, torch.split(rows, first._widths, dim=-1), strict=True))
+        return first._gather(idx, (len(self.samplers), self.batch_size))
 
     def state_dict(self) -> dict[str, Any]:
         return {"seeds": list(self.seeds), "members": [s.state_dict() for s in self.samplers]}
