@@ -211,3 +211,48 @@ def test_eta_is_a_first_class_option_and_set_eta_still_works(hub_home: Path) -> 
             assert training["recipe"]["eta"] == eta and training["eta"] == eta
     code, _, err = _run(hub_home, "train", "--algo", "idql", "--dataset", "toy", "--eta", "1", *TINY)
     assert code == 2 and "no η to set" in err
+
+
+def test_a_hub_run_lets_go_of_the_dataset_arrays_before_its_networks_exist(tmp_path: Path,
+                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 12, memory: once the sampler has its copy, no reference keeps the decoded dataset file alive."""
+    import gc
+    import weakref
+
+    from modhub.errors import ConfigError
+    from modhub.training import run as run_module
+    from modhub.training.run import TrainingData
+
+    seen: dict[str, object] = {}
+    real_of, real_build = run_module.dataset_from_artifact, run_module.Members
+
+    def spy_dataset(artifact):  # type: ignore[no-untyped-def]
+        ds = real_of(artifact)
+        seen["arrays"] = weakref.ref(next(iter(artifact.tensors.values())))
+        return ds
+
+    def spy_members(*args, **kwargs):  # type: ignore[no-untyped-def]
+        gc.collect()
+        seen["alive_at_build"] = seen["arrays"]() is not None  # type: ignore[operator]
+        return real_build(*args, **kwargs)
+
+    monkeypatch.setattr(run_module, "dataset_from_artifact", spy_dataset)
+    monkeypatch.setattr(run_module, "Members", spy_members)
+    ds = toy_dataset(6, obs_dim=3, act_dim=2, max_len=15)
+    with Hub(home=tmp_path) as h:
+        dv = h.push("dataset", "mini", dataset_to_artifact(ds))
+        from modhub.training.request import TrainRequest
+
+        h.train_request(TrainRequest.of(dataset="mini", algo="dql", mode="bc", steps=2, seeds=[0, 1], hidden=8,
+                                        batch_size=8))
+        assert seen["alive_at_build"] is False
+        # a TrainingData the caller built (of) keeps its arrays: it may train again
+        data = TrainingData.of(h.load(dv.ref))
+        data.release()
+        assert data.dataset.obs_dim == 3
+        taken = TrainingData.take(h.load(dv.ref))
+        taken.release()
+        assert (taken.obs_dim, taken.act_dim, taken.digest) == (3, 2, ds.digest())
+        with pytest.raises(ConfigError, match=r"the arrays of dataset [0-9a-f]{12} were released once the run's "
+                                              "sampler had copied them"):
+            _ = taken.dataset

@@ -104,9 +104,15 @@ def dataset_from_artifact(artifact: Artifact) -> OfflineDataset:
 
 
 def sketch_from_artifact(artifact: Artifact) -> DatasetSketch:
-    """The state-action sketch carried by a dataset, guidance or diffusion artifact."""
+    """The state-action sketch carried by a dataset, guidance or diffusion artifact.
+
+    Its arrays are copied: they are small, and as views they would keep the whole decoded file
+    alive (all of an artifact's tensors view one buffer), so a run that lets go of a dataset's
+    106 MB of arrays once its sampler has copied them would free nothing while it keeps the sketch.
+    """
     meta = _details(artifact.manifest, "sketch", f"{artifact.manifest.kind} artifact {artifact.sha256[:12]}")
-    return DatasetSketch.from_tensors(as_numpy(unprefixed(SKETCH_PREFIX, artifact.tensors)), meta)
+    arrays = {k: np.array(v, copy=True) for k, v in as_numpy(unprefixed(SKETCH_PREFIX, artifact.tensors)).items()}
+    return DatasetSketch.from_tensors(arrays, meta)
 
 
 # ---------------------------------------------------------------------------------------------- normstats

@@ -155,7 +155,7 @@ class TrainingHubMixin(_Base):
         :class:`~modhub.errors.IncompatibleComposition` unless ``request.force``; the diffusion
         model's ``guided_by`` edge names that exact guidance version with ``frozen``.
         """
-        from modhub.training.run import run_request
+        from modhub.training.run import TrainingData, run_request
 
         recipe = get_recipe(request.recipe.algo)
         if request.dataset is None:
@@ -176,7 +176,9 @@ class TrainingHubMixin(_Base):
         template = default_name or ("{dataset}-{algo}-{mode}" if request.recipe.mode else "{dataset}-{algo}")
         name = validate_name(name or template.format(dataset=dv.name, algo=recipe.name, mode=request.recipe.mode))
         run_dir = self._run_dir(recipe.writes, name, pinned)
-        outs = run_request(pinned, dart, out_dir=run_dir, guidance=guidance, policy=policy, alignment=report,
+        data = TrainingData.take(dart)
+        del dart  # the run holds the only reference now, and lets go once its sampler has copied the arrays
+        outs = run_request(pinned, data, out_dir=run_dir, guidance=guidance, policy=policy, alignment=report,
                            progress=progress)
         flat = [o for member in outs for o in member]
         names = {"guidance": name, "diffusion": name, "critic": validate_name(f"{name}-critic")}

@@ -153,12 +153,50 @@ class TrainedArtifact:
 
 @dataclass(frozen=True)
 class TrainingData:
-    """A dataset with the facts an artifact records about it: its sketch and the action box."""
+    """A dataset with the facts an artifact records about it: its sketch, the action box, identity.
 
-    dataset: OfflineDataset
+    ``handed_over`` (:meth:`take`): the caller gives the run the only reference to the arrays, so
+    the run lets go of them once its sampler holds its normalised copy (issue 12, memory: a
+    1M-transition dataset is 106 MB that a training run otherwise holds twice to the end). What
+    the run writes afterwards needs only the facts kept here (``env_id``, dims, digest).
+    """
+
     sketch: DatasetSketch
     action_low: tuple[float, ...]
     action_high: tuple[float, ...]
+    env_id: str | None
+    obs_dim: int
+    act_dim: int
+    digest: str
+    handed_over: bool = False
+    _arrays: list[OfflineDataset | None] = field(default_factory=list, repr=False, compare=False)
+
+    @property
+    def dataset(self) -> OfflineDataset:
+        """The arrays; after :meth:`release` an error that says so (a bug if anything asks then)."""
+        ds = self._arrays[0] if self._arrays else None
+        if ds is None:
+            raise ConfigError(f"the arrays of dataset {self.digest[:12]} were released once the run's sampler had "
+                              "copied them; read the facts kept on TrainingData instead (this is a modhub bug)")
+        return ds
+
+    def release(self) -> None:
+        """Let go of the arrays if the caller handed them over (:meth:`take`); else keep them."""
+        if self.handed_over and self._arrays:
+            self._arrays[0] = None
+
+    @classmethod
+    def take(cls, artifact: Artifact) -> TrainingData:
+        """:meth:`of` a dataset artifact whose caller keeps no other reference to it (the hub's runs)."""
+        data = cls.of(artifact)
+        return cls(data.sketch, data.action_low, data.action_high, data.env_id, data.obs_dim, data.act_dim,
+                   data.digest, True, [data.dataset])
+
+    @classmethod
+    def _with(cls, dataset: OfflineDataset, sketch: DatasetSketch, low: tuple[float, ...],
+              high: tuple[float, ...]) -> TrainingData:
+        return cls(sketch, low, high, dataset.env_id, dataset.obs_dim, dataset.act_dim, dataset.digest(),
+                   False, [dataset])
 
     @classmethod
     def of(cls, source: OfflineDataset | Artifact | TrainingData) -> TrainingData:
@@ -177,15 +215,15 @@ class TrainingData:
                                   f"({source.sha256[:12]})")
             if m.action_low is None or m.action_high is None:
                 raise ManifestError(f"dataset artifact {source.sha256[:12]} records no action bounds")
-            return cls(dataset=dataset_from_artifact(source), sketch=sketch_from_artifact(source),
-                       action_low=tuple(m.action_low), action_high=tuple(m.action_high))
+            return cls._with(dataset_from_artifact(source), sketch_from_artifact(source), tuple(m.action_low),
+                             tuple(m.action_high))
         if not isinstance(source, OfflineDataset):
             raise ConfigError(f"train on an OfflineDataset or a dataset Artifact, got {type(source).__name__}")
         md, n = source.metadata, source.act_dim
         low = np.broadcast_to(md.get("action_low", source.actions.min(axis=0)), (n,))
         high = np.broadcast_to(md.get("action_high", source.actions.max(axis=0)), (n,))
-        return cls(dataset=source, sketch=DatasetSketch.from_dataset(source),
-                   action_low=tuple(float(x) for x in low), action_high=tuple(float(x) for x in high))
+        return cls._with(source, DatasetSketch.from_dataset(source), tuple(float(x) for x in low),
+                         tuple(float(x) for x in high))
 
     def normstats(self, conventions: DataConventions) -> NormStats:
         return NormStats.compute(self.dataset, obs=conventions.obs, reward=conventions.reward,
@@ -269,9 +307,8 @@ def _frame_record(stats: NormStats) -> dict[str, Any]:
 
 
 def _base_manifest(kind: str, algo: str, data: TrainingData, stats: NormStats, opts: RunOptions) -> dict[str, Any]:
-    ds = data.dataset
-    return {"kind": kind, "algo": algo, "env_id": ds.env_id, "obs_dim": ds.obs_dim, "act_dim": ds.act_dim,
-            "action_low": data.action_low, "action_high": data.action_high, "dataset_digest": ds.digest(),
+    return {"kind": kind, "algo": algo, "env_id": data.env_id, "obs_dim": data.obs_dim, "act_dim": data.act_dim,
+            "action_low": data.action_low, "action_high": data.action_high, "dataset_digest": data.digest,
             "normstats_digest": stats.digest(), "code_version": code_version(), "seed": opts.seed}
 
 def loop_config(algorithm: Any, opts: RunOptions) -> LoopConfig:
@@ -285,10 +322,15 @@ def loop_config(algorithm: Any, opts: RunOptions) -> LoopConfig:
     return loop
 
 
-def _run_loop(algorithm: Any, data: TrainingData, stats: NormStats, opts: RunOptions, out_dir: Path,
-              run: Mapping[str, Any], *, progress: bool | None, resume: bool, description: str,
-              hooks: Sequence[EvalHook] = (), seeds: Sequence[int] | None = None) -> TrainResult:
-    _check_run_dir(out_dir, run)
+def _sampler(data: TrainingData, stats: NormStats, opts: RunOptions,
+             seeds: Sequence[int] | None) -> BatchSampler | MemberBatchSampler:
+    """The run's batches, made before its networks; then a handed-over dataset's arrays are let go.
+
+    Why first: the networks' optimisers import ``torch._dynamo`` (about 74 MB, ``torch.optim``'s
+    constructors do), so a sampler built after them would hold its copy beside the dataset's
+    arrays and that import at once; built first, the arrays are gone before the networks exist.
+    The sampler draws from its own generators, so the order changes no number.
+    """
     assert opts.batch_size is not None
     sampler: BatchSampler | MemberBatchSampler
     if seeds is not None:
@@ -296,6 +338,12 @@ def _run_loop(algorithm: Any, data: TrainingData, stats: NormStats, opts: RunOpt
                                      device=opts.device)
     else:
         sampler = BatchSampler(data.dataset, opts.batch_size, seed=opts.seed, normstats=stats, device=opts.device)
+    data.release()  # the sampler holds the run's copy now
+    return sampler
+
+
+def _run_loop(algorithm: Any, sampler: BatchSampler | MemberBatchSampler, opts: RunOptions, out_dir: Path, *,
+              progress: bool | None, resume: bool, description: str, hooks: Sequence[EvalHook] = ()) -> TrainResult:
     loop = loop_config(algorithm, opts)
     place(algorithm, opts.device, graphs=opts.cuda_graphs)
     try:
@@ -565,8 +613,8 @@ def _train_guidance(recipe: Recipe, request: TrainRequest, dataset: OfflineDatas
         raise ConfigError("a members run (--seeds) trains stage-1 TD and IQL critics; a TD critic of a given "
                           "policy is trained one seed at a time")
     data = TrainingData.of(dataset)
-    obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
-    facts = RunFacts(obs_dim, act_dim, total_steps=request.options.steps, env_id=data.dataset.env_id,
+    obs_dim, act_dim = data.obs_dim, data.act_dim
+    facts = RunFacts(obs_dim, act_dim, total_steps=request.options.steps, env_id=data.env_id,
                      task=task_name(data.dataset.metadata), policy=policy is not None)
     config = recipe.configure(request.recipe, facts)
     opts = _resolved(request.options, DEFAULT_BATCH)
@@ -578,7 +626,7 @@ def _train_guidance(recipe: Recipe, request: TrainRequest, dataset: OfflineDatas
         return recipe.build(config, policy=next_actions)
 
     run = {"entry": "train_guidance", "algo": recipe.name, "recipe": config.model_dump(mode="json"),
-           "options": opts.identity(), "dataset": data.dataset.digest(), "normstats": stats.digest(),
+           "options": opts.identity(), "dataset": data.digest, "normstats": stats.digest(),
            "policy": policy.sha256 if policy is not None else None}
 
     def write(algorithm: Any, res: TrainResult, o: RunOptions, d: Path, extra: dict[str, Any]) -> list[TrainedArtifact]:
@@ -596,16 +644,19 @@ def _train(run: dict[str, Any], build: Callable[[int], Any], seeds: Sequence[int
     """The loop for one seed, or for S seeds stacked (:class:`Members`); then every member's artifacts."""
     if seeds is not None:
         run["seeds"] = list(check_seeds(seeds))
+    _check_run_dir(out, run)
+    sampler = _sampler(data, stats, opts, run.get("seeds"))
+    if seeds is not None:
         members = Members([build(s) for s in run["seeds"]], run["seeds"])
-        result = _run_loop(members, data, stats, opts, out, run, progress=progress, resume=resume,
-                           description=f"{description} x{members.members}", seeds=run["seeds"], hooks=hooks)
+        result = _run_loop(members, sampler, opts, out, progress=progress, resume=resume,
+                           description=f"{description} x{members.members}", hooks=hooks)
         if after is not None:
             after()
         return [write(one, res, o, d, {"members": _members_record(run, run["seeds"], sd)})
                 for one, res, o, d, sd in _each_member(members, result, run["seeds"], opts, out)]
     algorithm = build(opts.seed)
-    result = _run_loop(algorithm, data, stats, opts, out, run, progress=progress, resume=resume,
-                       description=description, hooks=hooks)
+    result = _run_loop(algorithm, sampler, opts, out, progress=progress, resume=resume, description=description,
+                       hooks=hooks)
     if after is not None:
         after()
     return [write(algorithm, result, opts, out, {})]
@@ -706,7 +757,7 @@ def _train_diffusion(recipe: Recipe, request: TrainRequest, dataset: OfflineData
                           + ", ".join(m for m, caps in recipe.modes.items() if caps is not None))
     data = TrainingData.of(dataset)
     ev = _eval_options(request.options)
-    obs_dim, act_dim = data.dataset.obs_dim, data.dataset.act_dim
+    obs_dim, act_dim = data.obs_dim, data.act_dim
     given: GivenCritic | None = None
     frame: NormStats | None = None
     checked: dict[str, Any] | None = None
@@ -720,7 +771,7 @@ def _train_diffusion(recipe: Recipe, request: TrainRequest, dataset: OfflineData
         checked = _alignment_record(alignment, request.force, guidance)
         frame = normstats_from_artifact(guidance)
     facts = RunFacts(obs_dim, act_dim, total_steps=request.options.steps, batch_size=request.options.batch_size,
-                     env_id=data.dataset.env_id, task=task_name(data.dataset.metadata),
+                     env_id=data.env_id, task=task_name(data.dataset.metadata),
                      critic=given.q.config if given is not None else None,
                      value=given.v.config if given is not None and given.v is not None else None,
                      frame=DataConventions(obs=frame.obs_convention, reward=frame.reward_convention) if frame else None)
@@ -738,10 +789,10 @@ def _train_diffusion(recipe: Recipe, request: TrainRequest, dataset: OfflineData
 
     frozen_digest = module_digest(given.q) if given is not None and mode not in CRITIC_TRAINING_MODES else None
     run = {"entry": "train_diffusion", "algo": recipe.name, "mode": mode, "recipe": config.model_dump(mode="json"),
-           "options": opts.identity(), "dataset": data.dataset.digest(), "normstats": stats.digest(),
+           "options": opts.identity(), "dataset": data.digest, "normstats": stats.digest(),
            "guidance": guidance.sha256 if guidance is not None else None, "force": request.force,
            **({"eval": ev.model_dump(mode="json")} if ev is not None else {})}
-    hooks = [_eval_hook(data.dataset.env_id, stats, ev)] if ev is not None else []
+    hooks = [_eval_hook(data.env_id, stats, ev)] if ev is not None else []
 
     def write(algorithm: Any, res: TrainResult, o: RunOptions, d: Path, extra: dict[str, Any]) -> list[TrainedArtifact]:
         d.mkdir(parents=True, exist_ok=True)
