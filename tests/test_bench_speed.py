@@ -286,8 +286,9 @@ def test_issue_targets_say_what_stands_in_the_way() -> None:
                                    "the goal is below the arithmetic floor (1.6 ms); top ops addmm 60%"]
     assert rows["peak RSS, worst training case (dql joint)"] == [
         "500 MiB", "≤ 450 MiB", "no", "",
-        "before the case the process already holds 440 MiB (torch and modhub imported, the 1,000,000-transition "
-        "dataset and the sampler's copy of it); the case adds 60 MiB"]
+        "before the case the process already holds 440 MiB (torch and modhub imported; the 1,000,000-transition "
+        "dataset made, then only the sampler's copy of it kept); the case adds 60 MiB (networks, optimiser state "
+        "with the torch._dynamo import torch.optim makes, activations)"]
     # a goal above the bound says so first
     recs[1].params["gflop_per_step"] = 4.0
     why = {r[0]: r[-1] for r in speed.issue_targets(recs)}["dql joint steps/s"]

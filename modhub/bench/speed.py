@@ -496,6 +496,10 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
     if dataset is None:
         dataset = hopper_shaped_dataset(cfg.dataset_size, cfg.obs_dim, cfg.act_dim)
     sampler = BatchSampler(dataset, cfg.batch, seed=0, device=cfg.device)
+    dataset_size = len(dataset)
+    # as a hub run does (modhub.training.run._sampler): the arrays go once the sampler has its copy
+    # (in an isolated case this is the last reference; in-process the caller keeps its own)
+    del dataset
     _import_recipes()  # so the RSS baseline already holds the code, and the delta is the case's own
     rss_before = peak_rss_mb()
     algorithm = build_algorithm(algo, mode, cfg)
@@ -547,7 +551,7 @@ def measure_train_case(algo: str, mode: str | None, cfg: SpeedConfig, dataset: O
     with precision_context(precision), torch.autograd.graph.saved_tensors_hooks(tracker.pack, tracker.unpack):
         algorithm.update(sampler.sample(), cfg.warmup + steps * cfg.repeats + 1)
     rss_after = peak_rss_mb()
-    mem = {"isolated": cfg.isolate, "precision": precision, "dataset_size": len(dataset)}
+    mem = {"isolated": cfg.isolate, "precision": precision, "dataset_size": dataset_size}
     return [
         train_rec,
         Record("memory", "state_mb", state_bytes(algorithm) / 2**20, "MiB", params=mem, **common),
@@ -1069,8 +1073,9 @@ def issue_targets(records: Sequence[Record]) -> list[list[str]]:
                       worst.mode) and _eager_fp32(d)), None)
         size = worst.params.get("dataset_size")
         why = (f"before the case the process already holds {_fmt(worst.value - delta)} MiB (torch and modhub "
-               f"imported, the {_fmt(size)}-transition dataset and the sampler's copy of it); the case adds "
-               f"{_fmt(delta)} MiB" if delta is not None else "")
+               f"imported; the {_fmt(size)}-transition dataset made, then only the sampler's copy of it kept); "
+               f"the case adds {_fmt(delta)} MiB (networks, optimiser state with the torch._dynamo import "
+               "torch.optim makes, activations)" if delta is not None else "")
         row(f"peak RSS, worst training case ({worst.algo} {worst.mode or ''})".replace(" )", ")"),
             f"{_fmt(worst.value)} MiB", f"≤ {_fmt(RSS_TARGET_MB)} MiB", worst.value <= RSS_TARGET_MB, "", why)
     return rows
