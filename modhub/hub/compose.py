@@ -429,10 +429,13 @@ class ComposeHubMixin:
 
     @staticmethod
     def _env_of(d: ArtifactVersion) -> EnvSpec:
+        """The environment a diffusion model is evaluated in: its manifest's ``env_id``.
+
+        An id says everything: a locomotion model's is its gymnasium id, an AntMaze model's the
+        evaluation id modhub registers with D4RL's fixed start, goal and observation frame
+        (``modhub.data.domains.EVAL_ENV``), which its dataset records as its ``env_id``.
+        """
         m = d.manifest
-        recorded = m.details.get("env")
-        if isinstance(recorded, dict) and isinstance(recorded.get("env_id"), str):
-            return env_spec(recorded["env_id"], **dict(recorded.get("kwargs") or {}))
         if not m.env_id:
             raise ManifestError(f"{d.ref} records no env_id: there is no environment to evaluate it in")
         return env_spec(m.env_id)
