@@ -32,7 +32,7 @@ from modhub.compose.checks import CompatReport, Status
 from modhub.config import FrozenConfig
 from modhub.errors import IncompatibleComposition
 from modhub.hub import Hub
-from modhub.hub.zoo import ZooDemo, no_zoo_message, read_zoo, run_zoo_demo
+from modhub.hub.zoo import ScoreRow, ZooDemo, no_zoo_message, read_zoo, run_zoo_demo
 from modhub.training.run import short_budget_ema
 
 
@@ -54,16 +54,6 @@ class QuickstartConfig(FrozenConfig):
     zoo_dir: str | None = None
     #: then train and evaluate everything here on the budgets above
     short_run: bool = True
-
-
-@dataclass
-class ScoreRow:
-    policy: str
-    how: str
-    ref: str
-    normalized_score: float | None
-    normalized_ci95: tuple[float, float] | None
-    return_mean: float
 
 
 @dataclass

@@ -741,8 +741,8 @@ def _write_zoo(source: Hub, specs: Sequence[EntrySpec], chosen: dict[str, tuple[
 
 # ---------------------------------------------------------------------------------------------- the demo
 @dataclass
-class ZooRow:
-    """One line of the demo's table: a policy made of zoo parts, scored now, beside the score the zoo records."""
+class ScoreRow:
+    """One line of a demo's score table (``modhub quickstart``): a policy, how it was made, its score."""
 
     policy: str
     how: str
@@ -750,8 +750,14 @@ class ZooRow:
     normalized_score: float | None
     normalized_ci95: tuple[float, float] | None
     return_mean: float
-    episodes: int
-    recorded: ZooScore | None
+
+
+@dataclass
+class ZooRow(ScoreRow):
+    """A policy made of zoo parts, scored now, beside the score the zoo records."""
+
+    episodes: int = 0
+    recorded: ZooScore | None = None
 
 
 @dataclass
