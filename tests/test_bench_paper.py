@@ -157,3 +157,44 @@ def test_cli_accepts_the_mid_preset_name() -> None:
 
     res = CliRunner().invoke(app, ["bench", "paper", "--help"])
     assert res.exit_code == 0 and "mid" in res.output
+
+
+def test_antmaze_preset_plan() -> None:
+    """Issue 13: the AntMaze rows of Tables 3/4 on umaze and umaze-diverse, no IDQL swaps, members on."""
+    from modhub.bench.sweep import plan
+
+    preset = pp.get_preset("antmaze")
+    assert (preset.steps, preset.guidance_steps, preset.hidden, preset.final_episodes) == (200_000, 200_000, 256, 50)
+    assert "provisional" in preset.budget_note and preset.swaps is False
+    cfg = pp.sweep_config(preset)
+    assert cfg.members is True and cfg.swaps == []
+    p = plan(cfg)
+    names = [t.spec["name"] for t in p.tasks.values() if t.kind == "dataset"]
+    assert names == ["antmaze-umaze", "antmaze-umaze-diverse"]
+    grid = {(c.dataset, c.algo, c.mode) for c in p.cells if c.kind == "grid" and c.seed == 0}
+    assert grid == {(d, a, m) for d in names for a, m in (("dql", "joint"), ("dql", "gfdt"), ("dql", "bc"),
+                                                          ("edp", "joint"), ("edp", "gfdt"))}
+    cross = {(c.dataset, c.guidance_dataset) for c in p.cells if c.kind == "cross" and c.seed == 0}
+    assert cross == {("antmaze-umaze", "antmaze-umaze-diverse"), ("antmaze-umaze-diverse", "antmaze-umaze")}
+
+
+def test_a_sweep_refuses_datasets_modhub_cannot_make() -> None:
+    from modhub.bench.sweep import parse_config
+
+    base = {"name": "x", "seeds": [0], "algos": {"dql": ["joint"]}, "guidance": {"steps": 2},
+            "train": {"steps": 2}, "eval": {"episodes": 1}}
+    with pytest.raises(ConfigError, match=r"antmaze-medium: no such dataset \(locomotion levels: random, medium, "
+                                          r"medium-replay, expert, medium-expert; AntMaze: antmaze-umaze"):
+        parse_config({**base, "envs": ["antmaze"], "datasets": ["medium"]}, source="test")
+    with pytest.raises(ConfigError, match=r"hopper-umaze: no such dataset"):
+        parse_config({**base, "envs": ["hopper", "antmaze"], "datasets": ["umaze"]}, source="test")
+    ok = parse_config({**base, "envs": ["hopper", "antmaze"], "datasets": ["medium", "umaze"],
+                       "dataset_order": ["hopper-medium", "antmaze-umaze"]}, source="test")
+    assert ok.envs == ["hopper", "antmaze"]
+
+
+def test_cli_lists_the_antmaze_preset() -> None:
+    from modhub.cli import app
+
+    res = CliRunner().invoke(app, ["bench", "paper", "--help"])
+    assert res.exit_code == 0 and "<small|mid|antmaze|full>" in res.output

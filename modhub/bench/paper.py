@@ -90,6 +90,7 @@ class PaperPreset(FrozenConfig):
     width_target_s: float = Field(1.0, ge=0.0, description="Table 6: aim for each timed repeat to last this long")
     width_repeats: int = Field(3, ge=1)
     cross: bool = True
+    swaps: bool = Field(True, description="the DGID/IGDD plug-and-play cells (they need IDQL joint in the grid)")
     cross_guidance_datasets: tuple[str, ...] = ()  # levels made only to pretrain cross-dataset guidance
     train_overrides: dict[str, Any] = Field(default_factory=dict)  # recipe keys for every diffusion run
     members: bool = Field(False, description="train the seeds of a cell as one stacked members run (the sweep's "
@@ -133,6 +134,17 @@ PRESETS: dict[str, PaperPreset] = {
                        budget_note="Budget 300k steps: provisional, until the budget probe (DQL joint and GFDT, "
                                    "hopper-medium, one seed, curve every 10k) shows where the curve flattens.",
                        members=True),  # issue 12: a cell's 3 seeds as one stacked run (the campaign has not started)
+    # Issue 13: the paper's AntMaze rows (Tables 3 and 4) on the mazes this machine can afford, data made
+    # here by the shipped goal-reaching ant (`modhub data make antmaze-umaze`), each recipe's AntMaze
+    # settings (modhub.algos.domains). Budget 200k steps: PROVISIONAL (the references train 1M); the
+    # learning check on antmaze-umaze sets it, as the mid probe does for locomotion.
+    "antmaze": PaperPreset(name="antmaze", envs=("antmaze",), datasets=("umaze", "umaze-diverse"),
+                           dataset_size=None, seeds=(0, 1, 2), guidance_steps=200_000, steps=200_000, hidden=256,
+                           eval_every=20_000, curve_episodes=10, final_episodes=50, published_batch=True,
+                           modes={"dql": ("joint", "gfdt", "bc"), "edp": ("joint", "gfdt")}, swaps=False,
+                           budget_note="Budget 200k steps: provisional, until the umaze learning check (DQL joint "
+                                       "and GFDT against BC) shows where the success rate flattens.",
+                           members=True),
     # micro's medium-replay needs several complete episodes with different returns: IDQL scales its rewards by
     # 1000 / (max − min episode return), and 400 transitions of the replay buffer held one episode
     "micro": PaperPreset(name="micro", envs=("hopper",), datasets=("medium", "medium-replay"), dataset_size=1000,
@@ -172,7 +184,7 @@ def sweep_config(preset: PaperPreset) -> SweepConfig:
         "swaps": [{"name": "dgid", "guidance": {"algo": "dql", "mode": "joint"},
                    "diffusion": {"algo": "idql", "mode": "joint"}},
                   {"name": "igdd", "guidance": {"algo": "idql", "mode": "joint"},
-                   "diffusion": {"algo": "dql", "mode": "joint"}}],
+                   "diffusion": {"algo": "dql", "mode": "joint"}}] if preset.swaps else [],
         **({"cross": {"algo": "dql", "mode": "gfdt", "guidance_datasets": list(preset.cross_guidance_datasets)}}
            if preset.cross and len(preset.datasets) + len(preset.cross_guidance_datasets) > 1 else {}),
         **({"members": True} if preset.members else {}),

@@ -67,8 +67,11 @@ from modhub.compose.settings import native_settings
 from modhub.config import FrozenConfig, canonical_digest, code_version
 from modhub.errors import ConfigError, MissingDependency, ModhubError
 
-Family = Literal["hopper", "halfcheetah", "walker2d"]
-Level = Literal["random", "medium", "medium-replay", "expert", "medium-expert"]
+Family = Literal["hopper", "halfcheetah", "walker2d", "antmaze"]
+#: locomotion levels (hopper, halfcheetah, walker2d), then AntMaze's (``antmaze-umaze`` ... as D4RL names them)
+Level = Literal["random", "medium", "medium-replay", "expert", "medium-expert",
+                "umaze", "umaze-diverse", "medium-play", "medium-diverse", "large-play", "large-diverse"]
+LOCOMOTION_LEVELS: tuple[str, ...] = ("random", "medium", "medium-replay", "expert", "medium-expert")
 TrainMode = Mode
 Backend = Literal["local", "ray"]
 TASK_KINDS: tuple[str, ...] = ("dataset", "members", "guidance", "diffusion", "eval")
@@ -303,6 +306,13 @@ class SweepConfig(FrozenConfig):
             if unknown or len(set(self.dataset_order)) != len(self.dataset_order) or not self.dataset_order:
                 raise ValueError(f"dataset_order {self.dataset_order} must list distinct datasets of envs × datasets "
                                  f"({names}); unknown: {unknown}")
+        levels = [*self.datasets, *(self.cross.guidance_datasets if self.cross else [])]
+        made = [_dataset_name(e, lv) for e in self.envs for lv in levels if self.kept(e, lv) or lv not in self.datasets]
+        wrong = [n for n in made if not _makeable(n)]
+        if wrong:
+            raise ValueError(f"{', '.join(wrong)}: no such dataset (locomotion levels: {', '.join(LOCOMOTION_LEVELS)}; "
+                             "AntMaze: antmaze-umaze, -umaze-diverse, -medium-play, -medium-diverse, -large-play, "
+                             "-large-diverse); restrict the product with dataset_order")
         keys = {*self.algos, *(f"{a}/{m}" for a, ms in self.algos.items() for m in ms), *names,
                 *(s.name for s in self.swaps), *(f"{x.algo}/{x.label}" for x in self.extra_guided),
                 *(x.algo for x in self.extra_guided)}
@@ -406,6 +416,14 @@ class Plan:
 
 def _dataset_name(env: str, level: str) -> str:
     return f"{env}-{level}"
+
+
+def _makeable(name: str) -> bool:
+    """Whether ``data make`` knows ``name``: a locomotion family at a locomotion level, or an AntMaze task."""
+    from modhub.data.domains import ANTMAZE_TASKS
+
+    env, _, level = name.partition("-")
+    return name in ANTMAZE_TASKS if env == "antmaze" else level in LOCOMOTION_LEVELS
 
 
 def plan(config: SweepConfig) -> Plan:

@@ -16,10 +16,11 @@ from modhub.cli.bench import bench_app
 
 @command(bench_app, name="paper")
 def bench_paper(
-    preset: Annotated[str, typer.Option("--preset", metavar="<small|mid|full>", help="small: Hopper, two datasets, "
-                                        "fewer steps (about an hour on 2 cores); mid: Hopper and Walker2d at D4RL "
-                                        "size with the published settings, 300k steps (provisional), a campaign "
-                                        "of days; full: three environments at D4RL size, for big "
+    preset: Annotated[str, typer.Option("--preset", metavar="<small|mid|antmaze|full>", help="small: Hopper, two "
+                                        "datasets, fewer steps (about an hour on 2 cores); mid: Hopper and Walker2d "
+                                        "at D4RL size with the published settings, 300k steps (provisional), a "
+                                        "campaign of days; antmaze: antmaze-umaze and -umaze-diverse made here, "
+                                        "200k steps (provisional); full: three environments at D4RL size, for big "
                                         "machines.")] = "small",
     out: Annotated[Path, typer.Option("--out", help="Results folder (files go to OUT/paper-PRESET/).")]
     = Path("bench/results"),
@@ -38,8 +39,9 @@ def bench_paper(
     """
     from modhub.bench.paper import run_paper
 
-    if preset not in ("small", "mid", "full", "micro"):  # micro: hidden, the test preset
-        raise typer.BadParameter(f"unknown preset {preset!r}; choose small, mid or full", param_hint="--preset")
+    if preset not in ("small", "mid", "antmaze", "full", "micro"):  # micro: hidden, the test preset
+        raise typer.BadParameter(f"unknown preset {preset!r}; choose small, mid, antmaze or full",
+                                 param_hint="--preset")
     cmd = "modhub " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"] else \
         f"modhub bench paper --preset {preset} --out {out}"
     err = Console(stderr=True, highlight=False)
