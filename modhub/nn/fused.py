@@ -10,8 +10,8 @@ beside it. Algebraically ``tanh(softplus(x)) = n / (n + 2)`` with ``n = eˣ(eˣ 
 several passes over memory (``bench/probes/mish_ab.py``: slower than ATen), so each is one C loop.
 
 Why a C loop built here and not inductor (which generated the first version of this kernel):
-measured on the development CPU (AMD EPYC, AVX2, one thread, 2¹⁶ elements), the C loop takes 88 µs
-forward and 107 µs backward against inductor's 130 and 162, called through ``ctypes`` for a few
+measured on the development CPU (AMD EPYC, AVX2, one thread, 2¹⁶ elements), the C loop takes 87 µs
+forward and 103 µs backward against inductor's 130 and 162, called through ``ctypes`` for a few
 µs against inductor's guard-free 17, at any length (inductor's was compiled for one length); and
 importing inductor costs about 146 MB of resident memory per process (a 1M-transition training
 run's budget is 450 MB) and seconds of start-up. The loop is plain C compiled by the system
@@ -66,8 +66,10 @@ from modhub.settings import kernel_cache_dir
 Mode = Literal["auto", "on", "off"]
 MODES: tuple[str, ...] = ("auto", "on", "off")
 
-#: below this many elements ATen's kernel is used: its per-call cost is then as low as the ctypes
-#: call's (a DQL inference candidate batch, 50 × 256 = 12,800 elements, is above it)
+#: below this many elements ATen's kernel is used. Measured (AMD EPYC, one thread, forward +
+#: backward through autograd): 2,048 elements 92 µs fused vs 88 ATen (break-even), 4,096 94 vs 126,
+#: 12,800 (DQL's 50 inference candidates × 256) 113 vs 279; without a graph the loop is faster at
+#: every size (256 elements 2.8 vs 3.9 µs), but small calls are not worth a second threshold
 MIN_NUMEL = 2048
 
 #: above 20, Mish(x) = x to float32 precision, and e^x·e^x would overflow; the loops keep ``x`` there
