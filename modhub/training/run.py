@@ -63,7 +63,7 @@ import copy
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -188,9 +188,7 @@ class TrainingData:
     @classmethod
     def take(cls, artifact: Artifact) -> TrainingData:
         """:meth:`of` a dataset artifact whose caller keeps no other reference to it (the hub's runs)."""
-        data = cls.of(artifact)
-        return cls(data.sketch, data.action_low, data.action_high, data.env_id, data.obs_dim, data.act_dim,
-                   data.digest, True, [data.dataset])
+        return replace(cls.of(artifact), handed_over=True)
 
     @classmethod
     def _with(cls, dataset: OfflineDataset, sketch: DatasetSketch, low: tuple[float, ...],
