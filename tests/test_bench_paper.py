@@ -197,4 +197,4 @@ def test_cli_lists_the_antmaze_preset() -> None:
     from modhub.cli import app
 
     res = CliRunner().invoke(app, ["bench", "paper", "--help"])
-    assert res.exit_code == 0 and "<small|mid|antmaze|full>" in res.output
+    assert res.exit_code == 0 and "<small|mid|antmaze|adroit|full>" in res.output

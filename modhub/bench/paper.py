@@ -31,6 +31,9 @@ the curve flattens); ``small`` (Hopper, medium and medium-replay, 50k transition
 training runs. Sized from the first run's measured task times, about 1.3 s of one core per
 diffusion step summed over the grid, to about an hour with ``--workers 2``); ``full`` (three
 environments × four levels at D4RL size, the published widths, 1M steps; for big machines);
+``adroit`` (Table 8: default DQL on the four expert Adroit tasks at guidance weights η = 0 (its BC
+mode), 0.05, 0.1 and 1, the published 1M steps; D4RL's Adroit data cannot be made here, so its
+dataset tasks take the files a user imported, :meth:`modhub.hub.Hub.imported_dataset`);
 ``micro`` (hidden, for tests: tiny everything, numbers meaningless).
 
 The small preset shortens the policies' EMA window with its budget. The published schedules hold
@@ -58,7 +61,7 @@ import numpy as np
 from pydantic import Field
 
 from modhub.algos.recipes import recipes
-from modhub.bench.sweep import Cell, Plan, SweepConfig, cell_results, parse_config, plan, run_sweep
+from modhub.bench.sweep import Cell, EtaSweep, Plan, SweepConfig, cell_results, parse_config, plan, run_sweep
 from modhub.config import FrozenConfig, code_version
 from modhub.errors import ConfigError, MissingDependency
 from modhub.training.run import short_budget_ema
@@ -104,6 +107,7 @@ class PaperPreset(FrozenConfig):
     dataset_order: tuple[str, ...] | None = None  # SweepConfig.dataset_order: which datasets, in run order
     only_on: dict[str, tuple[str, ...]] = Field(default_factory=dict)  # SweepConfig.only_on
     budget_note: str = ""  # how the budget was chosen (printed beside every table)
+    eta_sweep: dict[str, Any] | None = None  # SweepConfig.eta_sweep (Table 8): {algo, mode, etas}
 
 
 #: a 100-step EMA window for budgets of a few thousand steps (see the module docstring)
@@ -145,6 +149,16 @@ PRESETS: dict[str, PaperPreset] = {
                            budget_note="Budget 200k steps: provisional, until the umaze learning check (DQL joint "
                                        "and GFDT against BC) shows where the success rate flattens.",
                            members=True),
+    # Issue 13: the paper's Table 8, default DQL on expert Adroit at guidance weights 0 (BC), 0.05, 0.1, 1.
+    # Adroit data cannot be made here (modhub.hub.data.adroit_make_message): import D4RL's files first
+    # (`modhub data import pen-expert-v1.hdf5`, ...); the dataset tasks take those imports. DQL's published
+    # budget (main.py: 1000 epochs x 1000 steps) and each recipe's Adroit settings (DQL z-scored rewards).
+    "adroit": PaperPreset(name="adroit", envs=("pen", "door", "hammer", "relocate"), datasets=("expert",),
+                          dataset_size=None, seeds=(0, 1, 2), guidance_steps=1_000_000, steps=1_000_000, hidden=256,
+                          eval_every=50_000, curve_episodes=10, final_episodes=20, published_batch=True,
+                          modes={"dql": ("bc",)}, eta_sweep={"algo": "dql", "mode": "joint", "etas": [0.05, 0.1, 1.0]},
+                          cross=False, swaps=False, members=True,
+                          budget_note="Budget 1M steps: DQL's published one (main.py, 1000 epochs of 1000 steps)."),
     # micro's medium-replay needs several complete episodes with different returns: IDQL scales its rewards by
     # 1000 / (max − min episode return), and 400 transitions of the replay buffer held one episode
     "micro": PaperPreset(name="micro", envs=("hopper",), datasets=("medium", "medium-replay"), dataset_size=1000,
@@ -188,6 +202,7 @@ def sweep_config(preset: PaperPreset) -> SweepConfig:
         **({"cross": {"algo": "dql", "mode": "gfdt", "guidance_datasets": list(preset.cross_guidance_datasets)}}
            if preset.cross and len(preset.datasets) + len(preset.cross_guidance_datasets) > 1 else {}),
         **({"members": True} if preset.members else {}),
+        **({"eta_sweep": dict(preset.eta_sweep)} if preset.eta_sweep is not None else {}),
     }, source=f"paper preset {preset.name}")
 
 
@@ -372,6 +387,26 @@ def table_modes(res: Results, algo: str) -> tuple[str, list[str]]:
         findings.append(f"Average: GFDT {g.mean:.1f} vs baseline {j.mean:.1f}; the intervals "
                         f"{'overlap: the difference is not resolved by these seeds' if overlap else 'do not overlap'}.")
     return _md(header, rows), findings
+
+
+def table_eta(res: Results, sweep: EtaSweep) -> tuple[str, list[str]]:
+    """Table 8: one row per guidance weight (η = 0 is the algorithm's BC mode), one column per dataset."""
+    datasets = res.datasets()
+    rows_of = [("η = 0 (BC)", "bc"), *((f"η = {eta:g}", sweep.label(eta)) for eta in sweep.etas)]
+    per_row = {mode: {ds: res.scores(res.grid(ds, sweep.algo, mode)) for ds in datasets} for _, mode in rows_of}
+    rows = [[label, *(_fmt(SeedStat.of(per_row[mode][ds].values())) for ds in datasets)] for label, mode in rows_of]
+    findings: list[str] = []
+    for ds in datasets:
+        bc = per_row["bc"][ds]
+        for eta in sweep.etas:
+            guided = per_row[sweep.label(eta)][ds]
+            both = sorted(set(bc) & set(guided))
+            diff = SeedStat.of(guided[k] - bc[k] for k in both)
+            if diff is not None:
+                findings.append(f"{ds}, η = {eta:g} − BC (paired over seeds {both}): {diff.fmt()}.")
+    findings.append("Paper (Table 8, expert Adroit): η = 0.05 and 0.1 stay within a few points of BC, η = 1 "
+                    "collapses on every task (relocate, hammer, door near 0; pen 36.7 vs BC's 144.8).")
+    return _md(["guidance weight", *datasets], rows), findings
 
 
 def table_steps(res: Results, guidance_steps: int) -> tuple[str, list[str]]:
@@ -667,6 +702,12 @@ def run_paper(preset: PaperPreset | str, *, out: str | os.PathLike[str] = "bench
         files.append(_write(dest / "table6-params.md", _header("Table 6: parameters, memory and compute per step "
                                                                "by width (DQL, Hopper dimensions)", cmd, p_)
                             + md + "\n" + bullets(fnd)))
+    sweep_eta = the_plan.config.eta_sweep
+    if sweep_eta is not None:
+        md, fnd = table_eta(res, sweep_eta)
+        files.append(_write(dest / "table8-guidance-strength.md", _header(
+            f"Table 8: {sweep_eta.algo.upper()} ({sweep_eta.mode}) at different guidance strengths η", cmd, p_)
+            + note + md + "\n" + bullets(fnd)))
     md, fnd = table_plug(res)
     files.append(_write(dest / "table7-plug-and-play.md", _header("Table 7: plug-and-play compositions", cmd, p_)
                         + note + md + "\n" + bullets(fnd)))
@@ -706,6 +747,7 @@ __all__ = [
     "steps_to_reach",
     "sweep_config",
     "t_quantile",
+    "table_eta",
     "table_modes",
     "table_params",
     "table_plug",

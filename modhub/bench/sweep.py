@@ -67,10 +67,12 @@ from modhub.compose.settings import native_settings
 from modhub.config import FrozenConfig, canonical_digest, code_version
 from modhub.errors import ConfigError, MissingDependency, ModhubError
 
-Family = Literal["hopper", "halfcheetah", "walker2d", "antmaze"]
-#: locomotion levels (hopper, halfcheetah, walker2d), then AntMaze's (``antmaze-umaze`` ... as D4RL names them)
+#: locomotion, AntMaze and the Adroit hand tasks (whose data are imported: ``data make`` cannot make them)
+Family = Literal["hopper", "halfcheetah", "walker2d", "antmaze", "pen", "door", "hammer", "relocate"]
+#: locomotion levels (hopper, halfcheetah, walker2d), AntMaze's (``antmaze-umaze`` ... as D4RL names them), Adroit's
 Level = Literal["random", "medium", "medium-replay", "expert", "medium-expert",
-                "umaze", "umaze-diverse", "medium-play", "medium-diverse", "large-play", "large-diverse"]
+                "umaze", "umaze-diverse", "medium-play", "medium-diverse", "large-play", "large-diverse",
+                "human", "cloned"]
 LOCOMOTION_LEVELS: tuple[str, ...] = ("random", "medium", "medium-replay", "expert", "medium-expert")
 TrainMode = Mode
 Backend = Literal["local", "ray"]
@@ -218,6 +220,31 @@ class ExtraGuided(FrozenConfig):
         return f"{self.mode}-{self.guidance}"
 
 
+class EtaSweep(FrozenConfig):
+    """The paper's Table 8: one guided cell trained at several guidance weights η (DQL joint on expert Adroit).
+
+    Each η is a cell whose mode reads ``<mode>-eta<η>`` (``joint-eta0.05``) in tables; the diffusion
+    task is the ordinary ``mode`` run with ``eta`` set (recorded in its config). The η = 0 row of the
+    paper is "BC": train the algorithm's ``bc`` mode beside it (a joint run at η = 0 would still rank
+    its samples with the critic it learned, which is not behaviour cloning).
+    """
+
+    algo: DiffAlgo = "dql"
+    mode: Literal["joint", "gfdt", "unfreeze"] = "joint"
+    etas: list[Annotated[float, Field(ge=0.0)]] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _has_eta(self) -> EtaSweep:
+        if "eta" not in get_recipe(self.algo).config.model_fields:
+            raise ValueError(f"eta_sweep: {self.algo} has no guidance weight eta to sweep")
+        if len(set(self.etas)) != len(self.etas):
+            raise ValueError(f"eta_sweep lists an eta twice: {self.etas}")
+        return self
+
+    def label(self, eta: float) -> str:
+        return f"{self.mode}-eta{eta:g}"
+
+
 class SweepConfig(FrozenConfig):
     """A sweep: envs × datasets × algos × modes × seeds, plus swaps and cross-dataset cells."""
 
@@ -239,6 +266,7 @@ class SweepConfig(FrozenConfig):
                                              "diffusion modes without one (a per-seed guidance cannot be shared)")
     extra_guided: list[ExtraGuided] = Field(default_factory=list,
                                             description="guided cells with another guidance recipe")
+    eta_sweep: EtaSweep | None = Field(None, description="one guided cell at several guidance weights (Table 8)")
     dataset_order: list[str] | None = Field(
         None, description="dataset names (env-level) kept from envs × datasets, in the order their cells run: "
                           "each dataset's cells (and what they need) are scheduled before the next one's; "
@@ -274,6 +302,8 @@ class SweepConfig(FrozenConfig):
 
     @model_validator(mode="after")
     def _consistent(self) -> SweepConfig:
+        from modhub.data.domains import adroit_task
+
         for name, values in (("envs", self.envs), ("datasets", self.datasets), ("seeds", self.seeds)):
             if len(set(values)) != len(values):
                 raise ValueError(f"{name} lists a value twice: {values}")
@@ -308,19 +338,27 @@ class SweepConfig(FrozenConfig):
                                  f"({names}); unknown: {unknown}")
         levels = [*self.datasets, *(self.cross.guidance_datasets if self.cross else [])]
         made = [_dataset_name(e, lv) for e in self.envs for lv in levels if self.kept(e, lv) or lv not in self.datasets]
-        wrong = [n for n in made if not _makeable(n)]
+        imported = [n for n in made if adroit_task(n) is not None]
+        if imported and self.dataset_size is not None:
+            raise ValueError(f"{', '.join(imported)} are imported, not made: dataset_size {self.dataset_size} cannot "
+                             "apply to them (leave it unset)")
+        wrong = [n for n in made if not _known_dataset(n)]
         if wrong:
             raise ValueError(f"{', '.join(wrong)}: no such dataset (locomotion levels: {', '.join(LOCOMOTION_LEVELS)}; "
                              "AntMaze: antmaze-umaze, -umaze-diverse, -medium-play, -medium-diverse, -large-play, "
-                             "-large-diverse); restrict the product with dataset_order")
+                             "-large-diverse; Adroit, imported: pen, door, hammer, relocate at human, cloned, expert); "
+                             "restrict the product with dataset_order")
         keys = {*self.algos, *(f"{a}/{m}" for a, ms in self.algos.items() for m in ms), *names,
                 *(s.name for s in self.swaps), *(f"{x.algo}/{x.label}" for x in self.extra_guided),
-                *(x.algo for x in self.extra_guided)}
+                *(x.algo for x in self.extra_guided), *([self.eta_sweep.algo] if self.eta_sweep else [])}
         for key, where in self.only_on.items():
             if key not in keys:
                 raise ValueError(f"only_on names {key!r}, which is no algo, algo/mode or swap of this sweep")
             if not set(where) <= set(names):
                 raise ValueError(f"only_on.{key} names datasets {sorted(set(where) - set(names))} the sweep lacks")
+        w = self.eta_sweep
+        if w is not None and needs_guidance(w.algo, w.mode) and w.algo not in self.guidance.algo:
+            raise ValueError(f"guidance.algo has no recipe for {w.algo}, which eta_sweep's mode {w.mode} needs")
         for x in self.extra_guided:
             if x.guidance == self.guidance.algo.get(x.algo) and x.mode in self.algos.get(x.algo, []):
                 raise ValueError(f"extra_guided {x.algo}/{x.mode} with {x.guidance} is the grid's own cell")
@@ -418,12 +456,17 @@ def _dataset_name(env: str, level: str) -> str:
     return f"{env}-{level}"
 
 
-def _makeable(name: str) -> bool:
-    """Whether ``data make`` knows ``name``: a locomotion family at a locomotion level, or an AntMaze task."""
-    from modhub.data.domains import ANTMAZE_TASKS
+def _known_dataset(name: str) -> bool:
+    """Whether a sweep can get ``name``: ``data make`` knows it (a locomotion family at a locomotion level, an
+    AntMaze task) or it is an Adroit task, whose data a user imports (:meth:`Hub.imported_dataset`)."""
+    from modhub.data.domains import ADROIT_ENVS, ANTMAZE_TASKS, adroit_task
 
     env, _, level = name.partition("-")
-    return name in ANTMAZE_TASKS if env == "antmaze" else level in LOCOMOTION_LEVELS
+    if env == "antmaze":
+        return name in ANTMAZE_TASKS
+    if env in ADROIT_ENVS:
+        return adroit_task(name) is not None
+    return level in LOCOMOTION_LEVELS
 
 
 def plan(config: SweepConfig) -> Plan:
@@ -460,20 +503,24 @@ def plan(config: SweepConfig) -> Plan:
                                  f"{label} s{seed}"))
 
         def diffusion_key(level: str, algo: str, mode: str, seed: int, guidance_level: str | None = None,
-                          recipe: str | None = None, _env: str = env, _ds: Mapping[str, str] = ds_keys) -> str:
+                          recipe: str | None = None, eta: float | None = None, _env: str = env,
+                          _ds: Mapping[str, str] = ds_keys) -> str:
             spec = {"algo": algo, "mode": mode, "seed": seed, **t_spec.model_dump(mode="json"),
                     "force": guidance_level is not None and guidance_level != level}
+            if eta is not None:
+                spec["eta"] = eta
             for later, default in (("overrides", {}), ("precision", "fp32"), ("eta", None)):  # added after release:
                 if spec[later] == default:  # at their defaults they leave the keys what they were
                     del spec[later]
             deps = {"dataset": _ds[level]}
             if needs_guidance(algo, mode):
                 deps["guidance"] = guidance_key(guidance_level or level, recipe or config.guidance.algo[algo], seed)
-            label = f"{_dataset_name(_env, level)} {algo} {mode}{f' ({recipe} guidance)' if recipe else ''} s{seed}"
+            what = f"{_dataset_name(_env, level)} {algo} {mode}{f' eta={eta:g}' if eta is not None else ''}"
+            label = f"{what}{f' ({recipe} guidance)' if recipe else ''} s{seed}"
             if guidance_level is not None and guidance_level != level:
                 label += f" (guidance from {guidance_level})"
             if not needs_guidance(algo, mode):
-                deps = grouped("diffusion", spec, deps, f"{_dataset_name(_env, level)} {algo} {mode}")
+                deps = grouped("diffusion", spec, deps, what)
             return add(Task.make("diffusion", spec, deps, label))
 
         def eval_key(diff: str, label: str, guidance: tuple[str, str] | None = None,
@@ -501,6 +548,12 @@ def plan(config: SweepConfig) -> Plan:
                     d = diffusion_key(level, x.algo, x.mode, seed, recipe=x.guidance)
                     e = eval_key(d, f"{name} {x.algo} {x.label} s{seed}")
                     cells.append(Cell("grid", env, name, seed, x.algo, x.label, e, d))
+                w = config.eta_sweep
+                if w is not None and config.on(name, w.algo):
+                    for eta in w.etas:
+                        d = diffusion_key(level, w.algo, w.mode, seed, eta=eta)
+                        e = eval_key(d, f"{name} {w.algo} {w.label(eta)} s{seed}")
+                        cells.append(Cell("grid", env, name, seed, w.algo, w.label(eta), e, d))
                 for s in config.swaps:
                     if not config.on(name, s.name):
                         continue
@@ -601,7 +654,12 @@ def _alignment(report: Any) -> dict[str, Any]:
 
 
 def _run_dataset(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    from modhub.data.domains import adroit_task
+
     s = task.spec
+    if adroit_task(s["name"]) is not None:  # cannot be made here: the user's import of D4RL's file
+        v = hub.imported_dataset(s["name"])
+        return {"ref": v.pinned_ref, "name": v.name}
     v = hub.make_dataset(s["name"], size=s["size"], seed=s["seed"])
     return {"ref": v.pinned_ref, "name": v.name}
 

@@ -16,12 +16,14 @@ from modhub.cli.bench import bench_app
 
 @command(bench_app, name="paper")
 def bench_paper(
-    preset: Annotated[str, typer.Option("--preset", metavar="<small|mid|antmaze|full>", help="small: Hopper, two "
-                                        "datasets, fewer steps (about an hour on 2 cores); mid: Hopper and Walker2d "
-                                        "at D4RL size with the published settings, 300k steps (provisional), a "
-                                        "campaign of days; antmaze: antmaze-umaze and -umaze-diverse made here, "
-                                        "200k steps (provisional); full: three environments at D4RL size, for big "
-                                        "machines.")] = "small",
+    preset: Annotated[str, typer.Option("--preset", metavar="<small|mid|antmaze|adroit|full>", help="small: "
+                                        "Hopper, two datasets, fewer steps (about an hour on 2 cores); mid: Hopper "
+                                        "and Walker2d at D4RL size with the published settings, 300k steps "
+                                        "(provisional), a campaign of days; antmaze: antmaze-umaze and "
+                                        "-umaze-diverse made here, 200k steps (provisional); adroit: Table 8, DQL "
+                                        "at guidance weights 0-1 on expert Adroit files you imported (`data "
+                                        "import pen-expert-v1.hdf5`, ...); full: three environments at D4RL size, "
+                                        "for big machines.")] = "small",
     out: Annotated[Path, typer.Option("--out", help="Results folder (files go to OUT/paper-PRESET/).")]
     = Path("bench/results"),
     workers: Annotated[int, typer.Option("--workers", min=1, help="Sweep tasks at a time (one torch thread "
@@ -39,8 +41,8 @@ def bench_paper(
     """
     from modhub.bench.paper import run_paper
 
-    if preset not in ("small", "mid", "antmaze", "full", "micro"):  # micro: hidden, the test preset
-        raise typer.BadParameter(f"unknown preset {preset!r}; choose small, mid, antmaze or full",
+    if preset not in ("small", "mid", "antmaze", "adroit", "full", "micro"):  # micro: hidden, the test preset
+        raise typer.BadParameter(f"unknown preset {preset!r}; choose small, mid, antmaze, adroit or full",
                                  param_hint="--preset")
     cmd = "modhub " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"] else \
         f"modhub bench paper --preset {preset} --out {out}"

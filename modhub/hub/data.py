@@ -271,6 +271,35 @@ class DataHubMixin(_Base):
         dataset = dataset.replace(metadata={k: v for k, v in dataset.metadata.items() if k not in _VOLATILE_METADATA})
         return self.add_dataset(dataset, target, alias=alias, assets_dir=assets)
 
+    def imported_dataset(self, name: str) -> ArtifactVersion:
+        """The imported dataset a task name (``pen-expert``) stands for, where ``data make`` cannot make it (Adroit).
+
+        A sweep names datasets by task, as ``data make`` does; Adroit's exist here only as imports,
+        registered under the file's name (``modhub data import pen-expert-v1.hdf5`` gives
+        ``dataset/pen-expert-v1``) or under the task name itself (``--name pen-expert``). The
+        latest version of the first of those that exists is taken, and refused if it was imported
+        for another environment than the task's (a file renamed by mistake). None registered: the
+        one-line error of ``data make``, which names the file to import.
+        """
+        from modhub.data.domains import ADROIT_ENVS, adroit_task
+
+        task = adroit_task(name)
+        if task is None:
+            raise ConfigError(f"{name!r} is no Adroit task name (pen, door, hammer or relocate, then human, cloned "
+                              "or expert: pen-expert); locomotion and AntMaze data are made with `data make`")
+        family, level = task
+        expected = ADROIT_ENVS[family]
+        for candidate in (f"{family}-{level}", f"{family}-{level}-v1"):
+            try:
+                version = self.resolve(f"dataset/{candidate}")
+            except NotFound:
+                continue
+            if version.manifest.env_id != expected:
+                raise ConfigError(f"dataset/{candidate} was imported for {version.manifest.env_id}, but "
+                                  f"{family}-{level} is {expected}'s task; re-import the right file")
+            return version
+        raise NotFound(adroit_make_message(name))
+
     def _make_antmaze(self, name: str, size: int | None, seed: int, *, progress: bool, assets: Path | None,
                       alias: str | None) -> ArtifactVersion:
         """``antmaze-*``: the shipped goal-reaching ant driven by the maze planner (modhub.behaviour.antmaze)."""
