@@ -122,10 +122,6 @@ def _ant_goal_env_class() -> type:
         def close(self) -> None:
             self.ant.close()
 
-        @property
-        def unwrapped_ant(self) -> Any:
-            return self.ant
-
         # MuJoCo handles for EnvSpec.from_env / video helpers
         @property
         def model(self) -> Any:

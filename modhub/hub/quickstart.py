@@ -28,7 +28,7 @@ from typing import Any
 
 from pydantic import Field
 
-from modhub.compose.checks import CompatReport, Status
+from modhub.compose.checks import CompatReport
 from modhub.config import FrozenConfig
 from modhub.errors import IncompatibleComposition
 from modhub.hub import Hub
@@ -152,9 +152,3 @@ def _short_run(hub: Hub, cfg: QuickstartConfig, res: QuickstartResult, say: Call
                                    normalized_ci95=rec.normalized_ci95, return_mean=rec.return_mean))
         say(f"   {label}: normalised {rec.normalized_score:.1f}" if rec.normalized_score is not None
             else f"   {label}: return {rec.return_mean:.1f}")
-
-
-def verdicts_as_expected(res: QuickstartResult) -> bool:
-    """The story's claim: the same-data swap is not refused, the foreign guidance is."""
-    return (res.swap_report is not None and res.swap_report.verdict is not Status.FAIL
-            and res.foreign_report is not None and res.foreign_report.verdict is Status.FAIL)
