@@ -1,0 +1,121 @@
+"""The original Diffusion-QL trained on one of modhub's datasets, scored on modhub's evaluation: a reference curve.
+
+Why: issue 16 asks, when modhub's DQL scores low on hopper-medium, whether the recipe or the data is
+the cause. This script takes the data out of the question: the authors' own agent
+(``agents/ql_diffusion.py``, its ``Data_Sampler``, ``train`` and ``sample_action``, untouched) is
+trained on the very dataset modhub trains on (from a hub, sha256-verified) and rolled out in the
+same environment with the same episode seeds as modhub's learning curve (``EvalOptions``: seeds
+10000, ...). If its curve matches modhub's within the noise, modhub's step is not the reason a
+score is low; if the original does clearly better, the difference is modhub's to find.
+
+Settings: ``main.py``'s row for the task (``hopper-medium-v2``: lr 3e-4, η 1, gradient-norm clip 9,
+no max-Q backup, ``reward_tune='no'``), discount 0.99, τ 0.005, T = 5, VP schedule, batch 256, no
+lr decay (``main.py``'s default), ``torch.manual_seed(seed)`` and ``np.random.seed(seed)`` as
+``main.py`` seeds. Observations are fed raw, as the original does. The original is not vendored:
+pass a checkout of https://github.com/Zhendong-Wang/Diffusion-Policies-for-Offline-RL (Apache-2.0)
+with ``--repo``; ``utils.logger`` is replaced by an empty module (logging only).
+
+Run (one thread; it takes about 0.1-0.2 s of CPU per update on a 2-core EPYC)::
+
+    OMP_NUM_THREADS=1 python bench/peers/diffusion_ql_curve.py --repo /tmp/dql-ref --home HOME
+        --dataset hopper-medium --steps 20000 --eval-every 10000 --out bench/results/peer-curve-hopper-medium.json
+
+It checkpoints nothing; the JSON is rewritten after every curve point, so an interrupted run keeps
+the points it reached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import types
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+#: main.py's ``hyperparameters`` rows this script knows (lr, eta, max_q_backup, reward_tune, gn)
+ROWS: dict[str, dict[str, Any]] = {
+    "hopper-medium": {"lr": 3e-4, "eta": 1.0, "max_q_backup": False, "reward_tune": "no", "gn": 9.0},
+    "hopper-medium-replay": {"lr": 3e-4, "eta": 1.0, "max_q_backup": False, "reward_tune": "no", "gn": 4.0},
+    "walker2d-medium": {"lr": 3e-4, "eta": 1.0, "max_q_backup": False, "reward_tune": "no", "gn": 1.0},
+    "walker2d-medium-replay": {"lr": 3e-4, "eta": 1.0, "max_q_backup": False, "reward_tune": "no", "gn": 4.0},
+}
+
+
+def _import_original(repo: Path) -> tuple[Any, Any]:
+    sys.path.insert(0, str(repo))
+    stand_in = types.ModuleType("utils.logger")
+    stand_in.logger = None  # type: ignore[attr-defined]
+    sys.modules["utils.logger"] = stand_in
+    from agents.ql_diffusion import Diffusion_QL  # type: ignore[import-not-found]
+    from utils.data_sampler import Data_Sampler  # type: ignore[import-not-found]
+
+    return Diffusion_QL, Data_Sampler
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repo", type=Path, required=True, help="a checkout of Diffusion-Policies-for-Offline-RL")
+    parser.add_argument("--home", type=Path, required=True, help="the hub holding the dataset")
+    parser.add_argument("--dataset", default="hopper-medium", choices=sorted(ROWS))
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--eval-every", type=int, default=10_000)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--eval-seed", type=int, default=10_000, help="first episode seed (modhub's curve: 10000)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+
+    from modhub import Hub
+    from modhub.eval import evaluate
+
+    torch.set_num_threads(1)
+    with Hub(home=args.home) as hub:
+        version = hub.resolve(f"dataset/{args.dataset}")
+        ds = hub.load_dataset(f"dataset/{args.dataset}")
+    data = {"observations": np.array(ds.observations), "actions": np.array(ds.actions),
+            "next_observations": np.array(ds.next_observations), "rewards": np.array(ds.rewards).reshape(-1),
+            "terminals": np.asarray(ds.terminals).reshape(-1).astype(np.float32)}
+    row = ROWS[args.dataset]
+    Diffusion_QL, Data_Sampler = _import_original(args.repo)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    sampler = Data_Sampler(data, "cpu", row["reward_tune"])
+    agent = Diffusion_QL(state_dim=ds.obs_dim, action_dim=ds.act_dim, max_action=1.0, device="cpu", discount=0.99,
+                         tau=0.005, max_q_backup=row["max_q_backup"], eta=row["eta"], beta_schedule="vp",
+                         n_timesteps=5, lr=row["lr"], lr_decay=False, grad_norm=row["gn"])
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return np.stack([agent.sample_action(np.asarray(o, dtype=np.float32)) for o in obs])
+
+    out: dict[str, Any] = {
+        "what": "the original Diffusion-QL agent trained on a modhub dataset, scored by modhub.eval.evaluate",
+        "command": "python bench/peers/diffusion_ql_curve.py " + " ".join(sys.argv[1:]),
+        "dataset": version.pinned_ref, "dataset_digest": version.manifest.dataset_digest, "env_id": ds.env_id,
+        "settings": {**row, "discount": 0.99, "tau": 0.005, "T": 5, "batch_size": 256, "seed": args.seed},
+        "torch": torch.__version__, "points": []}
+    t0, cpu0, done = time.time(), time.process_time(), 0
+    while done < args.steps:
+        n = min(args.eval_every, args.steps - done)
+        metrics = agent.train(sampler, iterations=n, batch_size=256)
+        done += n
+        train_cpu = time.process_time() - cpu0
+        res = evaluate(policy, ds.env_id, args.episodes, args.eval_seed, min(args.episodes, 5))
+        point = {"step": done, "eval/score": res.normalized_score, "eval/return": res.return_mean,
+                 "ci95": list(res.normalized_ci95) if res.normalized_ci95 else None,
+                 "critic_loss": float(np.mean(metrics["critic_loss"][-1000:])),
+                 "bc_loss": float(np.mean(metrics["bc_loss"][-1000:])),
+                 "train_cpu_s": train_cpu, "wall_s": time.time() - t0}
+        out["points"].append(point)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
+        print(json.dumps(point), flush=True)
+        cpu0 = time.process_time()
+
+
+if __name__ == "__main__":
+    main()
