@@ -17,8 +17,9 @@ with ``--repo``; ``utils.logger`` is replaced by an empty module (logging only).
 
 Run (one thread; it takes about 0.1-0.2 s of CPU per update on a 2-core EPYC)::
 
-    OMP_NUM_THREADS=1 python bench/peers/diffusion_ql_curve.py --repo /tmp/dql-ref --home HOME
-        --dataset hopper-medium --steps 20000 --eval-every 10000 --out bench/results/peer-curve-hopper-medium.json
+    OMP_NUM_THREADS=1 python bench/peers/diffusion_ql_curve.py --repo REPO --home HOME --out OUT.json
+
+(defaults: ``--dataset hopper-medium --steps 20000 --eval-every 10000 --episodes 10 --seed 0``).
 
 It checkpoints nothing; the JSON is rewritten after every curve point, so an interrupted run keeps
 the points it reached.
