@@ -58,3 +58,41 @@ def bench_paper(
             console.print(f"incomplete: {len(report.missing)} cells have no result (rerun to resume)")
     if report.missing:
         raise typer.Exit(1)
+
+
+@command(bench_app, name="budget")
+def bench_budget(
+    sources: Annotated[list[str], typer.Argument(help="Learning curves: diffusion refs (details.evals) or run folders "
+                                                 "/ their checkpoints/metrics.json (a run still training).",
+                                                 show_default=False)],
+    threshold: Annotated[float, typer.Option("--threshold", help="Flat: gains less than this many points over the "
+                                             "last third.")] = 3.0,
+    out: Annotated[Path | None, typer.Option("--out", help="Also write the curves and the choice as Markdown here.",
+                                             show_default=False)] = None,
+    as_json: Json = False,
+    home: Home = None,
+) -> None:
+    """Where learning curves flatten (less than +3 points over their last third): a preset's measured budget.
+
+    Exits 1 while a curve still gains at its last point (no budget yet).
+    """
+    from modhub.bench.budget import budget_markdown, combined_budget, probe_budget
+    from modhub.config import code_version
+
+    curves = probe_budget(sources, home=home, threshold=threshold)
+    chosen = combined_budget(curves)
+    if out is not None:
+        cmd = "modhub " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"] else \
+            "modhub bench budget " + " ".join(shlex.quote(s) for s in sources)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(budget_markdown(curves, command=cmd, code=code_version()), encoding="utf-8")
+    if as_json:
+        emit_json({"budget": chosen, "curves": [c.to_json() for c in curves]})
+    else:
+        for c in curves:
+            last = c.rows[-1]
+            console.print(f"{c.name}: {len(c.rows)} points to step {last.step} (last score {last.score:.1f}); "
+                          + (f"flat from step {c.budget}" if c.budget is not None else "still gaining"))
+        console.print(f"budget: {chosen}" if chosen is not None else "budget: none yet (run the curves longer)")
+    if chosen is None:
+        raise typer.Exit(1)
