@@ -43,6 +43,14 @@ Config (TOML or JSON, validated by :class:`SweepConfig`, unknown keys rejected):
     [cross]                 # section 5: guidance from one dataset guiding training on another
     algo = "dql"
     guidance_datasets = ["expert", "random"]   # made and pretrained on only, to guide the grid datasets
+    [eta_sweep]             # Table 8: one guided cell at several guidance weights (cells joint-eta0.05, ...)
+    algo = "dql"
+    mode = "joint"
+    etas = [0.05, 0.1, 1.0]
+
+Adroit families (``pen``, ``door``, ``hammer``, ``relocate``, levels ``human``/``cloned``/``expert``)
+cannot be made here: their dataset tasks take the user's import of D4RL's file
+(:meth:`modhub.hub.Hub.imported_dataset`), and ``dataset_size`` must stay unset.
 """
 
 from __future__ import annotations
