@@ -22,7 +22,9 @@ Run (one thread; it takes about 0.1-0.2 s of CPU per update on a 2-core EPYC)::
 (defaults: ``--dataset hopper-medium --steps 20000 --eval-every 10000 --episodes 10 --seed 0``).
 
 It checkpoints nothing; the JSON is rewritten after every curve point, so an interrupted run keeps
-the points it reached.
+the points it reached. ``--report RUN --md FILE`` trains nothing: it writes the original's points
+(from ``--out``) beside a modhub run's curve and losses (a run folder with ``checkpoints/metrics.json``)
+as a Markdown table (``bench/results/peer-curve.md``).
 """
 
 from __future__ import annotations
@@ -58,6 +60,37 @@ def _import_original(repo: Path) -> tuple[Any, Any]:
     return Diffusion_QL, Data_Sampler
 
 
+def _window(history: list[dict[str, Any]], step: int, key: str) -> float:
+    values = [h[key] for h in history if step - 1000 < h["step"] <= step and key in h]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def report(peer_json: Path, run: Path, md: Path) -> None:
+    """The original's curve beside a modhub run's, at the original's steps (scores, critic and BC losses)."""
+    peer = json.loads(peer_json.read_text(encoding="utf-8"))
+    metrics = json.loads((run / "checkpoints" / "metrics.json").read_text(encoding="utf-8"))
+    ours = {int(p["step"]): p for p in metrics.get("evals") or []}
+    rows = []
+    for p in peer["points"]:
+        step, o = int(p["step"]), ours.get(int(p["step"]))
+        mine = (f"{o['eval/score']:.1f} [{o['eval/score_ci95_low']:.1f}, {o['eval/score_ci95_high']:.1f}]"
+                if o else "not reached")
+        rows.append(f"| {step} | {p['eval/score']:.1f} [{p['ci95'][0]:.1f}, {p['ci95'][1]:.1f}] | {mine} | "
+                    f"{p['critic_loss']:.1f} / {_window(metrics['history'], step, 'critic_loss'):.1f} | "
+                    f"{p['bc_loss']:.4f} / {_window(metrics['history'], step, 'bc_loss'):.4f} |")
+    md.write_text(
+        f"# The original Diffusion-QL on a modhub dataset, beside a modhub DQL run\n\n"
+        f"Made by `python bench/peers/diffusion_ql_curve.py --report {run} --out {peer_json} --md {md}` from the "
+        f"original's run `{peer['command']}` (Diffusion-Policies-for-Offline-RL d871f5c, untouched; settings "
+        f"{json.dumps(peer['settings'])}) and the modhub run folder `{run.name}`. Both trained on "
+        f"{peer['dataset']} and scored by `modhub.eval.evaluate` in {peer['env_id']} with the same episode seeds; "
+        "D4RL-normalised, 95 % bootstrap interval over the episodes (each side is one training seed, so the "
+        "interval says nothing about seed-to-seed spread). Losses: means over the 1000 steps before the point "
+        "(critic: the sum of the two heads' MSE, as both codes report it).\n\n"
+        "| step | original: score [95 % CI] | modhub: score [95 % CI] | critic loss original / modhub | "
+        "BC loss original / modhub |\n|---|---|---|---|---|\n" + "\n".join(rows) + "\n", encoding="utf-8")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repo", type=Path, required=True, help="a checkout of Diffusion-Policies-for-Offline-RL")
@@ -68,8 +101,15 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--eval-seed", type=int, default=10_000, help="first episode seed (modhub's curve: 10000)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True, help="the original's curve (JSON), written or read")
+    parser.add_argument("--report", type=Path, default=None, help="a modhub run folder: write the comparison only")
+    parser.add_argument("--md", type=Path, default=None, help="with --report: the Markdown file to write")
     args = parser.parse_args()
+    if args.report is not None:
+        if args.md is None:
+            parser.error("--report needs --md")
+        report(args.out, args.report, args.md)
+        return
 
     from modhub import Hub
     from modhub.eval import evaluate
