@@ -63,7 +63,7 @@ def test_read_curve_from_a_run_folder(tmp_path: Path) -> None:
     assert read_curve(str(run)) == ("diffusion-probe-abc", _points([1.0, 2.0]))
     assert read_curve(str(run / "checkpoints" / "metrics.json"))[0] == "diffusion-probe-abc"
     (tmp_path / "empty").mkdir()
-    with pytest.raises(NotFound, match="no checkpoints/metrics.json in this run folder"):
+    with pytest.raises(NotFound, match=r"no checkpoints/metrics\.json in this run folder"):
         read_curve(str(tmp_path / "empty"))
     with pytest.raises(NotFound, match="no such file or folder"):
         read_curve(str(tmp_path / "nowhere"))
