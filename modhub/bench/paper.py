@@ -404,8 +404,9 @@ def table_eta(res: Results, sweep: EtaSweep) -> tuple[str, list[str]]:
             diff = SeedStat.of(guided[k] - bc[k] for k in both)
             if diff is not None:
                 findings.append(f"{ds}, η = {eta:g} − BC (paired over seeds {both}): {diff.fmt()}.")
-    findings.append("Paper (Table 8, expert Adroit): η = 0.05 and 0.1 stay within a few points of BC, η = 1 "
-                    "collapses on every task (relocate, hammer, door near 0; pen 36.7 vs BC's 144.8).")
+    findings.append("Paper (Table 8, expert Adroit; relocate / pen / hammer / door): BC 105.9 / 144.8 / 129.3 / "
+                    "105.9; η = 0.05 and 0.1 within 1 point of BC except pen (141.9, 130.4); η = 1 collapses: "
+                    "-0.3 / 36.7 / 0.1 / -0.1.")
     return _md(["guidance weight", *datasets], rows), findings
 
 
