@@ -82,7 +82,9 @@ def test_table_eta_on_hand_made_cells() -> None:
     assert "| η = 0.1 | 111.0 ± 24.8 (n=3) |" in md and "| η = 1 | 2.0 ± 5.0 (n=3) |" in md
     assert findings[0] == "pen-expert, η = 0.1 − BC (paired over seeds [0, 1, 2]): 1.0 ± 0.0 (n=3)."
     assert findings[1].startswith("pen-expert, η = 1 − BC (paired over seeds [0, 1, 2]): -108.0 ± ")
-    assert findings[-1].startswith("Paper (Table 8, expert Adroit)")
+    assert findings[-1] == ("Paper (Table 8, expert Adroit; relocate / pen / hammer / door): BC 105.9 / 144.8 / "
+                            "129.3 / 105.9; η = 0.05 and 0.1 within 1 point of BC except pen (141.9, 130.4); η = 1 "
+                            "collapses: -0.3 / 36.7 / 0.1 / -0.1.")
 
 
 def test_imported_dataset_is_found_by_task_name_and_checked(hub: Hub, tmp_path: Path) -> None:
