@@ -8,12 +8,11 @@ same environment with the same episode seeds as modhub's learning curve (``EvalO
 10000, ...). If its curve matches modhub's within the noise, modhub's step is not the reason a
 score is low; if the original does clearly better, the difference is modhub's to find.
 
-Settings: ``main.py``'s row for the task (``hopper-medium-v2``: lr 3e-4, η 1, gradient-norm clip 9,
-no max-Q backup, ``reward_tune='no'``), discount 0.99, τ 0.005, T = 5, VP schedule, batch 256, no
-lr decay (``main.py``'s default), ``torch.manual_seed(seed)`` and ``np.random.seed(seed)`` as
-``main.py`` seeds. Observations are fed raw, as the original does. The original is not vendored:
-pass a checkout of https://github.com/Zhendong-Wang/Diffusion-Policies-for-Offline-RL (Apache-2.0)
-with ``--repo``; ``utils.logger`` is replaced by an empty module (logging only).
+Settings: ``main.py``'s own row for the task, read from the checkout by ``dql_original.py``
+(``hopper-medium-v2``: lr 3e-4, η 1, gradient-norm clip 9, no max-Q backup, ``reward_tune='no'``),
+with its argparse defaults (discount 0.99, τ 0.005, T = 5, VP schedule, batch 256, no lr decay),
+``torch.manual_seed(seed)`` and ``np.random.seed(seed)`` as ``main.py`` seeds. Observations are fed
+raw, as the original does.
 
 Run (one thread; it takes about 0.1-0.2 s of CPU per update on a 2-core EPYC)::
 
@@ -33,31 +32,12 @@ import argparse
 import json
 import sys
 import time
-import types
 from pathlib import Path
 from typing import Any
 
+import dql_original  # bench/peers/dql_original.py (run as a script, this folder is on sys.path)
 import numpy as np
 import torch
-
-#: main.py's ``hyperparameters`` rows this script knows (lr, eta, max_q_backup, reward_tune, gn)
-ROWS: dict[str, dict[str, Any]] = {
-    "hopper-medium": {"lr": 3e-4, "eta": 1.0, "max_q_backup": False, "reward_tune": "no", "gn": 9.0},
-    "hopper-medium-replay": {"lr": 3e-4, "eta": 1.0, "max_q_backup": False, "reward_tune": "no", "gn": 4.0},
-    "walker2d-medium": {"lr": 3e-4, "eta": 1.0, "max_q_backup": False, "reward_tune": "no", "gn": 1.0},
-    "walker2d-medium-replay": {"lr": 3e-4, "eta": 1.0, "max_q_backup": False, "reward_tune": "no", "gn": 4.0},
-}
-
-
-def _import_original(repo: Path) -> tuple[Any, Any]:
-    sys.path.insert(0, str(repo))
-    stand_in = types.ModuleType("utils.logger")
-    stand_in.logger = None  # type: ignore[attr-defined]
-    sys.modules["utils.logger"] = stand_in
-    from agents.ql_diffusion import Diffusion_QL  # type: ignore[import-not-found]
-    from utils.data_sampler import Data_Sampler  # type: ignore[import-not-found]
-
-    return Diffusion_QL, Data_Sampler
 
 
 def _window(history: list[dict[str, Any]], step: int, key: str) -> float:
@@ -95,7 +75,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repo", type=Path, required=True, help="a checkout of Diffusion-Policies-for-Offline-RL")
     parser.add_argument("--home", type=Path, required=True, help="the hub holding the dataset")
-    parser.add_argument("--dataset", default="hopper-medium", choices=sorted(ROWS))
+    parser.add_argument("--dataset", default="hopper-medium", help="a D4RL task main.py has a row for")
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--eval-every", type=int, default=10_000)
     parser.add_argument("--episodes", type=int, default=10)
@@ -121,14 +101,11 @@ def main() -> None:
     data = {"observations": np.array(ds.observations), "actions": np.array(ds.actions),
             "next_observations": np.array(ds.next_observations), "rewards": np.array(ds.rewards).reshape(-1),
             "terminals": np.asarray(ds.terminals).reshape(-1).astype(np.float32)}
-    row = ROWS[args.dataset]
-    Diffusion_QL, Data_Sampler = _import_original(args.repo)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
-    sampler = Data_Sampler(data, "cpu", row["reward_tune"])
-    agent = Diffusion_QL(state_dim=ds.obs_dim, action_dim=ds.act_dim, max_action=1.0, device="cpu", discount=0.99,
-                         tau=0.005, max_q_backup=row["max_q_backup"], eta=row["eta"], beta_schedule="vp",
-                         n_timesteps=5, lr=row["lr"], lr_decay=False, grad_norm=row["gn"])
+    agent, row = dql_original.agent(args.repo, args.dataset, ds.obs_dim, ds.act_dim)
+    _, data_sampler = dql_original.import_original(args.repo)
+    sampler = data_sampler(data, "cpu", row["reward_tune"])
 
     def policy(obs: np.ndarray) -> np.ndarray:
         return np.stack([agent.sample_action(np.asarray(o, dtype=np.float32)) for o in obs])
@@ -137,12 +114,12 @@ def main() -> None:
         "what": "the original Diffusion-QL agent trained on a modhub dataset, scored by modhub.eval.evaluate",
         "command": "python bench/peers/diffusion_ql_curve.py " + " ".join(sys.argv[1:]),
         "dataset": version.pinned_ref, "dataset_digest": version.manifest.dataset_digest, "env_id": ds.env_id,
-        "settings": {**row, "discount": 0.99, "tau": 0.005, "T": 5, "batch_size": 256, "seed": args.seed},
+        "settings": {**row, "seed": args.seed},
         "torch": torch.__version__, "points": []}
     t0, cpu0, done = time.time(), time.process_time(), 0
     while done < args.steps:
         n = min(args.eval_every, args.steps - done)
-        metrics = agent.train(sampler, iterations=n, batch_size=256)
+        metrics = agent.train(sampler, iterations=n, batch_size=row["batch_size"])
         done += n
         train_cpu = time.process_time() - cpu0
         res = evaluate(policy, ds.env_id, args.episodes, args.eval_seed, min(args.episodes, 5))

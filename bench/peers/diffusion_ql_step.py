@@ -13,9 +13,7 @@ every 5 steps), through its own ``Data_Sampler`` and ``Diffusion_QL.train``; mod
 warm-up updates, interleaved, process time (a shared machine distorts it less than wall time);
 the minimum over rounds is the figure.
 
-The original imports ``utils.logger`` for logging only (it needs ``tabulate`` and
-``python-dateutil``, which modhub does not depend on); its timed loop never calls it, so an
-empty stand-in module is installed before importing the agent.
+The original is loaded and configured by ``dql_original.py`` (``main.py``'s own row for the task).
 
 Run (nothing else running)::
 
@@ -26,12 +24,11 @@ Run (nothing else running)::
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-import types
 from collections.abc import Callable
 from pathlib import Path
 
+import dql_original  # bench/peers/dql_original.py (run as a script, this folder is on sys.path)
 import numpy as np
 import torch
 
@@ -44,18 +41,10 @@ ROUNDS, WARMUP, CALLS = 5, 3, 15
 
 def _original(repo: Path, data: dict[str, np.ndarray]) -> Callable[[], None]:
     """One update of the original agent (``train(iterations=1)``) as a callable."""
-    sys.path.insert(0, str(repo))
-    stand_in = types.ModuleType("utils.logger")
-    stand_in.logger = None  # type: ignore[attr-defined]
-    sys.modules["utils.logger"] = stand_in
-    from agents.ql_diffusion import Diffusion_QL  # type: ignore[import-not-found]
-    from utils.data_sampler import Data_Sampler  # type: ignore[import-not-found]
-
-    agent = Diffusion_QL(state_dim=11, action_dim=3, max_action=1.0, device="cpu", discount=0.99, tau=0.005,
-                         max_q_backup=False, eta=1.0, beta_schedule="vp", n_timesteps=5, lr=3e-4,
-                         lr_decay=False, grad_norm=9.0)
-    sampler = Data_Sampler(data, "cpu", reward_tune="no")
-    return lambda: (agent.train(sampler, iterations=1, batch_size=256), None)[1]
+    agent, row = dql_original.agent(repo, "hopper-medium", 11, 3)
+    _, data_sampler = dql_original.import_original(repo)
+    sampler = data_sampler(data, "cpu", reward_tune=row["reward_tune"])
+    return lambda: (agent.train(sampler, iterations=1, batch_size=row["batch_size"]), None)[1]
 
 
 def _modhub(mode: str) -> Callable[[], None]:

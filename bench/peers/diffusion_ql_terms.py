@@ -30,29 +30,17 @@ from __future__ import annotations
 
 import argparse
 import sys
-import types
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import dql_original  # bench/peers/dql_original.py (run as a script, this folder is on sys.path)
 import numpy as np
 import torch
 from torch import nn
 
 OBS, ACT, BATCH = 11, 3, 256
 RTOL, ATOL = 1e-5, 1e-6
-
-
-def _original_agent(repo: Path) -> Any:
-    sys.path.insert(0, str(repo))
-    stand_in = types.ModuleType("utils.logger")
-    stand_in.logger = None  # type: ignore[attr-defined]
-    sys.modules["utils.logger"] = stand_in
-    from agents.ql_diffusion import Diffusion_QL  # type: ignore[import-not-found]
-
-    return Diffusion_QL(state_dim=OBS, action_dim=ACT, max_action=1.0, device="cpu", discount=0.99, tau=0.005,
-                        max_q_backup=False, eta=1.0, beta_schedule="vp", n_timesteps=5, lr=3e-4, lr_decay=False,
-                        grad_norm=9.0)
 
 
 def _copy(dst: nn.Module, src: nn.Module) -> None:
@@ -113,7 +101,7 @@ def compare(repo: Path, mish: str) -> Report:
 
     fused.set_fused_mish(mish)
     torch.manual_seed(0)
-    theirs = _original_agent(repo)
+    theirs, _ = dql_original.agent(repo, "hopper-medium", OBS, ACT)
     ours = DQL(DQLConfig.create(OBS, ACT, mode="joint", task="hopper-medium"))
     _copy(ours.actor.model, theirs.actor.model)
     ours.actor.ema.copy_from_source()
