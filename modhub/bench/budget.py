@@ -77,11 +77,8 @@ def flattening(points: Sequence[Mapping[str, Any]], *, name: str = "curve", thre
             start = min(range(i), key=lambda j: (abs(steps[j] - 2 * step / 3), steps[j]))
             gain = smoothed[i] - smoothed[start]
         rows.append(CurveRow(step, score, smoothed[i], gain, None if gain is None else gain < threshold))
-    budget: int | None = None
-    for i in range(len(rows)):
-        if all(r.flat for r in rows[i:]) and rows[i].flat is not None:
-            budget = rows[i].step
-            break
+    # the first row from which every row is flat (``flat`` None, too early to judge, is not flat)
+    budget = next((r.step for i, r in enumerate(rows) if all(x.flat for x in rows[i:])), None)
     return Flattening(name=name, rows=rows, budget=budget, threshold=threshold)
 
 

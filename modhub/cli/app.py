@@ -15,6 +15,7 @@ import functools
 import json
 import os
 import re
+import shlex
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -138,6 +139,17 @@ def local_hub(home: Path | None, what: str) -> Any:
     if _REMOTE["url"]:
         raise ConfigError(f"{what} works on a local home (--home), not on a hub server (--hub)")
     return Hub(home=home)
+
+
+def invocation(group: str, fallback: str) -> str:
+    """The command line as typed (``modhub bench paper --preset mid``), for results files to name what made them.
+
+    ``fallback`` when this process's arguments are not a ``modhub GROUP ...`` command line: the app
+    called inside another program (tests' ``CliRunner``, an embedding script), whose ``sys.argv`` is
+    that program's.
+    """
+    args = sys.argv[1:]
+    return "modhub " + " ".join(shlex.quote(a) for a in args) if args[:1] == [group] else fallback
 
 
 def emit_json(obj: Any) -> None:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import shlex
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -11,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from modhub.cli.app import Home, Json, command, console, emit_json, group
+from modhub.cli.app import Home, Json, command, console, emit_json, group, invocation
 from modhub.errors import ConfigError
 
 bench_app = group("bench", "Benchmarks: speed of every recipe, step, policy and rollout on this machine.")
@@ -90,7 +88,7 @@ def bench_speed(
     report = run_speed(cfg, log=lambda msg: err.print(f"[dim]measuring {msg}[/dim]"))
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
-        cmd = "modhub " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        cmd = invocation("bench", "modhub bench speed")
         out.write_text(render_markdown(report, cmd), encoding="utf-8")
     if as_json:
         emit_json(records_json(report))

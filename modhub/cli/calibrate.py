@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import shlex
-import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from modhub.cli.app import Home, Json, command, console, emit_json
+from modhub.cli.app import Home, Json, command, console, emit_json, invocation
 from modhub.cli.bench import bench_app
 
 
@@ -34,7 +32,7 @@ def bench_calibrate(
 
     chosen = names or [f"hopper-{level}" for level in LEVELS]
     cal = calibrate(chosen, size=size, progress=lambda msg: console.print(f"[dim]{msg}[/dim]"))
-    path = write_calibration(cal, out, "modhub " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    path = write_calibration(cal, out, invocation("bench", "modhub bench calibrate"))
     if as_json:
         emit_json(cal.model_dump(mode="json"))
         return

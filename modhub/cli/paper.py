@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import shlex
-import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
 
-from modhub.cli.app import Home, Json, command, console, emit_json
+from modhub.cli.app import Home, Json, command, console, emit_json, invocation
 from modhub.cli.bench import bench_app
 
 
@@ -44,8 +43,7 @@ def bench_paper(
     if preset not in ("small", "mid", "antmaze", "adroit", "full", "micro"):  # micro: hidden, the test preset
         raise typer.BadParameter(f"unknown preset {preset!r}; choose small, mid, antmaze, adroit or full",
                                  param_hint="--preset")
-    cmd = "modhub " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"] else \
-        f"modhub bench paper --preset {preset} --out {out}"
+    cmd = invocation("bench", f"modhub bench paper --preset {preset} --out {out}")
     err = Console(stderr=True, highlight=False)
     report = run_paper(preset, out=out, home=home, workers=workers, backend=backend, address=address, command=cmd,
                        log=None if as_json else (lambda msg: err.print(f"[dim]{msg}[/dim]")))
@@ -82,8 +80,7 @@ def bench_budget(
     curves = probe_budget(sources, home=home, threshold=threshold)
     chosen = combined_budget(curves)
     if out is not None:
-        cmd = "modhub " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"] else \
-            "modhub bench budget " + " ".join(shlex.quote(s) for s in sources)
+        cmd = invocation("bench", "modhub bench budget " + " ".join(shlex.quote(s) for s in sources))
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(budget_markdown(curves, command=cmd, code=code_version()), encoding="utf-8")
     if as_json:
