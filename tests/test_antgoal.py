@@ -151,3 +151,8 @@ def test_ship_measures_in_the_maze_and_writes_a_loadable_recipe(tmp_path: Path) 
     ds = antmaze.make_dataset("antmaze-umaze", size=50, assets_dir=tmp_path / "assets")
     assert ds.metadata["behaviour_policy"]["sha256"] == entry["sha256"] and len(ds) == 50
     assert ds.metadata["behaviour_policy"]["train_env_kwargs"] == {"progress_scale": 10.0}
+    shown = antmaze.picture(ds, tmp_path / "pics" / "umaze.png", ref="dataset/antmaze-umaze-n50:v1")
+    assert (tmp_path / "pics" / "umaze.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert json.loads((tmp_path / "pics" / "umaze.json").read_text()) == shown
+    assert shown["size"] == 50 and shown["goal_reached_rate"] == ds.metadata["goal_reached_rate"]
+    assert shown["ref"] == "dataset/antmaze-umaze-n50:v1" and shown["png"] == "umaze.png"

@@ -1,8 +1,11 @@
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
-from modhub.bench.calibrate import calibrate, write_calibration
+import pytest
+
+from modhub.bench.calibrate import calibrate, shipped_dataset, write_calibration
 from modhub.data.dataset import OfflineDataset
 from modhub.data.synthetic import toy_dataset
 from modhub.errors import NotFound
@@ -29,3 +32,19 @@ def test_calibration_separates_aligned_from_shifted_pairs(tmp_path: Path) -> Non
     text = path.read_text()
     assert "modhub bench calibrate --test" in text and "| far@seed0 | near@seed0 | shifted |" in text
     assert path.with_suffix(".json").exists()
+
+
+@pytest.mark.gym
+@pytest.mark.skipif(importlib.util.find_spec("gymnasium_robotics") is None, reason="needs gymnasium-robotics")
+def test_default_maker_rolls_out_the_shipped_policy_of_each_domain() -> None:
+    """AntMaze names go to the shipped goal-reaching ant (29-d frame), locomotion names to the SAC policies."""
+    import json
+
+    from modhub.behaviour.collect import ASSETS_DIR
+
+    ant = shipped_dataset("antmaze-umaze", 30, 0)
+    shipped = json.loads((ASSETS_DIR / "antgoal.json").read_text())["policies"]["goal-reaching"]
+    assert ant.env_id == "D4RLAntMaze_UMaze-v5" and ant.observations.shape == (30, 29)
+    assert ant.metadata["behaviour_policy"]["sha256"] == shipped["sha256"]
+    hopper = shipped_dataset("hopper-medium", 30, 0)
+    assert hopper.env_id == "Hopper-v5" and hopper.observations.shape == (30, 11)

@@ -374,6 +374,19 @@ def plot_trajectories(ds: OfflineDataset, out_png: str | Path, *, max_episodes: 
     return save_figure(fig, out_png)
 
 
+def picture(ds: OfflineDataset, out_png: str | Path, **extra: Any) -> dict[str, Any]:
+    """:func:`plot_trajectories` plus its numbers in a ``.json`` twin beside the PNG; returns those numbers.
+
+    ``extra`` (the hub ref and digest, when the data came from a hub) goes into the twin, so that a
+    committed picture names the exact data it shows.
+    """
+    png = plot_trajectories(ds, out_png)
+    summary = {"name": ds.metadata.get("name"), "size": len(ds), "episodes": ds.metadata.get("episodes"),
+               "goal_reached_rate": ds.metadata.get("goal_reached_rate"), "png": png.name, **extra}
+    png.with_suffix(".json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m modhub.behaviour.antmaze", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -397,11 +410,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ship(args.run_dir, step=args.step, tries=args.tries, episodes=args.episodes)
     elif args.cmd == "make":
         ds = make_dataset(args.name, args.size, args.seed, progress=True)
-        png = plot_trajectories(ds, args.png or BENCH_DIR / f"{args.name}.png")
-        summary = {"name": args.name, "size": len(ds), "episodes": ds.metadata["episodes"],
-                   "goal_reached_rate": ds.metadata["goal_reached_rate"], "png": str(png)}
-        (png.with_suffix(".json")).write_text(json.dumps(summary, indent=1) + "\n")
-        print(json.dumps(summary))
+        print(json.dumps(picture(ds, args.png or BENCH_DIR / f"{args.name}.png")))
     else:
         actor = load_actor(args.actor)
         for maze in args.maze or ["umaze", "medium", "large"]:

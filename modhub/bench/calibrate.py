@@ -63,20 +63,28 @@ def _verdict(m: dict[str, float], th: Thresholds) -> str:
     return Status.PASS.value
 
 
+def shipped_dataset(name: str, size: int, seed: int) -> OfflineDataset:
+    """Roll out the shipped behaviour policy of ``name``: the goal-reaching ant for ``antmaze-*``, else SAC."""
+    from modhub.data.domains import ANTMAZE_TASKS
+
+    if name in ANTMAZE_TASKS:
+        from modhub.behaviour import antmaze
+
+        return antmaze.make_dataset(name, size, seed)
+    from modhub.behaviour import collect
+
+    return collect.make_dataset(name, size=size, seed=seed)
+
+
 def calibrate(names: Sequence[str], *, size: int = 20_000, seeds: Sequence[int] = (0, 1),
               make: Callable[[str, int, int], OfflineDataset] | None = None,
               thresholds: Thresholds | None = None, progress: Callable[[str], None] | None = None) -> Calibration:
     """Measure all ordered pairs among ``names`` × ``seeds`` (datasets without a shipped policy are skipped).
 
-    ``make(name, size, seed)`` defaults to :func:`modhub.behaviour.collect.make_dataset`.
+    ``make(name, size, seed)`` defaults to :func:`shipped_dataset`.
     Medium-replay is one fixed buffer whatever the seed, so it appears once.
     """
-    if make is None:
-        from modhub.behaviour.collect import make_dataset
-
-        def make(name: str, n: int, seed: int) -> OfflineDataset:
-            return make_dataset(name, size=n, seed=seed)
-
+    make = make or shipped_dataset
     th = thresholds or Thresholds()
     t0 = time.perf_counter()
     sketches: dict[str, DatasetSketch] = {}

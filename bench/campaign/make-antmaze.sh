@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# AntMaze datasets (issue 13), 1M transitions each, made by the shipped goal-reaching ant into the campaign hub,
+# from a worktree pinned at the commit that shipped it ($CAMPAIGN/antmaze-src; git worktree add --detach
+# $CAMPAIGN/antmaze-src 0cbbd44). Datasets already registered are skipped; each one's trajectory picture and
+# goal-reaching rate go to bench/behaviour/ (bench/behaviour/antmaze_pictures.py, run from main afterwards).
+# CAMPAIGN: the folder with home/ and antmaze-src/; PY: a Python with modhub's dependencies; NAMES: which datasets.
+set -u
+C=${CAMPAIGN:-/work/campaign}
+PY=${PY:-/work/main/.venv/bin/python}
+NAMES=${NAMES:-antmaze-umaze antmaze-umaze-diverse antmaze-medium-play antmaze-medium-diverse}
+cd "$C/antmaze-src"
+export MODHUB_HOME=$C/home OMP_NUM_THREADS=1 MODHUB_THREADS=1
+M() { "$PY" -c 'from modhub.cli import main; main()' "$@"; }
+echo "antmaze data at $(git rev-parse --short HEAD) $(date -Is)"
+for n in $NAMES; do
+  if M show "dataset/$n:v1" --json > /dev/null 2>&1; then echo "== $n: registered already"; continue; fi
+  echo "== $n $(date -Is)"
+  M data make "$n" --json > "$C/data-$n.json" || echo "== $n FAILED"
+done
+echo "== done $(date -Is)"
