@@ -141,10 +141,11 @@ PRESETS: dict[str, PaperPreset] = {
     # Issue 13: the paper's AntMaze rows (Tables 3 and 4) on the mazes this machine can afford, data made
     # here by the shipped goal-reaching ant (`modhub data make antmaze-umaze`), each recipe's AntMaze
     # settings (modhub.algos.domains). Budget 200k steps: PROVISIONAL (the references train 1M); the
-    # learning check on antmaze-umaze sets it, as the mid probe does for locomotion.
+    # learning check on antmaze-umaze sets it, as the mid probe does for locomotion: a curve point every
+    # 10k steps (10 episodes of at most 700 steps: small next to 10k training steps).
     "antmaze": PaperPreset(name="antmaze", envs=("antmaze",), datasets=("umaze", "umaze-diverse"),
                            dataset_size=None, seeds=(0, 1, 2), guidance_steps=200_000, steps=200_000, hidden=256,
-                           eval_every=20_000, curve_episodes=10, final_episodes=50, published_batch=True,
+                           eval_every=10_000, curve_episodes=10, final_episodes=50, published_batch=True,
                            modes={"dql": ("joint", "gfdt", "bc"), "edp": ("joint", "gfdt")}, swaps=False,
                            budget_note="Budget 200k steps: provisional, until the umaze learning check (DQL joint "
                                        "and GFDT against BC) shows where the success rate flattens.",
