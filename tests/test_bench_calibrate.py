@@ -17,6 +17,8 @@ def _make(name: str, size: int, seed: int) -> OfflineDataset:
     base = toy_dataset(40, seed=seed)
     if name == "far":  # another behaviour: states and actions elsewhere
         return base.replace(observations=base.observations + 3, next_observations=base.next_observations + 3)
+    if name == "elsewhere":  # the same states in another environment (as two mazes share the ant frame)
+        return base.replace(env_id="Other-v0")
     return base
 
 
@@ -32,6 +34,17 @@ def test_calibration_separates_aligned_from_shifted_pairs(tmp_path: Path) -> Non
     text = path.read_text()
     assert "modhub bench calibrate --test" in text and "| far@seed0 | near@seed0 | shifted |" in text
     assert path.with_suffix(".json").exists()
+    assert {p.env for p in cal.pairs} == {"PASS"}
+
+
+def test_calibration_shows_the_env_check_beside_the_metrics(tmp_path: Path) -> None:
+    """Same states, another environment: the metrics pass, the composer's env check refuses the pair."""
+    cal = calibrate(["near", "elsewhere"], size=1000, seeds=(0,), make=_make)
+    assert cal.env_ids == {"near@seed0": "Toy-v0", "elsewhere@seed0": "Other-v0"}
+    assert [(p.verdict, p.env) for p in cal.pairs] == [("PASS", "FAIL"), ("PASS", "FAIL")]
+    text = write_calibration(cal, tmp_path / "c.md", "modhub bench calibrate --test").read_text()
+    assert "| near@seed0 | elsewhere@seed0 | shifted | 1.000 | -0.0007 | 0.000 | PASS | FAIL |" in text
+    assert "verdicts {'PASS': 2, 'WARN': 0, 'FAIL': 0}; refused by the env check: 2" in text
 
 
 @pytest.mark.gym

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel
 
-from modhub.compose.checks import Status, Thresholds, distribution_metrics
+from modhub.compose.checks import Status, Thresholds, distribution_metrics, env_check
 from modhub.data.dataset import OfflineDataset
 from modhub.data.sketch import DatasetSketch
 from modhub.errors import NotFound
@@ -44,10 +44,13 @@ class PairMetrics(BaseModel):
     mmd: float
     coverage: float
     verdict: str
+    #: the composer's env check on the two datasets' environments: FAIL refuses the pair whatever the metrics say
+    env: str = Status.PASS.value
 
 
 class Calibration(BaseModel):
     datasets: dict[str, dict[str, float]]
+    env_ids: dict[str, str] = {}
     pairs: list[PairMetrics]
     thresholds: dict[str, float | str | int]
     rule: str
@@ -89,6 +92,7 @@ def calibrate(names: Sequence[str], *, size: int = 20_000, seeds: Sequence[int] 
     t0 = time.perf_counter()
     sketches: dict[str, DatasetSketch] = {}
     stats: dict[str, dict[str, float]] = {}
+    env_ids: dict[str, str] = {}
     for name in names:
         for seed in seeds:
             if name.endswith("medium-replay") and seed != seeds[0]:
@@ -101,6 +105,7 @@ def calibrate(names: Sequence[str], *, size: int = 20_000, seeds: Sequence[int] 
                     progress(f"skip {key}: {exc}")
                 break
             sketches[key] = DatasetSketch.from_dataset(ds)
+            env_ids[key] = ds.env_id
             rs = ds.return_stats()
             stats[key] = {"size": float(len(ds)), "episodes": float(ds.num_episodes),
                           "return_mean": float(rs.get("return_mean") or np.nan)}
@@ -113,9 +118,9 @@ def calibrate(names: Sequence[str], *, size: int = 20_000, seeds: Sequence[int] 
         relation = "aligned" if g.split("@")[0] == d.split("@")[0] else "shifted"
         pairs.append(PairMetrics(guidance_data=g, diffusion_data=d, relation=relation,
                                  frechet_per_dim=m["frechet_per_dim"], mmd=m["mmd"], coverage=m["coverage"],
-                                 verdict=_verdict(m, th)))
+                                 verdict=_verdict(m, th), env=env_check(env_ids[g], env_ids[d]).status.value))
     keep = ("coverage_pass", "coverage_warn", "coverage_quantile", "frechet_per_dim_warn", "mmd_warn", "max_points")
-    return Calibration(datasets=stats, pairs=pairs, thresholds={k: getattr(th, k) for k in keep},
+    return Calibration(datasets=stats, env_ids=env_ids, pairs=pairs, thresholds={k: getattr(th, k) for k in keep},
                        rule=CALIBRATION_RULE, size=size, seconds=time.perf_counter() - t0)
 
 
@@ -126,10 +131,12 @@ def to_markdown(cal: Calibration, command: str) -> str:
     lines += [f"| {k} | {int(v['size'])} | {int(v['episodes'])} | {v['return_mean']:.1f} |"
               for k, v in cal.datasets.items()]
     lines += ["\n## Pairs (guidance trained on the first, diffusion model on the second)\n",
-              "| guidance data | diffusion data | relation | coverage | MMD² | Fréchet/dim | verdict |",
-              "|---|---|---|---|---|---|---|"]
+              "The verdict is the distribution thresholds' alone; the env column is the composer's env check, "
+              "which refuses a pair from another environment (another maze) whatever the metrics say.\n",
+              "| guidance data | diffusion data | relation | coverage | MMD² | Fréchet/dim | verdict | env |",
+              "|---|---|---|---|---|---|---|---|"]
     lines += [f"| {p.guidance_data} | {p.diffusion_data} | {p.relation} | {p.coverage:.3f} | {p.mmd:.4f} | "
-              f"{p.frechet_per_dim:.3f} | {p.verdict} |" for p in cal.pairs]
+              f"{p.frechet_per_dim:.3f} | {p.verdict} | {p.env} |" for p in cal.pairs]
     lines.append("\n## Summary\n")
     for relation in ("aligned", "shifted"):
         group = [p for p in cal.pairs if p.relation == relation]
@@ -139,7 +146,8 @@ def to_markdown(cal: Calibration, command: str) -> str:
         lines.append(f"- {relation} pairs: {len(group)}; coverage {min(p.coverage for p in group):.3f}-"
                      f"{max(p.coverage for p in group):.3f}, MMD² {min(p.mmd for p in group):.4f}-"
                      f"{max(p.mmd for p in group):.4f}, Fréchet/dim {min(p.frechet_per_dim for p in group):.3f}-"
-                     f"{max(p.frechet_per_dim for p in group):.3f}; verdicts {counts}")
+                     f"{max(p.frechet_per_dim for p in group):.3f}; verdicts {counts}; refused by the env check: "
+                     f"{sum(p.env == Status.FAIL.value for p in group)}")
     return "\n".join(lines) + "\n"
 
 

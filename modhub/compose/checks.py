@@ -161,6 +161,31 @@ def parse_env_id(env_id: str) -> tuple[str, str | None]:
     return family, (m.group("version") if m else None)
 
 
+def env_check(guidance_env: str, diffusion_env: str) -> Check:
+    """Same domain, then same environment family (an AntMaze maze is its own family), then same version.
+
+    Why a hard refusal across families: the distribution metrics cannot see it where the frames share
+    a layout (every AntMaze maze is the same 29-dim ant frame; ``bench/results/calibration-antmaze.md``).
+    """
+    (gf, gver), (df, dver) = parse_env_id(guidance_env), parse_env_id(diffusion_env)
+    gdom, ddom = domain_of(guidance_env), domain_of(diffusion_env)
+    if gdom != ddom:
+        return Check(name="env", status=Status.FAIL, value=f"{guidance_env} ({gdom}) vs {diffusion_env} ({ddom})",
+                     threshold="same domain",
+                     reason=f"guidance comes from the {gdom} domain ({DOMAIN_CONVENTIONS[gdom]}), the diffusion "
+                            f"model from {ddom} ({DOMAIN_CONVENTIONS[ddom]}): observation layouts and reward "
+                            "conventions differ, so its Q-values mean nothing there")
+    if gf != df:
+        return Check(name="env", status=Status.FAIL, value=f"{guidance_env} vs {diffusion_env}",
+                     threshold="same family",
+                     reason=f"guidance was trained in {guidance_env}, diffusion model in {diffusion_env}")
+    if gver != dver:
+        return Check(name="env", status=Status.WARN, value=f"{guidance_env} vs {diffusion_env}",
+                     threshold="same version", reason="same environment, different versions: dynamics or "
+                     "rewards may differ")
+    return Check(name="env", status=Status.PASS, value=guidance_env, threshold="same id", reason="same environment")
+
+
 def _hard_checks(g: ComponentFacts, d: ComponentFacts, requires: frozenset[str], tol: float) -> list[Check]:
     out: list[Check] = []
     for name, gv, dv in (("obs_dim", g.obs_dim, d.obs_dim), ("act_dim", g.act_dim, d.act_dim)):
@@ -178,24 +203,7 @@ def _hard_checks(g: ComponentFacts, d: ComponentFacts, requires: frozenset[str],
     else:
         out.append(Check(name="action_bounds", status=Status.FAIL, value=None, threshold="equal",
                          reason="action bounds cannot be compared: dimensions differ or bounds are missing"))
-    (gf, gver), (df, dver) = parse_env_id(g.env_id), parse_env_id(d.env_id)
-    gdom, ddom = domain_of(g.env_id), domain_of(d.env_id)
-    if gdom != ddom:
-        out.append(Check(name="env", status=Status.FAIL, value=f"{g.env_id} ({gdom}) vs {d.env_id} ({ddom})",
-                         threshold="same domain",
-                         reason=f"guidance comes from the {gdom} domain ({DOMAIN_CONVENTIONS[gdom]}), the diffusion "
-                                f"model from {ddom} ({DOMAIN_CONVENTIONS[ddom]}): observation layouts and reward "
-                                "conventions differ, so its Q-values mean nothing there"))
-    elif gf != df:
-        out.append(Check(name="env", status=Status.FAIL, value=f"{g.env_id} vs {d.env_id}", threshold="same family",
-                         reason=f"guidance was trained in {g.env_id}, diffusion model in {d.env_id}"))
-    elif gver != dver:
-        out.append(Check(name="env", status=Status.WARN, value=f"{g.env_id} vs {d.env_id}",
-                         threshold="same version", reason="same environment, different versions: dynamics or "
-                         "rewards may differ"))
-    else:
-        out.append(Check(name="env", status=Status.PASS, value=g.env_id, threshold="same id",
-                         reason="same environment"))
+    out.append(env_check(g.env_id, d.env_id))
     unknown = requires - CAPABILITIES
     missing = requires - g.capabilities
     if unknown:
