@@ -239,6 +239,41 @@ def test_members_sweep_trains_every_seed_in_one_task(_isolated_home: Path) -> No
     assert again.skipped == again.planned
 
 
+def test_a_longer_budget_continues_the_kept_runs(_isolated_home: Path) -> None:
+    """Train steps 4 -> 6: the guidance is reused, the diffusion task starts from its 4-step run; a longer
+    guidance budget continues the guidance and retrains the diffusion model on it from step 0."""
+    _gym()
+    short = sw.plan(sw.parse_config(_config(algos={"dql": ["gfdt"]})))
+    assert sw.run_sweep(short, home=_isolated_home).ok
+    (d_key,) = [k for k, t in short.tasks.items() if t.kind == "diffusion"]
+    first = sw.read_record(_isolated_home, d_key)
+    assert first is not None and Path(first["result"]["run_folder"]).is_dir()
+    longer = sw.plan(sw.parse_config(_config(algos={"dql": ["gfdt"]}, train={**TINY_TRAIN, "steps": 6})))
+    (d_task,) = [t for t in longer.tasks.values() if t.kind == "diffusion"]
+    assert d_task.key != d_key and d_task.family() == short.tasks[d_key].family()
+    rep = sw.run_sweep(longer, home=_isolated_home)
+    assert rep.ok and rep.ran == {"dataset": 0, "guidance": 0, "diffusion": 1, "eval": 1}
+    with Hub(home=_isolated_home) as hub:
+        rec = sw.read_record(_isolated_home, d_task.key)
+        assert rec is not None and [pt["step"] for pt in rec["result"]["evals"]] == [2, 4, 6]
+        m = hub.show(rec["result"]["ref"]).version.manifest
+        assert m.details["continued_from"] == {"run": Path(first["result"]["run_folder"]).name, "steps": 4,
+                                               "checkpoint": "step-000000004"}
+        assert m.metrics["steps"] == 6
+    more_guidance = sw.plan(sw.parse_config(_config(algos={"dql": ["gfdt"]}, train={**TINY_TRAIN, "steps": 6},
+                                                    guidance={"steps": 7, "hidden": 8, "batch_size": 16})))
+    rep = sw.run_sweep(more_guidance, home=_isolated_home)
+    assert rep.ok and rep.ran == {"dataset": 0, "guidance": 1, "diffusion": 1, "eval": 1}
+    with Hub(home=_isolated_home) as hub:
+        for t in more_guidance.tasks.values():
+            if t.kind in ("guidance", "diffusion"):
+                rec = sw.read_record(_isolated_home, t.key)
+                assert rec is not None
+                details = hub.show(rec["result"]["ref"]).version.manifest.details
+                # the guidance continues its 4-step run; the diffusion model trains on a new critic from step 0
+                assert (details.get("continued_from") or {}).get("steps") == (4 if t.kind == "guidance" else None)
+
+
 def test_interrupted_sweep_resumes(_isolated_home: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     _gym()
     p = sw.plan(sw.parse_config(_config(algos={"dql": ["bc", "gfdt"]})))

@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from modhub.artifacts.codecs import dataset_to_artifact, decode_modules
@@ -256,3 +257,25 @@ def test_a_hub_run_lets_go_of_the_dataset_arrays_before_its_networks_exist(tmp_p
         with pytest.raises(ConfigError, match=r"the arrays of dataset [0-9a-f]{12} were released once the run's "
                                               "sampler had copied them"):
             _ = taken.dataset
+
+
+def test_keep_run_prints_its_folder_and_a_longer_run_continues_it(hub_home: Path) -> None:
+    """--keep-run names the folder; --continue-from it with more --steps gives the one-go run's weights."""
+    args = ("train", "--dataset", "toy", "--algo", "dql", "--hidden", "8", "--batch-size", "16", "--seed", "3")
+    code, out, err = _run(hub_home, *args, "--steps", "2", "--name", "toy-c2", "--keep-run")
+    assert code == 0, err
+    kept = Path(out.split("run folder kept: ")[1].splitlines()[0])
+    assert kept.name.startswith("diffusion-toy-c2-") and (kept / "run.json").exists()
+    code, out, err = _run(hub_home, *args, "--steps", "5", "--name", "toy-c2", "--continue-from", str(kept), "--json")
+    assert code == 0, err
+    assert json.loads(out)["run_folder"] is None  # not kept this time
+    code, out, err = _run(hub_home, *args, "--steps", "5", "--name", "toy-c5")
+    assert code == 0, err
+    with Hub(home=hub_home) as h:
+        cont, whole = h.load("diffusion/toy-c2:v2"), h.load("diffusion/toy-c5:v1")
+    assert cont.manifest.details["continued_from"] == {"run": kept.name, "steps": 2, "checkpoint": "step-000000002"}
+    assert sorted(cont.tensors) == sorted(whole.tensors)
+    assert all(torch.equal(cont.tensors[k], whole.tensors[k]) for k in whole.tensors)
+    code, _, err = _run(hub_home, *args, "--steps", "5", "--name", "toy-c2", "--seed", "4",
+                        "--continue-from", str(kept))
+    assert code != 0 and "another run, not this one with fewer steps (options.seed: 3 -> 4" in err

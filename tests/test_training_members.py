@@ -214,3 +214,19 @@ def test_member_artifacts_are_single_seed_artifacts(tmp_path: Path) -> None:
         assert all(torch.equal(t0[k], t1[k]) for k in t0)
     with pytest.raises(ConfigError, match="seeds must differ"):
         train_diffusion_members(data, algo="dql", mode="joint", seeds=[1, 1], out_dir=tmp_path / "x", **tiny)
+
+
+def test_a_members_run_continues_to_a_longer_budget_bit_for_bit(tmp_path: Path) -> None:
+    """Two stacked DQL members trained 4 steps, continued to 6, equal the stacked run trained 6 in one go."""
+    from modhub.artifacts import read_artifact
+    from modhub.training.run import train_diffusion_members
+
+    data = _dataset_artifact(tmp_path)
+    opts: dict[str, Any] = {"algo": "dql", "mode": "joint", "seeds": [0, 3], "hidden": 8, "batch_size": 16}
+    train_diffusion_members(data, steps=4, out_dir=tmp_path / "m4", **opts)
+    cont = train_diffusion_members(data, steps=6, out_dir=tmp_path / "m6", continue_from=tmp_path / "m4", **opts)
+    whole = train_diffusion_members(data, steps=6, out_dir=tmp_path / "w6", **opts)
+    for got, want in zip([x for m in cont for x in m], [x for m in whole for x in m], strict=True):
+        t0, t1 = read_artifact(got.path).tensors, read_artifact(want.path).tensors
+        assert sorted(t0) == sorted(t1) and all(torch.equal(t0[k], t1[k]) for k in t0)
+        assert got.manifest.details["continued_from"]["steps"] == 4

@@ -288,3 +288,34 @@ def test_default_precision_leaves_run_identities_unchanged() -> None:
     assert fp32 == {"recipe": {"algo": "iql", "hidden": 8}, "options": {"steps": 5}}
     bf16 = TrainRequest.of(algo="iql", steps=5, hidden=8, precision="bf16").identity()
     assert bf16["options"] == {"steps": 5, "precision": "bf16"}
+
+
+def test_a_longer_budget_continues_a_kept_run_bit_for_bit(data: Artifact, work: Path) -> None:
+    """DQL joint to 4 steps continued to 7 is DQL joint trained to 7 in one go (constant lr: no budget in it)."""
+    opts: dict[str, Any] = {"algo": "dql", "mode": "joint", "seed": 2, "hidden": 8, "batch_size": 16, "ckpt_every": 3}
+    train_diffusion(data, steps=4, out_dir=work / "cont-4", **opts)
+    cont = train_diffusion(data, steps=7, out_dir=work / "cont-7", continue_from=work / "cont-4", **opts)
+    whole = train_diffusion(data, steps=7, out_dir=work / "whole-7", **opts)
+    for a, b in zip(cont, whole, strict=True):
+        ta, tb = read_artifact(a.path).tensors, read_artifact(b.path).tensors
+        assert sorted(ta) == sorted(tb) and all(torch.equal(ta[k], tb[k]) for k in ta)
+    assert cont[0].manifest.details["continued_from"] == {"run": "cont-4", "steps": 4, "checkpoint": "step-000000004"}
+    assert cont[0].manifest.metrics["steps"] == 7 and "continued_from" not in whole[0].manifest.details
+    again = train_diffusion(data, steps=7, out_dir=work / "cont-7", continue_from=work / "cont-4", **opts)
+    assert again[0].manifest.details["continued_from"]["steps"] == 4  # a finished continuation reloads as itself
+    with pytest.raises(ConfigError, match="it trained 4 steps, and this run asks for 4; a continuation must ask"):
+        train_diffusion(data, steps=4, out_dir=work / "cont-same", continue_from=work / "cont-4", **opts)
+    with pytest.raises(ConfigError, match=r"another run, not this one with fewer steps \(options\.seed: 2 -> 3"):
+        train_diffusion(data, steps=7, out_dir=work / "cont-s3", continue_from=work / "cont-4", **(opts | {"seed": 3}))
+    with pytest.raises(ConfigError, match=r"no readable run\.json"):
+        train_diffusion(data, steps=7, out_dir=work / "cont-none", continue_from=work / "nowhere", **opts)
+    assert not (work / "cont-s3" / "checkpoints").exists()  # a refused continuation copies nothing
+
+
+def test_a_budget_dependent_recipe_is_not_continued(data: Artifact, work: Path) -> None:
+    """CleanDiffuser's conventions anneal the learning rate over the run: 4 steps continued to 7 is another run."""
+    opts: dict[str, Any] = {"algo": "dql", "mode": "joint", "seed": 2, "hidden": 8, "batch_size": 16,
+                            "conventions": "cleandiffuser"}
+    train_diffusion(data, steps=4, out_dir=work / "cd-4", **opts)
+    with pytest.raises(ConfigError, match=r"decay_steps: 4 -> 7"):
+        train_diffusion(data, steps=7, out_dir=work / "cd-7", continue_from=work / "cd-4", **opts)

@@ -90,6 +90,19 @@ class MembersRecord(FrozenConfig):
     stacked: bool
 
 
+class ContinuedRecord(FrozenConfig):
+    """The kept run, trained to fewer steps, whose newest checkpoint this run started from.
+
+    The weights are the longer run's bit for bit (the loop resumes exactly, and only budget-free
+    recipes may be continued: :func:`modhub.training.run.continue_run`); this says where its first
+    ``steps`` were trained.
+    """
+
+    run: str
+    steps: int = Field(ge=1)
+    checkpoint: str
+
+
 class _Details(FrozenConfig):
     """What diffusion and guidance details share: the version, the data's frame and the run's records."""
 
@@ -99,6 +112,7 @@ class _Details(FrozenConfig):
     #: the training data's state-action sketch metadata (its tensors are under ``sketch/``)
     sketch: dict[str, Any] | None = None
     members: MembersRecord | None = None
+    continued_from: ContinuedRecord | None = None
     #: evenly spaced training-log windows (``{"windows": n, "points": [...]}``), drawn by ``modhub plot``
     curve: dict[str, Any] | None = None
 

@@ -12,9 +12,13 @@ Idempotence and resume. A finished task writes one record, ``$MODHUB_HOME/sweeps
 skips every task whose record exists and whose artifacts still resolve in the hub (pinned by
 sha256); an interrupted sweep therefore resumes where it stopped, and a training task that was
 cut off mid-run continues from its last checkpoint (the hub pins run folders by their settings,
-:mod:`modhub.hub.training`). Evaluations are also stored answers in the hub (``eval_results``), so
-even a lost record never rolls the same policy out twice. The records live beside the blob store
-because they name its artifacts: with PostgreSQL every worker must share ``MODHUB_HOME`` anyway.
+:mod:`modhub.hub.training`). Training tasks keep their run folders, so that a longer budget
+continues them: a task that differs from a finished one only in ``steps`` (its *family*,
+:meth:`Task.family`) starts from that run's last checkpoint instead of step 0
+(:func:`modhub.training.run.continue_run` refuses recipes whose settings depend on the budget).
+Evaluations are also stored answers in the hub (``eval_results``), so even a lost record never
+rolls the same policy out twice. The records live beside the blob store because they name its
+artifacts: with PostgreSQL every worker must share ``MODHUB_HOME`` anyway.
 
 Backends: ``local`` (default) runs ``--workers N`` processes (spawned, one torch thread each), or
 in-process when N = 1; ``ray`` submits the same task function as Ray tasks (one CPU each) and
@@ -431,6 +435,11 @@ class Task:
         return {"key": self.key, "kind": self.kind, "spec": dict(self.spec), "deps": dict(self.deps),
                 "label": self.label}
 
+    def family(self) -> str:
+        """The key without the step budget: tasks that differ only in ``steps`` share it (a longer run continues)."""
+        return canonical_digest({"kind": self.kind, "spec": {k: v for k, v in self.spec.items() if k != "steps"},
+                                 "deps": dict(self.deps)})
+
 
 @dataclass(frozen=True)
 class Cell:
@@ -629,11 +638,41 @@ def read_record(home: str | os.PathLike[str], key: str) -> dict[str, Any] | None
 def _write_record(home: str | os.PathLike[str], task: Task, result: Mapping[str, Any], started: float) -> None:
     path = _record_path(home, task.key)
     path.parent.mkdir(parents=True, exist_ok=True)
-    rec = {**task.to_json(), "result": dict(result), "wall_s": time.time() - started,
+    rec = {**task.to_json(), "family": task.family(), "result": dict(result), "wall_s": time.time() - started,
            "finished_at": datetime.now(UTC).isoformat(), "code_version": code_version(), "pid": os.getpid()}
     tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.partial")
     tmp.write_text(json.dumps(rec, indent=1, sort_keys=True, default=str), encoding="utf-8")
     os.replace(tmp, path)
+
+
+#: the task kinds that train (and keep their run folders for a longer budget to continue)
+TRAIN_KINDS = ("members", "guidance", "diffusion")
+
+
+def shorter_run(home: str | os.PathLike[str], task: Task) -> Path | None:
+    """The kept run folder of the longest finished task of ``task``'s family with fewer steps, if any."""
+    steps = task.spec.get("steps")
+    if task.kind not in TRAIN_KINDS or not isinstance(steps, int):
+        return None
+    family, best = task.family(), None
+    for path in (sweeps_dir(home) / "tasks").glob("*.json"):
+        try:
+            rec = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if not isinstance(rec, dict) or rec.get("family") != family or rec.get("kind") != task.kind:
+            continue
+        folder, done = (rec.get("result") or {}).get("run_folder"), (rec.get("spec") or {}).get("steps")
+        if isinstance(folder, str) and isinstance(done, int) and done < steps and Path(folder).is_dir() \
+                and (best is None or done > best[0]):
+            best = (done, Path(folder))
+    return best[1] if best else None
+
+
+def _kept_folder(hub: Any, writes: str, name: str) -> str | None:
+    """The run folder a training call named ``name`` kept (one per name: sweep names carry the task key)."""
+    found = sorted((Path(hub.home) / "runs").glob(f"{writes}-{name}-*"))
+    return str(found[-1]) if len(found) == 1 else None
 
 
 def _refs_of(result: Mapping[str, Any]) -> list[str]:
@@ -687,25 +726,26 @@ def _run_members(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) ->
     of, seeds = s.pop("of"), s.pop("seeds")
     ds = deps["dataset"]
     results: dict[str, dict[str, Any]] = {}
+    keep = {"keep_run": True, "continue_from": shorter_run(hub.home, task)}
     if of == "guidance":
-        versions = hub.train_guidance_members(ds["ref"], algo=s["algo"], steps=s["steps"], seeds=seeds,
-                                              name=f"{ds['name']}-{s['algo']}-m-{task.key[:8]}",
+        name = f"{ds['name']}-{s['algo']}-m-{task.key[:8]}"
+        versions = hub.train_guidance_members(ds["ref"], algo=s["algo"], steps=s["steps"], seeds=seeds, name=name,
                                               batch_size=s["batch_size"], hidden=s["hidden"],
-                                              conventions=s["conventions"])
+                                              conventions=s["conventions"], **keep)
         for v in versions:
             results[str(v.manifest.seed)] = {"ref": v.pinned_ref, "dataset": ds["ref"],
                                              "metrics": dict(v.manifest.metrics)}
     else:
+        name = f"{ds['name']}-{s['algo']}-{s['mode']}-m-{task.key[:8]}"
         out = hub.train_diffusion(ds["ref"], algo=s["algo"], mode=s["mode"], steps=s["steps"], seeds=seeds,
-                                  name=f"{ds['name']}-{s['algo']}-{s['mode']}-m-{task.key[:8]}",
-                                  **_diffusion_options(s))
+                                  name=name, **keep, **_diffusion_options(s))
         by_seed: dict[int, list[Any]] = {}
         for v in out:
             by_seed.setdefault(int(v.manifest.seed), []).append(v)
         for seed, versions in by_seed.items():
             results[str(seed)] = _diffusion_result(versions, ds, None, None)
     refs = [r["ref"] for r in results.values()] + [r["critic"] for r in results.values() if r.get("critic")]
-    return {"members": results, "refs": refs}
+    return {"members": results, "refs": refs, "run_folder": _kept_folder(hub, of, name)}
 
 
 def _run_guidance(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
@@ -713,10 +753,12 @@ def _run_guidance(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -
         return _member_result(task, deps)
     s = task.spec
     ds = deps["dataset"]
-    v = hub.train_guidance(ds["ref"], algo=s["algo"], steps=s["steps"], seed=s["seed"],
-                           name=f"{ds['name']}-{s['algo']}-s{s['seed']}-{task.key[:8]}", batch_size=s["batch_size"],
-                           hidden=s["hidden"], conventions=s["conventions"])
-    return {"ref": v.pinned_ref, "dataset": ds["ref"], "metrics": dict(v.manifest.metrics)}
+    name = f"{ds['name']}-{s['algo']}-s{s['seed']}-{task.key[:8]}"
+    v = hub.train_guidance(ds["ref"], algo=s["algo"], steps=s["steps"], seed=s["seed"], name=name,
+                           batch_size=s["batch_size"], hidden=s["hidden"], conventions=s["conventions"],
+                           keep_run=True, continue_from=shorter_run(hub.home, task))
+    return {"ref": v.pinned_ref, "dataset": ds["ref"], "metrics": dict(v.manifest.metrics),
+            "run_folder": _kept_folder(hub, "guidance", name)}
 
 
 def _diffusion_options(s: Mapping[str, Any]) -> dict[str, Any]:
@@ -758,10 +800,11 @@ def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) 
     alignment = None
     if guidance is not None:
         alignment = _alignment(hub.check_training_alignment(guidance["ref"], ds["ref"]))
+    name = f"{ds['name']}-{s['algo']}-{s['mode']}-s{s['seed']}-{task.key[:8]}"
     out = hub.train_diffusion(ds["ref"], algo=s["algo"], mode=s["mode"], steps=s["steps"], seed=s["seed"],
-                              guidance_ref=guidance["ref"] if guidance else None, force=s["force"],
-                              name=f"{ds['name']}-{s['algo']}-{s['mode']}-s{s['seed']}-{task.key[:8]}", **options)
-    return _diffusion_result(out, ds, guidance, alignment)
+                              guidance_ref=guidance["ref"] if guidance else None, force=s["force"], name=name,
+                              keep_run=True, continue_from=shorter_run(hub.home, task), **options)
+    return {**_diffusion_result(out, ds, guidance, alignment), "run_folder": _kept_folder(hub, "diffusion", name)}
 
 
 def _run_eval(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:

@@ -23,6 +23,7 @@ import json
 import types
 from collections.abc import Sequence
 from enum import Enum, StrEnum
+from pathlib import Path
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 import annotated_types
@@ -40,6 +41,10 @@ Name = Annotated[str | None, typer.Option("--name", help="Artifact name (default
                                           show_default=False)]
 Alias = Annotated[str | None, typer.Option("--alias", help="Point this alias at the stored version.")]
 KeepRun = Annotated[bool, typer.Option("--keep-run", help="Keep the run folder (checkpoints) after pushing.")]
+ContinueFrom = Annotated[Path | None, typer.Option(
+    "--continue-from", metavar="RUN_DIR", show_default=False,
+    help="A run folder kept (--keep-run) by this same command with fewer --steps: start from its newest "
+         "checkpoint (bit for bit the longer run; refused when anything but the budget differs).")]
 Progress = Annotated[bool | None, typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr "
                                                "is a terminal).", show_default=False)]
 GuidanceRef = Annotated[str | None, typer.Option("--guidance", metavar="REF", help="Pretrained guidance (gfdt, "
@@ -151,7 +156,8 @@ def _train_command(name: str, doc: str, *, recipe: Sequence[str], options: Seque
     owned = [(RecipeSpec, n) for n in recipe] + [(RunOptions, n) for n in options]
     params = [*inputs[:1], *(_option(m, n, help=helps.get(n), required=n in required) for m, n in owned), *inputs[1:],
               _plain("name", Name, None), _plain("alias", Alias, None), _plain("keep_run", KeepRun, False),
-              _plain("progress", Progress, None), _plain("as_json", Json, False), _plain("home", Home, None)]
+              _plain("continue_from", ContinueFrom, None), _plain("progress", Progress, None),
+              _plain("as_json", Json, False), _plain("home", Home, None)]
 
     def run(**kw: Any) -> None:
         fields = {n: _value(m, n, kw.pop(n)) for m, n in owned}
@@ -160,8 +166,10 @@ def _train_command(name: str, doc: str, *, recipe: Sequence[str], options: Seque
         request = TrainRequest.of(**refs, **fields, **(fixed or {}))
         with hub(kw["home"]) as h:
             versions = h.train_request(request, name=kw["name"], alias=kw["alias"], keep_run=kw["keep_run"],
-                                       progress=kw["progress"], default_name=default_name)
-        _render(versions, kw["as_json"])
+                                       progress=kw["progress"], default_name=default_name,
+                                       continue_from=kw["continue_from"])
+            kept = h.run_folder(request, name=kw["name"], default_name=default_name) if kw["keep_run"] else None
+        _render(versions, kw["as_json"], kept)
 
     run.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     run.__doc__ = doc
@@ -169,11 +177,14 @@ def _train_command(name: str, doc: str, *, recipe: Sequence[str], options: Seque
     command(name=name)(run)
 
 
-def _render(versions: list[Any], as_json: bool) -> None:
+def _render(versions: list[Any], as_json: bool, kept: Path | None = None) -> None:
+    """The stored versions, and the kept run folder (what a longer run's --continue-from takes)."""
     if as_json:
         emit_json({"ref": versions[0].ref, "refs": [v.ref for v in versions],
-                   "versions": [v.to_json() for v in versions]})
+                   "versions": [v.to_json() for v in versions], "run_folder": str(kept) if kept else None})
         return
+    if kept is not None:
+        console.print(f"run folder kept: {kept}", markup=False)
     for v in versions:
         m = v.manifest
         speed = m.metrics.get("steps_per_s")

@@ -21,6 +21,7 @@ again, and a finished run's folder is removed once its artifacts are in the hub
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -81,6 +82,14 @@ def _typed(ref: str | Ref, kind: str, what: str) -> Ref:
     return r
 
 
+def _train_name(request: TrainRequest, dataset: ArtifactVersion, name: str | None, default_name: str | None) -> str:
+    """The artifact name a training request pushes under: ``name``, else the template filled in."""
+    mode = request.recipe.mode
+    template = default_name or ("{dataset}-{algo}-{mode}" if mode else "{dataset}-{algo}")
+    return validate_name(name or template.format(dataset=dataset.name, algo=get_recipe(request.recipe.algo).name,
+                                                 mode=mode))
+
+
 if TYPE_CHECKING:
     _Base = _HubCore
 else:
@@ -135,6 +144,24 @@ class TrainingHubMixin(_Base):
                  if v.manifest.normstats_digest == digest]
         return [("normalized_with", found[0].pinned_ref)] if found else []
 
+    def run_folder(self, request: TrainRequest, *, name: str | None = None,
+                   default_name: str | None = None) -> Path:
+        """The folder :meth:`train_request` trains ``request`` in (kept with ``keep_run``; ``continue_from`` takes it).
+
+        Resolves the request's refs as training would (nothing is loaded), so the same request
+        names the same folder before, during and after its run.
+        """
+        recipe = get_recipe(request.recipe.algo)
+        if request.dataset is None:
+            raise ConfigError("a training request through the hub names its dataset (--dataset REF)")
+        refs = {"dataset": self.resolve(_typed(request.dataset, "dataset", "the dataset"))}
+        if request.guidance is not None:
+            refs["guidance"] = self.resolve(_typed(request.guidance, "guidance", "--guidance"))
+        if request.policy is not None:
+            refs["policy"] = self.resolve(_typed(request.policy, "diffusion", "the policy"))
+        pinned = resolved(request.pinned({k: v.pinned_ref for k, v in refs.items()}))
+        return self._run_dir(recipe.writes, _train_name(request, refs["dataset"], name, default_name), pinned)
+
     @staticmethod
     def _finish(run_dir: Path, keep_run: bool) -> None:
         if not keep_run:
@@ -143,7 +170,8 @@ class TrainingHubMixin(_Base):
     # ------------------------------------------------------------------ one request
     def train_request(self, request: TrainRequest, *, name: str | None = None, alias: str | None = None,
                       keep_run: bool = False, progress: bool | None = False,
-                      default_name: str | None = None) -> list[ArtifactVersion]:
+                      default_name: str | None = None,
+                      continue_from: str | os.PathLike[str] | None = None) -> list[ArtifactVersion]:
         """Train what ``request`` asks for and push every artifact it wrote, with lineage; the pushed versions.
 
         A guidance recipe's run returns its one version (one per member with ``seeds``); a diffusion
@@ -154,6 +182,9 @@ class TrainingHubMixin(_Base):
         (``gfdt``, ``unfreeze``, ``gai``) the pairing is checked first and a FAIL raises
         :class:`~modhub.errors.IncompatibleComposition` unless ``request.force``; the diffusion
         model's ``guided_by`` edge names that exact guidance version with ``frozen``.
+        ``continue_from``: a run folder kept (``keep_run``) by this same request with fewer steps; this
+        run starts from its newest checkpoint, so a budget that was too short costs only the extra steps
+        (:func:`modhub.training.run.continue_run` says when that is the same run, and refuses otherwise).
         """
         from modhub.training.run import TrainingData, run_request
 
@@ -173,13 +204,12 @@ class TrainingHubMixin(_Base):
         if request.policy is not None:
             parents["policy"], policy = self._load_kind(request.policy, "diffusion", "the policy")
         pinned = resolved(request.pinned({k: v.pinned_ref for k, v in parents.items()}))
-        template = default_name or ("{dataset}-{algo}-{mode}" if request.recipe.mode else "{dataset}-{algo}")
-        name = validate_name(name or template.format(dataset=dv.name, algo=recipe.name, mode=request.recipe.mode))
+        name = _train_name(request, dv, name, default_name)
         run_dir = self._run_dir(recipe.writes, name, pinned)
         data = TrainingData.take(dart)
         del dart  # the run holds the only reference now, and lets go once its sampler has copied the arrays
         outs = run_request(pinned, data, out_dir=run_dir, guidance=guidance, policy=policy, alignment=report,
-                           progress=progress)
+                           progress=progress, continue_from=continue_from)
         flat = [o for member in outs for o in member]
         names = {"guidance": name, "diffusion": name, "critic": validate_name(f"{name}-critic")}
         versions = self._publish(flat, names, parents, alias)
@@ -189,7 +219,8 @@ class TrainingHubMixin(_Base):
     # ------------------------------------------------------------------ guidance
     def train_guidance_members(self, dataset_ref: str | Ref, *, algo: str, steps: int, seeds: Sequence[int],
                                name: str | None = None, alias: str | None = None, keep_run: bool = False,
-                               progress: bool | None = False, **options: Any) -> list[ArtifactVersion]:
+                               progress: bool | None = False, continue_from: str | os.PathLike[str] | None = None,
+                               **options: Any) -> list[ArtifactVersion]:
         """S seeds of :meth:`train_guidance` trained as one stacked model; one pushed version per member, in seed order.
 
         Each member is an ordinary ``guidance/NAME`` version (its own seed, lineage and manifest,
@@ -198,11 +229,13 @@ class TrainingHubMixin(_Base):
         options.pop("seed", None)
         request = TrainRequest.of(dataset=str(dataset_ref), algo=algo, steps=steps, seeds=seeds, **options)
         get_recipe(algo, "guidance")
-        return self.train_request(request, name=name, alias=alias, keep_run=keep_run, progress=progress)
+        return self.train_request(request, name=name, alias=alias, keep_run=keep_run, progress=progress,
+                                  continue_from=continue_from)
 
     def train_guidance(self, dataset_ref: str | Ref, *, algo: str, steps: int, seed: int = 0,
                        name: str | None = None, policy_ref: str | Ref | None = None, alias: str | None = None,
-                       keep_run: bool = False, progress: bool | None = False, **options: Any) -> ArtifactVersion:
+                       keep_run: bool = False, progress: bool | None = False,
+                       continue_from: str | os.PathLike[str] | None = None, **options: Any) -> ArtifactVersion:
         """Train a guidance module (``iql`` or ``td``) on a hub dataset and push it as ``guidance/NAME``.
 
         ``name`` defaults to ``<dataset name>-<algo>``; ``policy_ref`` (a diffusion ref) makes a TD
@@ -213,7 +246,8 @@ class TrainingHubMixin(_Base):
         get_recipe(algo, "guidance")
         request = TrainRequest.of(dataset=str(dataset_ref), algo=algo, steps=steps, seed=seed,
                                   policy=str(policy_ref) if policy_ref is not None else None, **options)
-        (version,) = self.train_request(request, name=name, alias=alias, keep_run=keep_run, progress=progress)
+        (version,) = self.train_request(request, name=name, alias=alias, keep_run=keep_run, progress=progress,
+                                        continue_from=continue_from)
         return version
 
     # ------------------------------------------------------------------ diffusion
@@ -242,7 +276,8 @@ class TrainingHubMixin(_Base):
     def train_diffusion(self, dataset_ref: str | Ref, *, algo: str, mode: str, steps: int, seed: int = 0,
                         guidance_ref: str | Ref | None = None, name: str | None = None, force: bool = False,
                         alias: str | None = None, keep_run: bool = False, seeds: Sequence[int] | None = None,
-                        progress: bool | None = False, **options: Any) -> list[ArtifactVersion]:
+                        progress: bool | None = False, continue_from: str | os.PathLike[str] | None = None,
+                        **options: Any) -> list[ArtifactVersion]:
         """Train a diffusion policy on a hub dataset; push it (and a critic it trained) with lineage.
 
         The keyword form of :meth:`train_request`: ``options`` are the request's fields
@@ -256,7 +291,8 @@ class TrainingHubMixin(_Base):
                                   **({"seeds": seeds} if seeds is not None else {"seed": seed}),
                                   guidance=str(guidance_ref) if guidance_ref is not None else None, force=force,
                                   **options)
-        return self.train_request(request, name=name, alias=alias, keep_run=keep_run, progress=progress)
+        return self.train_request(request, name=name, alias=alias, keep_run=keep_run, progress=progress,
+                                  continue_from=continue_from)
 
     def train(self, dataset_ref: str | Ref, *, algo: str, steps: int, seed: int = 0, name: str | None = None,
               alias: str | None = None, keep_run: bool = False, **options: Any) -> list[ArtifactVersion]:

@@ -62,6 +62,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import shutil
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -101,6 +102,7 @@ from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, S
 from modhub.guidance.capabilities import Q_GRAD, Q, V
 from modhub.guidance.critic import Critic, q_on_sketch, q_statistics
 from modhub.nn.critics import TwinQ, VNetwork
+from modhub.training.checkpoint import CHECKPOINTS, latest_checkpoint
 from modhub.training.device import place
 from modhub.training.loop import EvalHook, LoopConfig, TrainResult, module_digest, train
 from modhub.training.request import DEFAULT_CKPT_EVERY, RunOptions, TrainRequest
@@ -111,7 +113,7 @@ CURVE_POINTS = 50  # training-curve records kept in an artifact's details (evenl
 _MEANING = {Q: "Q(s, a) values", Q_GRAD: "Q differentiable in the action",
             V: "a value network V(s), which IQL-style critics have"}
 #: how a run is handed its inputs besides the request (everything else is the request's)
-_CALL_KEYS = ("out_dir", "guidance", "policy", "alignment", "progress", "resume")
+_CALL_KEYS = ("out_dir", "guidance", "policy", "alignment", "progress", "resume", "continue_from")
 
 
 class AlignmentReport(Protocol):
@@ -297,6 +299,70 @@ def _check_run_dir(out_dir: Path, run: Mapping[str, Any]) -> None:
     tmp = path.with_suffix(".partial")
     tmp.write_text(json.dumps({"digest": digest, "run": run}, indent=1, sort_keys=True, default=str), encoding="utf-8")
     tmp.replace(path)
+
+
+CONTINUED_FILE = "continued.json"
+
+
+def _budget_free(run: Mapping[str, Any]) -> dict[str, Any]:
+    """``run`` without its step budget: what must match for a longer run to continue a shorter one."""
+    out = json.loads(json.dumps(run, default=str))
+    out.get("options", {}).pop("steps", None)
+    return out
+
+
+def _differences(a: Any, b: Any, path: str = "") -> list[str]:
+    """Dotted paths where two JSON values differ, ``path: a -> b`` (for an error that names them)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b)) for d in _differences(a.get(k), b.get(k), f"{path}.{k}".strip("."))]
+    return [] if a == b else [f"{path or '(top)'}: {a!r} -> {b!r}"]
+
+
+def continue_run(out_dir: Path, run: Mapping[str, Any], source: Path) -> dict[str, Any] | None:
+    """Start ``out_dir`` from the newest checkpoint of ``source``, the same run trained to fewer steps.
+
+    Why: the loop resumes bit for bit, and with a schedule that does not depend on the budget (the
+    references' constant learning rate, step-counted EMA) a run trained to N steps and continued
+    to M *is* the run trained to M. So a budget that turns out too short costs only the extra steps.
+    Refused, naming the fields, when anything but the budget differs: a recipe whose settings depend
+    on the budget (a cosine schedule anneals over it) would make a different run. Returns what is
+    recorded in the artifacts' details, or None when ``out_dir`` already holds its own checkpoints
+    (an interrupted continuation resumes from those).
+    """
+    if latest_checkpoint(out_dir / "checkpoints", CHECKPOINTS) is not None:
+        return _read_continued(out_dir)
+    try:
+        saved = json.loads((source / RUN_FILE).read_text(encoding="utf-8"))["run"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"cannot continue from {source}: it holds no readable {RUN_FILE} ({exc})") from None
+    diff = _differences(_budget_free(saved), _budget_free(run))
+    if diff:
+        raise ConfigError(f"cannot continue from {source}: it is another run, not this one with fewer steps "
+                          f"({'; '.join(diff[:4])}{' ...' if len(diff) > 4 else ''})")
+    old, new = int(saved["options"]["steps"]), int(run["options"]["steps"])
+    if old >= new:
+        raise ConfigError(f"cannot continue from {source}: it trained {old} steps, and this run asks for {new}; "
+                          "a continuation must ask for more")
+    last = latest_checkpoint(source / "checkpoints", CHECKPOINTS)
+    if last is None:
+        raise ConfigError(f"cannot continue from {source}: it has no checkpoint (was it kept with --keep-run?)")
+    dest = out_dir / "checkpoints"
+    dest.mkdir(parents=True, exist_ok=True)
+    tmp = dest / f".{last.name}.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(last, tmp)
+    tmp.replace(dest / last.name)  # complete or absent: a copy cut short is never taken for a checkpoint
+    record = {"run": source.name, "steps": old, "checkpoint": last.name}
+    (out_dir / CONTINUED_FILE).write_text(json.dumps(record, indent=1), encoding="utf-8")
+    return record
+
+
+def _read_continued(out_dir: Path) -> dict[str, Any] | None:
+    try:
+        found = json.loads((out_dir / CONTINUED_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return found if isinstance(found, dict) else None
 
 
 def _frame_record(stats: NormStats) -> dict[str, Any]:
@@ -486,8 +552,11 @@ def _policy_next_actions(policy: Artifact, critic_stats: NormStats, act_dim: int
 def run_request(request: TrainRequest, dataset: OfflineDataset | Artifact | TrainingData, *, out_dir: str | Path,
                 guidance: Artifact | None = None, policy: Artifact | None = None,
                 alignment: AlignmentReport | None = None, progress: bool | None = False,
-                resume: bool = True) -> list[list[TrainedArtifact]]:
+                resume: bool = True, continue_from: str | Path | None = None) -> list[list[TrainedArtifact]]:
     """Train what ``request`` asks for on ``dataset``; per member (one list for one seed), its artifacts.
+
+    ``continue_from``: a kept run folder of this same request with fewer steps; its newest checkpoint
+    starts this one (:func:`continue_run`), and the artifacts' ``details.continued_from`` says so.
 
     ``guidance`` (gfdt, unfreeze, gai) is the verified guidance artifact the request names, with
     ``alignment``, its compatibility report against this dataset (see the module docstring);
@@ -498,15 +567,16 @@ def run_request(request: TrainRequest, dataset: OfflineDataset | Artifact | Trai
     recipe.check_mode(request.recipe.mode)
     if request.options.seeds is not None:
         check_seeds(request.options.seeds)
+    source = Path(continue_from) if continue_from is not None else None
     if recipe.writes == "guidance":
         if guidance is not None or request.guidance is not None:
             raise ConfigError(f"{recipe.name} trains a guidance and takes no --guidance")
         return _train_guidance(recipe, request, dataset, policy=policy, out_dir=Path(out_dir), progress=progress,
-                               resume=resume)
+                               resume=resume, continue_from=source)
     if policy is not None or request.policy is not None:
         raise ConfigError(f"{recipe.name} samples its own actions; a policy is for the td guidance recipe")
     return _train_diffusion(recipe, request, dataset, guidance=guidance, alignment=alignment,
-                            out_dir=Path(out_dir), progress=progress, resume=resume)
+                            out_dir=Path(out_dir), progress=progress, resume=resume, continue_from=source)
 
 
 def _keywords(kwargs: dict[str, Any], **fixed: Any) -> tuple[TrainRequest, dict[str, Any]]:
@@ -602,7 +672,7 @@ def _eval_options(opts: RunOptions) -> EvalOptions | None:
 # ---------------------------------------------------------------------------------------------- guidance
 def _train_guidance(recipe: Recipe, request: TrainRequest, dataset: OfflineDataset | Artifact | TrainingData, *,
                     policy: Artifact | None, out_dir: Path, progress: bool | None,
-                    resume: bool) -> list[list[TrainedArtifact]]:
+                    resume: bool, continue_from: Path | None = None) -> list[list[TrainedArtifact]]:
     """Train a guidance recipe; ``policy`` (a diffusion artifact) makes a TD critic of that policy."""
     if request.options.eval_every is not None:
         raise ConfigError(f"{recipe.name} trains a critic: there is no policy to roll out for --eval-every")
@@ -631,18 +701,24 @@ def _train_guidance(recipe: Recipe, request: TrainRequest, dataset: OfflineDatas
         return [_guidance_outputs(recipe, config, algorithm, data, stats, o, res, d, policy, extra)]
 
     return _train(run, build, seeds, data, stats, opts, out_dir, write, progress=progress, resume=resume,
-                  description=f"{recipe.name} guidance")
+                  description=f"{recipe.name} guidance", continue_from=continue_from)
 
 
 def _train(run: dict[str, Any], build: Callable[[int], Any], seeds: Sequence[int] | None, data: TrainingData,
            stats: NormStats, opts: RunOptions, out: Path,
            write: Callable[[Any, TrainResult, RunOptions, Path, dict[str, Any]], list[TrainedArtifact]], *,
            progress: bool | None, resume: bool, description: str, hooks: Sequence[EvalHook] = (),
-           after: Callable[[], None] | None = None) -> list[list[TrainedArtifact]]:
-    """The loop for one seed, or for S seeds stacked (:class:`Members`); then every member's artifacts."""
+           after: Callable[[], None] | None = None,
+           continue_from: Path | None = None) -> list[list[TrainedArtifact]]:
+    """The loop for one seed, or for S seeds stacked (:class:`Members`); then every member's artifacts.
+
+    ``continue_from``: a kept run folder of this same run with a smaller budget (:func:`continue_run`).
+    """
     if seeds is not None:
         run["seeds"] = list(check_seeds(seeds))
+    continued = continue_run(out, run, continue_from) if continue_from is not None else None
     _check_run_dir(out, run)
+    note = {"continued_from": continued} if continued else {}
     sampler = _sampler(data, stats, opts, run.get("seeds"))
     if seeds is not None:
         members = Members([build(s) for s in run["seeds"]], run["seeds"])
@@ -650,14 +726,14 @@ def _train(run: dict[str, Any], build: Callable[[int], Any], seeds: Sequence[int
                            description=f"{description} x{members.members}", hooks=hooks)
         if after is not None:
             after()
-        return [write(one, res, o, d, {"members": _members_record(run, run["seeds"], sd)})
+        return [write(one, res, o, d, {"members": _members_record(run, run["seeds"], sd), **note})
                 for one, res, o, d, sd in _each_member(members, result, run["seeds"], opts, out)]
     algorithm = build(opts.seed)
     result = _run_loop(algorithm, sampler, opts, out, progress=progress, resume=resume, description=description,
                        hooks=hooks)
     if after is not None:
         after()
-    return [write(algorithm, result, opts, out, {})]
+    return [write(algorithm, result, opts, out, note)]
 
 
 def _guidance_outputs(recipe: Recipe, config: Any, algorithm: Any, data: TrainingData, stats: NormStats,
@@ -737,7 +813,8 @@ def _alignment_record(alignment: AlignmentReport | None, force: bool, guidance: 
 
 def _train_diffusion(recipe: Recipe, request: TrainRequest, dataset: OfflineDataset | Artifact | TrainingData, *,
                      guidance: Artifact | None, alignment: AlignmentReport | None, out_dir: Path,
-                     progress: bool | None, resume: bool) -> list[list[TrainedArtifact]]:
+                     progress: bool | None, resume: bool,
+                     continue_from: Path | None = None) -> list[list[TrainedArtifact]]:
     """Train a diffusion recipe in the request's mode; per member (one list for one seed), diffusion first.
 
     ``joint`` and ``unfreeze`` also return the critic they trained (role ``critic``), so it can be
@@ -803,7 +880,7 @@ def _train_diffusion(recipe: Recipe, request: TrainRequest, dataset: OfflineData
             raise ConfigError(f"the frozen guidance changed during {recipe.name} {mode} training; this is a modhub bug")
 
     return _train(run, build, seeds, data, stats, opts, out_dir, write, progress=progress, resume=resume,
-                  description=f"{recipe.name} {mode}", hooks=hooks, after=check_frozen)
+                  description=f"{recipe.name} {mode}", hooks=hooks, after=check_frozen, continue_from=continue_from)
 
 
 def _diffusion_outputs(algorithm: Any, result: TrainResult, opts: RunOptions, out: Path, extra: dict[str, Any], *,
