@@ -98,6 +98,14 @@ def test_antmaze_make_registers_data_in_the_eval_env_with_its_policy(hub: Hub, t
     assert edges == [("generated_by", "policy/antgoal-goal-reaching-behaviour:v1")]
     again = hub.make_dataset("antmaze-umaze", size=300, assets_dir=assets)
     assert again.existed  # reproducible from (name, size, seed) and the policy
+    # so a sweep takes the registered data while the shipped policy file is the one that made it
+    made = hub.made_dataset("antmaze-umaze", size=300, assets_dir=assets)
+    assert made is not None and made.pinned_ref == v.pinned_ref
+    assert hub.made_dataset("antmaze-umaze", size=301, assets_dir=assets) is None  # never made
+    assert hub.made_dataset("antmaze-umaze", size=300, seed=1, assets_dir=assets) is None
+    policy = assets / "antgoal.safetensors"
+    policy.write_bytes(policy.read_bytes() + b" ")  # a policy re-shipped since: the data must be made again
+    assert hub.made_dataset("antmaze-umaze", size=300, assets_dir=assets) is None
 
 
 @pytest.mark.slow

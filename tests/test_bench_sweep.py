@@ -240,8 +240,10 @@ def test_members_sweep_trains_every_seed_in_one_task(_isolated_home: Path) -> No
 
 
 def test_a_longer_budget_continues_the_kept_runs(_isolated_home: Path) -> None:
-    """Train steps 4 -> 6: the guidance is reused, the diffusion task starts from its 4-step run; a longer
-    guidance budget continues the guidance and retrains the diffusion model on it from step 0."""
+    """Train steps 4 -> 6: the guidance is reused and the diffusion task starts from its 4-step run.
+
+    A longer guidance budget continues the guidance and retrains the diffusion model on it from step 0.
+    """
     _gym()
     short = sw.plan(sw.parse_config(_config(algos={"dql": ["gfdt"]})))
     assert sw.run_sweep(short, home=_isolated_home).ok
@@ -272,6 +274,15 @@ def test_a_longer_budget_continues_the_kept_runs(_isolated_home: Path) -> None:
                 details = hub.show(rec["result"]["ref"]).version.manifest.details
                 # the guidance continues its 4-step run; the diffusion model trains on a new critic from step 0
                 assert (details.get("continued_from") or {}).get("steps") == (4 if t.kind == "guidance" else None)
+
+
+def test_a_dataset_made_before_the_sweep_is_taken_not_remade(_isolated_home: Path) -> None:
+    _gym()
+    with Hub(home=_isolated_home) as hub:
+        made = hub.make_dataset("hopper-medium", size=400)
+    (task,) = [t for t in sw.plan(sw.parse_config(_config())).tasks.values() if t.kind == "dataset"]
+    result = sw.execute_task(str(_isolated_home), None, task.to_json(), {})
+    assert result == {"ref": made.pinned_ref, "name": "hopper-medium-n400", "reused": True}
 
 
 def test_interrupted_sweep_resumes(_isolated_home: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -707,8 +707,9 @@ def _run_dataset(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) ->
     if adroit_task(s["name"]) is not None:  # cannot be made here: the user's import of D4RL's file
         v = hub.imported_dataset(s["name"])
         return {"ref": v.pinned_ref, "name": v.name}
-    v = hub.make_dataset(s["name"], size=s["size"], seed=s["seed"])
-    return {"ref": v.pinned_ref, "name": v.name}
+    made = hub.made_dataset(s["name"], size=s["size"], seed=s["seed"])  # registered by `data make` already
+    v = made or hub.make_dataset(s["name"], size=s["size"], seed=s["seed"])
+    return {"ref": v.pinned_ref, "name": v.name, "reused": made is not None}
 
 
 def _member_result(task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:

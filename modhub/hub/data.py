@@ -141,6 +141,21 @@ def default_import_name(path: str | os.PathLike[str]) -> str:
     return name
 
 
+def _policy_files(identity: Any) -> list[tuple[str, str]]:
+    """Every (file, sha256) a dataset's ``behaviour_policy`` record names, nested parts included."""
+    found: list[tuple[str, str]] = []
+    if isinstance(identity, Mapping):
+        for file_key, sha_key in (("file", "sha256"), ("actions_file", "actions_sha256")):
+            if isinstance(identity.get(file_key), str) and isinstance(identity.get(sha_key), str):
+                found.append((identity[file_key], identity[sha_key]))
+        for value in identity.values():
+            found += _policy_files(value)
+    elif isinstance(identity, list):
+        for value in identity:
+            found += _policy_files(value)
+    return found
+
+
 def made_dataset_name(name: str, size: int | None, seed: int) -> str:
     """The artifact name of ``data make NAME``: the D4RL name, plus ``-nSIZE`` / ``-seedS`` when not default.
 
@@ -270,6 +285,33 @@ class DataHubMixin(_Base):
         # Wall times would make the same data hash differently on every run (no dedup, a new version each time).
         dataset = dataset.replace(metadata={k: v for k, v in dataset.metadata.items() if k not in _VOLATILE_METADATA})
         return self.add_dataset(dataset, target, alias=alias, assets_dir=assets)
+
+    def made_dataset(self, name: str, size: int | None = None, seed: int = 0, *,
+                     assets_dir: str | os.PathLike[str] | None = None) -> ArtifactVersion | None:
+        """The registered result of ``make_dataset(name, size, seed)``, if its behaviour policies are still shipped.
+
+        Why: a dataset is reproducible from (name, size, seed) and the shipped policy files, and
+        remaking one costs minutes (locomotion) to an hour (AntMaze's 1M transitions); a sweep
+        takes the registered one instead. Every policy file its metadata names (SAC actors, the
+        replay buffer's actions) must exist in the assets with the recorded sha256; otherwise (a
+        policy re-shipped since, or data from elsewhere under that name) the answer is None and the
+        caller makes the data again.
+        """
+        from modhub.behaviour.collect import ASSETS_DIR, file_sha256
+
+        try:
+            version = self.resolve(dataset_ref(made_dataset_name(name, size, seed)))
+        except NotFound:
+            return None
+        meta = (version.manifest.details.get("dataset") or {}).get("metadata") or {}
+        if meta.get("name") != name or meta.get("seed") != seed or "behaviour_policy" not in meta:
+            return None
+        root = Path(assets_dir) if assets_dir is not None else ASSETS_DIR
+        for file, sha in _policy_files(meta["behaviour_policy"]):
+            path = root / file
+            if not path.is_file() or file_sha256(path) != sha:
+                return None
+        return version
 
     def imported_dataset(self, name: str) -> ArtifactVersion:
         """The imported dataset a task name (``pen-expert``) stands for, where ``data make`` cannot make it (Adroit).
