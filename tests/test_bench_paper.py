@@ -97,6 +97,22 @@ def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
     # a second run trains nothing: every task is finished
     again = pp.run_paper(preset, out=tmp_path, home=_isolated_home, skip_table6=True)
     assert sum(again.sweep["ran"].values()) == 0
+    # --report-only: the same tables from the finished cells, nothing trained, no timings
+    report = pp.run_paper(preset, out=tmp_path / "report", home=_isolated_home, train=False)
+    assert report.sweep["skipped"] == report.sweep["planned"] and sum(report.sweep["ran"].values()) == 0
+    assert sorted(f.name for f in report.files) == sorted(set(names) - {"table6-params.md"})
+    assert (report.out / "table3-dql.md").read_text(encoding="utf-8").split("\n", 3)[3] == t3.split("\n", 3)[3]
+
+
+def test_report_only_on_a_campaign_not_started_trains_nothing_and_says_so(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib", reason="figure 2 is drawn with matplotlib")
+    preset = pp.PRESETS["micro"].model_copy(update={"seeds": (0,)})
+    rep = pp.run_paper(preset, out=tmp_path / "out", home=tmp_path / "home", train=False)
+    assert rep.sweep["skipped"] == 0 and sum(rep.sweep["ran"].values()) == 0 and len(rep.missing) == 28
+    t3 = (rep.out / "table3-dql.md").read_text(encoding="utf-8")
+    assert "**Incomplete:** 28 cells have no result yet (failed or not run): rerun to resume (these tables were " \
+           "written while the campaign runs, from the cells finished so far)." in t3
+    assert not (tmp_path / "home" / "sweeps").exists()  # nothing was run or recorded
 
 
 def test_cli_rejects_unknown_preset(_isolated_home: Path) -> None:

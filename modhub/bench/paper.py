@@ -61,7 +61,18 @@ import numpy as np
 from pydantic import Field
 
 from modhub.algos.recipes import recipes
-from modhub.bench.sweep import Cell, EtaSweep, Plan, SweepConfig, cell_results, parse_config, plan, run_sweep
+from modhub.bench.sweep import (
+    Cell,
+    EtaSweep,
+    Plan,
+    SweepConfig,
+    SweepReport,
+    cell_results,
+    parse_config,
+    plan,
+    read_record,
+    run_sweep,
+)
 from modhub.config import FrozenConfig, code_version
 from modhub.errors import ConfigError, MissingDependency
 from modhub.training.run import short_budget_ema
@@ -655,8 +666,13 @@ def _write(path: Path, text: str) -> Path:
 def run_paper(preset: PaperPreset | str, *, out: str | os.PathLike[str] = "bench/results",
               home: str | os.PathLike[str] | None = None, workers: int = 1, backend: str = "local",
               address: str | None = None, command: str | None = None, skip_table6: bool = False,
-              log: Callable[[str], None] | None = None) -> PaperReport:
-    """Run (or resume) the preset's sweep, then write every table and figure under ``out/paper-<preset>/``."""
+              log: Callable[[str], None] | None = None, train: bool = True) -> PaperReport:
+    """Run (or resume) the preset's sweep, then write every table and figure under ``out/paper-<preset>/``.
+
+    ``train=False`` writes the tables from the cells finished so far and trains nothing (a campaign
+    that runs for days commits its tables as cells finish; Table 6's timings are left out, since
+    they would be measured beside the campaign's own processes).
+    """
     from modhub.settings import get_settings
 
     p_ = get_preset(preset) if isinstance(preset, str) else preset
@@ -665,8 +681,13 @@ def run_paper(preset: PaperPreset | str, *, out: str | os.PathLike[str] = "bench
     t0 = time.time()
     the_plan = plan(sweep_config(p_))
     settings = get_settings(home=home)
-    report = run_sweep(the_plan, home=settings.home, db_url=settings.db_url, workers=workers,
-                       backend=backend, address=address, log=say)  # type: ignore[arg-type]
+    if train:
+        report = run_sweep(the_plan, home=settings.home, db_url=settings.db_url, workers=workers,
+                           backend=backend, address=address, log=say)  # type: ignore[arg-type]
+    else:
+        report = SweepReport(name=the_plan.config.name, planned=len(the_plan.tasks),
+                             skipped=sum(read_record(settings.home, k) is not None for k in the_plan.tasks))
+        skip_table6 = True
     res = collect(the_plan, settings.home)
     dest = Path(out) / f"paper-{p_.name}"
     dest.mkdir(parents=True, exist_ok=True)
@@ -680,7 +701,9 @@ def run_paper(preset: PaperPreset | str, *, out: str | os.PathLike[str] = "bench
                "window scaled to the budget; see `modhub/bench/paper.py`)." if p_.train_overrides else "")
             + "\n\n")
     if res.missing:
-        note += f"**Incomplete:** {len(res.missing)} cells have no result yet (failed or not run): rerun to resume.\n\n"
+        note += (f"**Incomplete:** {len(res.missing)} cells have no result yet (failed or not run): rerun to resume"
+                 + (" (these tables were written while the campaign runs, from the cells finished so far)"
+                    if not train else "") + ".\n\n")
     files: list[Path] = []
 
     def bullets(items: Sequence[str]) -> str:

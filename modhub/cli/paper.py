@@ -30,6 +30,9 @@ def bench_paper(
     backend: Annotated[str, typer.Option("--backend", metavar="<local|ray>", help="Sweep backend.")] = "local",
     address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (needs PostgreSQL and a "
                                                 "shared MODHUB_HOME).", show_default=False)] = None,
+    report_only: Annotated[bool, typer.Option("--report-only", help="Train nothing: write the tables from the cells "
+                                              "finished so far (a campaign under way; Table 6's timings are left "
+                                              "out).")] = False,
     as_json: Json = False,
     home: Home = None,
 ) -> None:
@@ -46,7 +49,7 @@ def bench_paper(
     cmd = invocation("bench", f"modhub bench paper --preset {preset} --out {out}")
     err = Console(stderr=True, highlight=False)
     report = run_paper(preset, out=out, home=home, workers=workers, backend=backend, address=address, command=cmd,
-                       log=None if as_json else (lambda msg: err.print(f"[dim]{msg}[/dim]")))
+                       log=None if as_json else (lambda msg: err.print(f"[dim]{msg}[/dim]")), train=not report_only)
     if as_json:
         emit_json(report.to_json())
     else:
