@@ -156,3 +156,19 @@ def test_ship_measures_in_the_maze_and_writes_a_loadable_recipe(tmp_path: Path) 
     assert json.loads((tmp_path / "pics" / "umaze.json").read_text()) == shown
     assert shown["size"] == 50 and shown["goal_reached_rate"] == ds.metadata["goal_reached_rate"]
     assert shown["ref"] == "dataset/antmaze-umaze-n50:v1" and shown["png"] == "umaze.png"
+
+
+def test_episode_bounds_split_where_the_next_row_starts_elsewhere() -> None:
+    """Three episodes: one ends on a goal row (terminal, no timeout), one at a timeout, one at the end."""
+    from modhub.behaviour.antmaze import episode_bounds
+    from modhub.data.dataset import OfflineDataset
+
+    obs = np.array([[0.0], [1.0], [2.0], [10.0], [11.0], [20.0], [21.0]], dtype=np.float32)
+    nxt = np.array([[1.0], [2.0], [3.0], [11.0], [12.0], [21.0], [22.0]], dtype=np.float32)
+    n = len(obs)
+    rewards = np.array([0, 0, 1, 0, 0, 0, 0], dtype=np.float32)
+    timeouts = np.array([0, 0, 0, 0, 1, 0, 0], dtype=bool)
+    ds = OfflineDataset(observations=obs, actions=np.zeros((n, 1), np.float32), rewards=rewards,
+                        next_observations=nxt, terminals=rewards > 0, timeouts=timeouts, env_id="Toy-v0")
+    starts, ends = episode_bounds(ds)
+    assert starts.tolist() == [0, 3, 5] and ends.tolist() == [2, 4, 6]

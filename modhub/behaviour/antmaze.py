@@ -331,6 +331,18 @@ def ship(run_dir: str | Path, *, step: int | None = None, tries: int = 4, episod
     return recipe
 
 
+def episode_bounds(ds: OfflineDataset) -> tuple[np.ndarray, np.ndarray]:
+    """First and last row of every collection episode.
+
+    An episode ends where the next row does not start from this row's next observation (or at a
+    timeout): the timeout flag alone misses episodes whose last row is at the goal, since D4RL's
+    layout stores such a row as a terminal, not a timeout.
+    """
+    jump = np.any(ds.observations[1:] != ds.next_observations[:-1], axis=1)
+    ends = np.flatnonzero(np.r_[jump | ds.timeouts[:-1], True])
+    return np.r_[0, ends[:-1] + 1], ends
+
+
 def plot_trajectories(ds: OfflineDataset, out_png: str | Path, *, max_episodes: int = 60) -> Path:
     """The torso's path of up to ``max_episodes`` episodes over the maze's walls, goals marked; a PNG.
 
@@ -356,8 +368,7 @@ def plot_trajectories(ds: OfflineDataset, out_png: str | Path, *, max_episodes: 
             x, y = cell_to_xy(maze, (i, j))
             ax.add_patch(plt.Rectangle((x - MAZE_SCALE / 2, y - MAZE_SCALE / 2), MAZE_SCALE, MAZE_SCALE,
                                        color="0.35"))
-    ends = np.flatnonzero(ds.timeouts | np.r_[np.zeros(len(ds) - 1, bool), True])
-    starts = np.r_[0, ends[:-1] + 1]
+    starts, ends = episode_bounds(ds)
     goals = ds.metadata.get("episode_goals") or []
     for k, (a, b) in enumerate(zip(starts[:max_episodes], ends[:max_episodes], strict=False)):
         xy = ds.observations[a: b + 1, :2]
@@ -369,8 +380,9 @@ def plot_trajectories(ds: OfflineDataset, out_png: str | Path, *, max_episodes: 
     ax.set_xlim(-grid.shape[1] * MAZE_SCALE / 2, grid.shape[1] * MAZE_SCALE / 2)
     ax.set_ylim(-grid.shape[0] * MAZE_SCALE / 2, grid.shape[0] * MAZE_SCALE / 2)
     rate = ds.metadata.get("goal_reached_rate")
-    ax.set_title(f"{ds.metadata.get('name')}: goal reached in {100 * float(rate or 0):.0f}% of "
-                 f"{ds.metadata.get('episodes')} episodes", fontsize=9)
+    ax.set_title(f"{ds.metadata.get('name')}\ngoal reached in {100 * float(rate or 0):.0f}% of "
+                 f"{ds.metadata.get('episodes')} episodes (first {min(max_episodes, len(starts))} drawn)",
+                 fontsize=9)  # two lines: umaze's figure is narrow
     return save_figure(fig, out_png)
 
 
