@@ -192,6 +192,11 @@ def test_antmaze_preset_plan() -> None:
                                                           ("edp", "joint"), ("edp", "gfdt"))}
     cross = {(c.dataset, c.guidance_dataset) for c in p.cells if c.kind == "cross" and c.seed == 0}
     assert cross == {("antmaze-umaze", "antmaze-umaze-diverse"), ("antmaze-umaze-diverse", "antmaze-umaze")}
+    # the learning check runs first: umaze's DQL joint, its TD guidance, GFDT and BC before anything of umaze-diverse
+    order = [f"{t.kind} {t.label}" for t in p.tasks.values()]
+    first = [order.index(x) for x in ("members antmaze-umaze dql joint s0,1,2", "members antmaze-umaze td s0,1,2",
+                                      "diffusion antmaze-umaze dql gfdt s0", "members antmaze-umaze dql bc s0,1,2")]
+    assert first == sorted(first) and max(first) < order.index("dataset antmaze-umaze-diverse")
 
 
 def test_a_sweep_refuses_datasets_modhub_cannot_make() -> None:

@@ -158,6 +158,9 @@ PRESETS: dict[str, PaperPreset] = {
                            dataset_size=None, seeds=(0, 1, 2), guidance_steps=200_000, steps=200_000, hidden=256,
                            eval_every=10_000, curve_episodes=10, final_episodes=50, published_batch=True,
                            modes={"dql": ("joint", "gfdt", "bc"), "edp": ("joint", "gfdt")}, swaps=False,
+                           # umaze's cells first (the learning check: DQL joint, its TD guidance, GFDT, BC),
+                           # then umaze-diverse's; the same tasks and keys as without an order
+                           dataset_order=("antmaze-umaze", "antmaze-umaze-diverse"),
                            budget_note="Budget 200k steps: provisional, until the umaze learning check (DQL joint "
                                        "and GFDT against BC) shows where the success rate flattens.",
                            members=True),
