@@ -84,3 +84,16 @@ def test_cli_writes_the_choice_and_exits_1_until_every_curve_is_flat(tmp_path: P
     res = CliRunner().invoke(app, ["bench", "budget", str(flat), str(rising), "--json", "--home", str(tmp_path / "h")])
     assert res.exit_code == 1
     assert json.loads(res.output)["budget"] is None
+
+
+def test_a_members_run_folder_reads_as_the_mean_of_its_kept_members(tmp_path: Path) -> None:
+    """Seeds 0 and 1 at every step, a diverged third left out; steps not logged by every kept member dropped."""
+    members = [{"evals": _points([10.0, 20.0, 30.0]), "history": [], "diverged": None},
+               {"evals": _points([30.0, 40.0]), "history": [], "diverged": None},
+               {"evals": _points([99.0]), "history": [], "diverged": {"step": 12_000, "metric": "loss"}}]
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "run" / "checkpoints" / "metrics.json").write_text(
+        json.dumps({"evals": [], "history": [], "members": members}))
+    name, points = read_curve(str(tmp_path / "run"))
+    assert name == "run (mean of 2 of 3 members)"
+    assert points == [{"step": 10_000, "eval/score": 20.0}, {"step": 20_000, "eval/score": 30.0}]

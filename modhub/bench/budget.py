@@ -17,7 +17,8 @@ from step 2N/3 to N. Applied here exactly so:
   serves every cell; ``None`` if any of them has not flattened.
 
 Curves are read from a finished artifact's ``details.evals.points`` or a run folder's
-``checkpoints/metrics.json`` (an unfinished run: how far it has got).
+``checkpoints/metrics.json`` (an unfinished run: how far it has got); a members run folder (S seeds
+stacked) gives the mean of its members' curves.
 """
 
 from __future__ import annotations
@@ -98,16 +99,34 @@ def read_curve(source: str, *, hub: Any = None) -> tuple[str, list[dict[str, Any
         if not metrics.is_file():
             raise NotFound(f"{source}: no checkpoints/metrics.json in this run folder (it has not checkpointed yet)")
         try:
-            evals = json.loads(metrics.read_text(encoding="utf-8")).get("evals")
+            saved = json.loads(metrics.read_text(encoding="utf-8"))
+            evals = saved.get("evals")
         except (json.JSONDecodeError, AttributeError) as exc:
             raise ConfigError(f"{metrics}: not a run's metrics.json ({exc})") from None
         name = (path if path.is_dir() else path.parent.parent).name
+        if saved.get("members"):
+            return _members_mean(name, saved["members"])
         return name, list(evals or [])
     if hub is None:
         raise NotFound(f"{source}: no such file or folder (pass a hub to read it as an artifact ref)")
     version = hub.resolve(source)
     evals = version.manifest.details.get("evals") or {}
     return version.ref, list(evals.get("points") or [])
+
+
+def _members_mean(name: str, members: Sequence[Mapping[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
+    """A members run's curve: at each step every kept member logged, the mean of their scores.
+
+    Why the mean: each member's point is its own 10 episodes, so the mean of S members is an
+    S×10-episode point, steadier for the rule than any one seed. A member that diverged is left
+    out (its curve stops there), and the name says how many are in.
+    """
+    kept = [m for m in members if not m.get("diverged")]
+    by_step: list[dict[int, float]] = [{int(p["step"]): float(p[KEY]) for p in m.get("evals") or []
+                                        if p.get(KEY) is not None} for m in kept]
+    steps = sorted(set.intersection(*(set(d) for d in by_step))) if by_step else []
+    points = [{"step": s, KEY: sum(d[s] for d in by_step) / len(by_step)} for s in steps]
+    return f"{name} (mean of {len(kept)} of {len(members)} members)", points
 
 
 def budget_markdown(curves: Sequence[Flattening], *, command: str, code: str) -> str:

@@ -64,7 +64,8 @@ def bench_paper(
 @command(bench_app, name="budget")
 def bench_budget(
     sources: Annotated[list[str], typer.Argument(help="Learning curves: diffusion refs (details.evals) or run folders "
-                                                 "/ their checkpoints/metrics.json (a run still training).",
+                                                 "/ their checkpoints/metrics.json (a run still training; a "
+                                                 "members run: the mean of its members).",
                                                  show_default=False)],
     threshold: Annotated[float, typer.Option("--threshold", help="Flat: gains less than this many points over the "
                                              "last third.")] = 3.0,
