@@ -160,6 +160,16 @@ def test_mid_preset_plan() -> None:
     assert (spec["eval_every"], spec["eval_episodes"], spec["batch_size"], spec["hidden"]) == (10_000, 10, None, 256)
 
 
+def test_a_table_shows_only_the_modes_its_preset_trains() -> None:
+    cells = [_cell("grid", "A", s, 50.0 + s, mode=m) for m in ("joint", "gfdt") for s in (0, 1)]
+    res = pp.Results(cells=cells, planned={("dql", "joint"), ("dql", "gfdt"), ("dql", "bc")})
+    header = pp.table_modes(res, "dql")[0].splitlines()[0]
+    assert header == "| dataset | Baseline (joint) | GFDT | BC | GFDT − baseline (paired) |"
+    bc_only = pp.Results(cells=[_cell("grid", "A", 0, 40.0, mode="bc")], planned={("dql", "bc")})
+    md, _ = pp.table_modes(bc_only, "dql")  # no joint or GFDT column (Table 8's preset): no paired difference
+    assert md.splitlines()[0] == "| dataset | BC | GFDT − baseline (paired) |" and "| A | 40.0 (n=1) | - |" in md
+
+
 def test_mid_preset_table_has_the_iql_guidance_column() -> None:
     cells = [_cell("grid", "A", s, 50.0 + s, mode=m) for m in ("joint", "gfdt", "gfdt-iql") for s in (0, 1)]
     res = pp.Results(cells=cells, planned={("dql", "joint"), ("dql", "gfdt"), ("dql", "gfdt-iql")})

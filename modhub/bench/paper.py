@@ -304,8 +304,11 @@ class Results:
     planned: set[tuple[str, str]] = field(default_factory=set)  # (algo, mode) of every planned grid cell
 
     def columns(self, algo: str) -> tuple[tuple[str, str], ...]:
-        """The mode columns of ``algo``'s table: every standard mode, plus planned extra-guidance cells."""
-        return MODE_COLUMNS + tuple(c for c in EXTRA_COLUMNS if (algo, c[0]) in self.planned)
+        """The mode columns of ``algo``'s table: the planned standard modes (all, when nothing says what is
+        planned), plus planned extra-guidance cells. A column of a mode the preset never trains would read
+        as cells not run yet."""
+        standard = tuple(c for c in MODE_COLUMNS if not self.planned or (algo, c[0]) in self.planned)
+        return standard + tuple(c for c in EXTRA_COLUMNS if (algo, c[0]) in self.planned)
 
     def grid(self, dataset: str, algo: str, mode: str) -> list[tuple[Cell, dict[str, Any], dict[str, Any]]]:
         return [c for c in self.cells if c[0].kind == "grid" and (c[0].dataset, c[0].algo, c[0].mode)
@@ -385,8 +388,9 @@ def table_modes(res: Results, algo: str) -> tuple[str, list[str]]:
         for m in per_mode:
             if s[m]:
                 per_mode[m].append(s[m])
-        both = sorted(set(s["gfdt"]) & set(s["joint"]))
-        diff = SeedStat.of(s["gfdt"][k] - s["joint"][k] for k in both)
+        gfdt, joint = s.get("gfdt", {}), s.get("joint", {})
+        both = sorted(set(gfdt) & set(joint))
+        diff = SeedStat.of(gfdt[k] - joint[k] for k in both)
         if diff is not None:
             comparable += 1
             wins += int(diff.mean > 1e-9)  # a tie (identical scores) is not a win
