@@ -80,7 +80,8 @@ def test_a_recipe_trained_outside_the_goal_ant_versions_is_refused(tmp_path: Pat
 
 @pytest.mark.gym
 @needs_robotics
-def test_antmaze_make_registers_data_in_the_eval_env_with_its_policy(hub: Hub, tmp_path: Path) -> None:
+def test_antmaze_make_registers_data_in_the_eval_env_with_its_policy(hub: Hub, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     assets = _fake_antgoal_assets(tmp_path / "assets")
     v = hub.make_dataset("antmaze-umaze", size=300, assets_dir=assets)
     assert v.ref == "dataset/antmaze-umaze-n300:v1"
@@ -103,9 +104,46 @@ def test_antmaze_make_registers_data_in_the_eval_env_with_its_policy(hub: Hub, t
     assert made is not None and made.pinned_ref == v.pinned_ref
     assert hub.made_dataset("antmaze-umaze", size=301, assets_dir=assets) is None  # never made
     assert hub.made_dataset("antmaze-umaze", size=300, seed=1, assets_dir=assets) is None
+    from modhub.behaviour import antmaze
+
+    assert md["recipe_version"] == antmaze.RECIPE_VERSION == 2 and md["eval_goal_xy"] == [-4.0, -4.0]
+    monkeypatch.setattr(antmaze, "RECIPE_VERSION", 3)  # the recipe changed since: the data must be made again
+    assert hub.made_dataset("antmaze-umaze", size=300, assets_dir=assets) is None
+    monkeypatch.setattr(antmaze, "RECIPE_VERSION", 2)
     policy = assets / "antgoal.safetensors"
     policy.write_bytes(policy.read_bytes() + b" ")  # a policy re-shipped since: the data must be made again
     assert hub.made_dataset("antmaze-umaze", size=300, assets_dir=assets) is None
+
+
+def test_rewards_are_relabelled_to_the_evaluation_goal() -> None:
+    """D4RL's relabel: 1 within v5's 0.45 m of the maze's evaluation goal, whatever goal the episode chased."""
+    from modhub.behaviour.antmaze import eval_goal_xy, relabel_rewards
+
+    goal = eval_goal_xy("medium")
+    nxt = np.zeros((4, 29), np.float32)
+    nxt[:, :2] = goal + np.array([[0.0, 0.0], [0.44, 0.0], [0.0, -0.46], [8.0, 8.0]], np.float32)
+    assert relabel_rewards(nxt, "medium").tolist() == [1.0, 1.0, 0.0, 0.0]
+
+
+@pytest.mark.gym
+@needs_robotics
+def test_the_evaluation_goal_and_start_stay_within_a_tenth_of_a_metre_of_d4rls() -> None:
+    """v5 moves them by up to 1 m; a policy that cannot see the goal could not find it (modhub.eval.antmaze)."""
+    import gymnasium as gym
+
+    from modhub.behaviour.antmaze import eval_goal_xy
+    from modhub.data.domains import START_CELL, cell_to_xy
+    from modhub.eval.antmaze import register_antmaze_envs
+
+    register_antmaze_envs(gym)
+    env = gym.make("D4RLAntMaze_UMaze-v5")
+    goals, starts = [], []
+    for seed in range(20):
+        obs, _ = env.reset(seed=seed)
+        goals.append(env.unwrapped.goal - eval_goal_xy("umaze"))
+        starts.append(obs[:2] - cell_to_xy("umaze", START_CELL))
+    assert np.abs(goals).max() <= 0.1 + 1e-9 and np.abs(goals).max() > 0.01  # jittered, but within 0.1 m
+    assert np.abs(starts).max() <= 0.1 + 0.05  # the start's noise, plus the ant's own reset noise
 
 
 @pytest.mark.slow

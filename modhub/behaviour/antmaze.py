@@ -58,6 +58,7 @@ from modhub.data.domains import (
     START_CELL,
     V5_GOAL_RADIUS,
     AntMazeTask,
+    cell_to_xy,
     open_cells,
 )
 from modhub.errors import ArtifactCorrupt, ConfigError, InvalidRef, NotFound
@@ -86,11 +87,17 @@ DIFFERENCES_FROM_D4RL_V2: dict[str, str] = {
                    "rows along -y): a D4RL state maps here by a reflection y->-y plus a shift "
                    "(modhub.data.domains.d4rl_to_v5)",
     "goal_radius": "changed: rewards and terminals use v5's 0.45 m (D4RL relabelled at 0.5 m)",
-    "reward": "kept: sparse, 1 inside the goal radius else 0 (IQL's r-1 is an algorithm setting, not the data's)",
+    "reward": "kept: sparse, 1 inside the goal radius of the maze's evaluation goal (its cell centre) else 0, "
+              "relabelled for every schedule as D4RL's relabel script did with env.target_goal (it relabelled each "
+              "row from its observation; here from the next observation, as v5's reward); IQL's r-1 is an "
+              "algorithm setting, not the data's",
+    "commanded_goal": "kept: umaze drives the ant to the evaluation goal itself; diverse and play command their "
+                      "own goals (v5's ±1 m jitter), which earn no reward unless they pass the evaluation goal",
     "terminals": "kept: True where the reward is 1 (D4RL v2's relabelled files); timeouts at each episode's last step",
     "episodes": "changed: 700/1000-step episodes end with a timeout row (D4RL's generator wrote 1001 rows, no "
                 "timeouts column in v0)",
-    "start_goal_noise": "changed: v5 jitters start and goal by up to ±1 m per axis (D4RL: start ±0.1, goal exact)",
+    "start_goal_noise": "changed: collection keeps v5's jitter of up to ±1 m per axis for starts and commanded goals "
+                        "(D4RL: start ±0.1); the evaluation env narrows start and goal to ±0.1 m (D4RL: goal exact)",
     "simulator": "changed: MuJoCo 4.0.1 via gymnasium-robotics 1.4.2 (D4RL: mujoco-py, MuJoCo 2.0)",
     "behaviour_policy": "changed: modhub's own goal-reaching SAC ant (modhub.eval.antgoal), not D4RL's",
 }
@@ -135,6 +142,26 @@ def goal_policy(assets_dir: Path | None = None) -> tuple[TanhGaussianActor, dict
     return load_actor(path), entry | {"train_env_id": env_id}
 
 
+#: 2: rewards relabelled to the evaluation goal, umaze driven to it exactly (1: rewards of each episode's own goal)
+RECIPE_VERSION = 2
+
+
+def eval_goal_xy(maze: str) -> np.ndarray:
+    """The evaluation goal the data's rewards are relabelled to: the centre of D4RL's goal cell (v5 frame)."""
+    return cell_to_xy(maze, EVAL_GOAL_CELL[maze])
+
+
+def relabel_rewards(next_observations: np.ndarray, maze: str) -> np.ndarray:
+    """Sparse rewards of the evaluation goal: 1 where the torso ends the step within v5's goal radius of it.
+
+    Why: D4RL relabelled every AntMaze file to its evaluation target (``env.target_goal``), so that
+    a diverse or play dataset, whose episodes chase goals of their own, still rewards the one goal
+    that is scored.
+    """
+    dist = np.linalg.norm(next_observations[:, :2] - eval_goal_xy(maze), axis=1)
+    return (dist <= V5_GOAL_RADIUS).astype(np.float32)
+
+
 # ---- episodes ------------------------------------------------------------------------------------
 
 
@@ -162,7 +189,8 @@ class Episode:
 
     @property
     def reached(self) -> bool:
-        return bool(self.rewards.max() > 0)
+        """Whether the ant came within the goal radius of the goal it was driven to (its own episode goal)."""
+        return bool((np.linalg.norm(self.next_observations[:, :2] - self.goal_xy, axis=1) <= V5_GOAL_RADIUS).any())
 
 
 def run_episode(actor: TanhGaussianActor, env: Any, planner: MazePlanner, task: AntMazeTask, seed: int, *,
@@ -173,7 +201,8 @@ def run_episode(actor: TanhGaussianActor, env: Any, planner: MazePlanner, task: 
     noise_rng = np.random.default_rng((seed, _NOISE_STREAM))
     start, goal = cells if cells is not None else episode_cells(task, sched_rng)
     obs, _ = env.reset(seed=seed, options={"reset_cell": np.array(start), "goal_cell": np.array(goal)})
-    goal_xy = env.unwrapped.goal.copy()
+    # the fixed schedule drives to the evaluation goal itself (v5 jitters the env's own goal by up to 1 m)
+    goal_xy = eval_goal_xy(task.maze) if task.schedule == "fixed" else env.unwrapped.goal.copy()
     ctrl = WaypointController(planner, goal_xy, sched_rng)
     rows: dict[str, list[np.ndarray]] = {"o": [], "a": [], "r": [], "n": []}
     limit = max_steps or task.max_episode_steps
@@ -240,8 +269,9 @@ def make_dataset(name: str, size: int | None = None, seed: int = 0, *, assets_di
     cut = n_last < len(parts[-1].actions)
     if not cut:
         timeouts[-1][-1] = True
-    obs, act, rew, nxt = (np.concatenate([getattr(p, f) for p in parts])[:size]
-                          for f in ("observations", "actions", "rewards", "next_observations"))
+    obs, act, nxt = (np.concatenate([getattr(p, f) for p in parts])[:size]
+                     for f in ("observations", "actions", "next_observations"))
+    rew = relabel_rewards(nxt, task.maze)
     term = rew > 0
     tmo = np.concatenate(timeouts)[:size] & ~term
     reached = [p.reached for p in parts]
@@ -250,8 +280,11 @@ def make_dataset(name: str, size: int | None = None, seed: int = 0, *, assets_di
         "schedule": task.schedule, "env": env_spec(task.eval_env_id).model_dump(mode="json"),
         "collection_env": collection_kwargs(task.maze), "action_noise": noise, "goal_radius": V5_GOAL_RADIUS,
         "behaviour_policy": identity, "behaviour_family": FAMILY, "versions": library_versions(),
-        "episodes": len(parts), "last_episode_cut": cut,
-        "goal_reached_rate": float(np.mean(reached)),
+        "episodes": len(parts), "last_episode_cut": cut, "recipe_version": RECIPE_VERSION,
+        "goal_reached_rate": float(np.mean(reached)), "episode_reached": reached,
+        "eval_goal_xy": [round(float(x), 4) for x in eval_goal_xy(task.maze)],
+        "eval_goal_episode_rate": float(np.mean([bool(relabel_rewards(p.next_observations, task.maze).any())
+                                                 for p in parts])),
         "episode_cells": [[list(p.start_cell), list(p.goal_cell)] for p in parts],
         "episode_goals": [[round(float(x), 4) for x in p.goal_xy] for p in parts],
         "differences_from_d4rl_v2": DIFFERENCES_FROM_D4RL_V2,
@@ -372,7 +405,8 @@ def plot_trajectories(ds: OfflineDataset, out_png: str | Path, *, max_episodes: 
     goals = ds.metadata.get("episode_goals") or []
     for k, (a, b) in enumerate(zip(starts[:max_episodes], ends[:max_episodes], strict=False)):
         xy = ds.observations[a: b + 1, :2]
-        hit = bool(ds.rewards[a: b + 1].max() > 0)
+        own = ds.metadata.get("episode_reached")  # the goal it was driven to (rewards are the evaluation goal's)
+        hit = bool(own[k]) if isinstance(own, list) and k < len(own) else bool(ds.rewards[a: b + 1].max() > 0)
         ax.plot(xy[:, 0], xy[:, 1], lw=0.6, alpha=0.7, color="tab:green" if hit else "tab:red")
         if k < len(goals):
             ax.plot(*goals[k], marker="*", ms=7, color="gold", mec="k", mew=0.4)

@@ -12,7 +12,15 @@ Environments (gymnasium-robotics 1.4.2, ``AntMaze_*-v5``), all with the 29-vecto
   it does not end it; start and goal cells are chosen per episode (``reset(options=...)``).
 
 v5 adds uniform noise of ±1 m (``position_noise_range`` 0.25 × the 4 m cell) to the start and the
-goal; D4RL's evaluation goal was exact. The planner (:class:`MazePlanner`) is Q-iteration on the
+goal. The evaluation env narrows it to ±0.1 m (:data:`EVAL_POSITION_NOISE`), D4RL's start noise,
+which keeps the goal within 0.1 m of D4RL's exact one: the 29-vector does not hold the goal, so a
+policy learned from data cannot find a goal moved by up to 1 m, and v5's default would cap its
+success (the shipped ant aimed at the goal cell's centre reached a ±1 m goal in 6 of 12 umaze
+episodes). The collection env keeps v5's noise (it spreads starts and commanded goals); the data's
+rewards are relabelled to the evaluation goal, as D4RL's relabel script does
+(:mod:`modhub.behaviour.antmaze`).
+
+The planner (:class:`MazePlanner`) is Q-iteration on the
 maze's cell graph (4-connected free cells, reward 1 for entering the goal cell, γ 0.99), the
 method of D4RL's and Minari's AntMaze generation scripts; :class:`WaypointController` turns its
 plan into a target point for a goal-reaching policy: the next cell's centre (jittered by up to
@@ -39,6 +47,8 @@ from modhub.data.domains import (
 from modhub.errors import ConfigError
 
 _MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))
+#: evaluation start/goal noise as v5's ``position_noise_range`` (× the 4 m cell): ±0.1 m (module docstring)
+EVAL_POSITION_NOISE = 0.025
 
 
 def _make_raw(maze: str, **kwargs: Any) -> Any:
@@ -73,6 +83,7 @@ def _frame_wrapper(env: Any) -> Any:
 def make_eval_env(maze: str, render_mode: str | None = None) -> Any:
     """Entry point of ``D4RLAntMaze_*-v5`` (the registry adds the time limit)."""
     raw = _make_raw(maze, maze_map=eval_maze_map(maze), continuing_task=False, render_mode=render_mode)
+    raw.position_noise_range = EVAL_POSITION_NOISE  # AntMaze-v5 does not take it as an argument; reset reads it
     return _frame_wrapper(raw)
 
 

@@ -141,6 +141,17 @@ def default_import_name(path: str | os.PathLike[str]) -> str:
     return name
 
 
+def _recipe_version(name: str) -> int:
+    """The version of the recipe that makes ``name`` now (data made by an older one is made again)."""
+    from modhub.data.domains import ANTMAZE_TASKS
+
+    if name in ANTMAZE_TASKS:
+        from modhub.behaviour.antmaze import RECIPE_VERSION
+
+        return RECIPE_VERSION
+    return 1  # the locomotion recipe has not changed since data were first made
+
+
 def _policy_files(identity: Any) -> list[tuple[str, str]]:
     """Every (file, sha256) a dataset's ``behaviour_policy`` record names, nested parts included."""
     found: list[tuple[str, str]] = []
@@ -290,12 +301,13 @@ class DataHubMixin(_Base):
                      assets_dir: str | os.PathLike[str] | None = None) -> ArtifactVersion | None:
         """The registered result of ``make_dataset(name, size, seed)``, if its behaviour policies are still shipped.
 
-        Why: a dataset is reproducible from (name, size, seed) and the shipped policy files, and
-        remaking one costs minutes (locomotion) to an hour (AntMaze's 1M transitions); a sweep
-        takes the registered one instead. Every policy file its metadata names (SAC actors, the
-        replay buffer's actions) must exist in the assets with the recorded sha256; otherwise (a
-        policy re-shipped since, or data from elsewhere under that name) the answer is None and the
-        caller makes the data again.
+        Why: a dataset is reproducible from (name, size, seed), its recipe's version and the shipped
+        policy files, and remaking one costs minutes (locomotion) to an hour (AntMaze's 1M
+        transitions); a sweep takes the registered one instead. Its recorded ``recipe_version`` must
+        be the current one, and every policy file its metadata names (SAC actors, the replay
+        buffer's actions) must exist in the assets with the recorded sha256; otherwise (data of an
+        older recipe, a policy re-shipped since, or data from elsewhere under that name) the answer
+        is None and the caller makes the data again.
         """
         from modhub.behaviour.collect import ASSETS_DIR, file_sha256
 
@@ -304,7 +316,8 @@ class DataHubMixin(_Base):
         except NotFound:
             return None
         meta = (version.manifest.details.get("dataset") or {}).get("metadata") or {}
-        if meta.get("name") != name or meta.get("seed") != seed or "behaviour_policy" not in meta:
+        if meta.get("name") != name or meta.get("seed") != seed or "behaviour_policy" not in meta \
+                or meta.get("recipe_version", 1) != _recipe_version(name):
             return None
         root = Path(assets_dir) if assets_dir is not None else ASSETS_DIR
         for file, sha in _policy_files(meta["behaviour_policy"]):
