@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Issue 13: antmaze-umaze (recipe 2) if it is not registered yet, then the AntMaze paper sweep, both from the
+# worktree pinned at 28ebe51 ($CAMPAIGN/antmaze-paper2-src; git worktree add --detach $CAMPAIGN/antmaze-paper2-src
+# 28ebe51). Rerunning resumes: registered data is taken, finished tasks are skipped, runs continue from checkpoints.
+# Start detached: CAMPAIGN=/work/campaign setsid nohup bash bench/campaign/run-antmaze.sh >> LOG 2>&1 < /dev/null &
+set -u
+C=${CAMPAIGN:-/work/campaign}
+PY=${PY:-/work/main/.venv/bin/python}
+HERE=$(cd "$(dirname "$0")" && pwd)
+# two sweep workers in this session's group: the same share per process as the probe's group (README)
+echo -3 > /proc/self/autogroup 2>/dev/null || echo "run-antmaze: could not set the autogroup weight (not root?)"
+CAMPAIGN=$C SRC=$C/antmaze-paper2-src NAMES=antmaze-umaze PY=$PY bash "$HERE/make-antmaze.sh"
+cd "$C/antmaze-paper2-src" || exit 1
+echo "antmaze paper at $(git rev-parse --short HEAD) $(date -Is)"
+MODHUB_HOME=$C/home OMP_NUM_THREADS=1 MODHUB_THREADS=1 "$PY" -c 'from modhub.cli import main; main()' \
+  bench paper --preset antmaze --workers 2 --home "$C/home"
+echo "antmaze paper stopped $(date -Is)"
