@@ -16,9 +16,9 @@ goal. The evaluation env narrows it to ±0.1 m (:data:`EVAL_POSITION_NOISE`), D4
 which keeps the goal within 0.1 m of D4RL's exact one: the 29-vector does not hold the goal, so a
 policy learned from data cannot find a goal moved by up to 1 m, and v5's default would cap its
 success (the shipped ant aimed at the goal cell's centre reached a ±1 m goal in 6 of 12 umaze
-episodes). The collection env keeps v5's noise (it spreads starts and commanded goals); the data's
-rewards are relabelled to the evaluation goal, as D4RL's relabel script does
-(:mod:`modhub.behaviour.antmaze`).
+episodes and a ±0.1 m one in 10 of 12: ``bench/behaviour/antmaze_goal_noise.py``). The collection
+env keeps v5's noise (it spreads starts and commanded goals); the data's rewards are relabelled to
+the evaluation goal, as D4RL's relabel script does (:mod:`modhub.behaviour.antmaze`).
 
 The planner (:class:`MazePlanner`) is Q-iteration on the
 maze's cell graph (4-connected free cells, reward 1 for entering the goal cell, γ 0.99), the
