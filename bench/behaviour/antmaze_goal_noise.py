@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from modhub.behaviour.antmaze import eval_goal_xy, goal_policy
+from modhub.data.domains import EVAL_ENV
 from modhub.eval.antmaze import (
     EVAL_POSITION_NOISE,
     MazePlanner,
@@ -30,7 +31,7 @@ def blind_success(noise: float, episodes: int, maze: str = "umaze") -> tuple[int
     """Episodes (of ``episodes``) that reach the env's goal when aimed at the goal cell's centre; goal offsets."""
     register_antmaze_envs(gym)
     actor, _ = goal_policy()
-    env = gym.make({"umaze": "D4RLAntMaze_UMaze-v5"}[maze])
+    env = gym.make(EVAL_ENV[maze])
     env.unwrapped.position_noise_range = noise
     centre, hits, offsets = eval_goal_xy(maze), 0, []
     for ep in range(episodes):

@@ -181,8 +181,7 @@ def episode_cells(task: AntMazeTask, rng: np.random.Generator) -> tuple[tuple[in
 class Episode:
     observations: np.ndarray
     actions: np.ndarray
-    rewards: np.ndarray
-    next_observations: np.ndarray
+    next_observations: np.ndarray  # the data's rewards are relabelled from these (relabel_rewards)
     start_cell: tuple[int, int]
     goal_cell: tuple[int, int]
     goal_xy: np.ndarray
@@ -204,7 +203,7 @@ def run_episode(actor: TanhGaussianActor, env: Any, planner: MazePlanner, task: 
     # the fixed schedule drives to the evaluation goal itself (v5 jitters the env's own goal by up to 1 m)
     goal_xy = eval_goal_xy(task.maze) if task.schedule == "fixed" else env.unwrapped.goal.copy()
     ctrl = WaypointController(planner, goal_xy, sched_rng)
-    rows: dict[str, list[np.ndarray]] = {"o": [], "a": [], "r": [], "n": []}
+    rows: dict[str, list[np.ndarray]] = {"o": [], "a": [], "n": []}
     limit = max_steps or task.max_episode_steps
     for _ in range(limit):
         target = ctrl.target(obs[:2])
@@ -214,16 +213,15 @@ def run_episode(actor: TanhGaussianActor, env: Any, planner: MazePlanner, task: 
         if noise > 0:
             act = act + noise * noise_rng.standard_normal(act.shape)
         act = np.clip(act, -1.0, 1.0).astype(np.float32)
-        next_obs, rew, term, trunc, _ = env.step(act)
+        next_obs, _, term, trunc, _ = env.step(act)
         rows["o"].append(obs)
         rows["a"].append(act)
-        rows["r"].append(np.float32(rew))
         rows["n"].append(next_obs)
         obs = next_obs
         if term or trunc:
             break
     return Episode(np.asarray(rows["o"], np.float32), np.asarray(rows["a"], np.float32),
-                   np.asarray(rows["r"], np.float32), np.asarray(rows["n"], np.float32), start, goal, goal_xy)
+                   np.asarray(rows["n"], np.float32), start, goal, goal_xy)
 
 
 def make_dataset(name: str, size: int | None = None, seed: int = 0, *, assets_dir: Path | None = None,
@@ -271,7 +269,8 @@ def make_dataset(name: str, size: int | None = None, seed: int = 0, *, assets_di
         timeouts[-1][-1] = True
     obs, act, nxt = (np.concatenate([getattr(p, f) for p in parts])[:size]
                      for f in ("observations", "actions", "next_observations"))
-    rew = relabel_rewards(nxt, task.maze)
+    rewards = [relabel_rewards(p.next_observations, task.maze) for p in parts]
+    rew = np.concatenate(rewards)[:size]
     term = rew > 0
     tmo = np.concatenate(timeouts)[:size] & ~term
     reached = [p.reached for p in parts]
@@ -283,8 +282,7 @@ def make_dataset(name: str, size: int | None = None, seed: int = 0, *, assets_di
         "episodes": len(parts), "last_episode_cut": cut, "recipe_version": RECIPE_VERSION,
         "goal_reached_rate": float(np.mean(reached)), "episode_reached": reached,
         "eval_goal_xy": [round(float(x), 4) for x in eval_goal_xy(task.maze)],
-        "eval_goal_episode_rate": float(np.mean([bool(relabel_rewards(p.next_observations, task.maze).any())
-                                                 for p in parts])),
+        "eval_goal_episode_rate": float(np.mean([bool(r.any()) for r in rewards])),
         "episode_cells": [[list(p.start_cell), list(p.goal_cell)] for p in parts],
         "episode_goals": [[round(float(x), 4) for x in p.goal_xy] for p in parts],
         "differences_from_d4rl_v2": DIFFERENCES_FROM_D4RL_V2,

@@ -671,8 +671,8 @@ def shorter_run(home: str | os.PathLike[str], task: Task) -> Path | None:
 
 def _kept_folder(hub: Any, writes: str, name: str) -> str | None:
     """The run folder a training call named ``name`` kept (one per name: sweep names carry the task key)."""
-    found = sorted((Path(hub.home) / "runs").glob(f"{writes}-{name}-*"))
-    return str(found[-1]) if len(found) == 1 else None
+    found = hub.kept_runs(writes, name)
+    return str(found[0]) if len(found) == 1 else None
 
 
 def _refs_of(result: Mapping[str, Any]) -> list[str]:

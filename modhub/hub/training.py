@@ -144,23 +144,35 @@ class TrainingHubMixin(_Base):
                  if v.manifest.normstats_digest == digest]
         return [("normalized_with", found[0].pinned_ref)] if found else []
 
+    def _placed(self, request: TrainRequest, name: str | None,
+                default_name: str | None) -> tuple[dict[str, ArtifactVersion], TrainRequest, str, Path]:
+        """The request's parents resolved (nothing loaded), the request pinned to them, its name and run folder."""
+        recipe = get_recipe(request.recipe.algo)
+        if request.dataset is None:
+            raise ConfigError("a training request through the hub names its dataset (--dataset REF)")
+        parents = {"dataset": self.resolve(_typed(request.dataset, "dataset", "the dataset"))}
+        if request.guidance is not None:
+            if recipe.writes != "diffusion":
+                raise ConfigError(f"{recipe.name} trains a guidance and takes no --guidance")
+            parents["guidance"] = self.resolve(_typed(request.guidance, "guidance", "--guidance"))
+        if request.policy is not None:
+            parents["policy"] = self.resolve(_typed(request.policy, "diffusion", "the policy"))
+        pinned = resolved(request.pinned({k: v.pinned_ref for k, v in parents.items()}))
+        name = _train_name(request, parents["dataset"], name, default_name)
+        return parents, pinned, name, self._run_dir(recipe.writes, name, pinned)
+
     def run_folder(self, request: TrainRequest, *, name: str | None = None,
                    default_name: str | None = None) -> Path:
         """The folder :meth:`train_request` trains ``request`` in (kept with ``keep_run``; ``continue_from`` takes it).
 
-        Resolves the request's refs as training would (nothing is loaded), so the same request
+        Resolves the request's refs as training does (nothing is loaded), so the same request
         names the same folder before, during and after its run.
         """
-        recipe = get_recipe(request.recipe.algo)
-        if request.dataset is None:
-            raise ConfigError("a training request through the hub names its dataset (--dataset REF)")
-        refs = {"dataset": self.resolve(_typed(request.dataset, "dataset", "the dataset"))}
-        if request.guidance is not None:
-            refs["guidance"] = self.resolve(_typed(request.guidance, "guidance", "--guidance"))
-        if request.policy is not None:
-            refs["policy"] = self.resolve(_typed(request.policy, "diffusion", "the policy"))
-        pinned = resolved(request.pinned({k: v.pinned_ref for k, v in refs.items()}))
-        return self._run_dir(recipe.writes, _train_name(request, refs["dataset"], name, default_name), pinned)
+        return self._placed(request, name, default_name)[3]
+
+    def kept_runs(self, kind: str, name: str) -> list[Path]:
+        """The run folders kept for artifact ``name`` of ``kind`` (one per distinct request under that name)."""
+        return sorted((self.home / RUNS_DIR).glob(f"{kind}-{name}-*"))
 
     @staticmethod
     def _finish(run_dir: Path, keep_run: bool) -> None:
@@ -188,24 +200,17 @@ class TrainingHubMixin(_Base):
         """
         from modhub.training.run import TrainingData, run_request
 
-        recipe = get_recipe(request.recipe.algo)
-        if request.dataset is None:
-            raise ConfigError("a training request through the hub names its dataset (--dataset REF)")
-        dv, dart = self._load_kind(request.dataset, "dataset", "the dataset")
-        parents: dict[str, ArtifactVersion] = {"dataset": dv}
+        parents, pinned, name, run_dir = self._placed(request, name, default_name)
+        dv = parents["dataset"]
+        dart = self.load(dv.pinned_ref)
         guidance: Artifact | None = None
         policy: Artifact | None = None
         report = None
-        if request.guidance is not None:
-            if recipe.writes != "diffusion":
-                raise ConfigError(f"{recipe.name} trains a guidance and takes no --guidance")
-            parents["guidance"], guidance = self._load_kind(request.guidance, "guidance", "--guidance")
+        if "guidance" in parents:
+            guidance = self.load(parents["guidance"].pinned_ref)
             report = self._alignment(parents["guidance"], guidance, dv, dart)
-        if request.policy is not None:
-            parents["policy"], policy = self._load_kind(request.policy, "diffusion", "the policy")
-        pinned = resolved(request.pinned({k: v.pinned_ref for k, v in parents.items()}))
-        name = _train_name(request, dv, name, default_name)
-        run_dir = self._run_dir(recipe.writes, name, pinned)
+        if "policy" in parents:
+            policy = self.load(parents["policy"].pinned_ref)
         data = TrainingData.take(dart)
         del dart  # the run holds the only reference now, and lets go once its sampler has copied the arrays
         outs = run_request(pinned, data, out_dir=run_dir, guidance=guidance, policy=policy, alignment=report,
