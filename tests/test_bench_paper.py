@@ -127,9 +127,9 @@ def test_mid_preset_plan() -> None:
     from modhub.bench.sweep import plan
 
     preset = pp.get_preset("mid")
-    assert (preset.steps, preset.guidance_steps, preset.hidden) == (300_000, 300_000, 256)
+    assert (preset.steps, preset.guidance_steps, preset.hidden) == (100_000, 100_000, 256)  # budget.md
     assert (preset.eval_every, preset.curve_episodes, preset.final_episodes) == (10_000, 10, 20)
-    assert preset.dataset_size is None and preset.seeds == (0, 1, 2) and "provisional" in preset.budget_note
+    assert preset.dataset_size is None and preset.seeds == (0, 1, 2) and "paper-mid/budget.md" in preset.budget_note
     cfg = pp.sweep_config(preset)
     assert cfg.train.batch_size is None  # each recipe's own: 256, IDQL 512
     assert cfg.members is True  # issue 12: the campaign trains each cell's seeds as one stacked run

@@ -7,8 +7,9 @@ set -u
 C=${CAMPAIGN:-/work/campaign}
 PY=${PY:-/work/main/.venv/bin/python}
 HERE=$(cd "$(dirname "$0")" && pwd)
-# two sweep workers in this session's group: the same share per process as the probe's group (README)
-echo -3 > /proc/self/autogroup 2>/dev/null || echo "run-antmaze: could not set the autogroup weight (not root?)"
+# two sweep workers in this session's group at the default weight (1024): half the paper-mid campaign's share,
+# since issue 16's hopper-medium cells come first on this machine (bench/campaign/README.md)
+echo 0 > /proc/self/autogroup 2>/dev/null || echo "run-antmaze: could not set the autogroup weight (not root?)"
 CAMPAIGN=$C SRC=$C/antmaze-paper2-src NAMES=antmaze-umaze PY=$PY bash "$HERE/make-antmaze.sh"
 cd "$C/antmaze-paper2-src" || exit 1
 echo "antmaze paper at $(git rev-parse --short HEAD) $(date -Is)"

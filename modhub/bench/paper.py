@@ -25,8 +25,9 @@ recipe's own batch), 3 seeds; cells DQL joint / GFDT (stage-1 TD guidance and IQ
 Unfreeze, EDP joint / GFDT, and IDQL joint with the DGID/IGDD swaps on hopper-medium only; curves
 every 10k steps over 10 episodes, final score over 20; the sweep runs hopper-medium's cells first,
 then hopper-medium-replay, walker2d-medium, walker2d-medium-replay, hopper-medium-expert, and the
-cross-dataset cells last. Its ``steps`` = 300k is provisional until the budget probe measures where
-the curve flattens); ``small`` (Hopper, medium and medium-replay, 50k transitions, width 128, 3000 steps,
+cross-dataset cells last. Its ``steps`` = 100k (guidance too) is the budget probe's measurement:
+the DQL joint seed on hopper-medium flattens from 100k, ``bench/results/paper-mid/budget.md``; a cell
+whose own curve still gains there is extended, not cut); ``small`` (Hopper, medium and medium-replay, 50k transitions, width 128, 3000 steps,
 3 seeds; expert and random data made only to pretrain cross-dataset guidance: 84 diffusion
 training runs. Sized from the first run's measured task times, about 1.3 s of one core per
 diffusion step summed over the grid, to about an hour with ``--workers 2``); ``full`` (three
@@ -134,11 +135,13 @@ PRESETS: dict[str, PaperPreset] = {
                         seeds=(0, 1, 2), guidance_steps=1_000_000, steps=1_000_000, hidden=None, eval_every=20_000,
                         curve_episodes=10, final_episodes=10),
     # Issue 16 part 2: Hopper and Walker2d at D4RL size, published settings (issue 16 part 1), width 256.
-    # Budget: 300k steps is PROVISIONAL until the budget probe (one DQL joint and one DQL GFDT seed on
-    # hopper-medium to 300k, curve every 10k) measures where the curve flattens (< +3 points over its
-    # last third); then set `steps` there and write the curve beside the choice.
+    # Budget 100k steps, measured: the budget probe's DQL joint seed on hopper-medium (curve every 10k, 10
+    # episodes) gains less than 3 points over its last third from 100k to 120k (`modhub bench budget`,
+    # bench/results/paper-mid/budget.md). GFDT's curve is the campaign's own 3-seed GFDT cell: if a cell
+    # still gains at 100k (`bench budget` on its run folder), raising `steps` continues it from its last
+    # checkpoint (the sweep keeps run folders), so a longer budget never retrains the first 100k.
     "mid": PaperPreset(name="mid", envs=("hopper", "walker2d"), datasets=("medium", "medium-replay", "medium-expert"),
-                       dataset_size=None, seeds=(0, 1, 2), guidance_steps=300_000, steps=300_000, hidden=256,
+                       dataset_size=None, seeds=(0, 1, 2), guidance_steps=100_000, steps=100_000, hidden=256,
                        eval_every=10_000, curve_episodes=10, final_episodes=20, published_batch=True,
                        modes={"dql": ("joint", "gfdt", "bc", "unfreeze"), "edp": ("joint", "gfdt"),
                               "idql": ("joint",)},
@@ -146,8 +149,9 @@ PRESETS: dict[str, PaperPreset] = {
                        dataset_order=("hopper-medium", "hopper-medium-replay", "walker2d-medium",
                                       "walker2d-medium-replay", "hopper-medium-expert"),
                        only_on={"idql": ("hopper-medium",), "dgid": ("hopper-medium",), "igdd": ("hopper-medium",)},
-                       budget_note="Budget 300k steps: provisional, until the budget probe (DQL joint and GFDT, "
-                                   "hopper-medium, one seed, curve every 10k) shows where the curve flattens.",
+                       budget_note="Budget 100k steps (guidance 100k): where the budget probe's DQL joint curve "
+                                   "(hopper-medium, seed 0, every 10k) flattens, bench/results/paper-mid/budget.md; "
+                                   "a cell whose curve still gains there is extended by continuation.",
                        members=True),  # issue 12: a cell's 3 seeds as one stacked run (the campaign has not started)
     # Issue 13: the paper's AntMaze rows (Tables 3 and 4) on the mazes this machine can afford, data made
     # here by the shipped goal-reaching ant (`modhub data make antmaze-umaze`), each recipe's AntMaze
