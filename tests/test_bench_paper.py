@@ -190,7 +190,7 @@ def test_antmaze_preset_plan() -> None:
     from modhub.bench.sweep import plan
 
     preset = pp.get_preset("antmaze")
-    assert (preset.steps, preset.guidance_steps, preset.hidden, preset.final_episodes) == (200_000, 200_000, 256, 50)
+    assert (preset.steps, preset.guidance_steps, preset.hidden, preset.final_episodes) == (100_000, 100_000, 256, 50)
     assert "provisional" in preset.budget_note and preset.swaps is False
     cfg = pp.sweep_config(preset)
     assert cfg.members is True and cfg.swaps == []

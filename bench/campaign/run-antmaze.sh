@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Issue 13: antmaze-umaze (recipe 2) if it is not registered yet, then the AntMaze paper sweep, both from the
-# worktree pinned at 28ebe51 ($CAMPAIGN/antmaze-paper2-src; git worktree add --detach $CAMPAIGN/antmaze-paper2-src
-# 28ebe51). Rerunning resumes: registered data is taken, finished tasks are skipped, runs continue from checkpoints.
+# worktree pinned at the commit that set the preset's 100k budget ($CAMPAIGN/antmaze-paper3-src; git worktree add
+# --detach $CAMPAIGN/antmaze-paper3-src COMMIT, the commit in
+# bench/campaign/README.md). Rerunning resumes: registered data is taken, finished tasks are skipped, runs
+# continue from checkpoints.
 # Start detached: CAMPAIGN=/work/campaign setsid nohup bash bench/campaign/run-antmaze.sh >> LOG 2>&1 < /dev/null &
 set -u
 C=${CAMPAIGN:-/work/campaign}
@@ -10,8 +12,8 @@ HERE=$(cd "$(dirname "$0")" && pwd)
 # two sweep workers in this session's group at the default weight (1024): half the paper-mid campaign's share,
 # since issue 16's hopper-medium cells come first on this machine (bench/campaign/README.md)
 echo 0 > /proc/self/autogroup 2>/dev/null || echo "run-antmaze: could not set the autogroup weight (not root?)"
-CAMPAIGN=$C SRC=$C/antmaze-paper2-src NAMES=antmaze-umaze PY=$PY bash "$HERE/make-antmaze.sh"
-cd "$C/antmaze-paper2-src" || exit 1
+CAMPAIGN=$C SRC=$C/antmaze-paper3-src NAMES=antmaze-umaze PY=$PY bash "$HERE/make-antmaze.sh"
+cd "$C/antmaze-paper3-src" || exit 1
 echo "antmaze paper at $(git rev-parse --short HEAD) $(date -Is)"
 MODHUB_HOME=$C/home OMP_NUM_THREADS=1 MODHUB_THREADS=1 "$PY" -c 'from modhub.cli import main; main()' \
   bench paper --preset antmaze --workers 2 --home "$C/home"

@@ -155,18 +155,22 @@ PRESETS: dict[str, PaperPreset] = {
                        members=True),  # issue 12: a cell's 3 seeds as one stacked run (the campaign has not started)
     # Issue 13: the paper's AntMaze rows (Tables 3 and 4) on the mazes this machine can afford, data made
     # here by the shipped goal-reaching ant (`modhub data make antmaze-umaze`), each recipe's AntMaze
-    # settings (modhub.algos.domains). Budget 200k steps: PROVISIONAL (the references train 1M); the
+    # settings (modhub.algos.domains). Budget 100k steps: PROVISIONAL (the references train 1M); the
     # learning check on antmaze-umaze sets it, as the mid probe does for locomotion: a curve point every
-    # 10k steps (10 episodes of at most 700 steps: small next to 10k training steps).
+    # 10k steps (10 episodes of at most 700 steps: small next to 10k training steps). It starts short
+    # because the sweep extends a finished run by continuation (a longer `steps` trains only the new
+    # steps) but cannot shorten one; a 3-seed DQL joint step on umaze took 0.4-0.65 s of wall time while
+    # four processes shared this machine's two cores (bench/campaign/README.md): 200k steps were ~30 h a cell.
     "antmaze": PaperPreset(name="antmaze", envs=("antmaze",), datasets=("umaze", "umaze-diverse"),
-                           dataset_size=None, seeds=(0, 1, 2), guidance_steps=200_000, steps=200_000, hidden=256,
+                           dataset_size=None, seeds=(0, 1, 2), guidance_steps=100_000, steps=100_000, hidden=256,
                            eval_every=10_000, curve_episodes=10, final_episodes=50, published_batch=True,
                            modes={"dql": ("joint", "gfdt", "bc"), "edp": ("joint", "gfdt")}, swaps=False,
                            # umaze's cells first (the learning check: DQL joint, its TD guidance, GFDT, BC),
                            # then umaze-diverse's; the same tasks and keys as without an order
                            dataset_order=("antmaze-umaze", "antmaze-umaze-diverse"),
-                           budget_note="Budget 200k steps: provisional, until the umaze learning check (DQL joint "
-                                       "and GFDT against BC) shows where the success rate flattens.",
+                           budget_note="Budget 100k steps: provisional, until the umaze learning check (DQL joint "
+                                       "and GFDT against BC) shows where the success rate flattens; a cell "
+                                       "still gaining at 100k is extended by continuation.",
                            members=True),
     # Issue 13: the paper's Table 8, default DQL on expert Adroit at guidance weights 0 (BC), 0.05, 0.1, 1.
     # Adroit data cannot be made here (modhub.hub.data.adroit_make_message): import D4RL's files first

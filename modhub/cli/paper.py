@@ -17,9 +17,9 @@ from modhub.cli.bench import bench_app
 def bench_paper(
     preset: Annotated[str, typer.Option("--preset", metavar="<small|mid|antmaze|adroit|full>", help="small: "
                                         "Hopper, two datasets, fewer steps (about an hour on 2 cores); mid: Hopper "
-                                        "and Walker2d at D4RL size with the published settings, 300k steps "
-                                        "(provisional), a campaign of days; antmaze: antmaze-umaze and "
-                                        "-umaze-diverse made here, 200k steps (provisional); adroit: Table 8, DQL "
+                                        "and Walker2d at D4RL size with the published settings, 100k steps "
+                                        "(measured), a campaign of days; antmaze: antmaze-umaze and "
+                                        "-umaze-diverse made here, 100k steps (provisional); adroit: Table 8, DQL "
                                         "at guidance weights 0-1 on expert Adroit files you imported (`data "
                                         "import pen-expert-v1.hdf5`, ...); full: three environments at D4RL size, "
                                         "for big machines.")] = "small",
