@@ -76,6 +76,31 @@ def test_table_modes_on_hand_made_cells() -> None:
     assert "on 1 of 1 datasets" in findings[0] and "do not overlap" in findings[1]
 
 
+def test_budget_check_names_the_cells_still_gaining() -> None:
+    """The probe's rule per cell on its mean-over-seeds curve: a cell still climbing at the budget is flagged."""
+    cells = []
+    for mode, curve in (("joint", lambda k: 50.0), ("gfdt", lambda k: 10.0 * k)):
+        for s in (0, 1, 2):
+            c, ev, d = _cell("grid", "A", s, 0.0, mode=mode)
+            d["evals"] = [{"step": 10_000 * k, "eval/score": curve(k) + s} for k in range(1, 7)]
+            cells.append((c, ev, d))
+    md, findings = pp.table_flat(pp.Results(cells=cells), 60_000)
+    # joint: mean 51 everywhere, flat from the third point; GFDT: smoothed (51+61)/2 - (31+41+51)/3 = +15 at 60k
+    assert "| A | DQL | Baseline (joint) | 3 | 60000 | 51.0 | +0.0 | yes | 30000 |" in md
+    assert "| A | DQL | GFDT | 3 | 60000 | 61.0 | +15.0 | **no: extend** | - |" in md
+    assert "gains less than 3 points" in findings[0] and "budget 60000 steps" in findings[0]
+    assert findings[1].startswith("1 of 2 cells are flat at their last point; still gaining: A DQL GFDT: raise")
+
+
+def test_mean_curve_keeps_only_the_steps_every_seed_logged() -> None:
+    from modhub.bench.budget import mean_curve
+
+    a = [{"step": 10, "eval/score": 1.0}, {"step": 20, "eval/score": 3.0}]
+    b = [{"step": 10, "eval/score": 3.0}, {"step": 20, "eval/score": None}, {"step": 30, "eval/score": 9.0}]
+    assert mean_curve([a, b]) == [{"step": 10, "eval/score": 2.0}]
+    assert mean_curve([]) == []
+
+
 def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
     pytest.importorskip("gymnasium", reason="bench paper makes datasets and evaluates in MuJoCo")
     pytest.importorskip("mujoco")
@@ -84,7 +109,8 @@ def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
     rep = pp.run_paper(preset, out=tmp_path, home=_isolated_home, command="modhub bench paper --preset micro")
     assert not rep.missing, rep.missing
     names = sorted(f.name for f in rep.files)
-    assert names == sorted(["README.md", "table3-dql.md", "table4-edp.md", "table5-steps.md", "table6-params.md",
+    assert names == sorted(["README.md", "table3-dql.md", "table4-edp.md", "table5-steps.md", "budget-check.md",
+                            "table6-params.md",
                             "table7-plug-and-play.md", "section5-cross-dataset.md", "fig2-hopper-medium.png",
                             "fig2-hopper-medium-replay.png", "results.json"])
     for f in rep.files:
@@ -92,6 +118,7 @@ def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
             assert "Made by `modhub bench paper --preset micro`" in f.read_text(encoding="utf-8"), f
     t3 = (rep.out / "table3-dql.md").read_text(encoding="utf-8")
     assert "| hopper-medium |" in t3 and "| **average** |" in t3
+    assert "| hopper-medium | DQL | Baseline (joint) | 1 | 4 |" in (rep.out / "budget-check.md").read_text("utf-8")
     raw = json.loads((rep.out / "results.json").read_text(encoding="utf-8"))
     assert raw["command"] == "modhub bench paper --preset micro" and len(raw["cells"]) == 28
     # a second run trains nothing: every task is finished

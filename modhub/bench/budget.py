@@ -114,18 +114,26 @@ def read_curve(source: str, *, hub: Any = None) -> tuple[str, list[dict[str, Any
     return version.ref, list(evals.get("points") or [])
 
 
-def _members_mean(name: str, members: Sequence[Mapping[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
-    """A members run's curve: at each step every kept member logged, the mean of their scores.
+def mean_curve(curves: Sequence[Sequence[Mapping[str, Any]]], key: str = KEY) -> list[dict[str, Any]]:
+    """Several seeds' curves as one: at each step every curve logged, the mean of their scores.
 
-    Why the mean: each member's point is its own 10 episodes, so the mean of S members is an
-    S×10-episode point, steadier for the rule than any one seed. A member that diverged is left
-    out (its curve stops there), and the name says how many are in.
+    Why the mean: each seed's point is its own 10 episodes, so the mean of S seeds is an
+    S×10-episode point, steadier for the rule than any one seed. Steps some seed did not log are
+    left out, so the mean never mixes different sets of seeds.
+    """
+    by_step: list[dict[int, float]] = [{int(p["step"]): float(p[key]) for p in c if p.get(key) is not None}
+                                       for c in curves]
+    steps = sorted(set.intersection(*(set(d) for d in by_step))) if by_step else []
+    return [{"step": s, key: sum(d[s] for d in by_step) / len(by_step)} for s in steps]
+
+
+def _members_mean(name: str, members: Sequence[Mapping[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
+    """A members run's curve: the mean of its kept members' curves (:func:`mean_curve`).
+
+    A member that diverged is left out (its curve stops there), and the name says how many are in.
     """
     kept = [m for m in members if not m.get("diverged")]
-    by_step: list[dict[int, float]] = [{int(p["step"]): float(p[KEY]) for p in m.get("evals") or []
-                                        if p.get(KEY) is not None} for m in kept]
-    steps = sorted(set.intersection(*(set(d) for d in by_step))) if by_step else []
-    points = [{"step": s, KEY: sum(d[s] for d in by_step) / len(by_step)} for s in steps]
+    points = mean_curve([m.get("evals") or [] for m in kept])
     return f"{name} (mean of {len(kept)} of {len(members)} members)", points
 
 
@@ -172,5 +180,5 @@ def probe_budget(sources: Sequence[str], *, home: str | os.PathLike[str] | None 
     return curves
 
 
-__all__ = ["GAIN", "CurveRow", "Flattening", "budget_markdown", "combined_budget", "flattening", "probe_budget",
-           "read_curve"]
+__all__ = ["GAIN", "CurveRow", "Flattening", "budget_markdown", "combined_budget", "flattening", "mean_curve",
+           "probe_budget", "read_curve"]

@@ -27,10 +27,11 @@ every 10k steps over 10 episodes, final score over 20; the sweep runs hopper-med
 then hopper-medium-replay, walker2d-medium, walker2d-medium-replay, hopper-medium-expert, and the
 cross-dataset cells last. Its ``steps`` = 100k (guidance too) is the budget probe's measurement:
 the DQL joint seed on hopper-medium flattens from 100k, ``bench/results/paper-mid/budget.md``; a cell
-whose own curve still gains there is extended, not cut); ``small`` (Hopper, medium and medium-replay, 50k transitions, width 128, 3000 steps,
-3 seeds; expert and random data made only to pretrain cross-dataset guidance: 84 diffusion
-training runs. Sized from the first run's measured task times, about 1.3 s of one core per
-diffusion step summed over the grid, to about an hour with ``--workers 2``); ``full`` (three
+whose own curve still gains there is extended, not cut; ``budget-check.md`` says which); ``small``
+(Hopper, medium and medium-replay, 50k transitions, width 128, 3000 steps, 3 seeds; expert and random
+data made only to pretrain cross-dataset guidance: 84 diffusion training runs. Sized from the first
+run's measured task times, about 1.3 s of one core per diffusion step summed over the grid, to about
+an hour with ``--workers 2``); ``full`` (three
 environments × four levels at D4RL size, the published widths, 1M steps; for big machines);
 ``adroit`` (Table 8: default DQL on the four expert Adroit tasks at guidance weights η = 0 (its BC
 mode), 0.05, 0.1 and 1, the published 1M steps; D4RL's Adroit data cannot be made here, so its
@@ -62,6 +63,7 @@ import numpy as np
 from pydantic import Field
 
 from modhub.algos.recipes import recipes
+from modhub.bench.budget import GAIN, flattening, mean_curve
 from modhub.bench.sweep import (
     Cell,
     EtaSweep,
@@ -477,6 +479,46 @@ def table_steps(res: Results, guidance_steps: int) -> tuple[str, list[str]]:
                                         "pretrained once (last column) and shared by DQL and EDP."]
 
 
+def table_flat(res: Results, steps: int) -> tuple[str, list[str]]:
+    """Has each grid cell flattened at the budget? The budget probe's rule on the cell's mean-over-seeds curve.
+
+    Why: a preset's budget is measured on the probe's curves (``modhub bench budget``), but every cell
+    has its own curve, and a GFDT or BC cell may still climb where the joint probe had flattened. A
+    cell that still gains at its last point is one to extend (raise ``steps``: the sweep continues its
+    finished runs from their last checkpoint); its table entry understates it until then.
+    """
+    header = ["dataset", "algo", "cell", "seeds", "last step", "mean score there", "gain over last third",
+              "flat at the budget", "rule's budget"]
+    rows: list[list[str]] = []
+    still, judged = [], 0
+    for ds in res.datasets():
+        for algo in recipes("diffusion"):
+            for mode, label in res.columns(algo):
+                curves = [d["evals"] for _, _, d in res.grid(ds, algo, mode) if d["evals"]]
+                points = mean_curve(curves) if curves else []
+                if not points:
+                    continue
+                f = flattening(points, name=f"{ds} {algo} {mode}")
+                last = f.rows[-1]
+                flat = "-" if last.flat is None else "yes" if last.flat else "**no: extend**"
+                if last.flat is not None:
+                    judged += 1
+                    if not last.flat:
+                        still.append(f"{ds} {algo.upper()} {label}")
+                rows.append([ds, algo.upper(), label, str(len(curves)), str(last.step), f"{last.score:.1f}",
+                             "-" if last.gain is None else f"{last.gain:+.1f}", flat,
+                             "-" if f.budget is None else str(f.budget)])
+    findings = [f"Rule (`modhub/bench/budget.py`, as `modhub bench budget`): a curve has flattened at step N when its "
+                f"smoothed mean over seeds gains less than {GAIN:g} points from 2N/3 to N; budget {steps} "
+                "steps."]
+    if judged:
+        findings.append(f"{judged - len(still)} of {judged} cells are flat at their last point"
+                        + (f"; still gaining: {', '.join(still)}: raise the preset's `steps` and rerun (finished runs "
+                           "continue from their last checkpoint, so only the new steps are trained)." if still
+                           else "."))
+    return _md(header, rows), findings
+
+
 def table_plug(res: Results) -> tuple[str, list[str]]:
     """Table 7: DQL, IDQL, DGID (DQL guidance + IDQL diffusion), IGDD (IDQL guidance + DQL diffusion)."""
     header = ["dataset", "DQL", "IDQL", "DGID (DQL critic + IDQL diffusion)", "IGDD (IDQL critic + DQL diffusion)"]
@@ -737,6 +779,9 @@ def run_paper(preset: PaperPreset | str, *, out: str | os.PathLike[str] = "bench
                           "nothing is selected on it. Threshold = 95 % of the mean over seeds of the joint baseline's "
                           "last curve point; steps = mean over the seeds that reached it.\n\n" + md + "\n"
                         + bullets(fnd)))
+    md, fnd = table_flat(res, p_.steps)
+    files.append(_write(dest / "budget-check.md", _header("Budget check: has every cell flattened at the budget?",
+                                                         cmd, p_) + note + md + "\n" + bullets(fnd)))
     if not skip_table6:
         md, fnd = table_params(p_, say)
         files.append(_write(dest / "table6-params.md", _header("Table 6: parameters, memory and compute per step "
@@ -788,6 +833,7 @@ __all__ = [
     "sweep_config",
     "t_quantile",
     "table_eta",
+    "table_flat",
     "table_modes",
     "table_params",
     "table_plug",
