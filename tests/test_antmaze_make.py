@@ -110,6 +110,10 @@ def test_antmaze_make_registers_data_in_the_eval_env_with_its_policy(hub: Hub, t
     monkeypatch.setattr(antmaze, "RECIPE_VERSION", 3)  # the recipe changed since: the data must be made again
     assert hub.made_dataset("antmaze-umaze", size=300, assets_dir=assets) is None
     monkeypatch.setattr(antmaze, "RECIPE_VERSION", 2)
+    from modhub.behaviour import collect, data_recipe
+
+    assert data_recipe("antmaze-umaze") is antmaze and data_recipe("hopper-medium") is collect
+    assert collect.RECIPE_VERSION == 1  # the locomotion data in every hub were made by recipe 1
     policy = assets / "antgoal.safetensors"
     policy.write_bytes(policy.read_bytes() + b" ")  # a policy re-shipped since: the data must be made again
     assert hub.made_dataset("antmaze-umaze", size=300, assets_dir=assets) is None

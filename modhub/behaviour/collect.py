@@ -74,6 +74,8 @@ MEDIUM_BANDS: dict[str, tuple[float, float]] = {
 #: Minimum sampled-action return for "expert" (D4RL's expert data average ~3500 / 10600 / 4900).
 EXPERT_MIN: dict[str, float] = {"hopper": 3000.0, "halfcheetah": 10000.0, "walker2d": 4300.0}
 DEFAULT_SIZE = 1_000_000
+#: the locomotion recipe has not changed since data were first made (``Hub.made_dataset`` checks it)
+RECIPE_VERSION = 1
 RECIPE_FORMAT = "modhub.behaviour.recipe/1"
 REPLAY_FORMAT = "modhub.behaviour.replay-actions/1"
 ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets" / "behaviour"

@@ -68,15 +68,10 @@ def _verdict(m: dict[str, float], th: Thresholds) -> str:
 
 def shipped_dataset(name: str, size: int, seed: int) -> OfflineDataset:
     """Roll out the shipped behaviour policy of ``name``: the goal-reaching ant for ``antmaze-*``, else SAC."""
-    from modhub.data.domains import ANTMAZE_TASKS
+    from modhub.behaviour import data_recipe
 
-    if name in ANTMAZE_TASKS:
-        from modhub.behaviour import antmaze
-
-        return antmaze.make_dataset(name, size, seed)
-    from modhub.behaviour import collect
-
-    return collect.make_dataset(name, size=size, seed=seed)
+    dataset: OfflineDataset = data_recipe(name).make_dataset(name, size, seed)
+    return dataset
 
 
 def calibrate(names: Sequence[str], *, size: int = 20_000, seeds: Sequence[int] = (0, 1),

@@ -143,13 +143,9 @@ def default_import_name(path: str | os.PathLike[str]) -> str:
 
 def _recipe_version(name: str) -> int:
     """The version of the recipe that makes ``name`` now (data made by an older one is made again)."""
-    from modhub.data.domains import ANTMAZE_TASKS
+    from modhub.behaviour import data_recipe
 
-    if name in ANTMAZE_TASKS:
-        from modhub.behaviour.antmaze import RECIPE_VERSION
-
-        return RECIPE_VERSION
-    return 1  # the locomotion recipe has not changed since data were first made
+    return int(data_recipe(name).RECIPE_VERSION)
 
 
 def _policy_files(identity: Any) -> list[tuple[str, str]]:
