@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
 import shutil
+import subprocess
+import sys
 import tarfile
 from pathlib import Path
 
@@ -249,7 +252,8 @@ def test_quickstart_composes_the_zoo_first(tiny_zoo: TinyZoo, tmp_path: Path) ->
 def test_build_script_entries_resolve_on_a_campaign_like_hub(tiny_zoo: TinyZoo, tmp_path: Path) -> None:
     """bench/zoo/build.sh's entries (issue 16's list) build from a hub holding every cell they name."""
     script = (ROOT / "bench" / "zoo" / "build.sh").read_text()
-    entries = [e.replace("$D", DATASET) for e in re.findall(r'--entry "([^"]+)"', script)]
+    entries = [f"{DATASET}-{n}={sel.replace('$D', DATASET)}" for n, sel in re.findall(r'^ +entry (\S+) "([^"]+)"',
+                                                                                        script, re.M)]
     names = [e.split("=", 1)[0] for e in entries]
     assert names == [f"{DATASET}-{n}" for n in ("iql", "td", "dql-gfdt", "dql-gfdt-iql", "dql-joint", "edp-gfdt",
                                                  "idql")]
@@ -273,3 +277,22 @@ def test_build_script_entries_resolve_on_a_campaign_like_hub(tiny_zoo: TinyZoo, 
     assert by[f"{DATASET}-edp-gfdt"].guidance == ("td",) and by[f"{DATASET}-idql"].algo == "idql"
     assert "--algo td" in by[f"{DATASET}-td"].command
     assert [p.kind for p in by[f"{DATASET}-idql"].needs] == ["guidance", "diffusion"]  # with its IQL critic
+    # a partial zoo, as the campaign finishes cells: the script itself, with ONLY; the demo then swaps TD in
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "home").symlink_to(home)  # CAMPAIGN is the folder holding the hub as home/
+    env = {**os.environ, "CAMPAIGN": str(tmp_path / "c"), "PY": sys.executable, "DATASETS": DATASET,
+           "OUT": str(tmp_path / "part"), "ONLY": "td dql-gfdt dql-joint", "MATCH": "hopper-medium-*"}
+    run = subprocess.run(["bash", str(ROOT / "bench" / "zoo" / "build.sh")], env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    part = require_zoo(tmp_path / "part")
+    assert [e.name for e in part.entries] == [f"{DATASET}-{n}" for n in ("td", "dql-gfdt", "dql-joint")]
+    code, out, err = _run("quickstart", "--home", str(tmp_path / "qs"), "--zoo", str(tmp_path / "part"), "--episodes",
+                          "1", "--no-short-run", "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    assert [r["policy"] for r in res["zoo"]["scores"]] == ["DQL GFDT (TD guidance)", "DQL joint",
+                                                           "TD + DQL-joint diffusion"]
+    assert res["ref"].startswith(f"policy/{DATASET}-dql-with-{DATASET}-td")
+    env["ONLY"] = "nothing"
+    run = subprocess.run(["bash", str(ROOT / "bench" / "zoo" / "build.sh")], env=env, capture_output=True, text=True)
+    assert run.returncode == 2 and 'ONLY="nothing" names no entry' in run.stderr

@@ -793,8 +793,10 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
     """Pull the zoo's DQL parts, remake their dataset if missing, compose the swap, evaluate; None without a zoo.
 
     Rows: each DQL GFDT model with its frozen guidance, the DQL joint model with its own critic, and the swap
-    (the IQL guidance steering the joint model's diffusion part by the joint model's own selection rule), each
+    (a pretrained guidance steering the joint model's diffusion part by the joint model's own selection rule), each
     rolled out for ``episodes`` episodes now and shown beside the score the zoo records and the data's own score.
+    The swapped guidance is the IQL entry (another recipe than the joint critic: the paper's cross-algorithm
+    swap), else the stage-1 TD entry, so that a partial zoo, shipped while the campaign trains IQL, still swaps.
     """
     from modhub.compose.settings import ComposeSettings, native_settings
 
@@ -808,7 +810,7 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
     joint = joints[0]
     ds = index.datasets[joint.dataset]
     gfdts = _pick(index, ds.name, "diffusion", "dql", "gfdt")
-    iqls = _pick(index, ds.name, "guidance", "iql")
+    guides = _pick(index, ds.name, "guidance", "iql") or _pick(index, ds.name, "guidance", "td")
     say(f"   dataset {ds.name}: {ds.size} transitions (the zoo ships no data; made by `{ds.command}` if missing)")
     have, status = make_zoo_dataset(hub, ds)
     same = status != "differs"
@@ -824,7 +826,7 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
                 f"remade data's (the zoo records {ds.normalized_score})")
         demo.notes.append(note)
         say(f"   note: {note}")
-    for e in [*gfdts, joint, *iqls]:
+    for e in [*gfdts, joint, *guides[:1]]:
         pulled = pull_entry(hub, e.name, zoo=zoo)
         demo.refs[e.name] = pulled.version.ref
         say(f"   pulled {e.name}: {pulled.version.ref}")
@@ -834,18 +836,19 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
         plans.append((f"DQL GFDT ({recipe} guidance)", "frozen pretrained guidance, own rule", demo.refs[g.name],
                       g.score))
     plans.append(("DQL joint", "own critic (the published baseline)", demo.refs[joint.name], joint.score))
-    if iqls:
+    if guides:
         jv = hub.resolve(demo.refs[joint.name])
         settings = ComposeSettings.model_validate(native_settings(jv.manifest.diffusion_details(jv.ref).inference))
         try:
-            swapped = hub.compose(demo.refs[iqls[0].name], jv.ref, settings=settings)
+            swapped = hub.compose(demo.refs[guides[0].name], jv.ref, settings=settings)
         except IncompatibleComposition as exc:
             demo.notes.append(f"the swap was refused: {exc}")
             say(f"   the swap was refused: {exc}")
         else:
             demo.refs["swapped"] = swapped.ref
             say(f"   composed {swapped.ref} ({settings.mode}, the joint model's own rule)")
-            plans.append(("IQL + DQL-joint diffusion", "swapped guidance, the joint model's rule", swapped.ref, None))
+            plans.append((f"{guides[0].algo.upper()} + DQL-joint diffusion", "swapped guidance, the joint model's rule",
+                          swapped.ref, None))
     say(f"   evaluate in {ds.env_id}, {episodes} episodes each from fixed seeds")
     for label, how, ref, recorded in plans:
         rec = hub.evaluate(ref, episodes=episodes, seed=seed, num_envs=episodes)
