@@ -1,7 +1,8 @@
 """The main job (``make demo``, ``modhub quickstart``): the GFDT story end to end on a small default.
 
 0. when the package ships a pretrained zoo (:mod:`modhub.hub.zoo`): pull its DQL parts, remake their
-   dataset if missing, compose the IQL guidance with the joint model's diffusion, and evaluate GFDT,
+   dataset if missing, compose its IQL guidance (a partial zoo's TD guidance) with the joint model's
+   diffusion, and evaluate GFDT,
    joint and the swap beside the dataset's own score (converged artifacts, scored in minutes);
    without one, say so in one line. Then the short run, everything trained here:
 
