@@ -2,8 +2,8 @@
 
 0. when the package ships a pretrained zoo (:mod:`modhub.hub.zoo`): pull its DQL parts, remake their
    dataset if missing, compose its IQL guidance (a partial zoo's TD guidance) with the joint model's
-   diffusion, and evaluate GFDT,
-   joint and the swap beside the dataset's own score (converged artifacts, scored in minutes);
+   diffusion, and evaluate GFDT, joint and the swap beside the dataset's own score (converged
+   artifacts, scored in minutes);
    without one, say so in one line. Then the short run, everything trained here:
 
 1. make a small ``hopper-medium`` dataset (rollouts of the shipped behaviour policy) and a small
