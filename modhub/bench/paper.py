@@ -31,8 +31,8 @@ whose own curve still gains there is extended, not cut; ``budget-check.md`` says
 (Hopper, medium and medium-replay, 50k transitions, width 128, 3000 steps, 3 seeds; expert and random
 data made only to pretrain cross-dataset guidance: 84 diffusion training runs. Sized from the first
 run's measured task times, about 1.3 s of one core per diffusion step summed over the grid, to about
-an hour with ``--workers 2``); ``full`` (three
-environments × four levels at D4RL size, the published widths, 1M steps; for big machines);
+an hour with ``--workers 2``); ``full`` (three environments × four levels at D4RL size, the published
+widths, 1M steps; for big machines);
 ``adroit`` (Table 8: default DQL on the four expert Adroit tasks at guidance weights η = 0 (its BC
 mode), 0.05, 0.1 and 1, the published 1M steps; D4RL's Adroit data cannot be made here, so its
 dataset tasks take the files a user imported, :meth:`modhub.hub.Hub.imported_dataset`);
@@ -154,7 +154,7 @@ PRESETS: dict[str, PaperPreset] = {
                        budget_note="Budget 100k steps (guidance 100k): where the budget probe's DQL joint curve "
                                    "(hopper-medium, seed 0, every 10k) flattens, bench/results/paper-mid/budget.md; "
                                    "a cell whose curve still gains there is extended by continuation.",
-                       members=True),  # issue 12: a cell's 3 seeds as one stacked run (the campaign has not started)
+                       members=True),  # issue 12: a cell's 3 seeds as one stacked run (on from the campaign's start)
     # Issue 13: the paper's AntMaze rows (Tables 3 and 4) on the mazes this machine can afford, data made
     # here by the shipped goal-reaching ant (`modhub data make antmaze-umaze`), each recipe's AntMaze
     # settings (modhub.algos.domains). Budget 100k steps: PROVISIONAL (the references train 1M); the
@@ -495,7 +495,7 @@ def table_flat(res: Results, steps: int) -> tuple[str, list[str]]:
         for algo in recipes("diffusion"):
             for mode, label in res.columns(algo):
                 curves = [d["evals"] for _, _, d in res.grid(ds, algo, mode) if d["evals"]]
-                points = mean_curve(curves) if curves else []
+                points = mean_curve(curves)
                 if not points:
                     continue
                 f = flattening(points, name=f"{ds} {algo} {mode}")
