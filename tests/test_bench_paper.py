@@ -110,9 +110,8 @@ def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
     assert not rep.missing, rep.missing
     names = sorted(f.name for f in rep.files)
     assert names == sorted(["README.md", "table3-dql.md", "table4-edp.md", "table5-steps.md", "budget-check.md",
-                            "table6-params.md",
-                            "table7-plug-and-play.md", "section5-cross-dataset.md", "fig2-hopper-medium.png",
-                            "fig2-hopper-medium-replay.png", "results.json"])
+                            "progress.md", "table6-params.md", "table7-plug-and-play.md", "section5-cross-dataset.md",
+                            "fig2-hopper-medium.png", "fig2-hopper-medium-replay.png", "results.json"])
     for f in rep.files:
         if f.suffix == ".md":
             assert "Made by `modhub bench paper --preset micro`" in f.read_text(encoding="utf-8"), f
@@ -129,6 +128,20 @@ def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
     assert report.sweep["skipped"] == report.sweep["planned"] and sum(report.sweep["ran"].values()) == 0
     assert sorted(f.name for f in report.files) == sorted(set(names) - {"table6-params.md"})
     assert (report.out / "table3-dql.md").read_text(encoding="utf-8").split("\n", 3)[3] == t3.split("\n", 3)[3]
+    assert "- No training task is under way." in (report.out / "progress.md").read_text(encoding="utf-8")
+    # a task whose record is gone (as if stopped with the machine) is found by its kept run folder
+    from modhub.bench.sweep import plan, runs_under_way, sweeps_dir
+
+    p = plan(pp.sweep_config(preset))
+    joint = next(t for t in p.tasks.values() if t.kind == "diffusion" and t.label == "hopper-medium dql joint s0")
+    (sweeps_dir(_isolated_home) / "tasks" / f"{joint.key}.json").unlink()
+    (run,) = runs_under_way(p, _isolated_home)
+    assert (run.label, run.steps, run.planned) == ("hopper-medium dql joint s0", 4, 4)
+    assert run.folder.name.startswith(f"diffusion-hopper-medium-n1000-dql-joint-s0-{joint.key[:8]}-")  # the made name
+    assert run.curve is not None and run.curve[0] == 4
+    md, findings = pp.table_progress([run])
+    assert f"| hopper-medium dql joint s0 | 4 / 4 | {run.curve[1]:.1f} at 4 |" in md
+    assert findings[0].startswith("1 training tasks under way")
 
 
 def test_report_only_on_a_campaign_not_started_trains_nothing_and_says_so(tmp_path: Path) -> None:

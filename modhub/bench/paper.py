@@ -68,6 +68,7 @@ from modhub.bench.sweep import (
     Cell,
     EtaSweep,
     Plan,
+    RunProgress,
     SweepConfig,
     SweepReport,
     cell_results,
@@ -75,6 +76,7 @@ from modhub.bench.sweep import (
     plan,
     read_record,
     run_sweep,
+    runs_under_way,
 )
 from modhub.config import FrozenConfig, code_version
 from modhub.errors import ConfigError, MissingDependency
@@ -519,6 +521,20 @@ def table_flat(res: Results, steps: int) -> tuple[str, list[str]]:
     return _md(header, rows), findings
 
 
+def table_progress(runs: Sequence[RunProgress]) -> tuple[str, list[str]]:
+    """The training tasks started but not finished (:func:`modhub.bench.sweep.runs_under_way`)."""
+    header = ["task", "steps (last checkpoint)", "last curve point", "steps/s (its process)", "run folder"]
+    rows = [[r.label, f"{r.steps:,} / {r.planned:,}",
+             f"{r.curve[1]:.1f} at {r.curve[0]:,}" if r.curve else "-",
+             f"{r.steps_per_s:.2f}" if r.steps_per_s is not None else "-", r.folder.name] for r in runs]
+    findings = [f"{len(runs)} training tasks under way (started, not finished); each resumes from its last "
+                "checkpoint when the sweep is rerun." if runs else "No training task is under way.",
+                "Curve points are 10-episode measurements on the evaluation environment (a members run: the mean "
+                "of its seeds); steps/s is each process's own rate on a machine shared with the campaign's other "
+                "jobs, not a speed figure (those are in bench/results/speed.md)."]
+    return _md(header, rows), findings
+
+
 def table_plug(res: Results) -> tuple[str, list[str]]:
     """Table 7: DQL, IDQL, DGID (DQL guidance + IDQL diffusion), IGDD (IDQL guidance + DQL diffusion)."""
     header = ["dataset", "DQL", "IDQL", "DGID (DQL critic + IDQL diffusion)", "IGDD (IDQL critic + DQL diffusion)"]
@@ -779,6 +795,9 @@ def run_paper(preset: PaperPreset | str, *, out: str | os.PathLike[str] = "bench
                           "nothing is selected on it. Threshold = 95 % of the mean over seeds of the joint baseline's "
                           "last curve point; steps = mean over the seeds that reached it.\n\n" + md + "\n"
                         + bullets(fnd)))
+    md, fnd = table_progress(runs_under_way(the_plan, settings.home))
+    files.append(_write(dest / "progress.md", _header("Training tasks under way", cmd, p_) + md + "\n"
+                        + bullets(fnd)))
     md, fnd = table_flat(res, p_.steps)
     files.append(_write(dest / "budget-check.md", _header("Budget check: has every cell flattened at the budget?",
                                                          cmd, p_) + note + md + "\n" + bullets(fnd)))
@@ -837,5 +856,6 @@ __all__ = [
     "table_modes",
     "table_params",
     "table_plug",
+    "table_progress",
     "table_steps",
 ]

@@ -435,6 +435,23 @@ class Task:
         return {"key": self.key, "kind": self.kind, "spec": dict(self.spec), "deps": dict(self.deps),
                 "label": self.label}
 
+    def run_name(self, dataset_name: str) -> tuple[str, str]:
+        """What a training task writes and the artifact name its run is kept under: ``(kind, name)``.
+
+        The name carries the task key, so a run folder (``runs/<kind>-<name>-*``) belongs to one task;
+        ``dataset_name`` is the name of the dataset the task trains on, as its dataset task registered it.
+        """
+        s, tag = self.spec, self.key[:8]
+        if self.kind == "members":
+            if s["of"] == "guidance":
+                return "guidance", f"{dataset_name}-{s['algo']}-m-{tag}"
+            return "diffusion", f"{dataset_name}-{s['algo']}-{s['mode']}-m-{tag}"
+        if self.kind == "guidance":
+            return "guidance", f"{dataset_name}-{s['algo']}-s{s['seed']}-{tag}"
+        if self.kind == "diffusion":
+            return "diffusion", f"{dataset_name}-{s['algo']}-{s['mode']}-s{s['seed']}-{tag}"
+        raise ConfigError(f"a {self.kind} task trains nothing (training tasks: {', '.join(TRAIN_KINDS)})")
+
     def family(self) -> str:
         """The key without the step budget: tasks that differ only in ``steps`` share it (a longer run continues)."""
         return canonical_digest({"kind": self.kind, "spec": {k: v for k, v in self.spec.items() if k != "steps"},
@@ -728,8 +745,8 @@ def _run_members(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) ->
     ds = deps["dataset"]
     results: dict[str, dict[str, Any]] = {}
     keep = {"keep_run": True, "continue_from": shorter_run(hub.home, task)}
+    _, name = task.run_name(ds["name"])
     if of == "guidance":
-        name = f"{ds['name']}-{s['algo']}-m-{task.key[:8]}"
         versions = hub.train_guidance_members(ds["ref"], algo=s["algo"], steps=s["steps"], seeds=seeds, name=name,
                                               batch_size=s["batch_size"], hidden=s["hidden"],
                                               conventions=s["conventions"], **keep)
@@ -737,7 +754,6 @@ def _run_members(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) ->
             results[str(v.manifest.seed)] = {"ref": v.pinned_ref, "dataset": ds["ref"],
                                              "metrics": dict(v.manifest.metrics)}
     else:
-        name = f"{ds['name']}-{s['algo']}-{s['mode']}-m-{task.key[:8]}"
         out = hub.train_diffusion(ds["ref"], algo=s["algo"], mode=s["mode"], steps=s["steps"], seeds=seeds,
                                   name=name, **keep, **_diffusion_options(s))
         by_seed: dict[int, list[Any]] = {}
@@ -754,7 +770,7 @@ def _run_guidance(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -
         return _member_result(task, deps)
     s = task.spec
     ds = deps["dataset"]
-    name = f"{ds['name']}-{s['algo']}-s{s['seed']}-{task.key[:8]}"
+    _, name = task.run_name(ds["name"])
     v = hub.train_guidance(ds["ref"], algo=s["algo"], steps=s["steps"], seed=s["seed"], name=name,
                            batch_size=s["batch_size"], hidden=s["hidden"], conventions=s["conventions"],
                            keep_run=True, continue_from=shorter_run(hub.home, task))
@@ -801,7 +817,7 @@ def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) 
     alignment = None
     if guidance is not None:
         alignment = _alignment(hub.check_training_alignment(guidance["ref"], ds["ref"]))
-    name = f"{ds['name']}-{s['algo']}-{s['mode']}-s{s['seed']}-{task.key[:8]}"
+    _, name = task.run_name(ds["name"])
     out = hub.train_diffusion(ds["ref"], algo=s["algo"], mode=s["mode"], steps=s["steps"], seed=s["seed"],
                               guidance_ref=guidance["ref"] if guidance else None, force=s["force"], name=name,
                               keep_run=True, continue_from=shorter_run(hub.home, task), **options)
@@ -1115,12 +1131,56 @@ def cell_results(plan_: Plan, home: str | os.PathLike[str]) -> Iterator[tuple[Ce
         yield cell, ev["result"] if ev else None, diff["result"] if diff else None
 
 
+@dataclass(frozen=True)
+class RunProgress:
+    """A training task started but not finished: how far its kept run folder has got."""
+
+    label: str
+    folder: Path
+    steps: int  # the steps its last checkpoint holds
+    planned: int
+    curve: tuple[int, float] | None  # its last learning-curve point (a members run: the members' mean)
+    steps_per_s: float | None  # its own process's rate, on whatever shared machine ran it
+
+
+def runs_under_way(plan_: Plan, home: str | os.PathLike[str]) -> list[RunProgress]:
+    """Every unfinished training task of the plan that has a kept run folder, in plan order.
+
+    Why: a campaign runs for days and its tables fill only as tasks finish; this says where each task
+    that is training (or was stopped with the machine) stands, read from its checkpoints' metrics.
+    """
+    from modhub.bench.budget import read_curve
+    from modhub.hub import Hub
+
+    out: list[RunProgress] = []
+    with Hub(home=home) as hub:
+        for task in plan_.tasks.values():
+            if task.kind not in TRAIN_KINDS or "members" in task.deps or read_record(home, task.key) is not None:
+                continue
+            ds = read_record(home, task.deps["dataset"])
+            if ds is None:
+                continue
+            for folder in hub.kept_runs(*task.run_name(ds["result"]["name"])):
+                try:
+                    saved = json.loads((folder / "checkpoints" / "metrics.json").read_text(encoding="utf-8"))
+                except (OSError, ValueError):
+                    continue  # not checkpointed yet
+                _, points = read_curve(str(folder))
+                last = points[-1] if points else None
+                rate = (saved.get("summary") or {}).get("steps_per_s")
+                out.append(RunProgress(task.label, folder, int(saved.get("steps") or 0), int(task.spec["steps"]),
+                                       (int(last["step"]), float(last["eval/score"])) if last else None,
+                                       float(rate) if isinstance(rate, int | float) else None))
+    return out
+
+
 __all__ = [
     "Cell",
     "CrossSpec",
     "EvalSpec",
     "GuidanceSpec",
     "Plan",
+    "RunProgress",
     "SwapSpec",
     "SweepConfig",
     "SweepReport",
@@ -1136,4 +1196,5 @@ __all__ = [
     "plan",
     "read_record",
     "run_sweep",
+    "runs_under_way",
 ]

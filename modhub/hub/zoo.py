@@ -847,8 +847,9 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
         else:
             demo.refs["swapped"] = swapped.ref
             say(f"   composed {swapped.ref} ({settings.mode}, the joint model's own rule)")
-            plans.append((f"{guides[0].algo.upper()} + DQL-joint diffusion", "swapped guidance, the joint model's rule",
-                          swapped.ref, None))
+            recipe = (guides[0].algo or "?").upper()
+            plans.append((f"{recipe} + DQL-joint diffusion", "swapped guidance, the joint model's rule", swapped.ref,
+                          None))
     say(f"   evaluate in {ds.env_id}, {episodes} episodes each from fixed seeds")
     for label, how, ref, recorded in plans:
         rec = hub.evaluate(ref, episodes=episodes, seed=seed, num_envs=episodes)
