@@ -221,25 +221,37 @@ def test_quickstart_composes_the_zoo_first(tiny_zoo: TinyZoo, tmp_path: Path) ->
     """The zoo part alone (--no-short-run); tests/test_cli.py runs the short run."""
     base = ("quickstart", "--home", str(tmp_path / "qs"), "--zoo", str(tiny_zoo.zoo), "--episodes", "1",
             "--no-short-run")
-    code, out, err = _run(*base, "--json")
+    recorded = require_zoo(tiny_zoo.zoo).datasets[DATASET].normalized_score
+    # by default the training data are not remade (the policies do not need them): the zoo's record is shown
+    code, out, err = _run(*base[:2], str(tmp_path / "qs0"), *base[3:], "--json")
+    assert code == 0, err
+    plain = json.loads(out)["zoo"]
+    assert (plain["dataset_status"], plain["dataset_ref"], plain["dataset_matches"]) == ("missing", None, None)
+    assert plain["dataset_score"] == recorded and len(plain["scores"]) == 3
+    assert plain["notes"][0].startswith(f"{DATASET} is not in this hub and was not remade (the policies do not need")
+    with Hub(home=tmp_path / "qs0") as h:
+        assert h.ls("dataset") == []
+    code, out, err = _run(*base, "--zoo-make-data", "--json")
     assert code == 0, err
     res = json.loads(out)
     zoo = res["zoo"]
     assert zoo["dataset_matches"] is True and zoo["dataset_ref"] == f"dataset/{DATASET}:v1"
+    assert zoo["dataset_status"] == "made"
     assert [s["policy"] for s in zoo["scores"]] == ["DQL GFDT (IQL guidance)", "DQL joint",
                                                     "IQL + DQL-joint diffusion"]
     assert all(s["normalized_score"] is not None and s["episodes"] == 1 for s in zoo["scores"])
     assert zoo["scores"][0]["recorded"]["episodes"] == 2 and zoo["scores"][2]["recorded"] is None
     assert res["ref"] == zoo["refs"]["swapped"] and res["ref"].startswith(f"policy/{DATASET}-dql-with-{DATASET}-iql:v")
-    assert zoo["dataset_score"] == pytest.approx(require_zoo(tiny_zoo.zoo).datasets[DATASET].normalized_score)
+    assert zoo["dataset_score"] == pytest.approx(recorded)  # measured here on the remade data: the same data
     assert res["zoo_note"] is None and res["scores"] == []
     with Hub(home=tmp_path / "qs") as h:  # the pulled parts and the composition are ordinary hub versions
         assert h.verify().ok and len(h.ls("diffusion")) == 2 and len(h.ls("policy", name=res["ref"][7:-3])) == 1
-    code, out, err = _run(*base)  # text: the table states the scores beside the data's own
+    code, out, err = _run(*base[:2], str(tmp_path / "qs1"), *base[3:])  # text: the scores beside the data's own
     assert code == 0, err
     assert "Pretrained zoo on hopper-medium-n600: Hopper-v5, 1 episodes each now" in out
-    assert f"dataset {DATASET}" in out and "the behaviour data itself" in out and "Short run" not in out
-    assert out.strip().splitlines()[-1] == res["ref"]
+    assert f"dataset {DATASET}" in out and "Short run" not in out
+    assert "the behaviour data itself (the zoo's record, not remade here)" in out
+    assert out.strip().splitlines()[-1].startswith(f"policy/{DATASET}-dql-with-{DATASET}-iql:v")
     # no zoo: it says so in one line (then the short run, skipped here)
     code, out, err = _run("quickstart", "--home", str(tmp_path / "qs2"), "--zoo", str(tmp_path / "none"),
                           "--no-short-run")

@@ -39,6 +39,10 @@ def quickstart(
                                           "zoo's artifacts (when there is a zoo).")] = True,
     zoo_dir: Annotated[Path | None, typer.Option("--zoo", metavar="DIR", help="A zoo folder (default: the one "
                                                  "shipped in the package).", show_default=False)] = None,
+    zoo_make_data: Annotated[bool, typer.Option("--zoo-make-data", help="Remake the zoo's training data if this "
+                                                "hub lacks them (minutes for D4RL-size data; the policies do not "
+                                                "need them, and the data's score is then measured here, not the "
+                                                "zoo's record).")] = False,
     short_run: Annotated[bool, typer.Option("--short-run/--no-short-run", help="Then train everything here on "
                                             "the budgets above and evaluate it.")] = True,
     json_out: Json = False,
@@ -49,7 +53,8 @@ def quickstart(
 
     cfg = QuickstartConfig(dataset_size=size, guidance_steps=guidance_steps, diffusion_steps=diffusion_steps,
                            episodes=episodes, hidden=hidden, seed=seed, ema_window=ema_window or None,
-                           zoo=use_zoo, zoo_dir=str(zoo_dir) if zoo_dir is not None else None, short_run=short_run)
+                           zoo=use_zoo, zoo_dir=str(zoo_dir) if zoo_dir is not None else None,
+                           zoo_make_data=zoo_make_data, short_run=short_run)
     root = home if home is not None else Path(tempfile.mkdtemp(prefix="modhub-quickstart-"))
     say = (lambda _m: None) if json_out else functools.partial(console.print, markup=False, soft_wrap=True)
     try:
@@ -75,7 +80,8 @@ def quickstart(
             table.add_row(r.policy, r.how, _num(r.normalized_score), _ci(r.normalized_ci95),
                           _delta(r.normalized_score, z.dataset_score), r.recorded.text() if r.recorded else "-",
                           f"{r.return_mean:.1f}")
-        table.add_row(f"dataset {z.dataset.name}", "the behaviour data itself", _num(z.dataset_score), "-", "-",
+        here = "the behaviour data itself" + ("" if z.dataset_ref else " (the zoo's record, not remade here)")
+        table.add_row(f"dataset {z.dataset.name}", here, _num(z.dataset_score), "-", "-",
                       _num(z.dataset.normalized_score), "-")
         console.print(table)
         for note in z.notes:

@@ -1,10 +1,10 @@
 """The main job (``make demo``, ``modhub quickstart``): the GFDT story end to end on a small default.
 
-0. when the package ships a pretrained zoo (:mod:`modhub.hub.zoo`): pull its DQL parts, remake their
-   dataset if missing, compose its IQL guidance (a partial zoo's TD guidance) with the joint model's
-   diffusion, and evaluate GFDT, joint and the swap beside the dataset's own score (converged
-   artifacts, scored in minutes);
-   without one, say so in one line. Then the short run, everything trained here:
+0. when the package ships a pretrained zoo (:mod:`modhub.hub.zoo`): pull its DQL parts (their dataset
+   is remade only with ``zoo_make_data``: the policies do not need it), compose its IQL guidance (a
+   partial zoo's TD guidance) with the joint model's diffusion, and evaluate GFDT, joint and the swap
+   beside the dataset's own score (converged artifacts, scored in minutes); without a zoo, say so in
+   one line. Then the short run, everything trained here:
 
 1. make a small ``hopper-medium`` dataset (rollouts of the shipped behaviour policy) and a small
    ``hopper-random`` one;
@@ -53,6 +53,9 @@ class QuickstartConfig(FrozenConfig):
     #: run the zoo part first when a zoo is there (``zoo_dir``, default: the one shipped in the package)
     zoo: bool = True
     zoo_dir: str | None = None
+    #: remake the zoo's training data when this hub lacks them (minutes for D4RL-size data; the policies do not
+    #: need them, and without them the data's score is the one the zoo recorded)
+    zoo_make_data: bool = False
     #: then train and evaluate everything here on the budgets above
     short_run: bool = True
 
@@ -84,7 +87,8 @@ def run_quickstart(hub: Hub, config: QuickstartConfig | None = None,
             say(res.zoo_note)
         else:
             say("0. pretrained zoo: trained artifacts shipped with modhub, composed and evaluated here")
-            res.zoo = run_zoo_demo(hub, zoo=cfg.zoo_dir, episodes=cfg.episodes, seed=cfg.seed, say=say)
+            res.zoo = run_zoo_demo(hub, zoo=cfg.zoo_dir, episodes=cfg.episodes, seed=cfg.seed,
+                                   make_data=cfg.zoo_make_data, say=say)
     else:
         res.zoo_note = "zoo part skipped"
     if cfg.short_run:

@@ -766,9 +766,12 @@ class ZooDemo:
 
     zoo: str
     dataset: ZooDataset
-    dataset_ref: str
-    dataset_matches: bool
+    #: the training data in this hub (None: not here and not remade; ``dataset_score`` is then the zoo's record)
+    dataset_ref: str | None
+    #: whether that data has the zoo's digest (None: no data here)
+    dataset_matches: bool | None
     dataset_score: float | None
+    dataset_status: DatasetStatus = "missing"
     rows: list[ZooRow] = field(default_factory=list)
     refs: dict[str, str] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
@@ -776,7 +779,8 @@ class ZooDemo:
 
     def to_json(self) -> dict[str, Any]:
         return {"zoo": self.zoo, "dataset": self.dataset.model_dump(mode="json"), "dataset_ref": self.dataset_ref,
-                "dataset_matches": self.dataset_matches, "dataset_score": self.dataset_score, "refs": self.refs,
+                "dataset_matches": self.dataset_matches, "dataset_score": self.dataset_score,
+                "dataset_status": self.dataset_status, "refs": self.refs,
                 "notes": self.notes, "seconds": self.seconds,
                 "scores": [{**{k: v for k, v in r.__dict__.items() if k != "recorded"},
                             "recorded": r.recorded.model_dump(mode="json") if r.recorded else None}
@@ -789,14 +793,19 @@ def _pick(index: ZooIndex, dataset: str, kind: str, algo: str, mode: str | None 
 
 
 def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episodes: int = 5, seed: int = 0,
-                 say: Callable[[str], None] = lambda _msg: None) -> ZooDemo | None:
-    """Pull the zoo's DQL parts, remake their dataset if missing, compose the swap, evaluate; None without a zoo.
+                 make_data: bool = False, say: Callable[[str], None] = lambda _msg: None) -> ZooDemo | None:
+    """Pull the zoo's DQL parts, compose the swap, evaluate; None without a zoo.
 
     Rows: each DQL GFDT model with its frozen guidance, the DQL joint model with its own critic, and the swap
     (a pretrained guidance steering the joint model's diffusion part by the joint model's own selection rule), each
     rolled out for ``episodes`` episodes now and shown beside the score the zoo records and the data's own score.
     The swapped guidance is the IQL entry (another recipe than the joint critic: the paper's cross-algorithm
     swap), else the stage-1 TD entry, so that a partial zoo, shipped while the campaign trains IQL, still swaps.
+
+    The training data are used when this hub holds them (by digest); ``make_data`` remakes them otherwise.
+    By default they are not remade: the policies do not need them (their normalisation is in their own
+    manifests), and rolling out a D4RL-size dataset takes minutes, most of a new user's first run; the
+    data's own score is then the one the zoo recorded when it was built.
     """
     from modhub.compose.settings import ComposeSettings, native_settings
 
@@ -811,14 +820,24 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
     ds = index.datasets[joint.dataset]
     gfdts = _pick(index, ds.name, "diffusion", "dql", "gfdt")
     guides = _pick(index, ds.name, "guidance", "iql") or _pick(index, ds.name, "guidance", "td")
-    say(f"   dataset {ds.name}: {ds.size} transitions (the zoo ships no data; made by `{ds.command}` if missing)")
-    have, status = make_zoo_dataset(hub, ds)
-    same = status != "differs"
-    demo = ZooDemo(zoo=str(index_path(zoo).parent), dataset=ds, dataset_ref=have.ref, dataset_matches=same,
-                   dataset_score=None)
-    info = hub.dataset_info(have.ref)
-    demo.dataset_score = info.normalized_score.get("mean") if info.normalized_score else None
-    if same:
+    say(f"   dataset {ds.name}: {ds.size} transitions (the zoo ships no data; `{ds.command}` remakes it)")
+    have = _dataset_in(hub, ds)
+    status: DatasetStatus = "in hub" if have is not None else "missing"
+    if have is None and make_data:
+        have, status = make_zoo_dataset(hub, ds)
+    demo = ZooDemo(zoo=str(index_path(zoo).parent), dataset=ds, dataset_ref=have.ref if have else None,
+                   dataset_matches=status != "differs" if have else None, dataset_score=ds.normalized_score,
+                   dataset_status=status)
+    if have is not None:
+        info = hub.dataset_info(have.ref)
+        demo.dataset_score = info.normalized_score.get("mean") if info.normalized_score else None
+    if have is None:
+        how = f"`{ds.command}` or --zoo-make-data remakes it" if ds.command else "it was imported: import the same file"
+        note = (f"{ds.name} is not in this hub and was not remade (the policies do not need it; {how}): the data "
+                "score shown is the one the zoo recorded")
+        demo.notes.append(note)
+        say(f"   note: {note}")
+    elif status != "differs":
         say(f"   {have.ref}: digest {ds.dataset_digest[:12]} matches the zoo's training data")
     else:
         note = (f"the remade {have.ref} differs from the zoo's training data (digest {have.manifest.dataset_digest} "
