@@ -97,3 +97,19 @@ def test_a_members_run_folder_reads_as_the_mean_of_its_kept_members(tmp_path: Pa
     name, points = read_curve(str(tmp_path / "run"))
     assert name == "run (mean of 2 of 3 members)"
     assert points == [{"step": 10_000, "eval/score": 20.0}, {"step": 20_000, "eval/score": 30.0}]
+
+
+def test_critic_history_script_averages_the_logged_critic_over_windows(tmp_path: Path) -> None:
+    """bench/probes/critic_history.py: the guidance budget's evidence (mean Q per window of steps)."""
+    import subprocess
+    import sys
+
+    run = tmp_path / "guidance-x"
+    (run / "checkpoints").mkdir(parents=True)
+    history = [{"step": s, "q": float(s), "critic_loss": 1.0, "bc_loss": 0.5} for s in range(100, 401, 100)]
+    (run / "checkpoints" / "metrics.json").write_text(json.dumps({"history": history}), encoding="utf-8")
+    script = Path(__file__).resolve().parents[1] / "bench" / "probes" / "critic_history.py"
+    out = subprocess.run([sys.executable, str(script), str(run), "--window", "200"], capture_output=True, text=True,
+                         check=True).stdout.splitlines()
+    assert out == ["| steps | mean q | mean critic_loss | mean bc_loss |", "|---|---|---|---|",
+                   "| 0-200 | 150.0 | 1.0 | 0.500 |", "| 200-400 | 350.0 | 1.0 | 0.500 |"]
