@@ -144,6 +144,30 @@ def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
     assert findings[0].startswith("1 training tasks under way")
 
 
+def test_mid_shaped_micro_end_to_end(tmp_path: Path) -> None:
+    """The mid preset's own settings at micro budgets: every cell finishes.
+
+    Members, the published batch, its modes, GFDT on IQL guidance, IDQL and the swaps only on hopper-medium: a
+    setting the campaign would fail on days in fails here first.
+    """
+    pytest.importorskip("gymnasium", reason="bench paper makes datasets and evaluates in MuJoCo")
+    pytest.importorskip("matplotlib", reason="figure 2 is drawn with matplotlib")
+    mid = pp.PRESETS["mid"]
+    preset = pp.PRESETS["micro"].model_copy(update={
+        "name": "mid-micro", "members": True, "published_batch": True, "modes": mid.modes,
+        "extra_guided": mid.extra_guided, "widths": (8,),
+        "only_on": {k: ("hopper-medium",) for k in mid.only_on}})
+    rep = pp.run_paper(preset, out=tmp_path / "out", home=tmp_path / "h", skip_table6=True)
+    assert not rep.missing, rep.missing
+    t3 = (rep.out / "table3-dql.md").read_text(encoding="utf-8")
+    assert "| Baseline (joint) | GFDT | BC | Unfreeze | GFDT (IQL guidance) | GFDT − baseline (paired) |" in t3
+    t7 = (rep.out / "table7-plug-and-play.md").read_text(encoding="utf-8")
+    swaps = [line for line in t7.splitlines() if line.startswith("| hopper-medium")]
+    assert len(swaps) == 2 and swaps[0].count("(n=2)") == 4 and swaps[1].count("(n=2)") == 1  # IDQL: medium only
+    runs = sorted(p.name.rsplit("-", 2)[0] for p in (tmp_path / "h" / "runs").glob("diffusion-*-m-*"))
+    assert [r for r in runs if "idql" in r] == ["diffusion-hopper-medium-n1000-idql-joint-m"]
+
+
 def test_report_only_on_a_campaign_not_started_trains_nothing_and_says_so(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib", reason="figure 2 is drawn with matplotlib")
     preset = pp.PRESETS["micro"].model_copy(update={"seeds": (0,)})
