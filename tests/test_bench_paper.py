@@ -168,6 +168,25 @@ def test_mid_shaped_micro_end_to_end(tmp_path: Path) -> None:
     assert [r for r in runs if "idql" in r] == ["diffusion-hopper-medium-n1000-idql-joint-m"]
 
 
+@pytest.mark.slow
+def test_antmaze_preset_at_micro_budgets_end_to_end(tmp_path: Path) -> None:
+    """The AntMaze preset at micro budgets: every cell finishes (2-4 minutes on 2 cores, so marked slow).
+
+    Data made by the goal-reaching ant, each recipe's AntMaze settings, cross cells between the two umaze schedules.
+    """
+    pytest.importorskip("gymnasium_robotics", reason="AntMaze needs gymnasium-robotics")
+    pytest.importorskip("matplotlib", reason="figure 2 is drawn with matplotlib")
+    preset = pp.PRESETS["antmaze"].model_copy(update={
+        "name": "antmaze-micro", "dataset_size": 1500, "seeds": (0, 1), "guidance_steps": 4, "steps": 4, "hidden": 8,
+        "batch_size": 16, "published_batch": False, "eval_every": 2, "curve_episodes": 1, "final_episodes": 1,
+        "widths": (8,), "width_target_s": 0.0, "width_repeats": 1})
+    rep = pp.run_paper(preset, out=tmp_path / "out", home=tmp_path / "h", skip_table6=True)
+    assert not rep.missing, rep.missing
+    t3 = (rep.out / "table3-dql.md").read_text(encoding="utf-8")
+    assert "| antmaze-umaze | " in t3 and "| antmaze-umaze-diverse | " in t3
+    assert (rep.out / "section5-cross-dataset.md").exists()
+
+
 def test_report_only_on_a_campaign_not_started_trains_nothing_and_says_so(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib", reason="figure 2 is drawn with matplotlib")
     preset = pp.PRESETS["micro"].model_copy(update={"seeds": (0,)})
