@@ -26,10 +26,10 @@ demo: $(STAMP)
 # started on loopback for the run and stopped afterwards), with headless Chromium for the web pages
 # (Debian's chromium + chromium-driver, installed if missing). Then the slow tests CI must still run
 # (issue 16): the stage-1 critic's learning test and the shipped behaviour policies' D4RL scores, and
-# (issue 13) an imported D4RL-layout AntMaze file trained and scored in the same frame (about 100 s of
-# one core together; the rest of the slow set takes hours).
-SLOW_CI := tests/test_algos_critics.py tests/test_collect.py tests/test_antmaze_make.py \
-  -k "stage1_behaviour_critic or score_like_d4rl or imported_d4rl_antmaze"
+# (issue 13) an imported D4RL-layout AntMaze file trained and scored in the same frame, and the AntMaze
+# campaign preset end to end at micro budgets (161 s together on 2 cores; the rest of the slow set takes hours).
+SLOW_CI := tests/test_algos_critics.py tests/test_collect.py tests/test_antmaze_make.py tests/test_bench_paper.py \
+  -k "stage1_behaviour_critic or score_like_d4rl or imported_d4rl_antmaze or antmaze_preset_at_micro"
 
 test: $(STAMP)
 	bash .ci/with-chromium.sh bash .ci/with-postgres.sh $(PY) -m pytest -q
