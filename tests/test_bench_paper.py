@@ -170,7 +170,7 @@ def test_mid_shaped_micro_end_to_end(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_antmaze_preset_at_micro_budgets_end_to_end(tmp_path: Path) -> None:
-    """The AntMaze preset at micro budgets: every cell finishes (2-4 minutes on 2 cores, so marked slow).
+    """The AntMaze preset at micro budgets: every cell finishes (about 100 s here: slow, in CI's slow pass).
 
     Data made by the goal-reaching ant, each recipe's AntMaze settings, cross cells between the two umaze schedules.
     """
