@@ -113,3 +113,10 @@ def test_critic_history_script_averages_the_logged_critic_over_windows(tmp_path:
                          check=True).stdout.splitlines()
     assert out == ["| steps | mean q | mean critic_loss | mean bc_loss |", "|---|---|---|---|",
                    "| 0-200 | 150.0 | 1.0 | 0.500 |", "| 200-400 | 350.0 | 1.0 | 0.500 |"]
+    # a members run: the mean over its members, a diverged one left out
+    shifted = [{**h, "q": h["q"] + 100.0} for h in history]
+    members = [{"history": history}, {"history": shifted}, {"history": [], "diverged": True}]
+    (run / "checkpoints" / "metrics.json").write_text(json.dumps({"history": history, "members": members}))
+    out = subprocess.run([sys.executable, str(script), str(run), "--window", "200"], capture_output=True, text=True,
+                         check=True).stdout.splitlines()
+    assert out[2:] == ["| 0-200 | 200.0 | 1.0 | 0.500 |", "| 200-400 | 400.0 | 1.0 | 0.500 |"]

@@ -4,7 +4,8 @@ Why: the paper-mid preset trains stage-1 guidance for as many steps as the diffu
 the measured budget). A critic has no score curve to apply ``modhub bench budget``'s rule to, so this
 reads what its run logged (``checkpoints/metrics.json`` of a kept run folder, ``history``): a critic whose
 mean Q still climbs at the budget would hand GFDT a guidance that is not yet the one it converges to.
-Run: ``python bench/probes/critic_history.py RUN_FOLDER [--window 20000]`` (prints a Markdown table).
+A members run's row is the mean over its (not diverged) members. Run:
+``python bench/probes/critic_history.py RUN_FOLDER [--window 20000]`` (prints a Markdown table).
 """
 
 from __future__ import annotations
@@ -36,7 +37,10 @@ def main() -> None:
     ap.add_argument("--window", type=int, default=20_000, help="steps per row")
     args = ap.parse_args()
     saved = json.loads((args.run / "checkpoints" / "metrics.json").read_text(encoding="utf-8"))
-    rows = windows(saved["history"], args.window)
+    # a members run (several seeds stacked) logs each member's history: pool them, so a row is the seeds' mean
+    members = [m for m in saved.get("members") or [] if not m.get("diverged")]
+    history = [h for m in members for h in m.get("history") or []] if members else saved["history"]
+    rows = windows(history, args.window)
     keys = [k for k in KEYS if any(k in m for _, _, m in rows)]
     print("| steps | " + " | ".join(f"mean {k}" for k in keys) + " |")
     print("|---|" + "---|" * len(keys))
