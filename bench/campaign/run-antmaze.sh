@@ -6,6 +6,9 @@
 # continue from checkpoints.
 # Start detached: CAMPAIGN=/work/campaign setsid nohup bash bench/campaign/run-antmaze.sh >> LOG 2>&1 < /dev/null &
 set -u
+# one block, read whole before it runs: bash reads a script as it goes, so an edit to this file while a
+# campaign runs would otherwise be read by the running shell when its python exits
+{
 C=${CAMPAIGN:-/work/campaign}
 PY=${PY:-/work/main/.venv/bin/python}
 HERE=$(cd "$(dirname "$0")" && pwd)
@@ -18,3 +21,5 @@ echo "antmaze paper at $(git rev-parse --short HEAD) $(date -Is)"
 MODHUB_HOME=$C/home OMP_NUM_THREADS=1 MODHUB_THREADS=1 "$PY" -c 'from modhub.cli import main; main()' \
   bench paper --preset antmaze --workers 2 --home "$C/home"
 echo "antmaze paper stopped $(date -Is)"
+exit
+}

@@ -6,6 +6,9 @@
 # finished tasks are skipped, runs continue from their checkpoints.
 # Start detached: CAMPAIGN=/work/campaign setsid nohup bash bench/campaign/run-mid.sh >> LOG 2>&1 < /dev/null &
 set -u
+# one block, read whole before it runs: bash reads a script as it goes, so an edit to this file while a
+# campaign runs would otherwise be read by the running shell when its python exits
+{
 C=${CAMPAIGN:-/work/campaign}
 PY=${PY:-/work/main/.venv/bin/python}
 # issue 16 comes first on this machine (the zoo and `make demo` wait on hopper-medium's cells): twice the
@@ -16,3 +19,5 @@ echo "paper-mid at $(git rev-parse --short HEAD) $(date -Is)"
 MODHUB_HOME=$C/home OMP_NUM_THREADS=1 MODHUB_THREADS=1 "$PY" -c 'from modhub.cli import main; main()' \
   bench paper --preset mid --workers 2 --home "$C/home"
 echo "paper-mid stopped $(date -Is)"
+exit
+}
