@@ -1147,30 +1147,30 @@ def runs_under_way(plan_: Plan, home: str | os.PathLike[str]) -> list[RunProgres
     """Every unfinished training task of the plan that has a kept run folder, in plan order.
 
     Why: a campaign runs for days and its tables fill only as tasks finish; this says where each task
-    that is training (or was stopped with the machine) stands, read from its checkpoints' metrics.
+    that is training (or was stopped with the machine) stands, read from its checkpoints' metrics
+    (files only: a report opens no database).
     """
     from modhub.bench.budget import read_curve
-    from modhub.hub import Hub
+    from modhub.hub.training import kept_runs
 
     out: list[RunProgress] = []
-    with Hub(home=home) as hub:
-        for task in plan_.tasks.values():
-            if task.kind not in TRAIN_KINDS or "members" in task.deps or read_record(home, task.key) is not None:
-                continue
-            ds = read_record(home, task.deps["dataset"])
-            if ds is None:
-                continue
-            for folder in hub.kept_runs(*task.run_name(ds["result"]["name"])):
-                try:
-                    saved = json.loads((folder / "checkpoints" / "metrics.json").read_text(encoding="utf-8"))
-                except (OSError, ValueError):
-                    continue  # not checkpointed yet
-                _, points = read_curve(str(folder))
-                last = points[-1] if points else None
-                rate = (saved.get("summary") or {}).get("steps_per_s")
-                out.append(RunProgress(task.label, folder, int(saved.get("steps") or 0), int(task.spec["steps"]),
-                                       (int(last["step"]), float(last["eval/score"])) if last else None,
-                                       float(rate) if isinstance(rate, int | float) else None))
+    for task in plan_.tasks.values():
+        if task.kind not in TRAIN_KINDS or "members" in task.deps or read_record(home, task.key) is not None:
+            continue
+        ds = read_record(home, task.deps["dataset"])
+        if ds is None:
+            continue
+        for folder in kept_runs(home, *task.run_name(ds["result"]["name"])):
+            try:
+                saved = json.loads((folder / "checkpoints" / "metrics.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue  # not checkpointed yet
+            _, points = read_curve(str(folder))
+            last = points[-1] if points else None
+            rate = (saved.get("summary") or {}).get("steps_per_s")
+            out.append(RunProgress(task.label, folder, int(saved.get("steps") or 0), int(task.spec["steps"]),
+                                   (int(last["step"]), float(last["eval/score"])) if last else None,
+                                   float(rate) if isinstance(rate, int | float) else None))
     return out
 
 

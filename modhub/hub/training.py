@@ -44,6 +44,14 @@ if TYPE_CHECKING:
 RUNS_DIR = "runs"
 
 
+def kept_runs(home: str | os.PathLike[str], kind: str, name: str) -> list[Path]:
+    """The run folders kept under hub ``home`` for artifact ``name`` of ``kind`` (files only: no database opened).
+
+    Each is ``runs/<kind>-<name>-<request digest>`` (:meth:`TrainingHubMixin.run_folder`).
+    """
+    return sorted((Path(home) / RUNS_DIR).glob(f"{kind}-{name}-*"))
+
+
 def resolved(request: TrainRequest) -> TrainRequest:
     """``request`` with its device named as resolved (``auto`` on a CPU machine is the CPU, the default).
 
@@ -172,7 +180,7 @@ class TrainingHubMixin(_Base):
 
     def kept_runs(self, kind: str, name: str) -> list[Path]:
         """The run folders kept for artifact ``name`` of ``kind`` (one per distinct request under that name)."""
-        return sorted((self.home / RUNS_DIR).glob(f"{kind}-{name}-*"))
+        return kept_runs(self.home, kind, name)
 
     @staticmethod
     def _finish(run_dir: Path, keep_run: bool) -> None:
