@@ -12,14 +12,9 @@ set -u
 C=${CAMPAIGN:-/work/campaign}
 PY=${PY:-/work/main/.venv/bin/python}
 HERE=$(cd "$(dirname "$0")" && pwd)
-# two sweep workers in this session's group at the default weight (1024): half the paper-mid campaign's share,
-# since issue 16's hopper-medium cells come first on this machine (bench/campaign/README.md)
-echo 0 > /proc/self/autogroup 2>/dev/null || echo "run-antmaze: could not set the autogroup weight (not root?)"
 CAMPAIGN=$C SRC=$C/antmaze-paper3-src NAMES=antmaze-umaze PY=$PY bash "$HERE/make-antmaze.sh"
-cd "$C/antmaze-paper3-src" || exit 1
-echo "antmaze paper at $(git rev-parse --short HEAD) $(date -Is)"
-MODHUB_HOME=$C/home OMP_NUM_THREADS=1 MODHUB_THREADS=1 "$PY" -c 'from modhub.cli import main; main()' \
-  bench paper --preset antmaze --workers 2 --home "$C/home"
-echo "antmaze paper stopped $(date -Is)"
+# two sweep workers at the default weight (1024): half the paper-mid campaign's share, since issue 16's
+# hopper-medium cells come first on this machine
+CAMPAIGN=$C PY=$PY bash "$HERE/run-paper.sh" antmaze antmaze-paper3-src 0
 exit
 }
