@@ -128,7 +128,8 @@ def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
     assert report.sweep["skipped"] == report.sweep["planned"] and sum(report.sweep["ran"].values()) == 0
     assert sorted(f.name for f in report.files) == sorted(set(names) - {"table6-params.md"})
     assert (report.out / "table3-dql.md").read_text(encoding="utf-8").split("\n", 3)[3] == t3.split("\n", 3)[3]
-    assert "- No training task is under way." in (report.out / "progress.md").read_text(encoding="utf-8")
+    progress = (report.out / "progress.md").read_text(encoding="utf-8")
+    assert "- No training task is under way." in progress and "Snapshot taken 20" in progress
     # a task whose record is gone (as if stopped with the machine) is found by its kept run folder
     from modhub.bench.sweep import plan, runs_under_way, sweeps_dir
 

@@ -56,6 +56,7 @@ import platform
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -796,7 +797,9 @@ def run_paper(preset: PaperPreset | str, *, out: str | os.PathLike[str] = "bench
                           "last curve point; steps = mean over the seeds that reached it.\n\n" + md + "\n"
                         + bullets(fnd)))
     md, fnd = table_progress(runs_under_way(the_plan, settings.home))
-    files.append(_write(dest / "progress.md", _header("Training tasks under way", cmd, p_) + md + "\n"
+    when = datetime.now(UTC).isoformat(timespec="minutes")
+    files.append(_write(dest / "progress.md", _header("Training tasks under way", cmd, p_)
+                        + f"Snapshot taken {when} (UTC), from the run folders' last checkpoints.\n\n" + md + "\n"
                         + bullets(fnd)))
     md, fnd = table_flat(res, p_.steps)
     files.append(_write(dest / "budget-check.md", _header("Budget check: has every cell flattened at the budget?",
