@@ -401,9 +401,9 @@ def plot_trajectories(ds: OfflineDataset, out_png: str | Path, *, max_episodes: 
                                        color="0.35"))
     starts, ends = episode_bounds(ds)
     goals = ds.metadata.get("episode_goals") or []
+    own = ds.metadata.get("episode_reached")  # the goal each episode was driven to (rewards: the evaluation goal's)
     for k, (a, b) in enumerate(zip(starts[:max_episodes], ends[:max_episodes], strict=False)):
         xy = ds.observations[a: b + 1, :2]
-        own = ds.metadata.get("episode_reached")  # the goal it was driven to (rewards are the evaluation goal's)
         hit = bool(own[k]) if isinstance(own, list) and k < len(own) else bool(ds.rewards[a: b + 1].max() > 0)
         ax.plot(xy[:, 0], xy[:, 1], lw=0.6, alpha=0.7, color="tab:green" if hit else "tab:red")
         if k < len(goals):

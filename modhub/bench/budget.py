@@ -100,18 +100,21 @@ def read_curve(source: str, *, hub: Any = None) -> tuple[str, list[dict[str, Any
             raise NotFound(f"{source}: no checkpoints/metrics.json in this run folder (it has not checkpointed yet)")
         try:
             saved = json.loads(metrics.read_text(encoding="utf-8"))
-            evals = saved.get("evals")
+            return metrics_curve((path if path.is_dir() else path.parent.parent).name, saved)
         except (json.JSONDecodeError, AttributeError) as exc:
             raise ConfigError(f"{metrics}: not a run's metrics.json ({exc})") from None
-        name = (path if path.is_dir() else path.parent.parent).name
-        if saved.get("members"):
-            return _members_mean(name, saved["members"])
-        return name, list(evals or [])
     if hub is None:
         raise NotFound(f"{source}: no such file or folder (pass a hub to read it as an artifact ref)")
     version = hub.resolve(source)
     evals = version.manifest.details.get("evals") or {}
     return version.ref, list(evals.get("points") or [])
+
+
+def metrics_curve(name: str, saved: Mapping[str, Any]) -> tuple[str, list[dict[str, Any]]]:
+    """The curve a run's parsed ``metrics.json`` holds: its ``evals``, or a members run's mean of its members."""
+    if saved.get("members"):
+        return _members_mean(name, saved["members"])
+    return name, list(saved.get("evals") or [])
 
 
 def mean_curve(curves: Sequence[Sequence[Mapping[str, Any]]], key: str = KEY) -> list[dict[str, Any]]:
@@ -181,4 +184,4 @@ def probe_budget(sources: Sequence[str], *, home: str | os.PathLike[str] | None 
 
 
 __all__ = ["GAIN", "CurveRow", "Flattening", "budget_markdown", "combined_budget", "flattening", "mean_curve",
-           "probe_budget", "read_curve"]
+           "metrics_curve", "probe_budget", "read_curve"]

@@ -1150,7 +1150,7 @@ def runs_under_way(plan_: Plan, home: str | os.PathLike[str]) -> list[RunProgres
     that is training (or was stopped with the machine) stands, read from its checkpoints' metrics
     (files only: a report opens no database).
     """
-    from modhub.bench.budget import read_curve
+    from modhub.bench.budget import metrics_curve
     from modhub.hub.training import kept_runs
 
     out: list[RunProgress] = []
@@ -1165,7 +1165,7 @@ def runs_under_way(plan_: Plan, home: str | os.PathLike[str]) -> list[RunProgres
                 saved = json.loads((folder / "checkpoints" / "metrics.json").read_text(encoding="utf-8"))
             except (OSError, ValueError):
                 continue  # not checkpointed yet
-            _, points = read_curve(str(folder))
+            _, points = metrics_curve(folder.name, saved)
             last = points[-1] if points else None
             rate = (saved.get("summary") or {}).get("steps_per_s")
             out.append(RunProgress(task.label, folder, int(saved.get("steps") or 0), int(task.spec["steps"]),

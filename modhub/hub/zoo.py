@@ -319,6 +319,14 @@ def make_zoo_dataset(hub: Hub, ds: ZooDataset) -> tuple[ArtifactVersion, Dataset
     return v, "made" if v.manifest.dataset_digest == ds.dataset_digest else "differs"
 
 
+def zoo_dataset(hub: Hub, ds: ZooDataset, *, make: bool) -> tuple[ArtifactVersion | None, DatasetStatus]:
+    """The zoo's training data here: remade if ``make`` (:func:`make_zoo_dataset`), else found by digest or missing."""
+    if make:
+        return make_zoo_dataset(hub, ds)
+    have = _dataset_in(hub, ds)
+    return (have, "in hub") if have is not None else (None, "missing")
+
+
 def pull_entry(hub: Hub, name: str, *, zoo: str | os.PathLike[str] | None = None,
                make_data: bool = False) -> ZooPull:
     """Import zoo entry ``name`` and every ancestor it needs except datasets into ``hub``, verified like any import.
@@ -332,14 +340,10 @@ def pull_entry(hub: Hub, name: str, *, zoo: str | os.PathLike[str] | None = None
     entry = index.entry(name)
     bundle = checked_bundle(index, zoo, entry.bundle)
     ds = index.datasets[entry.dataset]
-    made = make_zoo_dataset(hub, ds) if make_data else None
+    have, status = zoo_dataset(hub, ds, make=make_data)  # before the import, so its lineage links to the data
     imported = _import_parts(hub, bundle, entry.needs, f"zoo entry {entry.name}")
     version = hub.resolve(entry.part.pinned)
-    if made is not None:
-        return ZooPull(entry, version, imported, ds, made[0].ref, made[1])
-    present = _dataset_in(hub, ds)
-    return ZooPull(entry, version, imported, ds, present.ref if present else None,
-                   "in hub" if present is not None else "missing")
+    return ZooPull(entry, version, imported, ds, have.ref if have else None, status)
 
 
 def _import_parts(hub: Hub, bundle: Path, parts: Sequence[ZooPart], what: str) -> list[ArtifactVersion]:
@@ -768,14 +772,17 @@ class ZooDemo:
     dataset: ZooDataset
     #: the training data in this hub (None: not here and not remade; ``dataset_score`` is then the zoo's record)
     dataset_ref: str | None
-    #: whether that data has the zoo's digest (None: no data here)
-    dataset_matches: bool | None
     dataset_score: float | None
     dataset_status: DatasetStatus = "missing"
     rows: list[ZooRow] = field(default_factory=list)
     refs: dict[str, str] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
+
+    @property
+    def dataset_matches(self) -> bool | None:
+        """Whether the data in this hub have the zoo's digest (None: no data here)."""
+        return None if self.dataset_status == "missing" else self.dataset_status != "differs"
 
     def to_json(self) -> dict[str, Any]:
         return {"zoo": self.zoo, "dataset": self.dataset.model_dump(mode="json"), "dataset_ref": self.dataset_ref,
@@ -819,33 +826,29 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
     joint = joints[0]
     ds = index.datasets[joint.dataset]
     gfdts = _pick(index, ds.name, "diffusion", "dql", "gfdt")
-    guides = _pick(index, ds.name, "guidance", "iql") or _pick(index, ds.name, "guidance", "td")
+    guide = next(iter(_pick(index, ds.name, "guidance", "iql") or _pick(index, ds.name, "guidance", "td")), None)
     say(f"   dataset {ds.name}: {ds.size} transitions (the zoo ships no data; `{ds.command}` remakes it)")
-    have = _dataset_in(hub, ds)
-    status: DatasetStatus = "in hub" if have is not None else "missing"
-    if have is None and make_data:
-        have, status = make_zoo_dataset(hub, ds)
+    have, status = zoo_dataset(hub, ds, make=make_data)
     demo = ZooDemo(zoo=str(index_path(zoo).parent), dataset=ds, dataset_ref=have.ref if have else None,
-                   dataset_matches=status != "differs" if have else None, dataset_score=ds.normalized_score,
-                   dataset_status=status)
-    if have is not None:
-        info = hub.dataset_info(have.ref)
-        demo.dataset_score = info.normalized_score.get("mean") if info.normalized_score else None
+                   dataset_score=ds.normalized_score, dataset_status=status)
+    note: str | None = None
     if have is None:
         how = f"`{ds.command}` or --zoo-make-data remakes it" if ds.command else "it was imported: import the same file"
         note = (f"{ds.name} is not in this hub and was not remade (the policies do not need it; {how}): the data "
                 "score shown is the one the zoo recorded")
-        demo.notes.append(note)
-        say(f"   note: {note}")
-    elif status != "differs":
-        say(f"   {have.ref}: digest {ds.dataset_digest[:12]} matches the zoo's training data")
     else:
-        note = (f"the remade {have.ref} differs from the zoo's training data (digest {have.manifest.dataset_digest} "
-                f"vs {ds.dataset_digest}): this machine's rollouts are not bit-identical; the data score shown is the "
-                f"remade data's (the zoo records {ds.normalized_score})")
+        info = hub.dataset_info(have.ref)
+        demo.dataset_score = info.normalized_score.get("mean") if info.normalized_score else None
+        if status == "differs":
+            note = (f"the remade {have.ref} differs from the zoo's training data (digest "
+                    f"{have.manifest.dataset_digest} vs {ds.dataset_digest}): this machine's rollouts are not "
+                    f"bit-identical; the data score shown is the remade data's (the zoo records {ds.normalized_score})")
+        else:
+            say(f"   {have.ref}: digest {ds.dataset_digest[:12]} matches the zoo's training data")
+    if note is not None:
         demo.notes.append(note)
         say(f"   note: {note}")
-    for e in [*gfdts, joint, *guides[:1]]:
+    for e in [*gfdts, joint, *([guide] if guide else [])]:
         pulled = pull_entry(hub, e.name, zoo=zoo)
         demo.refs[e.name] = pulled.version.ref
         say(f"   pulled {e.name}: {pulled.version.ref}")
@@ -855,18 +858,18 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
         plans.append((f"DQL GFDT ({recipe} guidance)", "frozen pretrained guidance, own rule", demo.refs[g.name],
                       g.score))
     plans.append(("DQL joint", "own critic (the published baseline)", demo.refs[joint.name], joint.score))
-    if guides:
+    if guide is not None:
         jv = hub.resolve(demo.refs[joint.name])
         settings = ComposeSettings.model_validate(native_settings(jv.manifest.diffusion_details(jv.ref).inference))
         try:
-            swapped = hub.compose(demo.refs[guides[0].name], jv.ref, settings=settings)
+            swapped = hub.compose(demo.refs[guide.name], jv.ref, settings=settings)
         except IncompatibleComposition as exc:
             demo.notes.append(f"the swap was refused: {exc}")
             say(f"   the swap was refused: {exc}")
         else:
             demo.refs["swapped"] = swapped.ref
             say(f"   composed {swapped.ref} ({settings.mode}, the joint model's own rule)")
-            recipe = (guides[0].algo or "?").upper()
+            recipe = (guide.algo or "?").upper()
             plans.append((f"{recipe} + DQL-joint diffusion", "swapped guidance, the joint model's rule", swapped.ref,
                           None))
     say(f"   evaluate in {ds.env_id}, {episodes} episodes each from fixed seeds")
