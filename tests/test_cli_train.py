@@ -278,4 +278,4 @@ def test_keep_run_prints_its_folder_and_a_longer_run_continues_it(hub_home: Path
     assert all(torch.equal(cont.tensors[k], whole.tensors[k]) for k in whole.tensors)
     code, _, err = _run(hub_home, *args, "--steps", "5", "--name", "toy-c2", "--seed", "4",
                         "--continue-from", str(kept))
-    assert code != 0 and "another run, not this one with fewer steps (options.seed: 3 -> 4" in err
+    assert code != 0 and "another run, not this one at another budget (options.seed: 3 -> 4" in err

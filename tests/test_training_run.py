@@ -303,13 +303,41 @@ def test_a_longer_budget_continues_a_kept_run_bit_for_bit(data: Artifact, work: 
     assert cont[0].manifest.metrics["steps"] == 7 and "continued_from" not in whole[0].manifest.details
     again = train_diffusion(data, steps=7, out_dir=work / "cont-7", continue_from=work / "cont-4", **opts)
     assert again[0].manifest.details["continued_from"]["steps"] == 4  # a finished continuation reloads as itself
-    with pytest.raises(ConfigError, match="it trained 4 steps, and this run asks for 4; a continuation must ask"):
+    with pytest.raises(ConfigError, match="checkpoint is at step 4, and this run asks for 4; a continuation must"):
         train_diffusion(data, steps=4, out_dir=work / "cont-same", continue_from=work / "cont-4", **opts)
-    with pytest.raises(ConfigError, match=r"another run, not this one with fewer steps \(options\.seed: 2 -> 3"):
+    with pytest.raises(ConfigError, match=r"another run, not this one at another budget \(options\.seed: 2 -> 3"):
         train_diffusion(data, steps=7, out_dir=work / "cont-s3", continue_from=work / "cont-4", **(opts | {"seed": 3}))
     with pytest.raises(ConfigError, match=r"no readable run\.json"):
         train_diffusion(data, steps=7, out_dir=work / "cont-none", continue_from=work / "nowhere", **opts)
     assert not (work / "cont-s3" / "checkpoints").exists()  # a refused continuation copies nothing
+
+
+def test_a_longer_run_stopped_early_gives_a_shorter_budget_bit_for_bit(data: Artifact, work: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """A 12-step run stopped after its step-4 checkpoint, continued to 6, is the 6-step run (the probe's case)."""
+    import modhub.training.loop as loop
+
+    opts: dict[str, Any] = {"algo": "dql", "mode": "joint", "seed": 2, "hidden": 8, "batch_size": 16, "ckpt_every": 4}
+    real_save = loop.save_checkpoint
+
+    def save_then_stop(directory: Path, step: int, **kw: Any) -> Path:
+        path = real_save(directory, step, **kw)
+        if step == 4:
+            raise KeyboardInterrupt("stopped after the step-4 checkpoint")
+        return path
+
+    monkeypatch.setattr(loop, "save_checkpoint", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        train_diffusion(data, steps=12, out_dir=work / "long-12", **opts)
+    monkeypatch.setattr(loop, "save_checkpoint", real_save)
+    cont = train_diffusion(data, steps=6, out_dir=work / "from-12", continue_from=work / "long-12", **opts)
+    whole = train_diffusion(data, steps=6, out_dir=work / "whole-6", **opts)
+    for a, b in zip(cont, whole, strict=True):
+        ta, tb = read_artifact(a.path).tensors, read_artifact(b.path).tensors
+        assert sorted(ta) == sorted(tb) and all(torch.equal(ta[k], tb[k]) for k in ta)
+    assert cont[0].manifest.details["continued_from"] == {"run": "long-12", "steps": 4, "checkpoint": "step-000000004"}
+    with pytest.raises(ConfigError, match="newest checkpoint is at step 4, and this run asks for 3; a continuation"):
+        train_diffusion(data, steps=3, out_dir=work / "from-12-3", continue_from=work / "long-12", **opts)
 
 
 def test_a_budget_dependent_recipe_is_not_continued(data: Artifact, work: Path) -> None:

@@ -91,11 +91,11 @@ class MembersRecord(FrozenConfig):
 
 
 class ContinuedRecord(FrozenConfig):
-    """The kept run, trained to fewer steps, whose newest checkpoint this run started from.
+    """The kept run of the same request at another budget whose newest checkpoint this run started from.
 
-    The weights are the longer run's bit for bit (the loop resumes exactly, and only budget-free
-    recipes may be continued: :func:`modhub.training.run.continue_run`); this says where its first
-    ``steps`` were trained.
+    The weights are those of one run trained to this budget, bit for bit (the loop resumes exactly,
+    and only budget-free recipes may be continued: :func:`modhub.training.run.continue_run`); this
+    says where its first ``steps`` (the checkpoint's step) were trained.
     """
 
     run: str

@@ -43,8 +43,9 @@ Alias = Annotated[str | None, typer.Option("--alias", help="Point this alias at 
 KeepRun = Annotated[bool, typer.Option("--keep-run", help="Keep the run folder (checkpoints) after pushing.")]
 ContinueFrom = Annotated[Path | None, typer.Option(
     "--continue-from", metavar="RUN_DIR", show_default=False,
-    help="A run folder kept (--keep-run) by this same command with fewer --steps: start from its newest "
-         "checkpoint (bit for bit the longer run; refused when anything but the budget differs).")]
+    help="A run folder kept (--keep-run) by this same command with other --steps: start from its newest "
+         "checkpoint, which must be short of --steps (bit for bit the run trained to --steps in one go; "
+         "refused when anything but the budget differs).")]
 Progress = Annotated[bool | None, typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr "
                                                "is a terminal).", show_default=False)]
 GuidanceRef = Annotated[str | None, typer.Option("--guidance", metavar="REF", help="Pretrained guidance (gfdt, "

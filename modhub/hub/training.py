@@ -202,8 +202,9 @@ class TrainingHubMixin(_Base):
         (``gfdt``, ``unfreeze``, ``gai``) the pairing is checked first and a FAIL raises
         :class:`~modhub.errors.IncompatibleComposition` unless ``request.force``; the diffusion
         model's ``guided_by`` edge names that exact guidance version with ``frozen``.
-        ``continue_from``: a run folder kept (``keep_run``) by this same request with fewer steps; this
-        run starts from its newest checkpoint, so a budget that was too short costs only the extra steps
+        ``continue_from``: a run folder kept (``keep_run``) by this same request at another budget whose newest
+        checkpoint is short of this budget; this run starts from it, so a budget that was too short costs only the
+        extra steps, and a longer run stopped early gives any budget past its last checkpoint
         (:func:`modhub.training.run.continue_run` says when that is the same run, and refuses otherwise).
         """
         from modhub.training.run import TrainingData, run_request

@@ -319,15 +319,17 @@ def _differences(a: Any, b: Any, path: str = "") -> list[str]:
 
 
 def continue_run(out_dir: Path, run: Mapping[str, Any], source: Path) -> dict[str, Any] | None:
-    """Start ``out_dir`` from the newest checkpoint of ``source``, the same run trained to fewer steps.
+    """Start ``out_dir`` from the newest checkpoint of ``source``, the same run at fewer steps.
 
     Why: the loop resumes bit for bit, and with a schedule that does not depend on the budget (the
-    references' constant learning rate, step-counted EMA) a run trained to N steps and continued
-    to M *is* the run trained to M. So a budget that turns out too short costs only the extra steps.
-    Refused, naming the fields, when anything but the budget differs: a recipe whose settings depend
-    on the budget (a cosine schedule anneals over it) would make a different run. Returns what is
-    recorded in the artifacts' details, or None when ``out_dir`` already holds its own checkpoints
-    (an interrupted continuation resumes from those).
+    references' constant learning rate, step-counted EMA) a run's state at step N *is* the state of
+    the run trained to N. So a budget that turns out too short costs only the extra steps, and a
+    longer run stopped early (a probe stopped once its curve had flattened) gives the run of any
+    budget past its newest checkpoint: what counts is that checkpoint's step, not the budget
+    ``source`` asked for. Refused, naming the fields, when anything but the budget differs: a recipe
+    whose settings depend on the budget (a cosine schedule anneals over it) would make a different
+    run. Returns what is recorded in the artifacts' details, or None when ``out_dir`` already holds
+    its own checkpoints (an interrupted continuation resumes from those).
     """
     if latest_checkpoint(out_dir / "checkpoints", CHECKPOINTS) is not None:
         return _read_continued(out_dir)
@@ -337,15 +339,16 @@ def continue_run(out_dir: Path, run: Mapping[str, Any], source: Path) -> dict[st
         raise ConfigError(f"cannot continue from {source}: it holds no readable {RUN_FILE} ({exc})") from None
     diff = _differences(_budget_free(saved), _budget_free(run))
     if diff:
-        raise ConfigError(f"cannot continue from {source}: it is another run, not this one with fewer steps "
+        raise ConfigError(f"cannot continue from {source}: it is another run, not this one at another budget "
                           f"({'; '.join(diff[:4])}{' ...' if len(diff) > 4 else ''})")
-    old, new = int(saved["options"]["steps"]), int(run["options"]["steps"])
-    if old >= new:
-        raise ConfigError(f"cannot continue from {source}: it trained {old} steps, and this run asks for {new}; "
-                          "a continuation must ask for more")
     last = latest_checkpoint(source / "checkpoints", CHECKPOINTS)
     if last is None:
         raise ConfigError(f"cannot continue from {source}: it has no checkpoint (was it kept with --keep-run?)")
+    old, new = CHECKPOINTS.step_of(last.name), int(run["options"]["steps"])
+    assert old is not None  # latest_checkpoint returns only folders of the layout
+    if old >= new:
+        raise ConfigError(f"cannot continue from {source}: its newest checkpoint is at step {old}, and this run "
+                          f"asks for {new}; a continuation must ask for more")
     dest = out_dir / "checkpoints"
     dest.mkdir(parents=True, exist_ok=True)
     tmp = dest / f".{last.name}.partial"
@@ -555,8 +558,9 @@ def run_request(request: TrainRequest, dataset: OfflineDataset | Artifact | Trai
                 resume: bool = True, continue_from: str | Path | None = None) -> list[list[TrainedArtifact]]:
     """Train what ``request`` asks for on ``dataset``; per member (one list for one seed), its artifacts.
 
-    ``continue_from``: a kept run folder of this same request with fewer steps; its newest checkpoint
-    starts this one (:func:`continue_run`), and the artifacts' ``details.continued_from`` says so.
+    ``continue_from``: a kept run folder of this same request at another budget, whose newest checkpoint is
+    short of this one's; that checkpoint starts this one (:func:`continue_run`), and the artifacts'
+    ``details.continued_from`` says so.
 
     ``guidance`` (gfdt, unfreeze, gai) is the verified guidance artifact the request names, with
     ``alignment``, its compatibility report against this dataset (see the module docstring);
