@@ -49,14 +49,18 @@ def _common(data: OfflineDataset, norm: NormStats) -> dict[str, Any]:
                 action_high=(1.0,) * data.act_dim, dataset_digest=data.digest(), normstats_digest=norm.digest())
 
 
-def diffusion_source(data: OfflineDataset, seed: int = 0, steps: int = 3) -> Source:
-    """An untrained DQL denoiser (hidden 16x16) as a diffusion artifact, with its data's normstats and sketch."""
+def diffusion_source(data: OfflineDataset, seed: int = 0, steps: int = 3, inference: Any = None) -> Source:
+    """An untrained DQL denoiser (hidden 16x16) as a diffusion artifact, with its data's normstats and sketch.
+
+    ``inference``: the model's own rule (``details.inference``; None: none recorded).
+    """
     torch.manual_seed(seed)
     norm = NormStats.compute(data)
     sketch = DatasetSketch.from_dataset(data, size=256)
     den = build_network(DQLDenoiserConfig(obs_dim=data.obs_dim, act_dim=data.act_dim, hidden=(16, 16)))
     t, arch, det = diffusion_artifact_parts(den, schedule=VPScheduleConfig(steps=steps).model_dump(mode="json"),
-                                            sampler={"name": "ddpm"}, inference=None, normstats=norm, sketch=sketch)
+                                            sampler={"name": "ddpm"}, inference=inference, normstats=norm,
+                                            sketch=sketch)
     return t, Manifest(kind="diffusion", algo="dql", architecture=arch, details=det, seed=seed,
                        **_common(data, norm))
 

@@ -53,6 +53,27 @@ def test_compose_prints_the_report_then_the_ref(home: str) -> None:
     assert json.loads(out)["manifest"]["details"]["composition"]["forced"] is True
 
 
+def test_mode_native_uses_the_diffusion_models_own_rule(home: str) -> None:
+    """--mode native: the swapped guidance selects as the model's own critic did (DQL: softmax over 50)."""
+    from modhub.guidance.configs import SelectionConfig
+
+    rule = SelectionConfig(n_candidates=7, mode="softmax", temperature=0.5).model_dump(mode="json")
+    with Hub(home=home) as h:
+        h.push("diffusion", "dqlsel", diffusion_source(toy(seed=0), inference=rule))
+    code, out, err = _run("compose", "-g", "iql", "-d", "dqlsel", "--mode", "native", "--candidates", "3",
+                          "--json", "--home", home)
+    assert code == 0, err
+    got = json.loads(out)["settings"]
+    assert (got["mode"], got["candidates"], got["selection"], got["temperature"]) == ("select", 7, "softmax", 0.5)
+    code, out, err = _run("compose", "-g", "iql", "-d", "dql", "--mode", "native", "--json", "--home", home)
+    assert code == 0, err
+    assert json.loads(out)["settings"]["mode"] == "gradient"  # no rule recorded: plain gradient guidance
+    code, out, err = _run("compat", "show", "iql", "dqlsel", "--mode", "native", "--json", "--home", home)
+    assert code == 0 and json.loads(out)["verdict"] == "PASS", err
+    code, _, err = _run("compose", "-g", "iql", "-d", "iql", "--mode", "native", "--home", home)
+    assert code != 0 and "the diffusion model must be a diffusion artifact; 'iql' is guidance/iql:v1" in err
+
+
 def test_compat_show_matrix_and_ls(home: str) -> None:
     code, out, _ = _run("compat", "show", "iql", "dql", "--json", "--home", home)
     first = json.loads(out)

@@ -23,11 +23,13 @@ _STYLE = {"PASS": "green", "WARN": "yellow", "FAIL": "red", "SKIP": "dim"}
 
 compat_app = group("compat", "Compatibility reports: can this guidance steer this diffusion model?")
 
-Mode = Literal["gradient", "select", "both"]
+Mode = Literal["gradient", "select", "both", "native"]
 GuidanceOpt = Annotated[str, typer.Option("--guidance", "-g", metavar="REF", help="The guidance module.")]
 DiffusionOpt = Annotated[str, typer.Option("--diffusion", "-d", metavar="REF", help="The diffusion model.")]
 ModeOpt = Annotated[Mode, typer.Option("--mode", help="gradient: shift every denoising step by λ∇Q/‖∇Q‖; "
-                                       "select: best of N candidates by Q; both.")]
+                                       "select: best of N candidates by Q; both; native: the diffusion model's own "
+                                       "rule (its candidates, selection and temperature; --lambda and --candidates "
+                                       "are not used).")]
 LamOpt = Annotated[float, typer.Option("--lambda", min=0.0, help="λ: the most one denoising step moves an action.")]
 CandOpt = Annotated[int, typer.Option("--candidates", min=1, help="Candidates per state for selection.")]
 Guidance2Opt = Annotated[str | None, typer.Option("--guidance2", metavar="REF",
@@ -35,9 +37,12 @@ Guidance2Opt = Annotated[str | None, typer.Option("--guidance2", metavar="REF",
 ForceOpt = Annotated[bool, typer.Option("--force", help="Compose even when the verdict is FAIL (recorded as forced).")]
 
 
-def _settings(mode: str, lam: float, candidates: int) -> Any:
+def _settings(h: Any, diffusion: str, mode: str, lam: float, candidates: int) -> Any:
+    """The compose settings the options ask for; ``native`` reads the diffusion model's own rule."""
     from modhub.compose.settings import ComposeSettings
 
+    if mode == "native":
+        return h.native_settings(diffusion)
     return ComposeSettings(mode=mode, lam=lam, candidates=candidates)  # type: ignore[arg-type]
 
 
@@ -78,8 +83,8 @@ def compose_cmd(
     A FAIL verdict refuses (exit 7) unless --force. The last line is the policy's ref.
     """
     with hub(home) as h:
-        v = h.compose(guidance, diffusion, mode=mode, lam=lam, candidates=candidates, guidance2=guidance2,
-                      force=force, name=name, alias=alias)
+        v = h.compose(guidance, diffusion, settings=_settings(h, diffusion, mode, lam, candidates),
+                      guidance2=guidance2, force=force, name=name, alias=alias)
         rec = h.composition_of(v)
     if as_json:
         emit_json({"ref": v.ref, "sha256": v.sha256, "existed": v.existed, "verdict": rec["verdict"],
@@ -108,7 +113,7 @@ def compat_show(
 ) -> None:
     """Show the compatibility report of guidance G with diffusion model D (computed once, then stored)."""
     with hub(home) as h:
-        rec = h.compat_record(guidance, diffusion, settings=_settings(mode, 0.05, 16))
+        rec = h.compat_record(guidance, diffusion, settings=_settings(h, diffusion, mode, 0.05, 16))
     if as_json:
         emit_json(rec.to_json())
         return
@@ -213,7 +218,8 @@ def eval_cmd(
     with hub(home) as h:
         rec = h.evaluate(target, episodes=episodes, seed=seed, num_envs=envs, video=video, rerun=rerun,
                          guidance2=guidance2 if pair else None,
-                         settings=_settings(mode, lam, candidates) if pair else None, force=force,
+                         settings=_settings(h, str(diffusion), mode, lam, candidates) if pair else None,
+                         force=force,
                          progress=not as_json and sys.stdout.isatty(), device=device)
     if as_json:
         emit_json(rec.to_json())

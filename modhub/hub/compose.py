@@ -223,6 +223,19 @@ class ComposeHubMixin:
     def _load(self, v: ArtifactVersion) -> Artifact:
         return self.registry.load(v.pinned_ref)
 
+    def native_settings(self, diffusion_ref: str) -> ComposeSettings:
+        """The diffusion model's own inference rule as compose settings (its candidates, selection, temperature).
+
+        Why: a guidance swapped in for a model's own critic is compared fairly only when it is used
+        the way that critic was (DQL's softmax draw over 50 candidates, IDQL's argmax over 64), not
+        with the composer's gradient default; the demo, the paper's cross cells and ``--mode native``
+        read the rule here.
+        """
+        from modhub.compose.settings import native_settings
+
+        d = self._version(diffusion_ref, ("diffusion",), "the diffusion model")
+        return ComposeSettings.model_validate(native_settings(d.manifest.diffusion_details(d.ref).inference))
+
     # ------------------------------------------------------------------ compatibility
 
     def _compat_stored(self, g: ArtifactVersion, d: ArtifactVersion, settings: ComposeSettings, slot: int,

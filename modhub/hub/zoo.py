@@ -814,8 +814,6 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
     manifests), and rolling out a D4RL-size dataset takes minutes, most of a new user's first run; the
     data's own score is then the one the zoo recorded when it was built.
     """
-    from modhub.compose.settings import ComposeSettings, native_settings
-
     index = read_zoo(zoo)
     if index is None:
         return None
@@ -860,7 +858,7 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
     plans.append(("DQL joint", "own critic (the published baseline)", demo.refs[joint.name], joint.score))
     if guide is not None:
         jv = hub.resolve(demo.refs[joint.name])
-        settings = ComposeSettings.model_validate(native_settings(jv.manifest.diffusion_details(jv.ref).inference))
+        settings = hub.native_settings(jv.ref)
         try:
             swapped = hub.compose(demo.refs[guide.name], jv.ref, settings=settings)
         except IncompatibleComposition as exc:
