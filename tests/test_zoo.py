@@ -308,3 +308,29 @@ def test_build_script_entries_resolve_on_a_campaign_like_hub(tiny_zoo: TinyZoo, 
     env["ONLY"] = "nothing"
     run = subprocess.run(["bash", str(ROOT / "bench" / "zoo" / "build.sh")], env=env, capture_output=True, text=True)
     assert run.returncode == 2 and 'ONLY="nothing" names no entry' in run.stderr
+
+
+def test_the_shipped_zoo_is_whole_and_beats_its_data(tmp_path: Path) -> None:
+    """The zoo in modhub/assets/zoo/: bundles match the index, entries pull verified, every score beats the data.
+
+    Issue 16's promise for `make demo` (zoo policies above the dataset's own score) is checked on what ships,
+    so a rebuild from weaker or broken artifacts fails here, not in a new user's first run.
+    """
+    from modhub.hub.zoo import SHIPPED_ZOO, checked_bundle, pull_entry
+
+    assert (SHIPPED_ZOO / "index.json").is_file() and SHIPPED_ZOO.parts[-3:] == ("modhub", "assets", "zoo")
+    index = require_zoo()
+    assert {e.name for e in index.entries} >= {"hopper-medium-dql-joint", "hopper-medium-td"}
+    for b in index.bundles:
+        checked_bundle(index, None, b.file)  # sha256 against the index
+    for e in index.entries:
+        ds = index.datasets[e.dataset]
+        assert ds.normalized_score is not None and e.score.normalized_mean > ds.normalized_score + 20, e.name
+        assert e.score.episodes >= 20 and e.dataset_digest == ds.dataset_digest
+    with Hub(home=tmp_path / "hub") as h:
+        pulled = pull_entry(h, "hopper-medium-dql-joint")
+        assert pulled.dataset_status == "missing" and pulled.version.kind == "diffusion"
+        report = h.verify()
+        assert report.ok and report.checked == 2, report  # the joint model and its critic, re-hashed
+        (parent,) = [p for p in h.show(pulled.version.pinned_ref).parents if p.relation == "guided_by"]
+        assert parent.parent_in_hub  # the joint critic came with it
