@@ -7,6 +7,7 @@ Tiny networks (width 8), a handful of steps on a toy dataset: these tests check 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,7 @@ from modhub.guidance.inference import parse_inference_config
 from modhub.nn.critics import TwinQ, VNetwork
 from modhub.training.loop import module_digest
 from modhub.training.run import (
+    TrainedArtifact,
     TrainingData,
     apply_overrides,
     guidance_inference,
@@ -290,15 +292,20 @@ def test_default_precision_leaves_run_identities_unchanged() -> None:
     assert bf16["options"] == {"steps": 5, "precision": "bf16"}
 
 
+def _same_weights(got: Sequence[TrainedArtifact], want: Sequence[TrainedArtifact]) -> None:
+    """Artifact for artifact, the same tensors bit for bit (a continuation against the run made in one go)."""
+    for a, b in zip(got, want, strict=True):
+        ta, tb = read_artifact(a.path).tensors, read_artifact(b.path).tensors
+        assert sorted(ta) == sorted(tb) and all(torch.equal(ta[k], tb[k]) for k in ta)
+
+
 def test_a_longer_budget_continues_a_kept_run_bit_for_bit(data: Artifact, work: Path) -> None:
     """DQL joint to 4 steps continued to 7 is DQL joint trained to 7 in one go (constant lr: no budget in it)."""
     opts: dict[str, Any] = {"algo": "dql", "mode": "joint", "seed": 2, "hidden": 8, "batch_size": 16, "ckpt_every": 3}
     train_diffusion(data, steps=4, out_dir=work / "cont-4", **opts)
     cont = train_diffusion(data, steps=7, out_dir=work / "cont-7", continue_from=work / "cont-4", **opts)
     whole = train_diffusion(data, steps=7, out_dir=work / "whole-7", **opts)
-    for a, b in zip(cont, whole, strict=True):
-        ta, tb = read_artifact(a.path).tensors, read_artifact(b.path).tensors
-        assert sorted(ta) == sorted(tb) and all(torch.equal(ta[k], tb[k]) for k in ta)
+    _same_weights(cont, whole)
     assert cont[0].manifest.details["continued_from"] == {"run": "cont-4", "steps": 4, "checkpoint": "step-000000004"}
     assert cont[0].manifest.metrics["steps"] == 7 and "continued_from" not in whole[0].manifest.details
     again = train_diffusion(data, steps=7, out_dir=work / "cont-7", continue_from=work / "cont-4", **opts)
@@ -332,9 +339,7 @@ def test_a_longer_run_stopped_early_gives_a_shorter_budget_bit_for_bit(data: Art
     monkeypatch.setattr(loop, "save_checkpoint", real_save)
     cont = train_diffusion(data, steps=6, out_dir=work / "from-12", continue_from=work / "long-12", **opts)
     whole = train_diffusion(data, steps=6, out_dir=work / "whole-6", **opts)
-    for a, b in zip(cont, whole, strict=True):
-        ta, tb = read_artifact(a.path).tensors, read_artifact(b.path).tensors
-        assert sorted(ta) == sorted(tb) and all(torch.equal(ta[k], tb[k]) for k in ta)
+    _same_weights(cont, whole)
     assert cont[0].manifest.details["continued_from"] == {"run": "long-12", "steps": 4, "checkpoint": "step-000000004"}
     with pytest.raises(ConfigError, match="newest checkpoint is at step 4, and this run asks for 3; a continuation"):
         train_diffusion(data, steps=3, out_dir=work / "from-12-3", continue_from=work / "long-12", **opts)
