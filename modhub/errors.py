@@ -107,6 +107,20 @@ class TrainingDiverged(ModhubError):
     exit_code = 8
 
 
+class TrainingInterrupted(ModhubError):
+    """SIGINT/SIGTERM stopped a run after its current step; a checkpoint of that step was saved first.
+
+    The exit code is a shell's for the signal (128 + its number: 130 for Ctrl-C, 143 for SIGTERM).
+    """
+
+    exit_code = 130
+
+    def __init__(self, message: str, signum: int = 2) -> None:
+        super().__init__(message)
+        self.signum = signum
+        self.exit_code = 128 + signum
+
+
 class MissingDependency(ModhubError):
     """An optional dependency (gymnasium, matplotlib, psycopg, ray...) is not installed."""
 

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import random
+import signal
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -15,7 +17,7 @@ from torch import Tensor, nn
 
 from modhub.data.sampler import BatchSampler
 from modhub.data.synthetic import episodes_to_dataset, toy_episodes
-from modhub.errors import ConfigError, TrainingDiverged
+from modhub.errors import ConfigError, TrainingDiverged, TrainingInterrupted
 from modhub.nn.algorithm import Algorithm, StatefulAlgorithm
 from modhub.nn.ema import EMA, EMAConfig
 from modhub.nn.mlp import mlp
@@ -169,6 +171,50 @@ def test_resume_after_crash_equals_uninterrupted_run_bit_for_bit(tmp_path: Path)
     # Resuming a finished run does nothing and keeps its records.
     again = train(ToyActorCritic(0), _sampler(), _cfg(), checkpoint_dir=tmp_path / "ref", hooks=[_eval_hook])
     assert again.summary["steps_run"] == 0 and _curves(again.history) == _curves(ref.history)
+
+
+class SignalAt(ToyActorCritic):
+    """Sends the process ``signum`` during the update of ``step``, as Ctrl-C or a scheduler's SIGTERM would."""
+
+    def __init__(self, init_seed: int, step: int, signum: int, times: int = 1) -> None:
+        super().__init__(init_seed)
+        self.signal_step, self.signum, self.times = step, signum, times
+
+    def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, float]:
+        if step == self.signal_step:
+            for _ in range(self.times):
+                os.kill(os.getpid(), self.signum)
+        return super().update(batch, step)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_after_the_step_with_its_checkpoint_and_resume_is_exact(tmp_path: Path, signum: int) -> None:
+    """SIGINT/SIGTERM mid-step: the step finishes, is checkpointed (off the ckpt_every grid), the run stops."""
+    ref_algo = ToyActorCritic(0)
+    ref = train(ref_algo, _sampler(), _cfg(), checkpoint_dir=tmp_path / "ref", hooks=[_eval_hook])
+    before = signal.getsignal(signum)
+    with pytest.raises(TrainingInterrupted, match=rf"stopped by {signal.Signals(signum).name} after step 12 of 23; "
+                       r"checkpoint .*step-000000012 saved: run the same command again") as err:
+        train(SignalAt(0, step=11, signum=signum), _sampler(), _cfg(), checkpoint_dir=tmp_path / "run",
+              hooks=[_eval_hook])
+    assert err.value.exit_code == 128 + signum and signal.getsignal(signum) is before  # handlers put back
+    assert [p.name for p in list_checkpoints(tmp_path / "run", CHECKPOINTS)] == ["step-000000010", "step-000000012"]
+    resumed_algo = ToyActorCritic(5)
+    res = train(resumed_algo, _sampler(), _cfg(), checkpoint_dir=tmp_path / "run", hooks=[_eval_hook])
+    assert res.summary["resumed_from"] == 12
+    want, got = _state(ref_algo), _state(resumed_algo)
+    assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+    assert _curves(res.history) == _curves(ref.history) and res.evals == ref.evals
+
+
+def test_a_second_signal_stops_at_once_and_no_checkpoint_dir_keeps_ctrl_c(tmp_path: Path) -> None:
+    """Ctrl-C twice is Ctrl-C (KeyboardInterrupt mid-step); without checkpoints the loop installs nothing."""
+    with pytest.raises(KeyboardInterrupt):
+        train(SignalAt(0, step=11, signum=signal.SIGINT, times=2), _sampler(), _cfg(),
+              checkpoint_dir=tmp_path / "run")
+    assert [p.name for p in list_checkpoints(tmp_path / "run", CHECKPOINTS)] == ["step-000000005", "step-000000010"]
+    with pytest.raises(KeyboardInterrupt):
+        train(SignalAt(0, step=3, signum=signal.SIGINT), _sampler(), _cfg())
 
 
 def test_time_based_checkpoints_fall_on_log_windows_and_resume_exactly(tmp_path: Path) -> None:

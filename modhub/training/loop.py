@@ -20,6 +20,9 @@ EMAs, frozen names, ``update(batch, step)``); this loop owns everything around i
   ``|value| > explode_threshold``, raises :class:`TrainingDiverged` naming the step, the metric
   and the last good checkpoint; nothing is written after the bad step, and parameters are
   checked finite before every checkpoint, so the newest checkpoint on disk is always good.
+- **Stopping.** With a checkpoint directory, the first SIGINT (Ctrl-C) or SIGTERM lets the current
+  step finish, checkpoints it and raises :class:`TrainingInterrupted`, so a stopped run loses no
+  step and resumes from exactly there; a second signal acts at once, as it would without the loop.
 - **Frozen modules** (``algorithm.frozen``) are set to eval mode with gradients off once, must
   not appear in any optimiser, are not checkpointed (their weights come from the hub) and their
   sha256 is re-checked at every checkpoint, at the end and on resume.
@@ -48,7 +51,9 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import math
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -63,7 +68,7 @@ from torch import Tensor, nn
 from torch.optim import Optimizer
 
 from modhub.config import FrozenConfig, seed_everything, set_threads
-from modhub.errors import ConfigError, TrainingDiverged
+from modhub.errors import ConfigError, TrainingDiverged, TrainingInterrupted
 from modhub.nn.algorithm import Algorithm
 from modhub.training.checkpoint import (
     CHECKPOINTS,
@@ -539,6 +544,7 @@ def train(
     last_ckpt_at = perf()
     done = start
     bar = _Bar(progress, description, steps, start)
+    stop = _StopOnSignal(ckpt_dir is not None)
     try:
         for step in range(start, steps):
             t0 = perf()
@@ -630,7 +636,15 @@ def train(
                     last_ckpt = save(done)
                 last_ckpt_at = perf()
                 aside_s += last_ckpt_at - ta
+            if stop.signum is not None and not last:
+                if last_ckpt is None or CHECKPOINTS.step_of(last_ckpt.name) != done:
+                    with _isolated(algorithm.modules):
+                        last_ckpt = save(done)
+                raise TrainingInterrupted(
+                    f"stopped by {signal.Signals(stop.signum).name} after step {done} of {steps}; checkpoint "
+                    f"{last_ckpt} saved: run the same command again to resume from it", stop.signum)
     finally:
+        stop.restore()
         clipper.remove()
         bar.close()
     _check_frozen(frozen, frozen_digests, done)
@@ -647,6 +661,37 @@ def train(
             for m, h in enumerate(histories)]
     return TrainResult(steps=done, history=history, evals=evals, summary=overall,
                        checkpoint=last_ckpt, metrics_path=metrics_path, members=member_results)
+
+
+class _StopOnSignal:
+    """Notes the first SIGINT/SIGTERM of a checkpointed run so the loop can stop after a saved step.
+
+    Why: a long run stopped by Ctrl-C or a scheduler's SIGTERM would otherwise lose every step since
+    its last checkpoint (up to ``ckpt_seconds``, ten minutes by default). The first signal only sets
+    ``signum`` and gives both signals back their previous handlers, so a second one acts at once
+    (Ctrl-C twice still stops mid-step). Handlers can be set from the main thread only; elsewhere
+    (a thread pool running the loop) nothing is installed and signals keep their meaning.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, active: bool) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+        if active and threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._note)
+
+    def _note(self, signum: int, _frame: Any) -> None:
+        if self.signum is None:
+            self.signum = signum
+        self.restore()
+
+    def restore(self) -> None:
+        """Put the handlers found at the start back (idempotent)."""
+        previous, self._previous = self._previous, {}
+        for sig, handler in previous.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
 
 
 def _rows(raw: Mapping[str, Any], n: int) -> list[dict[str, float]]:
