@@ -228,8 +228,9 @@ class ComposeHubMixin:
 
         Why: a guidance swapped in for a model's own critic is compared fairly only when it is used
         the way that critic was (DQL's softmax draw over 50 candidates, IDQL's argmax over 64), not
-        with the composer's gradient default; the demo, the paper's cross cells and ``--mode native``
-        read the rule here.
+        with the composer's gradient default. The demo and ``--mode native`` read it here; the sweep's
+        cross cells read the same rule from their task records through
+        :func:`modhub.compose.settings.native_settings`.
         """
         from modhub.compose.settings import native_settings
 

@@ -319,7 +319,7 @@ def _differences(a: Any, b: Any, path: str = "") -> list[str]:
 
 
 def continue_run(out_dir: Path, run: Mapping[str, Any], source: Path) -> dict[str, Any] | None:
-    """Start ``out_dir`` from the newest checkpoint of ``source``, the same run at fewer steps.
+    """Start ``out_dir`` from the newest checkpoint of ``source``: the same run, checkpointed short of this budget.
 
     Why: the loop resumes bit for bit, and with a schedule that does not depend on the budget (the
     references' constant learning rate, step-counted EMA) a run's state at step N *is* the state of
