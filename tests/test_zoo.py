@@ -179,6 +179,8 @@ def test_zoo_ls_and_pull_commands(tiny_zoo: TinyZoo, tmp_path: Path) -> None:
     assert code == 0, err
     assert "tiny-gfdt" in out and "diffusion dql gfdt (iql guidance)" in out and "(2 ep, Hopper-v5)" in out
     assert "not shipped: remade by `modhub data make hopper-medium --size 600`" in out
+    assert re.search(r"tiny-iql: the score of guidance/\S+ \+ diffusion/\S+ \(zoo entry tiny-gfdt\)", out), out
+    assert "tiny-gfdt: the score of" not in out  # a diffusion entry is scored by itself
     code, out, _ = _run("zoo", "ls", "--zoo", str(tiny_zoo.zoo), "--json")
     listed = json.loads(out)
     assert [e["name"] for e in listed["entries"]] == ["tiny-iql", "tiny-gfdt", "tiny-joint"]

@@ -70,6 +70,9 @@ def ls(zoo: ZooDir = None, as_json: Json = False, home: Home = None) -> None:
         here = ["yes" if pulled[e.part.pinned] else "-"] if pulled is not None else []
         table.add_row(e.name, e.label, e.dataset, e.score.text(), str(e.steps or "-"), human_size(size), *here)
     console.print(table)
+    for e in index.entries:
+        if e.score.scored_by != "itself":  # a guidance has no score of its own: say whose rollout it is
+            console.print(f"{e.name}: the score of {e.score.evaluated} ({e.score.scored_by})", markup=False)
     for ds in index.datasets.values():
         how = f"`{ds.command}`" if ds.command else "imported (not made here)"
         console.print(f"dataset {ds.name}: {ds.size} transitions, {ds.episodes} episodes, its own score "
