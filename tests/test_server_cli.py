@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tarfile
 import time
 import urllib.parse
 from pathlib import Path
@@ -113,6 +114,38 @@ def test_push_pull_alias_rm_compose_through_a_server(seeded: Hub, tmp_path: Path
     p = seeded.resolve("policy/dql-with-iql")
     assert p.created_by == "ci" and [r.verdict for r in seeded.results.list_compat()] == ["PASS", "FAIL"]
     assert seeded.show("guidance/new:v1").version.status == "deleted"
+
+
+def test_import_and_zoo_pull_through_a_server(seeded: Hub, tmp_path: Path) -> None:
+    """A team's hub takes bundles through the server: all or nothing, re-hashed there, written by the token."""
+    _, writer = seeded.token_create("ci", "write")
+    _, reader = seeded.token_create("viewer", "read")
+    with Hub(home=tmp_path / "elsewhere") as other:
+        data = other.push("dataset", "toy2", dataset_to_artifact(toy_data(seed=5)))
+        other.push("guidance", "iql2", guidance_source(toy_data(seed=5)), lineage=[("trained_on", data)])
+        other.export(["guidance/iql2:v1"], tmp_path / "b.tar", with_ancestors=True)
+    with tarfile.open(tmp_path / "b.tar") as tar:
+        blob = next(m for m in tar.getmembers() if m.name.startswith("blobs/"))
+    raw = bytearray((tmp_path / "b.tar").read_bytes())
+    raw[blob.offset_data + blob.size // 2] ^= 0xFF  # inside a blob's tensor bytes
+    bad = tmp_path / "bad.tar"
+    bad.write_bytes(bytes(raw))
+    with served(seeded) as url:
+        remote = ("--home", str(tmp_path / "client"))
+        env = {"MODHUB_TOKEN": writer, "MODHUB_URL": url}
+        code, _, err = _run("import", str(bad), *remote, env=env)
+        assert code == 4 and "nothing was imported" in err, err
+        assert [v.name for v in seeded.ls("dataset")] == ["toy"]  # the damaged bundle left nothing
+        code, _, err = _run("import", str(tmp_path / "b.tar"), *remote, env={**env, "MODHUB_TOKEN": reader})
+        assert code == 11 and "token 'viewer' has scope read; this needs scope write" in err
+        got = _json("import", str(tmp_path / "b.tar"), *remote, env=env)["imported"]
+        assert [v["ref"] for v in got] == ["dataset/toy2:v1", "guidance/iql2:v1"]
+        assert {v["created_by"] for v in got} == {"ci"}
+        assert [e.parent_ref for e in seeded.show("guidance/iql2:v1").parents] == ["dataset/toy2:v1"]
+        code, out, err = _run("zoo", "pull", "hopper-medium-dql-joint", *remote, env=env)
+        assert code == 0 and out.strip().splitlines()[-1] == "diffusion/probe-hm-dql-joint:v1", err
+    joint = seeded.resolve("diffusion/probe-hm-dql-joint")
+    assert joint.created_by == "ci" and seeded.verify().ok
 
 
 def test_training_reads_its_dataset_and_guidance_from_a_server_and_publishes_there(hub: Hub, tmp_path: Path

@@ -94,7 +94,8 @@ def export(store: Store, blobs: BlobStore, refs: Sequence[str | Ref], out: str |
     return ExportReport(path=dest, versions=tuple(chosen.values()), size=dest.stat().st_size)
 
 
-def import_bundle(db: Database, blobs: BlobStore, path: str | os.PathLike[str]) -> list[ArtifactVersion]:
+def import_bundle(db: Database, blobs: BlobStore, path: str | os.PathLike[str], *,
+                  actor: str | None = None) -> list[ArtifactVersion]:
     """Import a bundle all or nothing: every entry is checked before anything is written.
 
     Phase 1 reads each blob from the tar (nothing written): its sha256 must match the index,
@@ -104,7 +105,8 @@ def import_bundle(db: Database, blobs: BlobStore, path: str | os.PathLike[str]) 
 
     Version numbers are hub-local: an imported version gets the next free number for its
     name unless identical content is already there (then ``existed`` is True). Lineage edges
-    keep their resolved form and link to local versions by (kind, name, sha256).
+    keep their resolved form and link to local versions by (kind, name, sha256). ``actor`` is
+    recorded as the new rows' ``created_by`` (a hub server passes the token's name).
     """
     p = Path(path)
     if not p.is_file():
@@ -129,7 +131,7 @@ def import_bundle(db: Database, blobs: BlobStore, path: str | os.PathLike[str]) 
     def txn(s: Session) -> list[ArtifactVersion]:
         out = []
         for c in checked:
-            v, comp, existed = insert_version(s, c, None)
+            v, comp, existed = insert_version(s, c, None, actor)
             out.append(entity(s, v, comp, existed=existed))
         return out
 

@@ -294,9 +294,9 @@ class Registry:
         """Write a bundle (tar: an index of rows and lineage, plus the blobs), every blob re-hashed."""
         return bundles.export(self, self.blobs, refs, out, with_ancestors=with_ancestors)
 
-    def import_bundle(self, path: str | os.PathLike[str]) -> list[ArtifactVersion]:
-        """Import a bundle all or nothing (:func:`bundles.import_bundle`)."""
-        return bundles.import_bundle(self.db, self.blobs, path)
+    def import_bundle(self, path: str | os.PathLike[str], *, actor: str | None = None) -> list[ArtifactVersion]:
+        """Import a bundle all or nothing (:func:`bundles.import_bundle`); ``actor`` becomes ``created_by``."""
+        return bundles.import_bundle(self.db, self.blobs, path, actor=actor)
 
 
 __all__ = ["Earlier", "LineageSpec", "NewVersion", "Registry"]

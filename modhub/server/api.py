@@ -19,6 +19,11 @@ A push is two requests, the registry's own write protocol over HTTP:
 
 A process killed during 1 leaves a partial file under ``tmp/`` only; between 1 and 2, an
 unreferenced blob. gc removes both after its grace period; there is never a row without a blob.
+
+An import is one request: ``PUT /api/v1/bundles`` streams a ``modhub export`` bundle into ``tmp/``
+the same way, then the registry imports it all or nothing (every blob re-hashed, every header
+checked against the bundle's index, every row in one transaction, ``created_by`` the token's
+name), so a team's hub takes `modhub import` and `modhub zoo pull` through the server.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import logging
 import os
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from starlette.applications import Starlette
@@ -400,6 +406,7 @@ def api_routes(server: Server) -> list[Route]:
         Route(f"{p}/blob", _sync(server, "read", blob), methods=["GET", "HEAD"]),
         Route(f"{p}/verify", _sync(server, "read", verify)),
         Route(f"{p}/blobs", upload_endpoint(server), methods=["PUT"]),
+        Route(f"{p}/bundles", bundle_endpoint(server), methods=["PUT"]),
         Route(f"{p}/versions", with_body(versions, "write"), methods=["POST"]),
         Route(f"{p}/alias/set", with_body(alias_set, "write"), methods=["POST"]),
         Route(f"{p}/alias/rm", with_body(alias_rm, "write"), methods=["POST"]),
@@ -417,44 +424,53 @@ def api_routes(server: Server) -> list[Route]:
     ]
 
 
+async def _receive(server: Server, request: Request, tmp: Path) -> tuple[str, int]:
+    """Stream the body into ``tmp`` (a new file under ``tmp/``), hashed and counted; its sha256 and size.
+
+    Over the cap (declared or counted) it stops with 413, a stall longer than the idle timeout with
+    a clear error; the caller removes ``tmp`` whatever happens.
+    """
+    cap = server.config.max_upload
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        if not declared.isdigit():
+            raise ConfigError(f"invalid Content-Length {declared[:40]!r}")
+        if int(declared) > cap:
+            raise PayloadTooLarge(f"upload of {int(declared)} bytes exceeds this hub's cap of {cap} bytes "
+                                  "(modhub serve --max-upload); nothing was stored")
+    h = hashlib.sha256()
+    size = 0
+    with open(tmp, "xb") as f:
+        stream = request.stream().__aiter__()
+        while True:
+            try:
+                chunk = await asyncio.wait_for(stream.__anext__(), server.config.upload_idle_timeout)
+            except StopAsyncIteration:
+                break
+            except TimeoutError:
+                raise ConfigError(f"upload stalled: no data for {server.config.upload_idle_timeout:.0f} s; "
+                                  "nothing was stored") from None
+            size += len(chunk)
+            if size > cap:
+                raise PayloadTooLarge(f"upload exceeds this hub's cap of {cap} bytes (modhub serve "
+                                      "--max-upload); nothing was stored")
+            h.update(chunk)
+            f.write(chunk)
+        f.flush()
+        os.fsync(f.fileno())
+    return h.hexdigest(), size
+
+
 def upload_endpoint(server: Server) -> Endpoint:
     """``PUT /api/v1/blobs``: stream, hash and count the body into ``tmp/``; check; commit."""
     blobs = server.registry.blobs
-    cap = server.config.max_upload
 
     async def upload(request: Request) -> Response:
         await run_in_threadpool(server.caller, request, "write")
-        declared = request.headers.get("content-length")
-        if declared is not None:
-            if not declared.isdigit():
-                raise ConfigError(f"invalid Content-Length {declared[:40]!r}")
-            if int(declared) > cap:
-                raise PayloadTooLarge(f"upload of {int(declared)} bytes exceeds this hub's cap of {cap} bytes "
-                                      "(modhub serve --max-upload); nothing was stored")
         source = _source_name(request.headers.get("x-modhub-source"))
         tmp = blobs.new_tmp()
-        h = hashlib.sha256()
-        size = 0
         try:
-            with open(tmp, "xb") as f:
-                stream = request.stream().__aiter__()
-                while True:
-                    try:
-                        chunk = await asyncio.wait_for(stream.__anext__(), server.config.upload_idle_timeout)
-                    except StopAsyncIteration:
-                        break
-                    except TimeoutError:
-                        raise ConfigError(f"upload stalled: no data for {server.config.upload_idle_timeout:.0f} s; "
-                                          "nothing was stored") from None
-                    size += len(chunk)
-                    if size > cap:
-                        raise PayloadTooLarge(f"upload exceeds this hub's cap of {cap} bytes (modhub serve "
-                                              "--max-upload); nothing was stored")
-                    h.update(chunk)
-                    f.write(chunk)
-                f.flush()
-                os.fsync(f.fileno())
-            sha = h.hexdigest()
+            sha, size = await _receive(server, request, tmp)
 
             def check_and_commit() -> dict[str, Any]:
                 # the header is parsed (pickle/zip/truncated refused) before the bytes become a blob
@@ -469,6 +485,27 @@ def upload_endpoint(server: Server) -> Endpoint:
             tmp.unlink(missing_ok=True)
 
     return upload
+
+
+def bundle_endpoint(server: Server) -> Endpoint:
+    """``PUT /api/v1/bundles``: receive a ``modhub export`` bundle into ``tmp/``, import it all or nothing."""
+
+    async def import_upload(request: Request) -> Response:
+        who = await run_in_threadpool(server.caller, request, "write")
+        tmp = server.registry.blobs.new_tmp()
+        try:
+            await _receive(server, request, tmp)
+
+            def do_import() -> list[dict[str, Any]]:
+                return [v.to_json() for v in server.registry.import_bundle(tmp, actor=who.actor)]
+
+            return ok(await run_in_threadpool(do_import), 201)
+        except ClientDisconnect:
+            return Response(status_code=400)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    return import_upload
 
 
 def _source_name(raw: str | None) -> str:

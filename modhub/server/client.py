@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from modhub.artifacts import Artifact, ArtifactHeader, Manifest, write_artifact_stream
-from modhub.errors import ArtifactCorrupt, ConfigError, ManifestError, ServerError
+from modhub.errors import ArtifactCorrupt, ConfigError, ManifestError, NotFound, ServerError
 from modhub.eval.evaluate import EvalResult
 from modhub.hub import Hub
 from modhub.registry import (
@@ -278,10 +278,10 @@ class RemoteStore:
 
     # ---------------------------------------------------------------- writing
 
-    def _upload(self, path: Path, source: str) -> dict[str, Any]:
+    def _upload(self, path: Path, source: str, endpoint: str = "/blobs") -> Any:
         size = path.stat().st_size
         with open(path, "rb") as f:
-            conn, resp = self.http.open("PUT", "/blobs", body=f, headers={
+            conn, resp = self.http.open("PUT", endpoint, body=f, headers={
                 "content-type": "application/octet-stream", "content-length": str(size),
                 "x-modhub-source": "".join(c for c in source if c.isprintable() and c.isascii())[:200]})
         try:
@@ -370,7 +370,11 @@ class RemoteStore:
         raise self._on_server("export")
 
     def import_bundle(self, path: str | os.PathLike[str]) -> list[ArtifactVersion]:
-        raise self._on_server("import")
+        """Upload a ``modhub export`` bundle; the server imports it all or nothing, re-hashing every blob."""
+        p = Path(path)
+        if not p.is_file():
+            raise NotFound(f"bundle {p} does not exist")
+        return [ArtifactVersion.model_validate(r) for r in self._upload(p, str(p), "/bundles")]
 
     def db_upgrade(self) -> tuple[str | None, str | None]:
         raise self._on_server("db upgrade")
