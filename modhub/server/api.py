@@ -461,51 +461,47 @@ async def _receive(server: Server, request: Request, tmp: Path) -> tuple[str, in
     return h.hexdigest(), size
 
 
-def upload_endpoint(server: Server) -> Endpoint:
-    """``PUT /api/v1/blobs``: stream, hash and count the body into ``tmp/``; check; commit."""
-    blobs = server.registry.blobs
+def _receiving(server: Server, handle: Callable[[Request, Caller, Path, str, int], Any]) -> Endpoint:
+    """A write endpoint whose body is a file: authenticate, receive it into ``tmp/``, ``handle`` it, 201.
 
-    async def upload(request: Request) -> Response:
-        await run_in_threadpool(server.caller, request, "write")
-        source = _source_name(request.headers.get("x-modhub-source"))
-        tmp = blobs.new_tmp()
+    ``handle(request, caller, path, sha256, size)`` runs in a worker thread; the received file is
+    removed whatever happens (a handler that keeps the bytes moves them away first).
+    """
+
+    async def endpoint(request: Request) -> Response:
+        who = await run_in_threadpool(server.caller, request, "write")
+        tmp = server.registry.blobs.new_tmp()
         try:
             sha, size = await _receive(server, request, tmp)
-
-            def check_and_commit() -> dict[str, Any]:
-                # the header is parsed (pickle/zip/truncated refused) before the bytes become a blob
-                head = read_header(tmp, expected_sha256=sha, source=source)
-                blobs.commit(tmp, sha)
-                return {"sha256": sha, "size": size, "kind": head.manifest.kind}
-
-            return ok(await run_in_threadpool(check_and_commit), 201)
+            return ok(await run_in_threadpool(handle, request, who, tmp, sha, size), 201)
         except ClientDisconnect:
             return Response(status_code=400)
         finally:
             tmp.unlink(missing_ok=True)
 
-    return upload
+    return endpoint
+
+
+def upload_endpoint(server: Server) -> Endpoint:
+    """``PUT /api/v1/blobs``: stream, hash and count the body into ``tmp/``; check; commit."""
+    blobs = server.registry.blobs
+
+    def check_and_commit(request: Request, who: Caller, tmp: Path, sha: str, size: int) -> dict[str, Any]:
+        # the header is parsed (pickle/zip/truncated refused) before the bytes become a blob
+        head = read_header(tmp, expected_sha256=sha, source=_source_name(request.headers.get("x-modhub-source")))
+        blobs.commit(tmp, sha)
+        return {"sha256": sha, "size": size, "kind": head.manifest.kind}
+
+    return _receiving(server, check_and_commit)
 
 
 def bundle_endpoint(server: Server) -> Endpoint:
     """``PUT /api/v1/bundles``: receive a ``modhub export`` bundle into ``tmp/``, import it all or nothing."""
 
-    async def import_upload(request: Request) -> Response:
-        who = await run_in_threadpool(server.caller, request, "write")
-        tmp = server.registry.blobs.new_tmp()
-        try:
-            await _receive(server, request, tmp)
+    def import_it(request: Request, who: Caller, tmp: Path, sha: str, size: int) -> list[dict[str, Any]]:
+        return [v.to_json() for v in server.registry.import_bundle(tmp, actor=who.actor)]
 
-            def do_import() -> list[dict[str, Any]]:
-                return [v.to_json() for v in server.registry.import_bundle(tmp, actor=who.actor)]
-
-            return ok(await run_in_threadpool(do_import), 201)
-        except ClientDisconnect:
-            return Response(status_code=400)
-        finally:
-            tmp.unlink(missing_ok=True)
-
-    return import_upload
+    return _receiving(server, import_it)
 
 
 def _source_name(raw: str | None) -> str:
