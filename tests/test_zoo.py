@@ -263,6 +263,24 @@ def test_quickstart_composes_the_zoo_first(tiny_zoo: TinyZoo, tmp_path: Path) ->
     assert "Pretrained zoo" not in out
 
 
+def test_the_swap_row_shows_the_record_of_the_very_same_rollout(tiny_zoo: TinyZoo, tmp_path: Path) -> None:
+    """A guidance scored by the swap the demo composes (same parts, same native rule) shows that record there."""
+    home = tmp_path / "src"
+    shutil.copytree(tiny_zoo.source, home)
+    r = tiny_zoo.refs
+    with Hub(home=home) as h:  # "other" also has a 1-episode gradient-mode swap stored: another rollout
+        h.evaluate((r["other"], r["joint"]), episodes=2, seed=0, num_envs=2, settings=h.native_settings(r["joint"]))
+        h.build_zoo([f"tiny-iqlb={r['other']}", "tiny-joint=diffusion:dql:joint"], tmp_path / "zoo", dataset=DATASET)
+    iqlb = require_zoo(tmp_path / "zoo").entry("tiny-iqlb")
+    assert iqlb.score.episodes == 2 and iqlb.score.composition_key is not None
+    code, out, err = _run("quickstart", "--home", str(tmp_path / "qs"), "--zoo", str(tmp_path / "zoo"), "--episodes",
+                          "1", "--no-short-run", "--json")
+    assert code == 0, err
+    rows = json.loads(out)["zoo"]["scores"]
+    assert [s["policy"] for s in rows] == ["DQL joint", "IQL + DQL-joint diffusion"]
+    assert rows[1]["recorded"]["eval_key"] == iqlb.score.eval_key
+
+
 def test_build_script_entries_resolve_on_a_campaign_like_hub(tiny_zoo: TinyZoo, tmp_path: Path) -> None:
     """bench/zoo/build.sh's entries (issue 16's list) build from a hub holding every cell they name."""
     script = (ROOT / "bench" / "zoo" / "build.sh").read_text()

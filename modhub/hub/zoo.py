@@ -95,13 +95,16 @@ class ZooScore(FrozenConfig):
     scored_by: str = Field(description="'itself', or the zoo entry (or stored evaluation) whose rollout scores it")
     eval_key: str
     ci_method: str
+    composition_key: str | None = Field(None, description="what was rolled out, as the hub keys it: the parts' "
+                                        "sha256s and the settings (None in indexes written before it was kept)")
 
     @classmethod
     def of(cls, rec: EvalRecord, scored_by: str) -> ZooScore:
         return cls(normalized_mean=rec.normalized_mean, normalized_std=rec.normalized_std,
                    normalized_ci95=rec.normalized_ci95, return_mean=rec.return_mean, return_std=rec.return_std,
                    episodes=rec.episodes, seed=rec.seed, env_id=rec.env_id, env_version=rec.env_version,
-                   evaluated=rec.parts, scored_by=scored_by, eval_key=rec.eval_key, ci_method=rec.result.ci_method)
+                   evaluated=rec.parts, scored_by=scored_by, eval_key=rec.eval_key, ci_method=rec.result.ci_method,
+                   composition_key=rec.composition_key)
 
     def text(self) -> str:
         """``84.2 [78.9, 89.0] (20 ep, Hopper-v5)``, or the mean return when the env has no D4RL scores."""
@@ -873,6 +876,8 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
     say(f"   evaluate in {ds.env_id}, {episodes} episodes each from fixed seeds")
     for label, how, ref, recorded in plans:
         rec = hub.evaluate(ref, episodes=episodes, seed=seed, num_envs=episodes)
+        if recorded is None and guide is not None and guide.score.composition_key == rec.composition_key:
+            recorded = guide.score  # the swap is exactly the rollout (parts and settings) that scored the guidance
         demo.rows.append(ZooRow(policy=label, how=how, ref=ref, normalized_score=rec.normalized_score,
                                 normalized_ci95=rec.normalized_ci95, return_mean=rec.return_mean,
                                 episodes=rec.episodes, recorded=recorded))
