@@ -30,7 +30,7 @@ from pydantic import computed_field
 
 from modhub.artifacts import Artifact, Manifest
 from modhub.compose.checks import CHECKER_VERSION, CompatReport, Status, verdict_of
-from modhub.compose.settings import ComposeSettings, requirements
+from modhub.compose.settings import ComposeSettings, native_settings, requirements
 from modhub.config import FrozenConfig, canonical_digest, resolve_device
 from modhub.errors import ConfigError, IncompatibleComposition, ManifestError, ModhubError
 from modhub.eval.envs import EnvSpec, env_spec
@@ -232,8 +232,6 @@ class ComposeHubMixin:
         cross cells read the same rule from their task records through
         :func:`modhub.compose.settings.native_settings`.
         """
-        from modhub.compose.settings import native_settings
-
         d = self._version(diffusion_ref, ("diffusion",), "the diffusion model")
         return ComposeSettings.model_validate(native_settings(d.manifest.diffusion_details(d.ref).inference))
 

@@ -808,7 +808,8 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
 
     Rows: each DQL GFDT model with its frozen guidance, the DQL joint model with its own critic, and the swap
     (a pretrained guidance steering the joint model's diffusion part by the joint model's own selection rule), each
-    rolled out for ``episodes`` episodes now and shown beside the score the zoo records and the data's own score.
+    rolled out for ``episodes`` episodes now and shown beside the data's own score and the score the zoo records, when
+    that score is the same rollout (parts and rule: its composition key; a guidance is scored by what it guided).
     The swapped guidance is the IQL entry (another recipe than the joint critic: the paper's cross-algorithm
     swap), else the stage-1 TD entry, so that a partial zoo, shipped while the campaign trains IQL, still swaps.
 
@@ -872,12 +873,12 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
             say(f"   composed {swapped.ref} ({settings.mode}, the joint model's own rule)")
             recipe = (guide.algo or "?").upper()
             plans.append((f"{recipe} + DQL-joint diffusion", "swapped guidance, the joint model's rule", swapped.ref,
-                          None))
+                          guide.score))
     say(f"   evaluate in {ds.env_id}, {episodes} episodes each from fixed seeds")
     for label, how, ref, recorded in plans:
         rec = hub.evaluate(ref, episodes=episodes, seed=seed, num_envs=episodes)
-        if recorded is None and guide is not None and guide.score.composition_key == rec.composition_key:
-            recorded = guide.score  # the swap is exactly the rollout (parts and settings) that scored the guidance
+        if recorded is not None and recorded.composition_key not in (None, rec.composition_key):
+            recorded = None  # the zoo's score is another rollout's (a guidance scored by the model it guided)
         demo.rows.append(ZooRow(policy=label, how=how, ref=ref, normalized_score=rec.normalized_score,
                                 normalized_ci95=rec.normalized_ci95, return_mean=rec.return_mean,
                                 episodes=rec.episodes, recorded=recorded))

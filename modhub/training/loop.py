@@ -683,9 +683,8 @@ class _StopOnSignal:
                 self._previous[sig] = signal.signal(sig, self._note)
 
     def _note(self, signum: int, _frame: Any) -> None:
-        if self.signum is None:
-            self.signum = signum
-        self.restore()
+        self.signum = signum
+        self.restore()  # the handlers are gone: this runs once
 
     def restore(self) -> None:
         """Put the handlers found at the start back (idempotent)."""
