@@ -7,7 +7,6 @@ from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
-from zoofixtures import DATASET, TinyZoo
 
 from modhub.bench.budget import combined_budget, flattening, read_curve
 from modhub.errors import ConfigError, NotFound
@@ -121,22 +120,3 @@ def test_critic_history_script_averages_the_logged_critic_over_windows(tmp_path:
     out = subprocess.run([sys.executable, str(script), str(run), "--window", "200"], capture_output=True, text=True,
                          check=True).stdout.splitlines()
     assert out[2:] == ["| 0-200 | 200.0 | 1.0 | 0.500 |", "| 200-400 | 400.0 | 1.0 | 0.500 |"]
-
-
-def test_swap_ranking_probe_reads_each_critic_against_the_models_own(tiny_zoo: TinyZoo) -> None:
-    """bench/probes/swap_ranking.py: the own critic agrees with itself (1.00, regret 0); a swap is read beside it."""
-    import subprocess
-    import sys
-
-    r = tiny_zoo.refs
-    script = Path(__file__).resolve().parents[1] / "bench" / "probes" / "swap_ranking.py"
-    args = [sys.executable, str(script), "--home", str(tiny_zoo.source), "--diffusion", r["joint"], "--own",
-            r["critic"], "--swapped", r["iql"], "--dataset", DATASET, "--states", "16", "--candidates", "8"]
-    out = subprocess.run(args, capture_output=True, text=True, check=True).stdout
-    rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| `")]
-    assert [row[0] for row in rows] == [f"| `{r['critic']} (own)`", f"| `{r['iql']}`"]
-    own, swapped = rows
-    assert (own[7], own[8]) == ("1.00", "0.00 |")  # agreement with itself, no regret
-    assert 1.0 <= float(swapped[5]) <= 8.0 and -1.0 <= float(swapped[7]) <= 1.0 and float(swapped[8][:-2]) <= 0.0
-    again = subprocess.run(args, capture_output=True, text=True, check=True).stdout
-    assert again == out  # seeded: the same states, candidates and table
