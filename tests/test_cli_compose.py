@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from modhub.artifacts import Manifest
 from modhub.cli import app
-from modhub.errors import IncompatibleComposition
+from modhub.errors import ConfigError, IncompatibleComposition
 from modhub.hub import Hub
 
 runner = CliRunner()
@@ -43,6 +43,14 @@ def test_compose_prints_the_report_then_the_ref(home: str) -> None:
     obj = json.loads(out)
     assert code == 0 and obj["ref"] == "policy/sel:v1" and obj["verdict"] == "PASS" and obj["forced"] is False
     assert obj["settings"]["mode"] == "select" and obj["settings"]["candidates"] == 4
+    assert (obj["settings"]["selection"], obj["settings"]["temperature"]) == ("argmax", 1.0)
+    code, out, _ = _run("compose", "-g", "iql", "-d", "dql", "--mode", "select", "--candidates", "4", "--selection",
+                        "softmax", "--temperature", "0.25", "--name", "soft", "--json", "--home", home)
+    soft = json.loads(out)["settings"]
+    assert code == 0 and (soft["selection"], soft["temperature"], soft["candidates"]) == ("softmax", 0.25, 4)
+    code, _, err = _run("compose", "-g", "iql", "-d", "dql", "--selection", "softmax", "--temperature", "0",
+                        "--home", home)
+    assert code == ConfigError.exit_code and err == "error: --temperature must be above 0 (softmax over Q/T), got 0\n"
     code, out, err = _run("compose", "-g", "far", "-d", "dql", "--home", home)
     assert code == IncompatibleComposition.exit_code and out == ""
     assert err.startswith("error: refusing to compose: FAIL") and len(err.strip().splitlines()) == 1

@@ -27,23 +27,32 @@ Mode = Literal["gradient", "select", "both", "native"]
 GuidanceOpt = Annotated[str, typer.Option("--guidance", "-g", metavar="REF", help="The guidance module.")]
 DiffusionOpt = Annotated[str, typer.Option("--diffusion", "-d", metavar="REF", help="The diffusion model.")]
 ModeOpt = Annotated[Mode, typer.Option("--mode", help="gradient: shift every denoising step by λ∇Q/‖∇Q‖; "
-                                       "select: best of N candidates by Q; both; native: the diffusion model's own "
-                                       "rule (its candidates, selection and temperature; --lambda and --candidates "
-                                       "are not used).")]
+                                       "select: one of N candidates by Q (see --selection); both; native: the "
+                                       "diffusion model's own rule (its candidates, selection and temperature; "
+                                       "--lambda, --candidates, --selection and --temperature are not used).")]
 LamOpt = Annotated[float, typer.Option("--lambda", min=0.0, help="λ: the most one denoising step moves an action.")]
 CandOpt = Annotated[int, typer.Option("--candidates", min=1, help="Candidates per state for selection.")]
+SelectionOpt = Annotated[Literal["argmax", "softmax"], typer.Option(
+    "--selection", help="argmax: the candidate with the highest Q; softmax: one drawn with probability ∝ exp(Q/T) "
+                        "(DQL's rule). Greedy picks find a critic's errors: bench/results/swap-rollouts.md.")]
+TempOpt = Annotated[float, typer.Option("--temperature",
+                                        help="T of --selection softmax (above 0).")]
 Guidance2Opt = Annotated[str | None, typer.Option("--guidance2", metavar="REF",
                                                   help="A second guidance (double guidance).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Compose even when the verdict is FAIL (recorded as forced).")]
 
 
-def _settings(h: Any, diffusion: str, mode: str, lam: float, candidates: int) -> Any:
+def _settings(h: Any, diffusion: str, mode: str, lam: float, candidates: int, selection: str = "argmax",
+              temperature: float = 1.0) -> Any:
     """The compose settings the options ask for; ``native`` reads the diffusion model's own rule."""
     from modhub.compose.settings import ComposeSettings
 
     if mode == "native":
         return h.native_settings(diffusion)
-    return ComposeSettings(mode=mode, lam=lam, candidates=candidates)  # type: ignore[arg-type]
+    if temperature <= 0:
+        raise ConfigError(f"--temperature must be above 0 (softmax over Q/T), got {temperature:g}")
+    return ComposeSettings(mode=mode, lam=lam, candidates=candidates, selection=selection,
+                           temperature=temperature)
 
 
 def _verdict(v: str) -> str:
@@ -71,6 +80,8 @@ def compose_cmd(
     mode: ModeOpt = "gradient",
     lam: LamOpt = 0.05,
     candidates: CandOpt = 16,
+    selection: SelectionOpt = "argmax",
+    temperature: TempOpt = 1.0,
     guidance2: Guidance2Opt = None,
     force: ForceOpt = False,
     name: Annotated[str | None, typer.Option("--name", help="Policy name (default DIFFUSION-with-GUIDANCE).")] = None,
@@ -83,7 +94,8 @@ def compose_cmd(
     A FAIL verdict refuses (exit 7) unless --force. The last line is the policy's ref.
     """
     with hub(home) as h:
-        v = h.compose(guidance, diffusion, settings=_settings(h, diffusion, mode, lam, candidates),
+        v = h.compose(guidance, diffusion, settings=_settings(h, diffusion, mode, lam, candidates, selection,
+                                                             temperature),
                       guidance2=guidance2, force=force, name=name, alias=alias)
         rec = h.composition_of(v)
     if as_json:
@@ -199,6 +211,8 @@ def eval_cmd(
     mode: ModeOpt = "gradient",
     lam: LamOpt = 0.05,
     candidates: CandOpt = 16,
+    selection: SelectionOpt = "argmax",
+    temperature: TempOpt = 1.0,
     guidance2: Guidance2Opt = None,
     force: ForceOpt = False,
     device: Annotated[str, typer.Option("--device", help="Where the networks run: auto (CUDA if torch sees a GPU), "
@@ -218,7 +232,8 @@ def eval_cmd(
     with hub(home) as h:
         rec = h.evaluate(target, episodes=episodes, seed=seed, num_envs=envs, video=video, rerun=rerun,
                          guidance2=guidance2 if pair else None,
-                         settings=_settings(h, str(diffusion), mode, lam, candidates) if pair else None,
+                         settings=_settings(h, str(diffusion), mode, lam, candidates, selection, temperature)
+                         if pair else None,
                          force=force,
                          progress=not as_json and sys.stdout.isatty(), device=device)
     if as_json:
