@@ -48,8 +48,12 @@ def test_compose_prints_the_report_then_the_ref(home: str) -> None:
                         "softmax", "--temperature", "0.25", "--name", "soft", "--json", "--home", home)
     soft = json.loads(out)["settings"]
     assert code == 0 and (soft["selection"], soft["temperature"], soft["candidates"]) == ("softmax", 0.25, 4)
-    code, _, err = _run("compose", "-g", "iql", "-d", "dql", "--selection", "softmax", "--temperature", "0",
-                        "--home", home)
+    code, _, err = _run("compose", "-g", "iql", "-d", "dql", "--selection", "softmax", "--home", home)
+    assert code == ConfigError.exit_code
+    assert err == "error: --selection: for choosing among candidates, so with --mode select or both, not --mode " \
+                  "gradient\n"  # a softmax asked for is never silently a gradient shift
+    code, _, err = _run("compose", "-g", "iql", "-d", "dql", "--mode", "both", "--selection", "softmax",
+                        "--temperature", "0", "--home", home)
     assert code == ConfigError.exit_code and err == "error: --temperature must be above 0 (softmax over Q/T), got 0\n"
     code, out, err = _run("compose", "-g", "far", "-d", "dql", "--home", home)
     assert code == IncompatibleComposition.exit_code and out == ""

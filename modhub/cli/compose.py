@@ -32,27 +32,36 @@ ModeOpt = Annotated[Mode, typer.Option("--mode", help="gradient: shift every den
                                        "--lambda, --candidates, --selection and --temperature are not used).")]
 LamOpt = Annotated[float, typer.Option("--lambda", min=0.0, help="λ: the most one denoising step moves an action.")]
 CandOpt = Annotated[int, typer.Option("--candidates", min=1, help="Candidates per state for selection.")]
-SelectionOpt = Annotated[Literal["argmax", "softmax"], typer.Option(
-    "--selection", help="argmax: the candidate with the highest Q; softmax: one drawn with probability ∝ exp(Q/T) "
-                        "(DQL's rule). Greedy picks find a critic's errors: bench/results/swap-rollouts.md.")]
-TempOpt = Annotated[float, typer.Option("--temperature",
-                                        help="T of --selection softmax (above 0).")]
+SelectionOpt = Annotated[Literal["argmax", "softmax"] | None, typer.Option(
+    "--selection", show_default=False,
+    help="For select/both. argmax (default): the candidate with the highest Q; softmax: one drawn with probability "
+         "∝ exp(Q/T), DQL's rule. Greedy picks find a critic's errors: bench/results/swap-rollouts.md.")]
+TempOpt = Annotated[float | None, typer.Option("--temperature", show_default=False,
+                                               help="T of --selection softmax, above 0 (default 1).")]
 Guidance2Opt = Annotated[str | None, typer.Option("--guidance2", metavar="REF",
                                                   help="A second guidance (double guidance).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Compose even when the verdict is FAIL (recorded as forced).")]
 
 
-def _settings(h: Any, diffusion: str, mode: str, lam: float, candidates: int, selection: str = "argmax",
-              temperature: float = 1.0) -> Any:
-    """The compose settings the options ask for; ``native`` reads the diffusion model's own rule."""
+def _settings(h: Any, diffusion: str, mode: str, lam: float, candidates: int, selection: str | None = None,
+              temperature: float | None = None) -> Any:
+    """The compose settings the options ask for; ``native`` reads the diffusion model's own rule.
+
+    --selection and --temperature are refused where nothing is selected, so that a softmax asked for
+    is never silently a gradient shift.
+    """
     from modhub.compose.settings import ComposeSettings
 
+    asked = [o for o, v in (("--selection", selection), ("--temperature", temperature)) if v is not None]
+    if asked and mode not in ("select", "both"):
+        raise ConfigError(f"{' and '.join(asked)}: for choosing among candidates, so with --mode select or both, "
+                          f"not --mode {mode}")
     if mode == "native":
         return h.native_settings(diffusion)
-    if temperature <= 0:
+    if temperature is not None and temperature <= 0:
         raise ConfigError(f"--temperature must be above 0 (softmax over Q/T), got {temperature:g}")
-    return ComposeSettings(mode=mode, lam=lam, candidates=candidates, selection=selection,
-                           temperature=temperature)
+    return ComposeSettings(mode=mode, lam=lam, candidates=candidates, selection=selection or "argmax",
+                           temperature=1.0 if temperature is None else temperature)
 
 
 def _verdict(v: str) -> str:
@@ -80,8 +89,8 @@ def compose_cmd(
     mode: ModeOpt = "gradient",
     lam: LamOpt = 0.05,
     candidates: CandOpt = 16,
-    selection: SelectionOpt = "argmax",
-    temperature: TempOpt = 1.0,
+    selection: SelectionOpt = None,
+    temperature: TempOpt = None,
     guidance2: Guidance2Opt = None,
     force: ForceOpt = False,
     name: Annotated[str | None, typer.Option("--name", help="Policy name (default DIFFUSION-with-GUIDANCE).")] = None,
@@ -211,8 +220,8 @@ def eval_cmd(
     mode: ModeOpt = "gradient",
     lam: LamOpt = 0.05,
     candidates: CandOpt = 16,
-    selection: SelectionOpt = "argmax",
-    temperature: TempOpt = 1.0,
+    selection: SelectionOpt = None,
+    temperature: TempOpt = None,
     guidance2: Guidance2Opt = None,
     force: ForceOpt = False,
     device: Annotated[str, typer.Option("--device", help="Where the networks run: auto (CUDA if torch sees a GPU), "
