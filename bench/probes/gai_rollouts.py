@@ -23,6 +23,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from _emit import emit  # bench/probes/_emit.py, beside this script
+
 from modhub.bench.paper import SeedStat
 from modhub.compose.settings import ComposeSettings
 from modhub.errors import ConfigError
@@ -101,10 +103,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         *rows,
         f"| mean | | | {summary} |",
     ]) + "\n"
-    if args.out:
-        args.out.write_text(text, encoding="utf-8")
-    sys.stdout.write(text)
-    return 0
+    return emit(text, args.out)
 
 
 if __name__ == "__main__":

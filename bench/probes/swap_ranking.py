@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _emit import emit  # bench/probes/_emit.py, beside this script
 
 from modhub.artifacts import Artifact
 from modhub.compose.policy import (
@@ -164,10 +165,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                      f"{spread.quantile(0.99):.2f} | {effective.median():.1f} | {sharp:.3f} | "
                      f"{agree.median():.2f} | {regret.median():.2f} | {saturated.float().mean():.3f} |{off}")
     text = "\n".join(lines) + "\n"
-    if args.out:
-        args.out.write_text(text, encoding="utf-8")
-    sys.stdout.write(text)
-    return 0
+    return emit(text, args.out)
 
 
 if __name__ == "__main__":

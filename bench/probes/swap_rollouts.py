@@ -21,6 +21,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from _emit import emit  # bench/probes/_emit.py, beside this script
+
 from modhub.compose.settings import ComposeSettings
 from modhub.errors import NotFound
 from modhub.hub import Hub
@@ -104,10 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if skipped:
         lines += ["", "Skipped (not in this hub):", *(f"- {s}" for s in skipped)]
     text = "\n".join(lines) + "\n"
-    if args.out:
-        args.out.write_text(text, encoding="utf-8")
-    sys.stdout.write(text)
-    return 0
+    return emit(text, args.out)
 
 
 if __name__ == "__main__":
