@@ -43,11 +43,11 @@ def test_compose_prints_the_report_then_the_ref(home: str) -> None:
     obj = json.loads(out)
     assert code == 0 and obj["ref"] == "policy/sel:v1" and obj["verdict"] == "PASS" and obj["forced"] is False
     assert obj["settings"]["mode"] == "select" and obj["settings"]["candidates"] == 4
-    assert (obj["settings"]["selection"], obj["settings"]["temperature"]) == ("argmax", 1.0)
+    assert (obj["settings"]["selection"], obj["settings"]["temperature"]) == ("softmax", 1.0)  # DQL's, not greedy
     code, out, _ = _run("compose", "-g", "iql", "-d", "dql", "--mode", "select", "--candidates", "4", "--selection",
-                        "softmax", "--temperature", "0.25", "--name", "soft", "--json", "--home", home)
-    soft = json.loads(out)["settings"]
-    assert code == 0 and (soft["selection"], soft["temperature"], soft["candidates"]) == ("softmax", 0.25, 4)
+                        "argmax", "--temperature", "0.25", "--name", "greedy", "--json", "--home", home)
+    greedy = json.loads(out)["settings"]
+    assert code == 0 and (greedy["selection"], greedy["temperature"], greedy["candidates"]) == ("argmax", 0.25, 4)
     code, _, err = _run("compose", "-g", "iql", "-d", "dql", "--selection", "softmax", "--home", home)
     assert code == ConfigError.exit_code
     assert err == "error: --selection: for choosing among candidates, so with --mode select or both, not --mode " \

@@ -58,17 +58,18 @@ def test_swap_rollouts_probe_scores_each_rule_and_its_own_rule_is_the_models(tin
     home = _copy_hub(tiny_zoo, tmp_path)
     script = PROBES / "swap_rollouts.py"
     args = [sys.executable, str(script), "--home", str(home), "--model", f"J={r['joint']},{r['critic']}",
-            "--guidance", f"I={r['iql']}", "--episodes", "2"]
+            "--guidance", f"I={r['iql']}", "--episodes", "2", "--candidates", "2"]
     out = subprocess.run(args, capture_output=True, text=True, check=True).stdout
     rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| J ")]
     with Hub(home=home) as hub:
         native = hub.native_settings(r["joint"])
         own = hub.evaluate(r["joint"], episodes=2)  # the model alone, by its lineage and stored rule
     n = native.candidates
-    rule = f"own rule ({native.selection} of {n}, T={native.temperature:g})"
+    t = f"T={native.temperature:g}"
+    rule = f"own rule ({native.selection} of {n}, {t})"
     assert [(row[1], row[2]) for row in rows] == [
-        ("(not asked)", "one candidate (no choice)"), ("own critic", rule), ("own critic", f"greedy of {n}"),
-        ("I", rule), ("I", f"greedy of {n}")]
+        ("(not asked)", "one candidate (no choice)"),
+        *((c, r_) for c in ("own critic", "I") for r_ in (rule, f"greedy of {n}", f"softmax of 2, {t}", "greedy of 2"))]
     assert own.reused and rows[1][3].startswith(f"{own.normalized_score:.1f} [")  # the same rollouts, stored once
     assert subprocess.run(args, capture_output=True, text=True, check=True).stdout == out  # answered from the store
     bad = subprocess.run([*args[:4], "--model", "J=diffusion/nope:v1,x"], capture_output=True, text=True)
@@ -88,7 +89,8 @@ def test_gai_probe_pairs_bc_and_guidance_by_seed_under_the_guided_cells_rule(tin
     with Hub(home=home) as hub:
         rule = hub.native_settings(r["joint"])
         gai = hub.evaluate((r["iql"], r["bc"]), episodes=2, settings=rule)
-        alone = hub.evaluate((r["iql"], r["bc"]), episodes=2, settings=ComposeSettings(mode="select", candidates=1))
+        one = ComposeSettings(mode="select", candidates=1, selection="argmax")
+        alone = hub.evaluate((r["iql"], r["bc"]), episodes=2, settings=one)
     assert gai.reused and alone.reused  # the probe stored exactly these two rollouts
     assert rows[0][3:6] == [f"{alone.normalized_score:.1f}", f"{gai.normalized_score:.1f}",
                             f"{gai.normalized_score - alone.normalized_score:+.1f} |"]

@@ -77,7 +77,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if rule.mode != "select":
             raise ConfigError(f"{args.rule_from}'s rule is not a selection among candidates ({rule}); GAI here "
                               "reads the guided cells' selection rule")
-        one = ComposeSettings(mode="select", candidates=1)
+        one = ComposeSettings(mode="select", candidates=1, selection="argmax")
         for seed in seeds:
             d, g = bc[seed].ref, gs[seed].ref
             a = hub.evaluate((g, d), episodes=args.episodes, settings=one)

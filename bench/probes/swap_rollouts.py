@@ -1,4 +1,4 @@
-"""Rollout scores of swapped guidance under several selection rules (issue 16's zoo swap, the open question).
+r"""Rollout scores of swapped guidance under several selection rules (issue 16's zoo swap, the open question).
 
 Why: the zoo's IQL guidance steering the DQL joint model's diffusion by that model's own rule (a softmax draw
 over 50 candidates by min Q) scores far below the model with its own critic. ``swap_ranking.py`` looks at how
@@ -10,7 +10,8 @@ Every row is one ``Hub.evaluate`` of a (guidance, diffusion) pair, 20 episodes f
 and reused on a rerun (``--rerun`` rolls out again). Rows whose artifacts are not in the hub are skipped and
 listed.
 
-    python bench/probes/swap_rollouts.py --home /work/campaign/home --out bench/results/swap-rollouts.md
+    python bench/probes/swap_rollouts.py --home /work/campaign/home --candidates 16 \
+        --out bench/results/swap-rollouts.md
 """
 
 from __future__ import annotations
@@ -36,12 +37,21 @@ MODELS = (
 GUIDANCE = ("stage-1 TD (probe, 300k)=guidance/probe-hm-td:v1", "IQL=guidance/probe-hm-iql:v1")
 
 
-def rules(native: ComposeSettings) -> list[tuple[str, ComposeSettings]]:
-    """(label, settings): one candidate (no choice), the model's own rule, greedy over as many candidates."""
-    n = native.candidates
-    return [("one candidate (no choice)", ComposeSettings(mode="select", candidates=1)),
-            (f"own rule ({native.selection} of {n}, T={native.temperature:g})", native),
-            (f"greedy of {n}", ComposeSettings(mode="select", candidates=n))]
+def rules(native: ComposeSettings, also: Sequence[int] = ()) -> list[tuple[str, ComposeSettings]]:
+    """(label, settings) of the rules to roll out, each explicit (they never lean on a default).
+
+    One candidate (no choice), the model's own rule, greedy over as many candidates; then, for each
+    count in ``also``, a softmax draw at the own rule's temperature and the greedy pick.
+    """
+    n, t = native.candidates, native.temperature
+    out = [("one candidate (no choice)", ComposeSettings(mode="select", candidates=1, selection="argmax")),
+           (f"own rule ({native.selection} of {n}, T={t:g})", native),
+           (f"greedy of {n}", ComposeSettings(mode="select", candidates=n, selection="argmax"))]
+    for k in also:
+        out += [(f"softmax of {k}, T={t:g}", ComposeSettings(mode="select", candidates=k, selection="softmax",
+                                                            temperature=t)),
+                (f"greedy of {k}", ComposeSettings(mode="select", candidates=k, selection="argmax"))]
+    return out
 
 
 def _pair(text: str) -> tuple[str, str]:
@@ -58,6 +68,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="LABEL=DIFFUSION_REF,OWN_CRITIC_REF (repeatable; default: the zoo's two DQL models)")
     parser.add_argument("--guidance", type=_pair, action="append", default=None,
                         help="LABEL=GUIDANCE_REF swapped in (repeatable; default: the probe's TD and the zoo's IQL)")
+    parser.add_argument("--candidates", type=int, nargs="*", default=[],
+                        help="also a softmax draw and the greedy pick over this many candidates (e.g. 16, the "
+                             "composer's default count)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--rerun", action="store_true", help="roll out again even where an evaluation is stored")
     parser.add_argument("--out", type=Path, default=None)
@@ -75,7 +88,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 skipped.append(f"{model}: {exc}")
                 continue
             for g_label, g_ref in [("own critic", None), *swapped]:
-                for r_label, settings in rules(native):
+                for r_label, settings in rules(native, args.candidates):
                     no_choice = settings.candidates == 1
                     if no_choice and g_ref is not None:
                         continue  # one candidate: the critic is never asked, one row per model is enough

@@ -34,8 +34,8 @@ LamOpt = Annotated[float, typer.Option("--lambda", min=0.0, help="λ: the most o
 CandOpt = Annotated[int, typer.Option("--candidates", min=1, help="Candidates per state for selection.")]
 SelectionOpt = Annotated[Literal["argmax", "softmax"] | None, typer.Option(
     "--selection", show_default=False,
-    help="For select/both. argmax (default): the candidate with the highest Q; softmax: one drawn with probability "
-         "∝ exp(Q/T), DQL's rule. Greedy picks find a critic's errors: bench/results/swap-rollouts.md.")]
+    help="For select/both. softmax (default): one candidate drawn with probability ∝ exp(Q/T), DQL's and EDP's "
+         "rule; argmax: the highest Q, IDQL's. Greedy picks find a critic's errors: bench/results/swap-rollouts.md.")]
 TempOpt = Annotated[float | None, typer.Option("--temperature", show_default=False,
                                                help="T of --selection softmax, above 0 (default 1).")]
 Guidance2Opt = Annotated[str | None, typer.Option("--guidance2", metavar="REF",
@@ -60,7 +60,7 @@ def _settings(h: Any, diffusion: str, mode: str, lam: float, candidates: int, se
         return h.native_settings(diffusion)
     if temperature is not None and temperature <= 0:
         raise ConfigError(f"--temperature must be above 0 (softmax over Q/T), got {temperature:g}")
-    return ComposeSettings(mode=mode, lam=lam, candidates=candidates, selection=selection or "argmax",
+    return ComposeSettings(mode=mode, lam=lam, candidates=candidates, selection=selection or "softmax",
                            temperature=1.0 if temperature is None else temperature)
 
 

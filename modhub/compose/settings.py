@@ -28,12 +28,20 @@ Mode = Literal["gradient", "select", "both", "none"]
 
 
 class ComposeSettings(FrozenConfig):
-    """Inference settings of a composition (the CLI's ``--mode --lambda --candidates``)."""
+    """Inference settings of a composition (the CLI's ``--mode --lambda --candidates --selection --temperature``).
+
+    Selection defaults to a softmax draw at temperature 1 over Q (DQL's and EDP's rule; IDQL's original is
+    greedy). Why not greedy: the argmax over many candidates finds a critic's errors. On hopper-medium, a
+    stage-1 TD critic that steers its GFDT model to 95.7 by a softmax draw over 16 candidates makes it fall
+    within 26 steps when greedy (20.3); the IQL guidance greedy over the DQL joint model's 16 candidates
+    scores 27.0 against 62.2 by softmax (``bench/results/swap-rollouts.md``; seed 0, 20 episodes each).
+    """
 
     mode: Mode = "gradient"
     lam: float = Field(0.05, ge=0, description="λ of the gradient shift: the most one step moves an action")
     candidates: int = Field(16, ge=1, description="candidates per state for selection")
-    selection: Literal["argmax", "softmax"] = "argmax"
+    selection: Literal["argmax", "softmax"] = Field("softmax", description="argmax: the top candidate by Q; "
+                                                    "softmax: one drawn with probability ∝ exp(Q / temperature)")
     temperature: float = Field(1.0, gt=0)
     value: Literal["q", "advantage"] = "q"
     sampler: dict[str, Any] | None = Field(None, description="override of the diffusion model's stored sampler")
