@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import json
-import os
 import random
 import signal
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -183,7 +183,10 @@ class SignalAt(ToyActorCritic):
     def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, float]:
         if step == self.signal_step:
             for _ in range(self.times):
-                os.kill(os.getpid(), self.signum)
+                # To this thread, not the process: a process-directed signal may land on one of torch's threads and
+                # wait there for the CPU, so that two sent back to back merge into one pending signal (seen on a
+                # loaded machine). A thread-directed one is taken before the next bytecode runs.
+                signal.pthread_kill(threading.get_ident(), self.signum)
         return super().update(batch, step)
 
 
