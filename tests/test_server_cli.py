@@ -30,6 +30,7 @@ from modhub.artifacts.codecs import dataset_to_artifact
 from modhub.cli import app
 from modhub.data.synthetic import toy_dataset
 from modhub.hub import Hub
+from modhub.hub.zoo import require_zoo
 from modhub.server.api import ServeConfig
 
 runner = CliRunner()
@@ -142,9 +143,10 @@ def test_import_and_zoo_pull_through_a_server(seeded: Hub, tmp_path: Path) -> No
         assert [v["ref"] for v in got] == ["dataset/toy2:v1", "guidance/iql2:v1"]
         assert {v["created_by"] for v in got} == {"ci"}
         assert [e.parent_ref for e in seeded.show("guidance/iql2:v1").parents] == ["dataset/toy2:v1"]
+        part = require_zoo().entry("hopper-medium-dql-joint").part  # the shipped entry, whichever run it is
         code, out, err = _run("zoo", "pull", "hopper-medium-dql-joint", *remote, env=env)
-        assert code == 0 and out.strip().splitlines()[-1] == "diffusion/probe-hm-dql-joint:v1", err
-    joint = seeded.resolve("diffusion/probe-hm-dql-joint")
+        assert code == 0 and out.strip().splitlines()[-1] == f"{part.kind}/{part.name}:v1", err  # new on the server
+    joint = seeded.resolve(part.pinned)
     assert joint.created_by == "ci" and seeded.verify().ok
 
 
