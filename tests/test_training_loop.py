@@ -212,12 +212,19 @@ def test_a_signal_stops_after_the_step_with_its_checkpoint_and_resume_is_exact(t
 
 def test_a_second_signal_stops_at_once_and_no_checkpoint_dir_keeps_ctrl_c(tmp_path: Path) -> None:
     """Ctrl-C twice is Ctrl-C (KeyboardInterrupt mid-step); without checkpoints the loop installs nothing."""
-    with pytest.raises(KeyboardInterrupt):
-        train(SignalAt(0, step=11, signum=signal.SIGINT, times=2), _sampler(), _cfg(),
-              checkpoint_dir=tmp_path / "run")
-    assert [p.name for p in list_checkpoints(tmp_path / "run", CHECKPOINTS)] == ["step-000000005", "step-000000010"]
-    with pytest.raises(KeyboardInterrupt):
-        train(SignalAt(0, step=3, signum=signal.SIGINT), _sampler(), _cfg())
+    # Python's own Ctrl-C handler, whatever an earlier test in this process left installed: the second signal
+    # goes to the handler found at the start, and only this one raises KeyboardInterrupt
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(SignalAt(0, step=11, signum=signal.SIGINT, times=2), _sampler(), _cfg(),
+                  checkpoint_dir=tmp_path / "run")
+        assert [p.name for p in list_checkpoints(tmp_path / "run", CHECKPOINTS)] == ["step-000000005",
+                                                                                      "step-000000010"]
+        with pytest.raises(KeyboardInterrupt):
+            train(SignalAt(0, step=3, signum=signal.SIGINT), _sampler(), _cfg())
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_time_based_checkpoints_fall_on_log_windows_and_resume_exactly(tmp_path: Path) -> None:
