@@ -183,9 +183,9 @@ class SignalAt(ToyActorCritic):
     def update(self, batch: Mapping[str, Tensor], step: int) -> dict[str, float]:
         if step == self.signal_step:
             for _ in range(self.times):
-                # To this thread, not the process: a process-directed signal may land on one of torch's threads and
-                # wait there for the CPU, so that two sent back to back merge into one pending signal (seen on a
-                # loaded machine). A thread-directed one is taken before the next bytecode runs.
+                # To this thread, not the process: a process-directed signal may be delivered to one of torch's
+                # threads, and two sent back to back could then merge into one pending signal; a thread-directed
+                # one is taken here, before the next bytecode runs.
                 signal.pthread_kill(threading.get_ident(), self.signum)
         return super().update(batch, step)
 

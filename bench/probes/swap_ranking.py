@@ -31,7 +31,6 @@ from _emit import emit  # bench/probes/_emit.py, beside this script
 
 from modhub.artifacts import Artifact
 from modhub.compose.policy import (
-    ComposedPolicy,
     FramedCritic,
     compose,
     load_diffusion,
@@ -41,35 +40,29 @@ from modhub.compose.policy import (
 from modhub.diffusion.samplers import sample
 from modhub.errors import ConfigError
 from modhub.eval.envs import env_spec
-from modhub.eval.rollout import run_episodes
+from modhub.eval.rollout import collect_transitions
 from modhub.guidance.configs import SelectionConfig, parse_inference_config
 from modhub.guidance.inference import candidate_values, selection_probs
 from modhub.hub import Hub
 
 
-class _Recorder:
-    """A policy that passes observations to another and keeps them: the states a rollout visits."""
-
-    def __init__(self, policy: ComposedPolicy) -> None:
-        self.policy = policy
-        self.seen: list[np.ndarray] = []
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        self.seen.append(np.array(obs, dtype=np.float32))
-        return self.policy(obs)
-
-    def on_episode_start(self, slots: np.ndarray, seeds: np.ndarray) -> None:
-        hook = getattr(self.policy, "on_episode_start", None)
-        if hook is not None:
-            hook(slots, seeds)
-
-
 def rollout_states(diffusion: Artifact, guidance: Artifact, env_id: str, episodes: int, seed: int) -> tuple[
         np.ndarray, list[float]]:
-    """Observations visited by ``episodes`` episodes of the model with ``guidance`` by its own rule, and returns."""
-    rec = _Recorder(compose(diffusion, [guidance], seed=seed, native=True))
-    stats = run_episodes(rec, env_spec(env_id), episodes, seed=seed, num_envs=min(episodes, 8))
-    return np.concatenate(rec.seen), stats.returns.tolist()
+    """Observations of ``episodes`` whole episodes of the model with ``guidance`` by its own rule, and their returns.
+
+    Through the evaluation's own recorder (:func:`collect_transitions`: episodes in seed order, independent
+    of the vector width), asked for enough steps that the first ``episodes`` episodes are whole; the rest
+    is cut off, so no spare slot's extra episode adds states.
+    """
+    spec = env_spec(env_id)
+    if spec.max_episode_steps is None:
+        raise ConfigError(f"{env_id} has no episode limit: say how many steps to record instead")
+    policy = compose(diffusion, [guidance], seed=seed, native=True)
+    ds = collect_transitions(policy, spec, episodes * spec.max_episode_steps, seed=seed,
+                             num_envs=min(episodes, 8)).dataset
+    starts = ds.episode_starts
+    end = int(starts[episodes]) if len(starts) > episodes else len(ds)
+    return ds.observations[:end], ds.episode_returns[:episodes].tolist()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -28,7 +28,8 @@ from modhub.compose.settings import ComposeSettings
 from modhub.errors import NotFound
 from modhub.hub import Hub
 
-#: LABEL=DIFFUSION_REF,OWN_CRITIC_REF of the two DQL models the zoo ships (seed 0, hopper-medium)
+#: LABEL=DIFFUSION_REF,OWN_CRITIC_REF: the budget probe's DQL joint model (the zoo's until the thirteenth session)
+#: and the zoo's DQL GFDT (seed 0, hopper-medium)
 MODELS = (
     "DQL joint=diffusion/probe-hm-dql-joint:v1,guidance/probe-hm-dql-joint-critic:v1",
     "DQL GFDT=diffusion/hopper-medium-dql-gfdt-s0-fa00edb9:v1,guidance/hopper-medium-td-m-494e7aa8:v1",
