@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 13: antmaze-umaze (recipe 2) if it is not registered yet, then the AntMaze paper sweep, both from the
-# worktree pinned at the commit that set the preset's 100k budget ($CAMPAIGN/antmaze-paper3-src; git worktree add
-# --detach $CAMPAIGN/antmaze-paper3-src COMMIT, the commit in
+# worktree pinned at the commit that set the preset's 100k budget ($CAMPAIGN/antmaze-src; git worktree add
+# --detach $CAMPAIGN/antmaze-src COMMIT, the commit in
 # bench/campaign/README.md). Rerunning resumes: registered data is taken, finished tasks are skipped, runs
 # continue from checkpoints.
 # Start detached: CAMPAIGN=/work/campaign setsid nohup bash bench/campaign/run-antmaze.sh >> LOG 2>&1 < /dev/null &
@@ -12,9 +12,9 @@ set -u
 C=${CAMPAIGN:-/work/campaign}
 PY=${PY:-/work/main/.venv/bin/python}
 HERE=$(cd "$(dirname "$0")" && pwd)
-CAMPAIGN=$C SRC=$C/antmaze-paper3-src NAMES=antmaze-umaze PY=$PY bash "$HERE/make-antmaze.sh"
+CAMPAIGN=$C SRC=$C/antmaze-src NAMES=antmaze-umaze PY=$PY bash "$HERE/make-antmaze.sh"
 # two sweep workers at the default weight (1024): half the paper-mid campaign's share, since issue 16's
 # hopper-medium cells come first on this machine
-CAMPAIGN=$C PY=$PY bash "$HERE/run-paper.sh" antmaze antmaze-paper3-src 0
+CAMPAIGN=$C PY=$PY bash "$HERE/run-paper.sh" antmaze antmaze-src 0
 exit
 }

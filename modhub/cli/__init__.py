@@ -15,6 +15,7 @@ from modhub.cli import compose as compose  # compose, compat show/matrix/ls, eva
 from modhub.cli import data as data  # data make / import / ls / show
 from modhub.cli import db as db  # db upgrade / status
 from modhub.cli import maintenance as maintenance  # verify, gc, export, import
+from modhub.cli import pack as pack  # bench pack / unpack (a sweep carried between machines)
 from modhub.cli import paper as paper  # bench paper (tables 3-7, section 5, figure 2)
 from modhub.cli import quickstart as quickstart  # the guided walk-through (`make demo`)
 from modhub.cli import reference as reference  # cli/REFERENCE.md generator

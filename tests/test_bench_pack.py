@@ -1,0 +1,165 @@
+"""modhub.bench.pack: a sweep's state carried to a fresh hub (a new machine) and resumed there.
+
+Tiny grids as in test_bench_sweep (400-transition hopper data, width-8 networks, a few steps): these
+check what is carried and refused, not learning.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from typer.testing import CliRunner
+
+from modhub.bench import pack as pk
+from modhub.bench import sweep as sw
+from modhub.errors import ArtifactCorrupt, ConfigError
+from modhub.hub import Hub
+
+TINY_TRAIN: dict[str, Any] = {"steps": 4, "hidden": 8, "batch_size": 16, "eval_every": 2, "eval_episodes": 1,
+                              "eval_envs": 1, "ckpt_every": 2}
+DATASET = "hopper-medium-n400"
+
+
+def _plan(**over: Any) -> sw.Plan:
+    cfg: dict[str, Any] = {
+        "name": "tiny", "envs": ["hopper"], "datasets": ["medium"], "dataset_size": 400, "seeds": [0, 1],
+        "algos": {"dql": ["joint", "gfdt"]}, "members": True,
+        "guidance": {"steps": 4, "hidden": 8, "batch_size": 16},
+        "train": dict(TINY_TRAIN), "eval": {"episodes": 1, "num_envs": 1},
+    }
+    cfg.update(over)
+    return sw.plan(sw.parse_config(cfg))
+
+
+@pytest.fixture
+def gym() -> None:
+    pytest.importorskip("gymnasium", reason="sweeps make datasets and evaluate in MuJoCo: pip install 'modhub[gym]'")
+    pytest.importorskip("mujoco")
+
+
+def _interrupt_gfdt_after_step_2(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The GFDT diffusion runs stop right after their step-2 checkpoint, as a machine taken away would."""
+    import modhub.training.loop as loop
+
+    real = loop.save_checkpoint
+
+    def save(ckpt_dir: Any, step: int, **kw: Any) -> Any:
+        path = real(ckpt_dir, step, **kw)
+        if step == 2 and "-gfdt-" in str(ckpt_dir):
+            raise RuntimeError("machine taken away")
+        return path
+
+    monkeypatch.setattr(loop, "save_checkpoint", save)
+
+
+def _scores(p: sw.Plan, home: Path) -> dict[str, float]:
+    return {f"{c.algo} {c.mode} s{c.seed}": ev["score"] for c, ev, _ in sw.cell_results(p, home) if ev is not None}
+
+
+def test_a_pack_resumes_the_sweep_on_a_fresh_hub(gym: None, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """Machine A finishes the joint cells and is taken away mid-GFDT; machine B unpacks and finishes only the rest."""
+    a, b, packed = tmp_path / "a", tmp_path / "b", tmp_path / "pack"
+    p = _plan()
+    _interrupt_gfdt_after_step_2(monkeypatch)
+    cut = sw.run_sweep(p, home=a)
+    assert sorted(cut.failed) == ["hopper-medium dql gfdt s0", "hopper-medium dql gfdt s1"]
+    monkeypatch.undo()
+    with Hub(home=a) as hub:
+        rep = pk.pack(hub, packed)
+        digest = hub.made_dataset("hopper-medium", size=400).manifest.dataset_digest
+    assert rep.bundles_written == 2  # the joint members (both seeds and their critics), the TD members
+    assert [r.split(" at ")[1] for r in rep.runs] == ["step-000000002", "step-000000002"]
+    assert not list(packed.glob("**/.*.partial"))
+    index = json.loads((packed / pk.PACK_INDEX).read_text())
+    assert [d["digest"] for d in index["datasets"].values()] == [digest]
+    assert all(r.startswith(pk.HOME_TOKEN + "/") for f in (packed / "tasks").glob("*.json")
+               for r in [json.loads(f.read_text())["result"].get("run_folder") or pk.HOME_TOKEN + "/"])
+    again = pk.pack(Hub(home=a), packed)  # nothing changed: nothing rewritten
+    assert again.bundles_written == 0 and again.bundles_kept == 2
+
+    with Hub(home=b) as hub:
+        back = pk.unpack(hub, packed)
+    assert back.datasets_to_make == [DATASET] and back.versions == 6  # 2 x (joint model + its critic) + 2 TD
+    assert len(back.runs) == 2
+    resumed = sw.run_sweep(p, home=b)
+    assert resumed.ok, resumed.failed
+    # only the dataset is made again; the joint cells and the TD guidance are not retrained, GFDT resumes
+    assert resumed.ran == {"dataset": 1, "guidance": 0, "diffusion": 2, "eval": 2}  # and no members task
+    with Hub(home=b) as hub:
+        assert hub.made_dataset("hopper-medium", size=400).manifest.dataset_digest == digest
+    for cell in p.cells:
+        if cell.mode == "gfdt":
+            rec = sw.read_record(b, cell.diffusion_key)
+            assert rec is not None and rec["result"]["run_folder"].startswith(str(b) + "/")
+            metrics = json.loads((Path(rec["result"]["run_folder"]) / "checkpoints" / "metrics.json").read_text())
+            assert metrics["summary"]["resumed_from"] == 2 and metrics["steps"] == 4
+    # machine A, left to finish by itself, gets the same scores: the carried resume is the run it would have been
+    assert sw.run_sweep(p, home=a).ok
+    assert _scores(p, b) == _scores(p, a) and len(_scores(p, a)) == 4
+
+
+def test_a_damaged_or_foreign_pack_restores_nothing(gym: None, tmp_path: Path) -> None:
+    a, packed = tmp_path / "a", tmp_path / "pack"
+    p = _plan(algos={"dql": ["joint"]})
+    assert sw.run_sweep(p, home=a).ok
+    with Hub(home=a) as hub:
+        pk.pack(hub, packed)
+    with pytest.raises(ConfigError, match="is not a sweep pack"):
+        pk.unpack(Hub(home=tmp_path / "b"), tmp_path)
+
+    (bundle,) = (packed / "bundles").glob("*.tar")
+    data = bytearray(bundle.read_bytes())
+    data[-600] ^= 1
+    bundle.write_bytes(bytes(data))
+    c = tmp_path / "c"
+    with pytest.raises(ArtifactCorrupt, match=r"not the file the pack's index names .*nothing was restored"):
+        pk.unpack(Hub(home=c), packed)
+    assert not list(c.glob("sweeps/tasks/*.json")) and Hub(home=c).ls() == []
+
+
+def test_a_remade_dataset_of_other_content_is_refused(gym: None, tmp_path: Path) -> None:
+    """The carried models were trained on the carried data: other content under the same task is refused both ways."""
+    a, packed = tmp_path / "a", tmp_path / "pack"
+    assert sw.run_sweep(_plan(algos={"dql": ["joint"]}), home=a).ok
+    with Hub(home=a) as hub:
+        pk.pack(hub, packed)
+    index = json.loads((packed / pk.PACK_INDEX).read_text())
+    (entry,) = index["datasets"].values()
+    entry["digest"] = "0" * 64
+    (packed / pk.PACK_INDEX).write_text(json.dumps(index))
+    with pytest.raises(ConfigError, match=f"dataset {DATASET}: this hub holds .* trained on data of digest 0{{64}}"):
+        pk.unpack(Hub(home=a), packed)
+    with pytest.raises(ConfigError, match=r"remade with other content.*nothing was written"):
+        pk.pack(Hub(home=a), packed)
+
+
+def test_packing_a_hub_that_never_unpacked_keeps_the_pack(gym: None, tmp_path: Path) -> None:
+    """A new machine that forgot to unpack first must not erase the campaign it would have carried."""
+    a, packed = tmp_path / "a", tmp_path / "pack"
+    assert sw.run_sweep(_plan(algos={"dql": ["joint"]}), home=a).ok
+    with Hub(home=a) as hub:
+        first = pk.pack(hub, packed)
+    with Hub(home=tmp_path / "fresh") as hub:
+        second = pk.pack(hub, packed)
+    assert second.records == first.records and second.bundles_written == 0
+    assert len(list((packed / "tasks").glob("*.json"))) == first.records
+    assert len(json.loads((packed / pk.PACK_INDEX).read_text())["bundles"]) == 1
+
+
+def test_cli_pack_and_unpack(gym: None, tmp_path: Path) -> None:
+    from modhub.cli import app
+
+    a, packed = tmp_path / "a", tmp_path / "pack"
+    assert sw.run_sweep(_plan(algos={"dql": ["joint"]}, seeds=[0]), home=a).ok
+    runner = CliRunner()
+    out = runner.invoke(app, ["bench", "pack", str(packed), "--home", str(a)])
+    assert out.exit_code == 0, out.output
+    assert f"packed 3 task records into {packed}: 1 bundle(s) written, 0 kept, 0 run(s) under way" in out.output
+    out = runner.invoke(app, ["bench", "unpack", str(packed), "--home", str(tmp_path / "b"), "--json"])
+    assert out.exit_code == 0, out.output
+    report = json.loads(out.output)
+    assert report["records"] == 3 and report["versions"] == 2 and report["datasets_to_make"] == [DATASET]
