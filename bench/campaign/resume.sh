@@ -13,6 +13,7 @@ ROOT=$(cd "$HERE/../.." && pwd)
 MODHUB=${MODHUB:-$ROOT/.venv/bin/modhub}
 running() { pgrep -f "$1" > /dev/null; }
 mkdir -p "$C"
+git -C "$ROOT" worktree prune  # worktrees registered on a machine that is gone
 while read -r name commit; do  # the pinned worktrees: NAME COMMIT per line
   case "$name" in ''|'#'*) continue;; esac
   [ -d "$C/$name" ] || git -C "$ROOT" worktree add --detach "$C/$name" "$commit" > /dev/null || exit 1
