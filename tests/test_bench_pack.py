@@ -163,3 +163,38 @@ def test_cli_pack_and_unpack(gym: None, tmp_path: Path) -> None:
     assert out.exit_code == 0, out.output
     report = json.loads(out.output)
     assert report["records"] == 3 and report["versions"] == 2 and report["datasets_to_make"] == [DATASET]
+
+
+def _fake_step(run: Path, step: int, payload: bytes) -> None:
+    d = run / "checkpoints" / f"step-{step:09d}"
+    d.mkdir(parents=True)
+    (d / "tensors.safetensors").write_bytes(payload)
+    (d / "index.json").write_text("{}")
+
+
+def test_a_run_that_checkpoints_mid_copy_is_copied_again(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run still training writes step 4 while step 2 is being copied: the pack holds step 4, whole, not a mix."""
+    run, target = tmp_path / "runs" / "r", tmp_path / "pack" / "runs" / "r"
+    run.mkdir(parents=True)
+    (run / "run.json").write_text('{"run": 1}')
+    _fake_step(run, 2, b"two")
+    real = pk.shutil.copyfile
+    calls: list[str] = []
+
+    def copy_while_training(src: Any, dst: Any) -> Any:
+        calls.append(Path(src).parent.name)
+        if len(calls) == 1:
+            _fake_step(run, 4, b"four")
+        return real(src, dst)
+
+    monkeypatch.setattr(pk.shutil, "copyfile", copy_while_training)
+    snap = pk._snapshot_run(run, target, None)
+    assert snap is not None and snap["step"] == "step-000000004"
+    assert (target / "checkpoints" / "step-000000004" / "tensors.safetensors").read_bytes() == b"four"
+    assert not (target / "checkpoints" / "step-000000002").exists()
+    assert sorted(snap["files"]) == ["checkpoints/step-000000004/index.json",
+                                     "checkpoints/step-000000004/tensors.safetensors", "run.json"]
+    assert not list(target.parent.glob(".*.partial"))
+    # unchanged since: nothing is copied again
+    calls.clear()
+    assert pk._snapshot_run(run, target, snap["files"]) == snap and calls == []

@@ -115,9 +115,9 @@ def _read_json(path: Path) -> Any:
 
 
 def _refs(rec: Mapping[str, Any]) -> list[str]:
-    from modhub.bench.sweep import _refs_of
+    from modhub.bench.sweep import refs_of
 
-    return _refs_of(rec["result"])
+    return refs_of(rec["result"])
 
 
 def _rebase(value: Any, old: str, new: str) -> Any:

@@ -692,7 +692,8 @@ def _kept_folder(hub: Any, writes: str, name: str) -> str | None:
     return str(found[0]) if len(found) == 1 else None
 
 
-def _refs_of(result: Mapping[str, Any]) -> list[str]:
+def refs_of(result: Mapping[str, Any]) -> list[str]:
+    """The artifact refs a task's result names: the ones that must still resolve for the task to count as done."""
     refs = [v for k, v in result.items() if k in ("ref", "critic") and isinstance(v, str)]
     return refs + [v for v in result.get("refs", ()) if isinstance(v, str)]  # a members task names every member
 
@@ -702,7 +703,7 @@ def finished(hub: Any, key: str) -> dict[str, Any] | None:
     rec = read_record(hub.home, key)
     if rec is None:
         return None
-    for ref in _refs_of(rec["result"]):
+    for ref in refs_of(rec["result"]):
         try:
             hub.resolve(ref)
         except ModhubError:
