@@ -34,3 +34,32 @@ def _isolated_home(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest
     except ImportError:
         pass
     yield home
+
+
+_WATCHED_SIGNALS = ("SIGINT", "SIGTERM")
+
+
+@pytest.fixture(autouse=True)
+def _signal_handlers_restored(request: pytest.FixtureRequest) -> Iterator[None]:
+    """A test leaves the process's SIGINT/SIGTERM handlers as it found them (else a later test's stop logic breaks).
+
+    Why: the thirteenth session's second-signal test failed only in the full suite: some earlier test left
+    another handler installed, and the training loop's second signal went to it. This names the test that
+    leaks, restores the handler so the rest of the suite is unaffected, and fails it.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = {name: signal.getsignal(getattr(signal, name)) for name in _WATCHED_SIGNALS}
+    yield
+    leaked = []
+    for name, handler in before.items():
+        now = signal.getsignal(getattr(signal, name))
+        if now is not handler:
+            leaked.append(f"{name}: {handler!r} -> {now!r}")
+            signal.signal(getattr(signal, name), handler)
+    if leaked:
+        pytest.fail(f"{request.node.nodeid} left signal handlers changed: {'; '.join(leaked)}", pytrace=False)

@@ -61,6 +61,8 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import threading
 import time
 import tomllib
 import traceback
@@ -960,6 +962,10 @@ class _Ray:
             raise MissingDependency(f"--backend ray needs Ray ({exc}): pip install 'modhub[ray]'") from None
         self.ray = ray
         env = {"env_vars": {"MODHUB_THREADS": os.environ.get("MODHUB_THREADS", "1"), "OMP_NUM_THREADS": "1"}}
+        # ray.init installs its own SIGTERM handler in this (driver) process and shutdown leaves it there;
+        # the caller's handler comes back at close, so a sweep run inside a program does not change how it stops
+        self._sigterm = signal.getsignal(signal.SIGTERM) if threading.current_thread() is threading.main_thread() \
+            else None
         if not ray.is_initialized():
             if address:
                 ray.init(address=address, runtime_env=env, log_to_driver=False)
@@ -986,6 +992,8 @@ class _Ray:
     def close(self) -> None:
         if self._owns:
             self.ray.shutdown()
+        if self._sigterm is not None and signal.getsignal(signal.SIGTERM) is not self._sigterm:
+            signal.signal(signal.SIGTERM, self._sigterm)
 
 
 def check_cluster_storage(backend: str, address: str | None, db_url: str, home: Path) -> list[str]:
