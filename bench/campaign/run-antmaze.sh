@@ -1,9 +1,7 @@
 #!/usr/bin/env bash
 # Issue 13: antmaze-umaze (recipe 2) if it is not registered yet, then the AntMaze paper sweep, both from the
-# worktree pinned at the commit that set the preset's 100k budget ($CAMPAIGN/antmaze-src; git worktree add
-# --detach $CAMPAIGN/antmaze-src COMMIT, the commit in
-# bench/campaign/README.md). Rerunning resumes: registered data is taken, finished tasks are skipped, runs
-# continue from checkpoints.
+# pinned worktree $CAMPAIGN/antmaze-src (its commit is in bench/campaign/pins; resume.sh makes it). Rerunning
+# resumes: registered data is taken, finished tasks are skipped, runs continue from checkpoints.
 # Start detached: CAMPAIGN=/work/campaign setsid nohup bash bench/campaign/run-antmaze.sh >> LOG 2>&1 < /dev/null &
 set -u
 # one block, read whole before it runs: bash reads a script as it goes, so an edit to this file while a
