@@ -198,3 +198,21 @@ def test_a_run_that_checkpoints_mid_copy_is_copied_again(tmp_path: Path, monkeyp
     # unchanged since: nothing is copied again
     calls.clear()
     assert pk._snapshot_run(run, target, snap["files"]) == snap and calls == []
+
+
+def test_unpack_says_which_datasets_are_remade_and_which_imported(tmp_path: Path) -> None:
+    """Adroit's data exist here only as imports: the report says to import them, not that the sweep remakes them."""
+    packed = tmp_path / "pack"
+    packed.mkdir()
+    datasets = {f"k{i}": {"name": n, "ref": f"dataset/{n}:v1@sha256:{'a' * 64}", "digest": "b" * 64,
+                          "spec": {"name": n, "size": None, "seed": 0}}
+                for i, n in enumerate(["pen-expert", "hopper-medium"])}
+    (packed / pk.PACK_INDEX).write_text(json.dumps({"format": pk.PACK_FORMAT, "format_version": pk.PACK_VERSION,
+                                                    "datasets": datasets, "bundles": {}, "runs": {}}))
+    with Hub(home=tmp_path / "hub") as hub:
+        report = pk.unpack(hub, packed)
+    assert report.datasets_to_make == ["pen-expert (import D4RL's file: `modhub data import`)", "hopper-medium"]
+    assert report.records == 0 and report.versions == 0
+    (packed / pk.PACK_INDEX).write_text(json.dumps({"format": pk.PACK_FORMAT, "format_version": 2}))
+    with pytest.raises(ConfigError, match="pack format version 2, this modhub reads version 1"):
+        pk.unpack(Hub(home=tmp_path / "hub"), packed)

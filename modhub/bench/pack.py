@@ -287,6 +287,21 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
     return report
 
 
+def _held_dataset(hub: Any, spec: Mapping[str, Any]) -> tuple[Any, str]:
+    """The dataset this hub already holds for a dataset task's spec (or None), and how it is had: make or import."""
+    from modhub.data.domains import adroit_task
+
+    name = spec.get("name")
+    if not isinstance(name, str):
+        return None, "make"
+    if adroit_task(name) is not None:  # Adroit's exist here only as imports (the sweep's dataset task does the same)
+        try:
+            return hub.imported_dataset(name), "import"
+        except ModhubError:
+            return None, "import"
+    return hub.made_dataset(name, size=spec.get("size"), seed=spec.get("seed", 0)), "make"
+
+
 def _run_folders(result: Mapping[str, Any]) -> Iterable[str]:
     folder = result.get("run_folder")
     if isinstance(folder, str):
@@ -315,11 +330,10 @@ def unpack(hub: Any, src: str | os.PathLike[str], *, log: Callable[[str], None] 
     records = _records(pack_dir / TASKS)
 
     for ds in index.get("datasets", {}).values():
-        spec = ds.get("spec") or {}
-        held = hub.made_dataset(spec["name"], size=spec.get("size"), seed=spec.get("seed", 0)) \
-            if spec.get("name") else None
+        held, how = _held_dataset(hub, ds.get("spec") or {})
         if held is None:
-            report.datasets_to_make.append(str(ds.get("name")))
+            report.datasets_to_make.append(str(ds.get("name")) + (" (import D4RL's file: `modhub data import`)"
+                                                                  if how == "import" else ""))
         elif held.manifest.dataset_digest != ds["digest"]:
             raise ConfigError(
                 f"dataset {ds.get('name')}: this hub holds {held.pinned_ref} (content digest "
