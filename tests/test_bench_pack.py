@@ -85,12 +85,19 @@ def test_a_pack_resumes_the_sweep_on_a_fresh_hub(gym: None, tmp_path: Path,
         back = pk.unpack(hub, packed)
     assert back.datasets_to_make == [DATASET] and back.versions == 6  # 2 x (joint model + its critic) + 2 TD
     assert len(back.runs) == 2
+    # machine B runs other code: its remade dataset is the same data in another file (the metadata names the code)
+    import modhub.behaviour.trainer as behaviour_trainer
+
+    monkeypatch.setattr(behaviour_trainer, "code_version", lambda: "0.0.0+gmachineb")
     resumed = sw.run_sweep(p, home=b)
+    monkeypatch.undo()
     assert resumed.ok, resumed.failed
     # only the dataset is made again; the joint cells and the TD guidance are not retrained, GFDT resumes
     assert resumed.ran == {"dataset": 1, "guidance": 0, "diffusion": 2, "eval": 2}  # and no members task
-    with Hub(home=b) as hub:
-        assert hub.made_dataset("hopper-medium", size=400).manifest.dataset_digest == digest
+    with Hub(home=a) as hub_a, Hub(home=b) as hub_b:
+        made_a, made_b = (h.made_dataset("hopper-medium", size=400) for h in (hub_a, hub_b))
+        assert made_b.manifest.dataset_digest == made_a.manifest.dataset_digest == digest
+        assert made_b.sha256 != made_a.sha256  # other bytes, same data: the runs are named by the data
     for cell in p.cells:
         if cell.mode == "gfdt":
             rec = sw.read_record(b, cell.diffusion_key)
@@ -216,3 +223,21 @@ def test_unpack_says_which_datasets_are_remade_and_which_imported(tmp_path: Path
     (packed / pk.PACK_INDEX).write_text(json.dumps({"format": pk.PACK_FORMAT, "format_version": 2}))
     with pytest.raises(ConfigError, match="pack format version 2, this modhub reads version 1"):
         pk.unpack(Hub(home=tmp_path / "hub"), packed)
+
+
+def test_a_run_folder_named_the_older_way_is_still_used(gym: None, tmp_path: Path) -> None:
+    """Runs started by a modhub that named folders by the dataset artifact's ref resume under this one."""
+    from modhub.config import canonical_digest
+    from modhub.training.request import TrainRequest
+
+    with Hub(home=tmp_path / "hub") as hub:
+        made = hub.make_dataset("hopper-medium", size=400)
+        req = TrainRequest.of(algo="td", steps=2, hidden=8, batch_size=16, dataset=made.pinned_ref)
+        folder = hub.run_folder(req, name="probe")
+        by_content = f"dataset-content:{made.manifest.dataset_digest}"
+        assert folder.name == f"guidance-probe-{canonical_digest(req.pinned({'dataset': by_content}).identity())[:16]}"
+        legacy = folder.with_name(f"guidance-probe-{canonical_digest(req.identity())[:16]}")
+        legacy.mkdir(parents=True)
+        assert hub.run_folder(req, name="probe") == legacy
+        folder.mkdir()  # both exist: the current name wins
+        assert hub.run_folder(req, name="probe") == folder

@@ -12,8 +12,8 @@ version and requirements), so ``modhub compat ls`` lists it and a rerun does not
 A run is one :class:`~modhub.training.request.TrainRequest` (:meth:`TrainingHubMixin.train_request`;
 ``train_guidance``, ``train_diffusion`` and ``train`` build one from keywords). It works in
 ``$MODHUB_HOME/runs/<kind>-<name>-<digest>``, the digest taken over the request's canonical JSON
-with its refs pinned to sha256 (:meth:`TrainRequest.identity`): everything that decides the
-result. An interrupted run continues from its last checkpoint when the same request is made
+with its guidance and policy pinned to sha256 and its dataset to its content digest
+(:meth:`TrainRequest.identity`, ``_run_dir``): everything that decides the result. An interrupted run continues from its last checkpoint when the same request is made
 again, and a finished run's folder is removed once its artifacts are in the hub
 (``keep_run=True`` keeps it).
 """
@@ -112,9 +112,23 @@ class TrainingHubMixin(_Base):
         version = self.resolve(_typed(ref, kind, what))
         return version, self.load(version.pinned_ref)
 
-    def _run_dir(self, kind: str, name: str, request: TrainRequest) -> Path:
-        """The folder a request trains in: named by the digest of its canonical JSON (refs pinned)."""
-        return self.home / RUNS_DIR / f"{kind}-{name}-{canonical_digest(request.identity())[:16]}"
+    def _run_dir(self, kind: str, name: str, request: TrainRequest, dataset: ArtifactVersion) -> Path:
+        """The folder a request trains in: named by the digest of its canonical JSON, refs pinned.
+
+        The dataset is pinned by its content (``dataset_digest``), not by its artifact's sha256:
+        two makes of the same data under other code versions differ in their files (the metadata
+        records which modhub made them) but are the same training input, and the run's own
+        ``run.json``, which every resume checks, pins the data by content too. So a run carried to
+        another machine (``modhub bench pack``), where the sweep remade the data, resumes there.
+        A folder named the older way (by the dataset artifact's pinned ref) is still used when it
+        exists, so runs started by an older modhub resume under this one.
+        """
+        runs = self.home / RUNS_DIR
+        digest = dataset.manifest.dataset_digest
+        by_content = request.pinned({"dataset": f"dataset-content:{digest}"}) if digest else request
+        folder = runs / f"{kind}-{name}-{canonical_digest(by_content.identity())[:16]}"
+        legacy = runs / f"{kind}-{name}-{canonical_digest(request.identity())[:16]}"
+        return legacy if legacy != folder and legacy.is_dir() and not folder.exists() else folder
 
     def _publish(self, outputs: list[TrainedArtifact], names: Mapping[str, str],
                  parents: Mapping[str, ArtifactVersion], alias: str | None) -> list[ArtifactVersion]:
@@ -167,7 +181,7 @@ class TrainingHubMixin(_Base):
             parents["policy"] = self.resolve(_typed(request.policy, "diffusion", "the policy"))
         pinned = resolved(request.pinned({k: v.pinned_ref for k, v in parents.items()}))
         name = _train_name(request, parents["dataset"], name, default_name)
-        return parents, pinned, name, self._run_dir(recipe.writes, name, pinned)
+        return parents, pinned, name, self._run_dir(recipe.writes, name, pinned, parents["dataset"])
 
     def run_folder(self, request: TrainRequest, *, name: str | None = None,
                    default_name: str | None = None) -> Path:
