@@ -238,6 +238,9 @@ def test_a_run_folder_named_the_older_way_is_still_used(gym: None, tmp_path: Pat
         assert folder.name == f"guidance-probe-{canonical_digest(req.pinned({'dataset': by_content}).identity())[:16]}"
         legacy = folder.with_name(f"guidance-probe-{canonical_digest(req.identity())[:16]}")
         legacy.mkdir(parents=True)
-        assert hub.run_folder(req, name="probe") == legacy
-        folder.mkdir()  # both exist: the current name wins
+        (legacy / "marker").write_text("started by an older modhub")
+        assert hub.run_folder(req, name="probe") == legacy  # a query finds it and moves nothing
+        # a run about to train there renames it to the current name, so a pack carries it under that one
+        hub.train_request(req, name="probe", keep_run=True)
+        assert not legacy.exists() and (folder / "marker").read_text() == "started by an older modhub"
         assert hub.run_folder(req, name="probe") == folder

@@ -13,9 +13,9 @@ A run is one :class:`~modhub.training.request.TrainRequest` (:meth:`TrainingHubM
 ``train_guidance``, ``train_diffusion`` and ``train`` build one from keywords). It works in
 ``$MODHUB_HOME/runs/<kind>-<name>-<digest>``, the digest taken over the request's canonical JSON
 with its guidance and policy pinned to sha256 and its dataset to its content digest
-(:meth:`TrainRequest.identity`, ``_run_dir``): everything that decides the result. An interrupted run continues from its last checkpoint when the same request is made
-again, and a finished run's folder is removed once its artifacts are in the hub
-(``keep_run=True`` keeps it).
+(:meth:`TrainRequest.identity`, ``_run_dir``): everything that decides the result. An interrupted
+run continues from its last checkpoint when the same request is made again, and a finished run's
+folder is removed once its artifacts are in the hub (``keep_run=True`` keeps it).
 """
 
 from __future__ import annotations
@@ -112,7 +112,8 @@ class TrainingHubMixin(_Base):
         version = self.resolve(_typed(ref, kind, what))
         return version, self.load(version.pinned_ref)
 
-    def _run_dir(self, kind: str, name: str, request: TrainRequest, dataset: ArtifactVersion) -> Path:
+    def _run_dir(self, kind: str, name: str, request: TrainRequest, dataset: ArtifactVersion, *,
+                 migrate: bool = False) -> Path:
         """The folder a request trains in: named by the digest of its canonical JSON, refs pinned.
 
         The dataset is pinned by its content (``dataset_digest``), not by its artifact's sha256:
@@ -121,14 +122,21 @@ class TrainingHubMixin(_Base):
         ``run.json``, which every resume checks, pins the data by content too. So a run carried to
         another machine (``modhub bench pack``), where the sweep remade the data, resumes there.
         A folder named the older way (by the dataset artifact's pinned ref) is still used when it
-        exists, so runs started by an older modhub resume under this one.
+        exists, so runs started by an older modhub resume under this one; ``migrate`` (a run about
+        to train there) renames it to the current name first, so that from then on it is found
+        wherever the data is remade.
         """
         runs = self.home / RUNS_DIR
         digest = dataset.manifest.dataset_digest
         by_content = request.pinned({"dataset": f"dataset-content:{digest}"}) if digest else request
         folder = runs / f"{kind}-{name}-{canonical_digest(by_content.identity())[:16]}"
         legacy = runs / f"{kind}-{name}-{canonical_digest(request.identity())[:16]}"
-        return legacy if legacy != folder and legacy.is_dir() and not folder.exists() else folder
+        if legacy == folder or not legacy.is_dir() or folder.exists():
+            return folder
+        if not migrate:
+            return legacy
+        os.replace(legacy, folder)
+        return folder
 
     def _publish(self, outputs: list[TrainedArtifact], names: Mapping[str, str],
                  parents: Mapping[str, ArtifactVersion], alias: str | None) -> list[ArtifactVersion]:
@@ -166,8 +174,8 @@ class TrainingHubMixin(_Base):
                  if v.manifest.normstats_digest == digest]
         return [("normalized_with", found[0].pinned_ref)] if found else []
 
-    def _placed(self, request: TrainRequest, name: str | None,
-                default_name: str | None) -> tuple[dict[str, ArtifactVersion], TrainRequest, str, Path]:
+    def _placed(self, request: TrainRequest, name: str | None, default_name: str | None, *,
+                migrate: bool = False) -> tuple[dict[str, ArtifactVersion], TrainRequest, str, Path]:
         """The request's parents resolved (nothing loaded), the request pinned to them, its name and run folder."""
         recipe = get_recipe(request.recipe.algo)
         if request.dataset is None:
@@ -181,7 +189,7 @@ class TrainingHubMixin(_Base):
             parents["policy"] = self.resolve(_typed(request.policy, "diffusion", "the policy"))
         pinned = resolved(request.pinned({k: v.pinned_ref for k, v in parents.items()}))
         name = _train_name(request, parents["dataset"], name, default_name)
-        return parents, pinned, name, self._run_dir(recipe.writes, name, pinned, parents["dataset"])
+        return parents, pinned, name, self._run_dir(recipe.writes, name, pinned, parents["dataset"], migrate=migrate)
 
     def run_folder(self, request: TrainRequest, *, name: str | None = None,
                    default_name: str | None = None) -> Path:
@@ -223,7 +231,7 @@ class TrainingHubMixin(_Base):
         """
         from modhub.training.run import TrainingData, run_request
 
-        parents, pinned, name, run_dir = self._placed(request, name, default_name)
+        parents, pinned, name, run_dir = self._placed(request, name, default_name, migrate=True)
         dv = parents["dataset"]
         dart = self.load(dv.pinned_ref)
         guidance: Artifact | None = None
