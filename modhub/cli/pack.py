@@ -14,7 +14,15 @@ if TYPE_CHECKING:
     from modhub.bench.pack import PackReport
 
 
-def _render(report: PackReport, verb: str) -> None:
+def _run(verb: str, folder: Path, home: Path | None, as_json: bool) -> None:
+    """One library call (pack or unpack) on the hub, then the report as JSON or text."""
+    from modhub.bench import pack as packing
+
+    with hub(home) as h:
+        report: PackReport = (packing.pack if verb == "packed" else packing.unpack)(h, folder)
+    if as_json:
+        emit_json(report.to_json())
+        return
     for run in report.runs:
         console.print(f"  run {run}")
     for line in report.skipped:
@@ -41,14 +49,7 @@ def bench_pack(
     Additive: what the pack already holds stays; datasets are not carried (the sweep remakes them and
     their content digests must match). Bring it back with `modhub bench unpack`.
     """
-    from modhub.bench.pack import pack
-
-    with hub(home) as h:
-        report = pack(h, dest)
-    if as_json:
-        emit_json(report.to_json())
-    else:
-        _render(report, "packed")
+    _run("packed", dest, home, as_json)
 
 
 @command(bench_app, name="unpack")
@@ -62,11 +63,4 @@ def bench_unpack(
     Refuses, restoring nothing, a damaged pack or a hub whose dataset has other content than the one
     the pack's artifacts were trained on.
     """
-    from modhub.bench.pack import unpack
-
-    with hub(home) as h:
-        report = unpack(h, src)
-    if as_json:
-        emit_json(report.to_json())
-    else:
-        _render(report, "restored")
+    _run("restored", src, home, as_json)
