@@ -18,7 +18,9 @@ continues them: a task that differs from a finished one only in ``steps`` (its *
 (:func:`modhub.training.run.continue_run` refuses recipes whose settings depend on the budget).
 Evaluations are also stored answers in the hub (``eval_results``), so even a lost record never
 rolls the same policy out twice. The records live beside the blob store because they name its
-artifacts: with PostgreSQL every worker must share ``MODHUB_HOME`` anyway.
+artifacts: with PostgreSQL every worker must share ``MODHUB_HOME`` anyway. A sweep moves to
+another machine with its state (records, finished tasks' artifacts, runs under way) through
+``modhub bench pack`` / ``unpack`` (:mod:`modhub.bench.pack`).
 
 Backends: ``local`` (default) runs ``--workers N`` processes (spawned, one torch thread each), or
 in-process when N = 1; ``ray`` submits the same task function as Ray tasks (one CPU each) and
