@@ -140,8 +140,10 @@ def test_a_remade_dataset_of_other_content_is_refused(gym: None, tmp_path: Path)
     (packed / pk.PACK_INDEX).write_text(json.dumps(index))
     with pytest.raises(ConfigError, match=f"dataset {DATASET}: this hub holds .* trained on data of digest 0{{64}}"):
         pk.unpack(Hub(home=a), packed)
+    before = {f: f.read_bytes() for f in packed.rglob("*") if f.is_file()}
     with pytest.raises(ConfigError, match=r"remade with other content.*nothing was written"):
         pk.pack(Hub(home=a), packed)
+    assert {f: f.read_bytes() for f in packed.rglob("*") if f.is_file()} == before
 
 
 def test_packing_a_hub_that_never_unpacked_keeps_the_pack(gym: None, tmp_path: Path) -> None:

@@ -215,11 +215,10 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
     covered = {sha for b in bundles.values() for sha in b["sha256s"]}
     keep: dict[str, dict[str, Any]] = dict(carried)
 
-    # members tasks first: their bundle covers the grouped guidance/diffusion tasks that name the same versions
-    for key in sorted(records, key=lambda k: (records[k].get("kind") != "members", k)):
-        rec = records[key]
-        label = rec.get("label", key)
+    # the datasets first, before anything is written: other content under a carried task refuses the whole pack
+    for key, rec in records.items():
         if rec.get("kind") == "dataset":
+            label = rec.get("label", key)
             try:
                 digest = hub.resolve(rec["result"]["ref"]).manifest.dataset_digest
             except ModhubError:  # carried in, not made again here yet: the pack's entry stands
@@ -235,6 +234,12 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
             datasets[key] = {"name": rec["result"].get("name"), "ref": rec["result"]["ref"], "digest": digest,
                              "spec": rec.get("spec")}
             keep[key] = rec
+
+    # members tasks first: their bundle covers the grouped guidance/diffusion tasks that name the same versions
+    for key in sorted(records, key=lambda k: (records[k].get("kind") != "members", k)):
+        rec = records[key]
+        label = rec.get("label", key)
+        if rec.get("kind") == "dataset":
             continue
         refs = _refs(rec)
         try:
@@ -266,9 +271,8 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
     for run in sorted((home / "runs").iterdir()) if (home / "runs").is_dir() else []:
         if not run.is_dir() or run.name.startswith(".") or run.name in done:
             continue
-        previous = runs.get(run.name)
-        if previous is not None and _newest_step(run) is not None and \
-                _newest_step(run).name < previous["step"]:  # type: ignore[union-attr]
+        previous, newest = runs.get(run.name), _newest_step(run)
+        if previous is not None and newest is not None and newest.name < previous["step"]:
             report.skipped.append(f"run {run.name}: the pack's copy ({previous['step']}) is further than this hub's")
             continue
         snap = _snapshot_run(run, out / RUNS / run.name, previous["files"] if previous else None)
