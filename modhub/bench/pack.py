@@ -11,8 +11,8 @@ the form that costs least to carry:
 - **the artifacts finished tasks name** (trained guidance, diffusion models, the critics they kept):
   one bundle per task (``modhub export``'s format: every blob is re-hashed on import), written once,
   since a finished task never changes, so a pack kept in git adds each bundle to its history once.
-- **the newest checkpoint of each run under way**, with the run's own files (``run.json``,
-  ``metrics.json``), so a stopped run resumes on the next machine from that step instead of step 0.
+- **the newest checkpoint of each run under way**, with the run's own file (``run.json``),
+  so a stopped run resumes on the next machine from that step instead of step 0.
 
 Datasets are not carried: ``data make`` remakes them from the shipped behaviour policies and a seed,
 and the sweep's dataset tasks make them again on the next machine. What guards that shortcut is the
@@ -30,12 +30,11 @@ Layout (``registry/FORMAT.md``, "Sweep packs")::
     PACK/pack.json              format, version, where and when it was packed, an index of what is in it
     PACK/tasks/<key>.json       the task records, verbatim
     PACK/bundles/<key>.tar      one bundle per finished training task (its members' and critics' versions)
-    PACK/runs/<folder>/...      a run under way: its top-level files, checkpoints/metrics.json, the newest step
+    PACK/runs/<folder>/...      a run under way: its top-level files (run.json) and its newest checkpoint
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -46,8 +45,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from modhub.config import code_version
+from modhub.bench.sweep import refs_of
+from modhub.config import code_version, file_sha256
 from modhub.errors import ArtifactCorrupt, ConfigError, ModhubError
+from modhub.training.checkpoint import write_json_atomic
 
 PACK_FORMAT = "modhub-sweep-pack"
 PACK_VERSION = 1
@@ -81,22 +82,6 @@ class PackReport:
 
 
 # ---------------------------------------------------------------------------------------------- small helpers
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _write_json(path: Path, data: Any) -> None:
-    """Atomically (temp file, then rename): a pack interrupted mid-write keeps its previous index."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True, default=str) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def _records(folder: Path) -> dict[str, dict[str, Any]]:
     """Every readable record under ``folder`` by key (a damaged one counts as unfinished, as in the sweep)."""
     out = {}
@@ -112,12 +97,6 @@ def _read_json(path: Path) -> Any:
         return json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-
-
-def _refs(rec: Mapping[str, Any]) -> list[str]:
-    from modhub.bench.sweep import refs_of
-
-    return refs_of(rec["result"])
 
 
 def _rebase(value: Any, old: str, new: str) -> Any:
@@ -137,12 +116,16 @@ def _newest_step(run: Path) -> Path | None:
 
 
 def _run_files(run: Path) -> list[Path]:
-    """What carries a run under way, relative to its folder: its own files, the checkpoints' files, the newest step."""
+    """What carries a run under way, relative to its folder: its own files (run.json) and its newest step.
+
+    Not ``checkpoints/metrics.json``: the loop writes it from the checkpoint's own state (history,
+    evaluations) and never reads it, so the resumed run writes it again at its next checkpoint; it
+    is also the largest file that changes at every pack (hundreds of kB of JSON at 50k steps).
+    """
     newest = _newest_step(run)
     if newest is None:
         return []
     files = [p for p in run.iterdir() if p.is_file() and not p.name.startswith(".")]
-    files += [p for p in (run / CHECKPOINTS).iterdir() if p.is_file() and not p.name.startswith(".")]
     files += sorted(p for p in newest.iterdir() if p.is_file())
     return [p.relative_to(run) for p in files]
 
@@ -151,9 +134,8 @@ def _snapshot_run(run: Path, target: Path, carried: Mapping[str, str] | None) ->
     """Copy a run under way into ``target`` as one consistent step; its index entry, or None (no checkpoint yet).
 
     The run may be training while it is packed: a new checkpoint can appear (and the oldest be removed)
-    and ``metrics.json`` be rewritten mid-copy. So the copy is staged, re-hashed, and kept only if the
-    run's newest step is still the one copied; otherwise it is taken again (a torn copy would resume
-    from a step whose metrics are another step's).
+    mid-copy. So the copy is staged, re-hashed, and kept only if the run's newest step is still the one
+    copied; otherwise it is taken again.
     """
     for _attempt in range(5):
         step = _newest_step(run)
@@ -162,13 +144,13 @@ def _snapshot_run(run: Path, target: Path, carried: Mapping[str, str] | None) ->
         staged = target.with_name(f".{target.name}.{uuid.uuid4().hex[:8]}.partial")
         try:
             files = _run_files(run)
-            digests = {str(rel): _sha256(run / rel) for rel in files}
+            digests = {str(rel): file_sha256(run / rel) for rel in files}
             if carried == digests:
                 return {"files": digests, "step": step.name}  # unchanged since the last pack
             for rel in files:
                 (staged / rel).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(run / rel, staged / rel)
-            same = all(_sha256(staged / rel) == sha for rel, sha in digests.items())
+            same = all(file_sha256(staged / rel) == sha for rel, sha in digests.items())
         except FileNotFoundError:  # the oldest checkpoint was rotated away mid-copy
             same = False
         if same and _newest_step(run) == step:
@@ -211,7 +193,7 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
     records = {k: _rebase(r, str(home), HOME_TOKEN) for k, r in _records(home / "sweeps" / TASKS).items()}
     datasets: dict[str, dict[str, Any]] = dict(old.get("datasets", {}))
     bundles = {k: b for k, b in old.get("bundles", {}).items()
-               if (out / b["file"]).is_file() and _sha256(out / b["file"]) == b["sha256"]}
+               if (out / b["file"]).is_file() and file_sha256(out / b["file"]) == b["sha256"]}
     covered = {sha for b in bundles.values() for sha in b["sha256s"]}
     keep: dict[str, dict[str, Any]] = dict(carried)
 
@@ -241,7 +223,7 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
         label = rec.get("label", key)
         if rec.get("kind") == "dataset":
             continue
-        refs = _refs(rec)
+        refs = refs_of(rec["result"])
         try:
             shas = {hub.resolve(r).sha256 for r in refs}
         except ModhubError as exc:
@@ -250,7 +232,7 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
         if shas - covered:
             file = f"{BUNDLES}/{key}.tar"
             hub.export(refs, out / file)
-            bundles[key] = {"file": file, "sha256": _sha256(out / file), "sha256s": sorted(shas), "refs": refs,
+            bundles[key] = {"file": file, "sha256": file_sha256(out / file), "sha256s": sorted(shas), "refs": refs,
                             "label": label}
             covered |= shas
             report.bundles_written += 1
@@ -261,7 +243,7 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
 
     for key, rec in keep.items():
         if carried.get(key) != rec:
-            _write_json(out / TASKS / f"{key}.json", rec)
+            write_json_atomic(out / TASKS / f"{key}.json", rec)
     report.records = len(keep)
 
     # runs under way: a kept run folder that no finished record names (records name absolute paths; the
@@ -284,7 +266,7 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
         shutil.rmtree(out / RUNS / gone, ignore_errors=True)
     report.runs = [f"{k} at {r['step']}" for k, r in sorted(runs.items())]
 
-    _write_json(out / PACK_INDEX, {
+    write_json_atomic(out / PACK_INDEX, {
         "format": PACK_FORMAT, "format_version": PACK_VERSION, "code_version": code_version(),
         "packed_at": datetime.now(UTC).isoformat(timespec="seconds"), "packed_from": str(home),
         "datasets": datasets, "bundles": bundles, "runs": runs})
@@ -348,13 +330,13 @@ def unpack(hub: Any, src: str | os.PathLike[str], *, log: Callable[[str], None] 
     # every file is checked against the index before anything is written: a damaged pack restores nothing
     for key, b in sorted(index.get("bundles", {}).items()):
         path = pack_dir / b["file"]
-        if not path.is_file() or _sha256(path) != b["sha256"]:
+        if not path.is_file() or file_sha256(path) != b["sha256"]:
             raise ArtifactCorrupt(f"{path}: bundle of {b.get('label', key)} missing or not the file the pack's index "
                                   "names (damaged or edited); nothing was restored")
     for name, run in sorted(index.get("runs", {}).items()):
         for rel, sha in run["files"].items():
             path = pack_dir / RUNS / name / rel
-            if not path.is_file() or _sha256(path) != sha:
+            if not path.is_file() or file_sha256(path) != sha:
                 raise ArtifactCorrupt(f"{path}: missing or not the file the pack's index names (damaged or edited); "
                                       "nothing was restored")
 
@@ -377,6 +359,6 @@ def unpack(hub: Any, src: str | os.PathLike[str], *, log: Callable[[str], None] 
     for key, rec in records.items():
         if read_record(home, key) is not None:
             continue  # this hub finished it itself
-        _write_json(home / "sweeps" / TASKS / f"{key}.json", _rebase(rec, HOME_TOKEN, str(home)))
+        write_json_atomic(home / "sweeps" / TASKS / f"{key}.json", _rebase(rec, HOME_TOKEN, str(home)))
         report.records += 1
     return report
