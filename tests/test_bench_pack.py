@@ -66,13 +66,13 @@ def test_a_pack_resumes_the_sweep_on_a_fresh_hub(gym: None, tmp_path: Path,
     p = _plan()
     _interrupt_gfdt_after_step_2(monkeypatch)
     cut = sw.run_sweep(p, home=a)
-    assert sorted(cut.failed) == ["hopper-medium dql gfdt s0", "hopper-medium dql gfdt s1"]
+    assert sorted(cut.failed) == ["hopper-medium dql gfdt s0,1"]  # one members run, each seed on its own guidance
     monkeypatch.undo()
     with Hub(home=a) as hub:
         rep = pk.pack(hub, packed)
         digest = hub.made_dataset("hopper-medium", size=400).manifest.dataset_digest
     assert rep.bundles_written == 2  # the joint members (both seeds and their critics), the TD members
-    assert [r.split(" at ")[1] for r in rep.runs] == ["step-000000002", "step-000000002"]
+    assert [r.split(" at ")[1] for r in rep.runs] == ["step-000000002"]
     assert not list(packed.glob("**/.*.partial"))
     index = json.loads((packed / pk.PACK_INDEX).read_text())
     assert [d["digest"] for d in index["datasets"].values()] == [digest]
@@ -84,7 +84,7 @@ def test_a_pack_resumes_the_sweep_on_a_fresh_hub(gym: None, tmp_path: Path,
     with Hub(home=b) as hub:
         back = pk.unpack(hub, packed)
     assert back.datasets_to_make == [DATASET] and back.versions == 6  # 2 x (joint model + its critic) + 2 TD
-    assert len(back.runs) == 2
+    assert len(back.runs) == 1
     # machine B runs other code: its remade dataset is the same data in another file (the metadata names the code)
     import modhub.behaviour.trainer as behaviour_trainer
 
@@ -93,17 +93,16 @@ def test_a_pack_resumes_the_sweep_on_a_fresh_hub(gym: None, tmp_path: Path,
     monkeypatch.undo()
     assert resumed.ok, resumed.failed
     # only the dataset is made again; the joint cells and the TD guidance are not retrained, GFDT resumes
-    assert resumed.ran == {"dataset": 1, "guidance": 0, "diffusion": 2, "eval": 2}  # and no members task
+    assert resumed.ran == {"dataset": 1, "guidance": 0, "diffusion": 2, "eval": 2, "members": 1}  # GFDT's
     with Hub(home=a) as hub_a, Hub(home=b) as hub_b:
         made_a, made_b = (h.made_dataset("hopper-medium", size=400) for h in (hub_a, hub_b))
         assert made_b.manifest.dataset_digest == made_a.manifest.dataset_digest == digest
         assert made_b.sha256 != made_a.sha256  # other bytes, same data: the runs are named by the data
-    for cell in p.cells:
-        if cell.mode == "gfdt":
-            rec = sw.read_record(b, cell.diffusion_key)
-            assert rec is not None and rec["result"]["run_folder"].startswith(str(b) + "/")
-            metrics = json.loads((Path(rec["result"]["run_folder"]) / "checkpoints" / "metrics.json").read_text())
-            assert metrics["summary"]["resumed_from"] == 2 and metrics["steps"] == 4
+    (gfdt,) = {p.tasks[c.diffusion_key].deps["members"] for c in p.cells if c.mode == "gfdt"}
+    rec = sw.read_record(b, gfdt)
+    assert rec is not None and rec["result"]["run_folder"].startswith(str(b) + "/")
+    metrics = json.loads((Path(rec["result"]["run_folder"]) / "checkpoints" / "metrics.json").read_text())
+    assert metrics["summary"]["resumed_from"] == 2 and metrics["steps"] == 4
     # machine A, left to finish by itself, gets the same scores: the carried resume is the run it would have been
     assert sw.run_sweep(p, home=a).ok
     assert _scores(p, b) == _scores(p, a) and len(_scores(p, a)) == 4

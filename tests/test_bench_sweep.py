@@ -114,18 +114,23 @@ def test_members_group_the_seeds_of_a_cell_into_one_task() -> None:
     base = _config(seeds=[0, 1, 2], algos={"dql": ["joint", "gfdt"]}, train={**TINY_TRAIN, "eval_every": None})
     plain, grouped = sw.plan(sw.parse_config(base)), sw.plan(sw.parse_config({**base, "members": True}))
     assert plain.count("members") == 0
-    # one members task for the joint cells and one for the pretrained guidance (gfdt needs a per-seed guidance)
+    # one members task per cell: the joint cell, the pretrained guidance, and the gfdt cell, whose members are
+    # each guided by their own seed's guidance
     members = [t for t in grouped.tasks.values() if t.kind == "members"]
-    assert sorted(t.spec["of"] for t in members) == ["diffusion", "guidance"]
+    assert sorted((t.spec["of"], t.spec.get("mode")) for t in members) == [
+        ("diffusion", "gfdt"), ("diffusion", "joint"), ("guidance", None)]
     assert all(t.spec["seeds"] == [0, 1, 2] and "seed" not in t.spec for t in members)
-    by_kind = {t.spec["of"]: t.key for t in members}
+    by_kind = {t.spec.get("mode", t.spec["of"]): t.key for t in members}
     joint = [t for t in grouped.tasks.values() if t.kind == "diffusion" and t.spec["mode"] == "joint"]
     gfdt = [t for t in grouped.tasks.values() if t.kind == "diffusion" and t.spec["mode"] == "gfdt"]
     assert len(joint) == len(gfdt) == 3
-    assert all(t.deps["members"] == by_kind["diffusion"] for t in joint)
-    assert all("members" not in t.deps for t in gfdt)
-    guidance = [t for t in grouped.tasks.values() if t.kind == "guidance"]
-    assert all(t.deps["members"] == by_kind["guidance"] for t in guidance)
+    assert all(t.deps["members"] == by_kind["joint"] for t in joint)
+    assert all(t.deps["members"] == by_kind["gfdt"] for t in gfdt)
+    guidance = {t.spec["seed"]: t.key for t in grouped.tasks.values() if t.kind == "guidance"}
+    assert all(t.deps["guidance"] == guidance[t.spec["seed"]] for t in gfdt)  # each seed's own guidance
+    assert grouped.tasks[by_kind["gfdt"]].deps == {"dataset": gfdt[0].deps["dataset"],
+                                                   **{f"guidance:{s}": k for s, k in guidance.items()}}
+    assert all(t.deps["members"] == by_kind["guidance"] for t in grouped.tasks.values() if t.kind == "guidance")
     order = [t.kind for t in grouped.tasks.values()]
     assert order.index("members") < order.index("guidance")  # dependencies first
     # grouping is opt-in: without it every key is what it was
@@ -221,19 +226,30 @@ def test_rerun_skips_and_guidance_is_trained_once(_isolated_home: Path) -> None:
 
 def test_members_sweep_trains_every_seed_in_one_task(_isolated_home: Path) -> None:
     _gym()
-    cfg = _config(seeds=[0, 1], algos={"dql": ["joint"]}, members=True)
+    cfg = _config(seeds=[0, 1], algos={"dql": ["joint", "gfdt"]}, members=True)
     p = sw.plan(sw.parse_config(cfg))
     rep = sw.run_sweep(p, home=_isolated_home)
     assert rep.ok, rep.failed
-    assert rep.ran == {"dataset": 1, "guidance": 0, "diffusion": 2, "eval": 2, "members": 1}
+    # three stacked runs: the joint cell, the TD guidance, the GFDT cell (each member on its own seed's guidance)
+    assert rep.ran == {"dataset": 1, "guidance": 2, "diffusion": 4, "eval": 4, "members": 3}
+    guidance = {t.spec["seed"]: sw.read_record(_isolated_home, k)["result"]["ref"]  # type: ignore[index]
+                for k, t in p.tasks.items() if t.kind == "guidance"}
     with Hub(home=_isolated_home) as hub:
         seeds = []
         for cell, ev, diff in sw.cell_results(p, _isolated_home):
-            assert ev is not None and diff is not None and diff["critic"] is not None
+            assert ev is not None and diff is not None
             m = hub.show(diff["ref"]).version.manifest
             assert m.seed == cell.seed and m.details["members"]["seeds"] == [0, 1]
             assert [pt["step"] for pt in diff["evals"]] == [2, 4]  # each member's own learning curve
-            seeds.append(m.seed)
+            if cell.mode == "joint":
+                assert diff["critic"] is not None
+                seeds.append(m.seed)
+                continue
+            assert diff["guidance"] == guidance[cell.seed] and diff["alignment"]["verdict"] in ("PASS", "WARN")
+            own = hub.resolve(guidance[cell.seed]).sha256
+            assert m.details["guidance"]["sha256"] == own
+            assert [e.parent_sha256 for e in hub.lineage(diff["ref"], max_depth=1)
+                    if e.relation == "guided_by"] == [own]
         assert seeds == [0, 1]
     again = sw.run_sweep(p, home=_isolated_home)
     assert again.skipped == again.planned

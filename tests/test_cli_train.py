@@ -177,6 +177,23 @@ def test_seeds_train_one_stacked_run_and_store_one_version_per_seed(hub_home: Pa
                           "--seeds", "0,1", *TINY)
     assert code == 0, err
     assert out.strip().splitlines()[-1] == "guidance/toy-iql-m:v1 guidance/toy-iql-m:v2"
+    # GFDT members, each seed on its own seed's guidance (one ref per seed, in seed order)
+    code, out, err = _run(hub_home, "train-diffusion", "--dataset", "toy", "--algo", "dql", "--mode", "gfdt",
+                          "--name", "toy-gfdt-m", "--seeds", "0,1",
+                          "--guidance", "guidance/toy-iql-m:v1,guidance/toy-iql-m:v2", *TINY)
+    assert code == 0, err
+    assert out.strip().splitlines()[-1] == "diffusion/toy-gfdt-m:v1 diffusion/toy-gfdt-m:v2"
+    for diffusion, guidance in (("diffusion/toy-gfdt-m:v1", "guidance/toy-iql-m:v1"),
+                                ("diffusion/toy-gfdt-m:v2", "guidance/toy-iql-m:v2")):
+        edges = _edges(hub_home, diffusion)
+        assert [k for k in edges if k[0] == "guided_by"] == [("guided_by", guidance)]
+        with Hub(home=hub_home) as h:
+            m = h.load(diffusion).manifest
+            assert m.details["guidance"]["sha256"] == h.resolve(guidance).sha256
+            assert m.training["alignment"]["verdict"] in ("PASS", "WARN")
+    code, _, err = _run(hub_home, "train-diffusion", "--dataset", "toy", "--algo", "dql", "--mode", "gfdt",
+                        "--guidance", "guidance/toy-iql-m:v1,guidance/toy-iql-m:v2", *TINY)
+    assert code != 0 and "2 guidance refs name one per member seed; give the members' seeds" in err
     code, _, err = _run(hub_home, "train", "--dataset", "toy", "--algo", "dql", "--seeds", "1,1", *TINY)
     assert code != 0 and "distinct" in err
 

@@ -40,6 +40,11 @@ def _frozen_critic() -> TwinQ:
     return TwinQ(TwinQConfig.dql(OBS, ACT).model_copy(update={"hidden": (WIDTH,) * 3}))
 
 
+def _seeded_critic() -> TwinQ:
+    """A pretrained critic of the current seed: called after ``seed_everything(s)``, each member gets its own."""
+    return TwinQ(TwinQConfig.dql(OBS, ACT).model_copy(update={"hidden": (WIDTH,) * 3}))
+
+
 CRITIC = _frozen_critic()
 CLIP = OptimConfig(grad_clip=0.5)
 
@@ -48,6 +53,10 @@ BUILDERS: dict[str, Callable[[], Any]] = {
     "dql-gfdt": lambda: DQL(DQLConfig.create(OBS, ACT, mode="gfdt", hidden=WIDTH), critic=CRITIC),
     "edp-joint": lambda: EDP(EDPConfig.create(OBS, ACT, hidden=WIDTH, steps=5)),
     "edp-gfdt": lambda: EDP(EDPConfig.create(OBS, ACT, mode="gfdt", hidden=WIDTH, steps=5), critic=CRITIC),
+    # per-member guidance (the paper's cells: each seed guided by its own seed's critic), stacked frozen
+    "dql-gfdt-own": lambda: DQL(DQLConfig.create(OBS, ACT, mode="gfdt", hidden=WIDTH), critic=_seeded_critic()),
+    "edp-gfdt-own": lambda: EDP(EDPConfig.create(OBS, ACT, mode="gfdt", hidden=WIDTH, steps=5),
+                                critic=_seeded_critic()),
     "dql-unfreeze": lambda: DQL(DQLConfig.create(OBS, ACT, mode="unfreeze", hidden=WIDTH),
                                 critic=_frozen_critic()),  # a fresh pretrained critic per member: it trains on
     "idql": lambda: IDQL(IDQLConfig.create(OBS, ACT, hidden=WIDTH, total_steps=STEPS)),
@@ -122,6 +131,26 @@ def test_member_slices_are_the_single_shapes_and_seeds_must_differ() -> None:
     with pytest.raises(ConfigError, match="shared by several members"):
         Members([DQL(DQLConfig.create(OBS, ACT, mode="unfreeze", hidden=WIDTH), critic=shared) for _ in range(2)],
                 [0, 1])
+
+
+def test_frozen_guidance_is_shared_when_equal_and_stacked_per_member_when_not() -> None:
+    shared = _members(BUILDERS["dql-gfdt"])
+    assert shared.stacked_frozen == frozenset()
+    assert shared.modules["critic"] is CRITIC  # one critic guides every member, unstacked
+    own = _members(BUILDERS["dql-gfdt-own"], (0, 1))
+    assert own.stacked_frozen == frozenset({"critic"})
+    assert not any(p.requires_grad for p in own.modules["critic"].parameters())
+    opt_params = {id(p) for opt in own.optimizers.values() for g in opt.param_groups for p in g["params"]}
+    assert not opt_params & {id(p) for p in own.modules["critic"].parameters()}  # in no optimiser
+    seed_everything(1)
+    want = _seeded_critic().state_dict()
+    for k, v in member_state_dict(own.modules["critic"], 1).items():
+        assert torch.equal(v, want[k])  # member 1's slice is seed 1's critic
+    with torch.no_grad():  # a write into member 1's frozen slice is found when the members are split
+        next(own.modules["critic"].parameters())[1].add_(1.0)
+    own.member(0)
+    with pytest.raises(ConfigError, match="member 1's frozen module 'critic' changed during training"):
+        own.member(1)
 
 
 def test_one_member_diverging_stops_only_that_member() -> None:
@@ -230,3 +259,35 @@ def test_a_members_run_continues_to_a_longer_budget_bit_for_bit(tmp_path: Path) 
         t0, t1 = read_artifact(got.path).tensors, read_artifact(want.path).tensors
         assert sorted(t0) == sorted(t1) and all(torch.equal(t0[k], t1[k]) for k in t0)
         assert got.manifest.details["continued_from"]["steps"] == 4
+
+
+def test_a_members_run_guided_by_one_guidance_per_seed_is_each_seeds_single_run(tmp_path: Path) -> None:
+    """GFDT members, each member on its own seed's pretrained guidance: member s is the single run of seed s."""
+    from modhub.artifacts import read_artifact
+    from modhub.training.run import train_diffusion, train_diffusion_members, train_guidance_members
+
+    data = _dataset_artifact(tmp_path)
+    tiny: dict[str, Any] = {"hidden": 8, "batch_size": 16, "steps": 4}
+    guides = [read_artifact(x.path, expected_sha256=x.sha256)
+              for x in train_guidance_members(data, algo="iql", seeds=[2, 5], out_dir=tmp_path / "g", **tiny)]
+    assert guides[0].sha256 != guides[1].sha256
+    d = train_diffusion_members(data, algo="dql", mode="gfdt", seeds=[2, 5], guidance=guides, force=True,
+                                out_dir=tmp_path / "d", **tiny)
+    single = train_diffusion(data, algo="dql", mode="gfdt", seed=5, guidance=guides[1], force=True,
+                             out_dir=tmp_path / "d5", **tiny)
+    _same_layout(d[1][0], single[0])
+    for member, g in zip(d, guides, strict=True):
+        diffusion = member[0]
+        assert diffusion.manifest.details["guidance"]["sha256"] == g.sha256
+        assert [(p.relation, p.sha256) for p in diffusion.lineage if p.source == "guidance"] == \
+            [("guided_by", g.sha256)]
+    run = (tmp_path / "d" / "run.json").read_text()
+    assert guides[0].sha256 in run and guides[1].sha256 in run  # the run is pinned to both guidance artifacts
+    with pytest.raises(ConfigError, match=r"2 guidance refs for 3 seeds \(0,1,2\): give one per seed"):
+        train_diffusion_members(data, algo="dql", mode="gfdt", seeds=[0, 1, 2], guidance=guides, force=True,
+                                out_dir=tmp_path / "x", **tiny)
+    other = read_artifact(train_guidance_members(data, algo="iql", seeds=[0, 1], out_dir=tmp_path / "g16",
+                                                 **{**tiny, "hidden": 16})[0].path)
+    with pytest.raises(ConfigError, match="has another critic architecture than member 0's"):
+        train_diffusion_members(data, algo="dql", mode="gfdt", seeds=[2, 5], guidance=[guides[0], other],
+                                force=True, out_dir=tmp_path / "y", **tiny)

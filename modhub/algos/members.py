@@ -13,8 +13,13 @@ exactly as the single-seed run would be) and makes them one ``Algorithm`` for th
   batch mean, DQL's ``|Q|.mean().detach()`` normaliser and random head are per member;
 - the loop sees ``members = S`` and clips each member's gradient norm on its own, and stops a
   diverging member alone (:mod:`modhub.training.loop`);
-- a frozen guidance is *not* stacked: every member is guided by the same frozen critic, which
-  takes the ``(S, B, ·)`` batch as an ordinary one.
+- a frozen guidance that is the same for every member (one GFDT guidance for all seeds) is *not*
+  stacked: it takes the ``(S, B, ·)`` batch as an ordinary one. Frozen guidance that differs
+  between members (each seed guided by its own seed's pretrained critic, as the paper's cells
+  pair them) is stacked like a trained network but gets no optimiser: its member slices stay
+  each member's own critic, and the loop checks the stack's digest as it checks any frozen module.
+  Why stack it rather than refuse: a cell's three GFDT or Unfreeze seeds then train as one model,
+  which is what made the joint cells' members run cheaper than three single runs.
 
 :meth:`Members.member` copies member ``m``'s slices back into an ordinary single-seed recipe,
 from which the usual artifact code writes a file byte-compatible with a single-seed run's.
@@ -35,6 +40,14 @@ from modhub.nn.members import load_member, member_state_dict, repoint_optimizer,
 from modhub.rng import MemberGenerators
 
 
+def _same_state(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    """Whether two modules hold the same tensors under the same names (the same object trivially does)."""
+    if a is b:
+        return True
+    sa, sb = a.state_dict(), b.state_dict()
+    return list(sa) == list(sb) and all(torch.equal(sb[k], v) for k, v in sa.items())
+
+
 class Members:
     """An ``Algorithm`` over S stacked copies of one recipe (see the module docstring)."""
 
@@ -51,22 +64,21 @@ class Members:
             if name not in base.frozen and any(r.modules[name] is module for r in recipes[1:]):
                 raise ConfigError(f"members: trained module {name!r} is one object shared by several members; "
                                   "give each member its own copy (e.g. of a pretrained critic it continues training)")
-        for name in base.frozen:  # one frozen guidance guides every member: it must be the same one
-            ref = base.modules[name].state_dict()
-            for r in recipes[1:]:
-                other = r.modules[name].state_dict()
-                if list(other) != list(ref) or any(not torch.equal(other[k], v) for k, v in ref.items()):
-                    raise ConfigError(f"members: frozen module {name!r} differs between members; a members run "
-                                      "shares one frozen guidance (train members with different guidance apart)")
+        # a frozen module the same in every member is shared as it is; one that differs is stacked (no optimiser)
+        self.stacked_frozen: frozenset[str] = frozenset(
+            name for name in base.frozen if not all(_same_state(base.modules[name], r.modules[name])
+                                                    for r in recipes[1:]))
         # Member 0's single-seed container: the base itself is stacked in place below.
         self._singles: list[Parts] = [copy.deepcopy(base), *recipes[1:]]
         self.seeds = tuple(int(s) for s in seeds)
         self.rng = MemberGenerators(self.seeds)
         mapping: dict[int, torch.nn.Parameter] = {}
         for name in base.modules:
-            if name in base.frozen:
+            if name in base.frozen and name not in self.stacked_frozen:
                 continue
-            mapping.update(stack_members([r.modules[name] for r in recipes], self.rng))
+            stacked = stack_members([r.modules[name] for r in recipes], self.rng)
+            if name not in base.frozen:  # a stacked frozen module's parameters are in no optimiser
+                mapping.update(stacked)
         for name in base.emas:
             stack_members([r.emas[name].module for r in recipes], self.rng)
         for opt in base.optimizers.values():
@@ -105,7 +117,12 @@ class Members:
         """Member ``index`` as an ordinary single-seed recipe (its networks and EMA copies filled from the stack)."""
         single = self._singles[index]
         for name, module in self.base.modules.items():
-            if name in self.base.frozen:
+            if name in self.stacked_frozen:  # the single holds its own guidance as given: the slice must still be it
+                own = single.modules[name].state_dict()
+                if any(not torch.equal(v, own[k]) for k, v in member_state_dict(module, index).items()):
+                    raise ConfigError(f"members: member {index}'s frozen module {name!r} changed during training; "
+                                      "this is a modhub bug")
+            if name in self.base.frozen:  # each single holds its own frozen guidance (stacked or shared) as built
                 continue
             single.modules[name].load_state_dict(member_state_dict(module, index))
         for name, ema in self.base.emas.items():

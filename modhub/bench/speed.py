@@ -152,6 +152,10 @@ class SpeedConfig(FrozenConfig):
     profile_top: int = Field(12, ge=1, description="profile section: operators listed per case")
     members: tuple[int, ...] = Field((1, 3, 8), description="members section: stack sizes S (1 = one single-seed "
                                                              "run, no stacking), measured in one process")
+    member_guidance: Literal["own", "shared"] = Field(
+        "own", description="members section, modes with a frozen guidance (gfdt): each member guided by its own "
+                           "critic (stacked frozen, as the paper sweep's cells pair seed s with seed s's guidance) or "
+                           "all by one (unstacked)")
     device: str = Field("cpu", description="where networks and batches live: auto, cpu, cuda, cuda:N (eval stays on "
                                            "the CPU: its cost is the simulator's)")
     cuda_graphs: bool = Field(False, description="CUDA only: training cases with every network compiled with CUDA "
@@ -581,7 +585,7 @@ def build_members(algo: str, mode: str | None, cfg: SpeedConfig, size: int) -> A
     for seed in range(size):
         seed_everything(seed)
         recipe = build_algorithm(algo, mode, cfg)
-        if "critic" in recipe.frozen:  # every member is guided by one frozen critic, as a members run is
+        if "critic" in recipe.frozen and cfg.member_guidance == "shared":  # every member guided by one critic
             given = given if given is not None else recipe.modules["critic"]
             recipe.modules["critic"] = given
         recipes.append(recipe)
@@ -631,6 +635,8 @@ def measure_members_case(algo: str, mode: str | None, cfg: SpeedConfig,
             "threads": cfg.threads, "precision": "fp32", "compiled": False, "steps_per_repeat": steps[size],
             "stacked_steps_per_s": med, "gflop_per_step": flops / 1e9, "achieved_gflops": flops * med / 1e9,
             "member_of": "bench.speed.members"}
+        if "critic" in getattr(algorithm, "frozen", ()):
+            params["member_guidance"] = cfg.member_guidance if size > 1 else "own"
         if single is not None:
             params["ratio_vs_single"] = size * med / single
         out.append(Record("members", "member_steps_per_s", size * med, "member-steps/s", algo=algo, mode=mode,
@@ -1140,7 +1146,8 @@ def tables(report: SpeedReport) -> list[tuple[str, list[str], list[list[str]]]]:
         for r in mem_recs:
             p = r.params
             share = p.get("share_of_limit")
-            rows.append([r.algo or "", r.mode or "", str(p["members"]), _fmt(r.value), spread(r),
+            guided = f" ({p['member_guidance']} guidance)" if p.get("member_guidance") and p["members"] > 1 else ""
+            rows.append([r.algo or "", (r.mode or "") + guided, str(p["members"]), _fmt(r.value), spread(r),
                          _fmt(p["stacked_steps_per_s"]), _fmt(p.get("ratio_vs_single")), _fmt(p["gflop_per_step"]),
                          _fmt(p["achieved_gflops"]), f"{100 * share:.0f}%" if share is not None else ""])
         out.append(("Members: S seeds as one stacked model (one process, one thread)",

@@ -278,8 +278,9 @@ class SweepConfig(FrozenConfig):
     swaps: list[SwapSpec] = Field(default_factory=list)
     cross: CrossSpec | None = None
     members: bool = Field(False, description="train the cells that differ only in seed as one stacked members run "
-                                             "(one task, one process; issue 12): pretrained guidance and the "
-                                             "diffusion modes without one (a per-seed guidance cannot be shared)")
+                                             "(one task, one process; issue 12): pretrained guidance and every "
+                                             "diffusion cell; in a guided cell (gfdt, unfreeze, gai, cross) each "
+                                             "member is guided by its own seed's guidance")
     extra_guided: list[ExtraGuided] = Field(default_factory=list,
                                             description="guided cells with another guidance recipe")
     eta_sweep: EtaSweep | None = Field(None, description="one guided cell at several guidance weights (Table 8)")
@@ -551,13 +552,20 @@ def plan(config: SweepConfig) -> Plan:
                 if spec[later] == default:  # at their defaults they leave the keys what they were
                     del spec[later]
             deps = {"dataset": _ds[level]}
-            if needs_guidance(algo, mode):
-                deps["guidance"] = guidance_key(guidance_level or level, recipe or config.guidance.algo[algo], seed)
             what = f"{_dataset_name(_env, level)} {algo} {mode}{f' eta={eta:g}' if eta is not None else ''}"
             label = f"{what}{f' ({recipe} guidance)' if recipe else ''} s{seed}"
             if guidance_level is not None and guidance_level != level:
                 label += f" (guidance from {guidance_level})"
-            if not needs_guidance(algo, mode):
+                what += f" (guidance from {guidance_level})"
+            if needs_guidance(algo, mode):
+                g_level, g_recipe = guidance_level or level, recipe or config.guidance.algo[algo]
+                deps["guidance"] = guidance_key(g_level, g_recipe, seed)
+                if stack_seeds:  # the seeds as one members run, each member on its own seed's guidance
+                    own = {f"guidance:{s}": guidance_key(g_level, g_recipe, s) for s in config.seeds}
+                    members = grouped("diffusion", spec, {"dataset": _ds[level], **own},
+                                      f"{what}{f' ({recipe} guidance)' if recipe else ''}")
+                    deps["members"] = members["members"]
+            else:
                 deps = grouped("diffusion", spec, deps, what)
             return add(Task.make("diffusion", spec, deps, label))
 
@@ -759,13 +767,19 @@ def _run_members(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) ->
             results[str(v.manifest.seed)] = {"ref": v.pinned_ref, "dataset": ds["ref"],
                                              "metrics": dict(v.manifest.metrics)}
     else:
+        # a guided cell: each member on its own seed's guidance, each pairing checked as a single task checks it
+        guides = [deps[f"guidance:{seed}"] for seed in seeds] if f"guidance:{seeds[0]}" in deps else []
+        checks = [_alignment(hub.check_training_alignment(g["ref"], ds["ref"])) for g in guides]
         out = hub.train_diffusion(ds["ref"], algo=s["algo"], mode=s["mode"], steps=s["steps"], seeds=seeds,
-                                  name=name, **keep, **_diffusion_options(s))
+                                  name=name, guidance_ref=[g["ref"] for g in guides] or None,
+                                  force=s.get("force", False), **keep, **_diffusion_options(s))
         by_seed: dict[int, list[Any]] = {}
         for v in out:
             by_seed.setdefault(int(v.manifest.seed), []).append(v)
         for seed, versions in by_seed.items():
-            results[str(seed)] = _diffusion_result(versions, ds, None, None)
+            i = list(seeds).index(seed)
+            results[str(seed)] = _diffusion_result(versions, ds, guides[i] if guides else None,
+                                                   checks[i] if checks else None)
     refs = [r["ref"] for r in results.values()] + [r["critic"] for r in results.values() if r.get("critic")]
     return {"members": results, "refs": refs, "run_folder": _kept_folder(hub, of, name)}
 

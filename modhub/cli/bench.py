@@ -27,11 +27,16 @@ def bench_speed(
                                                "networks torch.compile'd (inductor; needs a C++ compiler).")] = False,
     algo: Annotated[list[str] | None, typer.Option("--algo", help="Only these recipes (repeatable): dql, edp, idql, "
                                                                    "iql, td.", show_default=False)] = None,
+    mode: Annotated[list[str] | None, typer.Option("--mode", help="Only these training modes (repeatable), e.g. "
+                                                   "joint, gfdt, bc.", show_default=False)] = None,
     section: Annotated[list[str] | None, typer.Option("--section", help="Only these sections (repeatable): limit, "
                                                       "sampling, train, profile, members, latency, eval.",
                                                       show_default=False)] = None,
     members: Annotated[str, typer.Option("--members", metavar="S,S,...", help="Members section: stack sizes, "
                                          "1 = one single-seed run (the baseline of the ratio).")] = "1,3,8",
+    member_guidance: Annotated[str, typer.Option(
+        "--member-guidance", metavar="own|shared", help="Members section, GFDT: each member guided by its own frozen "
+        "critic (stacked, as the paper sweep trains a cell) or all by one.")] = "own",
     isolate: Annotated[bool | None, typer.Option(
         "--isolate/--no-isolate", help="Each training case in a fresh process (default: on, off with --quick).",
         show_default=False)] = None,
@@ -73,8 +78,10 @@ def bench_speed(
             from None
     overrides: dict[str, object] = {"threads": threads, "bf16": bf16, "compile": compile_nets,
                                     "algos": tuple(algo or ALGOS), "sections": tuple(section or SECTIONS),
-                                    "members": sizes,
+                                    "members": sizes, "member_guidance": member_guidance,
                                     "device": device, "cuda_graphs": cuda_graphs}
+    if mode:
+        overrides["modes"] = tuple(mode)
     if repeats is not None:
         overrides["repeats"] = repeats
     if target_s is not None:

@@ -48,8 +48,9 @@ ContinueFrom = Annotated[Path | None, typer.Option(
          "refused when anything but the budget differs).")]
 Progress = Annotated[bool | None, typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr "
                                                "is a terminal).", show_default=False)]
-GuidanceRef = Annotated[str | None, typer.Option("--guidance", metavar="REF", help="Pretrained guidance (gfdt, "
-                                                 "unfreeze, gai).", show_default=False)]
+GuidanceRef = Annotated[str | None, typer.Option("--guidance", metavar="REF[,REF...]", help="Pretrained guidance "
+                                                 "(gfdt, unfreeze, gai). With --seeds, one ref per seed in seed "
+                                                 "order guides each member by its own.", show_default=False)]
 PolicyRef = Annotated[str | None, typer.Option("--policy", metavar="REF", help="td only: the diffusion policy whose "
                                                "critic to learn.", show_default=False)]
 Force = Annotated[bool, typer.Option("--force", help="Train even when the guidance/dataset alignment check FAILs "

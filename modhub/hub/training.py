@@ -139,8 +139,13 @@ class TrainingHubMixin(_Base):
         return folder
 
     def _publish(self, outputs: list[TrainedArtifact], names: Mapping[str, str],
-                 parents: Mapping[str, ArtifactVersion], alias: str | None) -> list[ArtifactVersion]:
-        """Push outputs parents-first (a joint critic before the diffusion model it guided); keep the given order."""
+                 parents: Mapping[str, ArtifactVersion], alias: str | None,
+                 member_guidance: Sequence[ArtifactVersion] = ()) -> list[ArtifactVersion]:
+        """Push outputs parents-first (a joint critic before the diffusion model it guided); keep the given order.
+
+        ``member_guidance``: a members run given one guidance per seed; each output's guidance edge
+        names its own member's (found by the sha256 the output records).
+        """
         pushed: dict[str, ArtifactVersion] = {}
         order = sorted(outputs, key=lambda o: any(p.source == "output" for p in o.lineage))
         for out in order:
@@ -151,6 +156,12 @@ class TrainingHubMixin(_Base):
                     if parent is None:
                         raise ConfigError(f"lineage of {out.role} names an output {p.sha256} that this run did not "
                                           "produce; this is a modhub bug")
+                elif p.source == "guidance" and member_guidance:
+                    found = [g for g in member_guidance if g.sha256 == p.sha256]
+                    if not found:
+                        raise ConfigError(f"{out.role} names guidance {str(p.sha256)[:12]}, which is none of this "
+                                          "members run's; this is a modhub bug")
+                    parent = found[0]
                 else:
                     parent = parents[p.source]
                     if p.sha256 is not None and p.sha256 != parent.sha256:
@@ -175,21 +186,34 @@ class TrainingHubMixin(_Base):
         return [("normalized_with", found[0].pinned_ref)] if found else []
 
     def _placed(self, request: TrainRequest, name: str | None, default_name: str | None, *,
-                migrate: bool = False) -> tuple[dict[str, ArtifactVersion], TrainRequest, str, Path]:
-        """The request's parents resolved (nothing loaded), the request pinned to them, its name and run folder."""
+                migrate: bool = False) -> tuple[dict[str, ArtifactVersion], list[ArtifactVersion], TrainRequest, str,
+                                                Path]:
+        """The request's parents resolved (nothing loaded), the request pinned to them, its name and run folder.
+
+        Guidance named once per member seed is not a parent of the whole run: it comes back as its
+        own list (empty otherwise), each member's artifacts linked to their own.
+        """
         recipe = get_recipe(request.recipe.algo)
         if request.dataset is None:
             raise ConfigError("a training request through the hub names its dataset (--dataset REF)")
         parents = {"dataset": self.resolve(_typed(request.dataset, "dataset", "the dataset"))}
+        members: list[ArtifactVersion] = []
         if request.guidance is not None:
             if recipe.writes != "diffusion":
                 raise ConfigError(f"{recipe.name} trains a guidance and takes no --guidance")
-            parents["guidance"] = self.resolve(_typed(request.guidance, "guidance", "--guidance"))
+            if isinstance(request.guidance, tuple):
+                members = [self.resolve(_typed(r, "guidance", "--guidance")) for r in request.guidance]
+            else:
+                parents["guidance"] = self.resolve(_typed(request.guidance, "guidance", "--guidance"))
         if request.policy is not None:
             parents["policy"] = self.resolve(_typed(request.policy, "diffusion", "the policy"))
-        pinned = resolved(request.pinned({k: v.pinned_ref for k, v in parents.items()}))
+        refs: dict[str, str | tuple[str, ...]] = {k: v.pinned_ref for k, v in parents.items()}
+        if members:
+            refs["guidance"] = tuple(g.pinned_ref for g in members)
+        pinned = resolved(request.pinned(refs))
         name = _train_name(request, parents["dataset"], name, default_name)
-        return parents, pinned, name, self._run_dir(recipe.writes, name, pinned, parents["dataset"], migrate=migrate)
+        return parents, members, pinned, name, self._run_dir(recipe.writes, name, pinned, parents["dataset"],
+                                                             migrate=migrate)
 
     def run_folder(self, request: TrainRequest, *, name: str | None = None,
                    default_name: str | None = None) -> Path:
@@ -198,7 +222,7 @@ class TrainingHubMixin(_Base):
         Resolves the request's refs as training does (nothing is loaded), so the same request
         names the same folder before, during and after its run.
         """
-        return self._placed(request, name, default_name)[3]
+        return self._placed(request, name, default_name)[4]
 
     def kept_runs(self, kind: str, name: str) -> list[Path]:
         """The run folders kept for artifact ``name`` of ``kind`` (one per distinct request under that name)."""
@@ -231,15 +255,18 @@ class TrainingHubMixin(_Base):
         """
         from modhub.training.run import TrainingData, run_request
 
-        parents, pinned, name, run_dir = self._placed(request, name, default_name, migrate=True)
+        parents, members, pinned, name, run_dir = self._placed(request, name, default_name, migrate=True)
         dv = parents["dataset"]
         dart = self.load(dv.pinned_ref)
-        guidance: Artifact | None = None
+        guidance: Artifact | list[Artifact] | None = None
         policy: Artifact | None = None
-        report = None
+        report: CompatReport | list[CompatReport] | None = None
         if "guidance" in parents:
             guidance = self.load(parents["guidance"].pinned_ref)
             report = self._alignment(parents["guidance"], guidance, dv, dart)
+        elif members:  # one guidance per member seed, each checked against the data on its own
+            guidance = [self.load(g.pinned_ref) for g in members]
+            report = [self._alignment(g, art, dv, dart) for g, art in zip(members, guidance, strict=True)]
         if "policy" in parents:
             policy = self.load(parents["policy"].pinned_ref)
         data = TrainingData.take(dart)
@@ -248,7 +275,7 @@ class TrainingHubMixin(_Base):
                            progress=progress, continue_from=continue_from)
         flat = [o for member in outs for o in member]
         names = {"guidance": name, "diffusion": name, "critic": validate_name(f"{name}-critic")}
-        versions = self._publish(flat, names, parents, alias)
+        versions = self._publish(flat, names, parents, alias, members)
         self._finish(run_dir, keep_run)
         return versions
 
@@ -310,7 +337,8 @@ class TrainingHubMixin(_Base):
         return self._compat_stored(gv, dv, ComposeSettings(), 0, 1, {gv.sha256: gart, dv.sha256: dart}).report
 
     def train_diffusion(self, dataset_ref: str | Ref, *, algo: str, mode: str, steps: int, seed: int = 0,
-                        guidance_ref: str | Ref | None = None, name: str | None = None, force: bool = False,
+                        guidance_ref: str | Ref | Sequence[str | Ref] | None = None, name: str | None = None,
+                        force: bool = False,
                         alias: str | None = None, keep_run: bool = False, seeds: Sequence[int] | None = None,
                         progress: bool | None = False, continue_from: str | os.PathLike[str] | None = None,
                         **options: Any) -> list[ArtifactVersion]:
@@ -320,13 +348,19 @@ class TrainingHubMixin(_Base):
         (:meth:`TrainRequest.of`: ``hidden``, ``diffusion_steps``, ``eta``, ``warmup_steps``,
         ``batch_size``, ``eval_every``, ``overrides``, ...). ``name`` defaults to
         ``<dataset name>-<algo>-<mode>``. ``seeds`` trains those seeds as one stacked model and
-        returns every member's versions, member by member in seed order (diffusion, then its critic).
+        returns every member's versions, member by member in seed order (diffusion, then its critic);
+        with ``seeds``, ``guidance_ref`` may be a list of refs, one per seed in seed order, each
+        member then guided by its own (the paper's cells: seed s's diffusion on seed s's guidance).
         """
         get_recipe(algo, "diffusion")
+        refs: str | tuple[str, ...] | None = None
+        if isinstance(guidance_ref, str | Ref):
+            refs = str(guidance_ref)
+        elif guidance_ref is not None:
+            refs = tuple(str(r) for r in guidance_ref)
         request = TrainRequest.of(dataset=str(dataset_ref), algo=algo, mode=mode, steps=steps,
                                   **({"seeds": seeds} if seeds is not None else {"seed": seed}),
-                                  guidance=str(guidance_ref) if guidance_ref is not None else None, force=force,
-                                  **options)
+                                  guidance=refs, force=force, **options)
         return self.train_request(request, name=name, alias=alias, keep_run=keep_run, progress=progress,
                                   continue_from=continue_from)
 

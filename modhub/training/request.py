@@ -18,7 +18,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from modhub.algos.recipes import RecipeSpec, cli
 from modhub.config import FrozenConfig
@@ -115,9 +115,43 @@ class TrainRequest(FrozenConfig):
     recipe: RecipeSpec
     options: RunOptions
     dataset: str | None = Field(None, description="the data ref (None: data handed over in memory)")
-    guidance: str | None = Field(None, description="the pretrained guidance ref (gfdt, unfreeze, gai)")
+    guidance: str | tuple[str, ...] | None = Field(None, description=(
+        "the pretrained guidance ref (gfdt, unfreeze, gai); a members run (seeds) may name one per seed, in seed "
+        "order (``REF,REF,...`` on the command line), each member then guided by its own"))
     policy: str | None = Field(None, description="td only: the diffusion policy whose critic to learn")
     force: bool = False
+
+    @field_validator("guidance", mode="before")
+    @classmethod
+    def _parse_guidance(cls, value: Any) -> Any:
+        """``"a,b,c"`` (a ref never holds a comma) -> ``("a", "b", "c")``; a list -> a tuple."""
+        if isinstance(value, str) and "," in value:
+            return tuple(part.strip() for part in value.split(","))
+        if isinstance(value, list):
+            return tuple(value)
+        return value
+
+    @model_validator(mode="after")
+    def _one_guidance_per_member(self) -> TrainRequest:
+        """Guidance per member: exactly one ref per seed of a members run (a single ref guides every member)."""
+        if isinstance(self.guidance, tuple):
+            seeds = self.options.seeds
+            if seeds is None:
+                raise ValueError(f"{len(self.guidance)} guidance refs name one per member seed; give the members' "
+                                 "seeds (--seeds S,S,...) or a single --guidance REF")
+            if len(self.guidance) != len(seeds):
+                raise ValueError(f"{len(self.guidance)} guidance refs for {len(seeds)} seeds "
+                                 f"({','.join(map(str, seeds))}): give one per seed, in seed order")
+            if any(not ref for ref in self.guidance):
+                raise ValueError(f"an empty guidance ref in {','.join(self.guidance)!r}")
+        return self
+
+    @property
+    def guidance_refs(self) -> tuple[str, ...]:
+        """The guidance refs the request names: none, one (every member's), or one per member seed."""
+        if self.guidance is None:
+            return ()
+        return self.guidance if isinstance(self.guidance, tuple) else (self.guidance,)
 
     @classmethod
     def of(cls, **fields: Any) -> TrainRequest:
@@ -139,7 +173,8 @@ class TrainRequest(FrozenConfig):
         try:
             return cls.model_validate({**parts["request"], "recipe": parts["recipe"], "options": parts["options"]})
         except ValidationError as exc:
-            lines = [f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors()]
+            lines = [(f"{'.'.join(str(x) for x in e['loc'])}: " if e["loc"] else "")
+                     + str(e["msg"]).removeprefix("Value error, ") for e in exc.errors()]
             raise ConfigError("invalid training request: " + "; ".join(lines)) from None
 
     def pinned(self, refs: Mapping[str, str | None]) -> TrainRequest:

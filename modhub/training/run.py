@@ -553,8 +553,9 @@ def _policy_next_actions(policy: Artifact, critic_stats: NormStats, act_dim: int
 
 # ---------------------------------------------------------------------------------------------- the entry points
 def run_request(request: TrainRequest, dataset: OfflineDataset | Artifact | TrainingData, *, out_dir: str | Path,
-                guidance: Artifact | None = None, policy: Artifact | None = None,
-                alignment: AlignmentReport | None = None, progress: bool | None = False,
+                guidance: Artifact | Sequence[Artifact] | None = None, policy: Artifact | None = None,
+                alignment: AlignmentReport | Sequence[AlignmentReport | None] | None = None,
+                progress: bool | None = False,
                 resume: bool = True, continue_from: str | Path | None = None) -> list[list[TrainedArtifact]]:
     """Train what ``request`` asks for on ``dataset``; per member (one list for one seed), its artifacts.
 
@@ -563,7 +564,8 @@ def run_request(request: TrainRequest, dataset: OfflineDataset | Artifact | Trai
     ``details.continued_from`` says so.
 
     ``guidance`` (gfdt, unfreeze, gai) is the verified guidance artifact the request names, with
-    ``alignment``, its compatibility report against this dataset (see the module docstring);
+    ``alignment``, its compatibility report against this dataset (see the module docstring), or, for a
+    members run, a list of them, one per member seed in seed order (each member guided by its own);
     ``policy`` (td) the diffusion artifact whose critic to learn. A diffusion run returns the
     diffusion artifact first, then the critic it trained (joint, unfreeze).
     """
@@ -588,7 +590,9 @@ def _keywords(kwargs: dict[str, Any], **fixed: Any) -> tuple[TrainRequest, dict[
     call = {k: kwargs.pop(k) for k in _CALL_KEYS if k in kwargs}
     for key in ("guidance", "policy"):
         art = call.get(key)
-        if art is not None:
+        if isinstance(art, Sequence):  # one guidance per member seed
+            kwargs[key] = tuple(a.sha256 for a in art)
+        elif art is not None:
             kwargs[key] = art.sha256  # the request names what the run was handed
     if "out_dir" not in call:
         raise ConfigError("a training run needs out_dir (its checkpoints and artifacts go there)")
@@ -815,8 +819,53 @@ def _alignment_record(alignment: AlignmentReport | None, force: bool, guidance: 
 
 
 
+def _member_guidance(guidance: Artifact | Sequence[Artifact] | None,
+                     alignment: AlignmentReport | Sequence[AlignmentReport | None] | None,
+                     seeds: Sequence[int] | None) -> tuple[list[Artifact], list[AlignmentReport | None]]:
+    """The given guidance as a list (none, one for every member, or one per member seed) with its reports.
+
+    Why one per member: the paper's cells pair each seed's diffusion with that seed's pretrained
+    guidance, so a cell's seeds can train as one members run only if each member has its own.
+    """
+    if guidance is None:
+        return [], []
+    if not isinstance(guidance, Sequence):
+        if isinstance(alignment, Sequence):
+            raise ConfigError("one guidance was given with several alignment reports")
+        return [guidance], [alignment]
+    guides = list(guidance)
+    if seeds is None or len(guides) != len(seeds):
+        raise ConfigError(f"{len(guides)} guidance artifacts name one per member seed; this run trains "
+                          + (f"seeds {list(seeds)}" if seeds is not None else "one seed (give --seeds)"))
+    reports: list[AlignmentReport | None] = (list(alignment) if isinstance(alignment, Sequence)
+                                             else [alignment] * len(guides))
+    if len(reports) != len(guides):
+        raise ConfigError(f"{len(reports)} alignment reports for {len(guides)} member guidance artifacts")
+    return guides, reports
+
+
+def _check_member_frames(guides: Sequence[Artifact], givens: Sequence[GivenCritic],
+                         frames: Sequence[NormStats]) -> None:
+    """Member guidance must agree on what the members share: the data frame and the critic's architecture.
+
+    The members draw one batch stream in one normalisation (the guidance's own), and a stacked
+    frozen critic needs one architecture; a pairing that differs in either trains apart.
+    """
+    first = frames[0].digest()
+    for g, frame, given in zip(guides[1:], frames[1:], givens[1:], strict=True):
+        if frame.digest() != first:
+            raise ConfigError(f"member guidance {g.sha256[:12]} normalises the data with statistics "
+                              f"{frame.digest()[:12]}, member 0's guidance {guides[0].sha256[:12]} with {first[:12]}: "
+                              "members share one data frame; train these seeds apart")
+        if given.q.config != givens[0].q.config or (given.v is None) != (givens[0].v is None) or (
+                given.v is not None and givens[0].v is not None and given.v.config != givens[0].v.config):
+            raise ConfigError(f"member guidance {g.sha256[:12]} has another critic architecture than member 0's "
+                              f"{guides[0].sha256[:12]}; a stacked frozen critic needs one architecture")
+
+
 def _train_diffusion(recipe: Recipe, request: TrainRequest, dataset: OfflineDataset | Artifact | TrainingData, *,
-                     guidance: Artifact | None, alignment: AlignmentReport | None, out_dir: Path,
+                     guidance: Artifact | Sequence[Artifact] | None,
+                     alignment: AlignmentReport | Sequence[AlignmentReport | None] | None, out_dir: Path,
                      progress: bool | None, resume: bool,
                      continue_from: Path | None = None) -> list[list[TrainedArtifact]]:
     """Train a diffusion recipe in the request's mode; per member (one list for one seed), diffusion first.
@@ -824,8 +873,13 @@ def _train_diffusion(recipe: Recipe, request: TrainRequest, dataset: OfflineData
     ``joint`` and ``unfreeze`` also return the critic they trained (role ``critic``), so it can be
     swapped or reused; ``gfdt``/``unfreeze``/``gai`` need ``guidance`` (a verified guidance
     artifact) and an ``alignment`` report of it against this dataset (see the module docstring).
+    A members run may be given one guidance per member seed (a list, in seed order, with a report
+    each): member ``m`` is then guided by, lineage-linked to and checked against its own.
     """
     spec, mode = request.recipe, str(request.recipe.mode)
+    seeds = request.options.seeds
+    guides, reports = _member_guidance(guidance, alignment, seeds)
+    per_member = isinstance(guidance, Sequence)
     needs = recipe.needs(mode)
     if needs is not None and guidance is None:
         raise ConfigError(f"mode {mode!r} needs a pretrained guidance (--guidance REF)")
@@ -837,18 +891,23 @@ def _train_diffusion(recipe: Recipe, request: TrainRequest, dataset: OfflineData
     data = TrainingData.of(dataset)
     ev = _eval_options(request.options)
     obs_dim, act_dim = data.obs_dim, data.act_dim
-    given: GivenCritic | None = None
-    frame: NormStats | None = None
-    checked: dict[str, Any] | None = None
-    if guidance is not None:
-        given = _guidance_modules(guidance)
-        gm = guidance.manifest
+    givens: list[GivenCritic] = []
+    checks: list[dict[str, Any]] = []
+    frames: list[NormStats] = []
+    for g, report in zip(guides, reports, strict=True):
+        one = _guidance_modules(g)
+        gm = g.manifest
         if (gm.obs_dim, gm.act_dim) != (obs_dim, act_dim):
-            raise ShapeMismatch(f"guidance {guidance.sha256[:12]} has (obs_dim, act_dim) = ({gm.obs_dim}, "
+            raise ShapeMismatch(f"guidance {g.sha256[:12]} has (obs_dim, act_dim) = ({gm.obs_dim}, "
                                 f"{gm.act_dim}), the dataset ({obs_dim}, {act_dim})")
-        _check_capabilities(recipe, mode, given, guidance)
-        checked = _alignment_record(alignment, request.force, guidance)
-        frame = normstats_from_artifact(guidance)
+        _check_capabilities(recipe, mode, one, g)
+        givens.append(one)
+        checks.append(_alignment_record(report, request.force, g))
+        frames.append(normstats_from_artifact(g))
+    if per_member:
+        _check_member_frames(guides, givens, frames)
+    given = givens[0] if givens else None
+    frame = frames[0] if frames else None
     facts = RunFacts(obs_dim, act_dim, total_steps=request.options.steps, batch_size=request.options.batch_size,
                      env_id=data.env_id, task=task_name(data.dataset.metadata),
                      critic=given.q.config if given is not None else None,
@@ -857,30 +916,40 @@ def _train_diffusion(recipe: Recipe, request: TrainRequest, dataset: OfflineData
     config = recipe.configure(spec, facts)
     opts = _resolved(request.options, config.batch_size)
     stats = frame if frame is not None else data.normstats(config.data)
-    seeds = request.options.seeds
+
+    def index(seed: int) -> int:
+        """Which given guidance guides the member of ``seed`` (0: the one every member shares)."""
+        return list(seeds).index(seed) if per_member and seeds is not None else 0
 
     def build(s: int) -> Any:
         seed_everything(s)  # network initialisation is part of the seeded run
-        # a mode that trains the given critic: each member (and each call) continues its own copy of it
-        own = copy.deepcopy(given) if given is not None and mode in CRITIC_TRAINING_MODES and seeds is not None \
-            else given
+        mine = givens[index(s)] if givens else None
+        # a mode that trains the given critic: each member (and each call) continues its own copy of it;
+        # per-member guidance: a copy too, since Members stacks member 0's in place and the originals stay as given
+        own = copy.deepcopy(mine) if mine is not None and seeds is not None and (
+            mode in CRITIC_TRAINING_MODES or per_member) else mine
         return recipe.build(config, own)
 
-    frozen_digest = module_digest(given.q) if given is not None and mode not in CRITIC_TRAINING_MODES else None
+    frozen = mode not in CRITIC_TRAINING_MODES
+    digests = [module_digest(one.q) if frozen else None for one in givens] or [None]
     run = {"entry": "train_diffusion", "algo": recipe.name, "mode": mode, "recipe": config.model_dump(mode="json"),
            "options": opts.identity(), "dataset": data.digest, "normstats": stats.digest(),
-           "guidance": guidance.sha256 if guidance is not None else None, "force": request.force,
-           **({"eval": ev.model_dump(mode="json")} if ev is not None else {})}
+           "guidance": ([g.sha256 for g in guides] if per_member else guides[0].sha256 if guides else None),
+           "force": request.force, **({"eval": ev.model_dump(mode="json")} if ev is not None else {})}
     hooks = [_eval_hook(data.env_id, stats, ev)] if ev is not None else []
 
     def write(algorithm: Any, res: TrainResult, o: RunOptions, d: Path, extra: dict[str, Any]) -> list[TrainedArtifact]:
         d.mkdir(parents=True, exist_ok=True)
+        i = index(o.seed)
         return _diffusion_outputs(algorithm, res, o, d, extra, recipe=recipe, mode=mode, config=config, data=data,
-                                  stats=stats, guidance=guidance, checked=checked, frozen_digest=frozen_digest,
+                                  stats=stats, guidance=guides[i] if guides else None,
+                                  checked=checks[i] if checks else None, frozen_digest=digests[i],
                                   ev=ev, warmup_steps=spec.warmup_steps)
 
     def check_frozen() -> None:
-        if frozen_digest is not None and given is not None and module_digest(given.q) != frozen_digest:
+        # a shared frozen guidance is the given object itself; per-member guidance is checked slice by slice
+        # against each member's own copy when the members are split (Members.member)
+        if frozen and given is not None and not per_member and module_digest(given.q) != digests[0]:
             raise ConfigError(f"the frozen guidance changed during {recipe.name} {mode} training; this is a modhub bug")
 
     return _train(run, build, seeds, data, stats, opts, out_dir, write, progress=progress, resume=resume,
