@@ -211,7 +211,7 @@ def test_mid_preset_plan() -> None:
     from modhub.bench.sweep import plan
 
     preset = pp.get_preset("mid")
-    assert (preset.steps, preset.guidance_steps, preset.hidden) == (100_000, 100_000, 256)  # budget.md
+    assert (preset.steps, preset.guidance_steps, preset.hidden) == (100_000, 200_000, 256)  # budget.md
     assert (preset.eval_every, preset.curve_episodes, preset.final_episodes) == (10_000, 10, 20)
     assert preset.dataset_size is None and preset.seeds == (0, 1, 2) and "paper-mid/budget.md" in preset.budget_note
     cfg = pp.sweep_config(preset)

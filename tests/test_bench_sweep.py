@@ -292,6 +292,69 @@ def test_a_longer_budget_continues_the_kept_runs(_isolated_home: Path) -> None:
                 assert (details.get("continued_from") or {}).get("steps") == (4 if t.kind == "guidance" else None)
 
 
+def test_a_budget_raised_while_its_run_is_under_way_continues_that_run(
+        _isolated_home: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Guidance 4 -> 7 steps while the TD members run is stopped short of its record: the 7-step task takes it on.
+
+    The run stops after its last checkpoint and before its task finished, as a campaign stopped to raise a budget.
+    """
+    import modhub.training.loop as loop
+
+    _gym()
+    cfg = {"seeds": [0, 1], "algos": {"dql": ["gfdt"]}, "members": True}
+    real = loop.save_checkpoint
+
+    def save(ckpt_dir: Any, step: int, **kw: Any) -> Any:  # the TD run stops after its step-4 checkpoint
+        path = real(ckpt_dir, step, **kw)
+        if step == 4 and "guidance-" in str(ckpt_dir):
+            raise RuntimeError("stopped to raise the budget")
+        return path
+
+    monkeypatch.setattr(loop, "save_checkpoint", save)
+    short = sw.plan(sw.parse_config(_config(**cfg)))
+    assert not sw.run_sweep(short, home=_isolated_home).ok
+    monkeypatch.undo()
+    (old,) = list((_isolated_home / "runs").glob("guidance-*"))
+    assert sorted(p.name for p in (old / "checkpoints").glob("step-*")) == ["step-000000004"]
+    longer = sw.plan(sw.parse_config(_config(**cfg, guidance={"steps": 7, "hidden": 8, "batch_size": 16})))
+    (g_members,) = [t for t in longer.tasks.values() if t.kind == "members" and t.spec["of"] == "guidance"]
+    assert sw.shorter_run(_isolated_home, g_members) is None  # no finished run to continue
+    assert sw.abandoned_run(_isolated_home, g_members, "hopper-medium-n400") == old
+    other = sw.plan(sw.parse_config(_config(**{**cfg, "seeds": [0, 2]}, guidance={"steps": 7, "hidden": 8,
+                                                                                    "batch_size": 16})))
+    (not_it,) = [t for t in other.tasks.values() if t.kind == "members" and t.spec["of"] == "guidance"]
+    assert sw.abandoned_run(_isolated_home, not_it, "hopper-medium-n400") is None  # other seeds: another run
+    rep = sw.run_sweep(longer, home=_isolated_home)
+    assert rep.ok, rep.failed
+    rec = sw.read_record(_isolated_home, g_members.key)
+    assert rec is not None
+    with Hub(home=_isolated_home) as hub:
+        for ref in rec["result"]["refs"]:
+            m = hub.show(ref).version.manifest
+            assert m.details["continued_from"] == {"run": old.name, "steps": 4, "checkpoint": "step-000000004"}
+            assert m.metrics["steps"] == 7
+    assert not old.exists()  # its state lives on in the run that continued it
+
+
+def test_a_failure_blocks_every_task_that_needs_it_whatever_the_task_order(
+        _isolated_home: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A failed dataset blocks all its dependants, even those listed before the tasks they need."""
+    p = sw.plan(sw.parse_config(_config(seeds=[0, 1], algos={"dql": ["joint", "gfdt"]}, members=True)))
+    kinds = [t.kind for t in p.tasks.values()]
+    assert all(list(p.tasks).index(d) < i for i, t in enumerate(p.tasks.values()) for d in t.deps.values())
+    assert kinds.index("guidance") < max(i for i, t in enumerate(p.tasks.values())  # a members task after them
+                                         if t.kind == "members" and t.spec.get("mode") == "gfdt")
+
+    def fail(*_a: Any) -> dict[str, Any]:
+        raise RuntimeError("no data today")
+
+    monkeypatch.setitem(sw.RUNNERS, "dataset", fail)
+    backwards = sw.Plan(config=p.config, tasks=dict(reversed(list(p.tasks.items()))), cells=p.cells)
+    rep = sw.run_sweep(backwards, home=_isolated_home, workers=1)
+    assert list(rep.failed) == ["hopper-medium"] and "no data today" in rep.failed["hopper-medium"]
+    assert len(rep.blocked) == len(p.tasks) - 1 and sum(rep.ran.values()) == 0
+
+
 def test_a_dataset_made_before_the_sweep_is_taken_not_remade(_isolated_home: Path) -> None:
     _gym()
     with Hub(home=_isolated_home) as hub:

@@ -25,9 +25,11 @@ recipe's own batch), 3 seeds; cells DQL joint / GFDT (stage-1 TD guidance and IQ
 Unfreeze, EDP joint / GFDT, and IDQL joint with the DGID/IGDD swaps on hopper-medium only; curves
 every 10k steps over 10 episodes, final score over 20; the sweep runs hopper-medium's cells first,
 then hopper-medium-replay, walker2d-medium, walker2d-medium-replay, hopper-medium-expert, and the
-cross-dataset cells last. Its ``steps`` = 100k (guidance too) is the budget probe's measurement:
-the DQL joint seed on hopper-medium flattens from 100k, ``bench/results/paper-mid/budget.md``; a cell
-whose own curve still gains there is extended, not cut; ``budget-check.md`` says which); ``small``
+cross-dataset cells last. Its ``steps`` = 100k is the budget probe's measurement: the DQL joint seed
+on hopper-medium flattens from 100k, ``bench/results/paper-mid/budget.md``; a cell whose own curve
+still gains there is extended, not cut; ``budget-check.md`` says which. Its stage-1 guidance trains
+200k steps, the reference code's stage-1 budget: at 100k the TD critics' mean Q had settled but their
+ranking of a state's candidates had not (``budget.md``, "Guidance budget")); ``small``
 (Hopper, medium and medium-replay, 50k transitions, width 128, 3000 steps, 3 seeds; expert and random
 data made only to pretrain cross-dataset guidance: 84 diffusion training runs. Sized from the first
 run's measured task times, about 1.3 s of one core per diffusion step summed over the grid, to about
@@ -145,8 +147,11 @@ PRESETS: dict[str, PaperPreset] = {
     # bench/results/paper-mid/budget.md). GFDT's curve is the campaign's own 3-seed GFDT cell: if a cell
     # still gains at 100k (`bench budget` on its run folder), raising `steps` continues it from its last
     # checkpoint (the sweep keeps run folders), so a longer budget never retrains the first 100k.
+    # Guidance 200k (raised from 100k in the fifteenth session, while the TD members were at 80k, which the
+    # 200k task continues: `sweep.abandoned_run`): the reference code's stage 1, and 100k critics ranked EDP's
+    # candidates far worse than a 300k one (budget.md, "Guidance budget").
     "mid": PaperPreset(name="mid", envs=("hopper", "walker2d"), datasets=("medium", "medium-replay", "medium-expert"),
-                       dataset_size=None, seeds=(0, 1, 2), guidance_steps=100_000, steps=100_000, hidden=256,
+                       dataset_size=None, seeds=(0, 1, 2), guidance_steps=200_000, steps=100_000, hidden=256,
                        eval_every=10_000, curve_episodes=10, final_episodes=20, published_batch=True,
                        modes={"dql": ("joint", "gfdt", "bc", "unfreeze"), "edp": ("joint", "gfdt"),
                               "idql": ("joint",)},
@@ -154,9 +159,10 @@ PRESETS: dict[str, PaperPreset] = {
                        dataset_order=("hopper-medium", "hopper-medium-replay", "walker2d-medium",
                                       "walker2d-medium-replay", "hopper-medium-expert"),
                        only_on={"idql": ("hopper-medium",), "dgid": ("hopper-medium",), "igdd": ("hopper-medium",)},
-                       budget_note="Budget 100k steps (guidance 100k): where the budget probe's DQL joint curve "
-                                   "(hopper-medium, seed 0, every 10k) flattens, bench/results/paper-mid/budget.md; "
-                                   "a cell whose curve still gains there is extended by continuation.",
+                       budget_note="Budget 100k steps: where the budget probe's DQL joint curve (hopper-medium, "
+                                   "seed 0, every 10k) flattens, bench/results/paper-mid/budget.md; a cell whose "
+                                   "curve still gains there is extended by continuation. Guidance 200k: the "
+                                   "reference code's stage 1 (100k critics ranked candidates worse, budget.md).",
                        members=True),  # issue 12: a cell's 3 seeds as one stacked run (on from the campaign's start)
     # Issue 13: the paper's AntMaze rows (Tables 3 and 4) on the mazes this machine can afford, data made
     # here by the shipped goal-reaching ant (`modhub data make antmaze-umaze`), each recipe's AntMaze

@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import threading
 import time
@@ -622,13 +623,6 @@ def plan(config: SweepConfig) -> Plan:
                                     f"(guidance from {g_level})")
                     cells.append(Cell("cross", env, _dataset_name(env, d_level), seed, c.algo, c.mode, e, d,
                                       guidance_dataset=_dataset_name(env, g_level)))
-    if config.dataset_order is None:
-        order = {k: i for i, k in enumerate(TASK_KINDS)}
-        ordered = dict(sorted(tasks.items(), key=lambda kv: order[kv[1].kind]))  # stable: dependencies first
-        return Plan(config=config, tasks=ordered, cells=cells)
-    # by dataset: every cell of the first dataset (grid, extra, swaps), then the next; cross cells last
-    rank = {d: i for i, d in enumerate(config.dataset_order)}
-    cells.sort(key=lambda c: (c.kind == "cross", rank[c.dataset]))
     seq: dict[str, Task] = {}
 
     def visit(key: str) -> None:  # dependencies first, each task once
@@ -638,6 +632,15 @@ def plan(config: SweepConfig) -> Plan:
             visit(dep)
         seq[key] = tasks[key]
 
+    if config.dataset_order is None:
+        # grouped by kind, each task after its dependencies (a guided members task needs per-seed guidance tasks)
+        order = {k: i for i, k in enumerate(TASK_KINDS)}
+        for key in sorted(tasks, key=lambda k: order[tasks[k].kind]):
+            visit(key)
+        return Plan(config=config, tasks=seq, cells=cells)
+    # by dataset: every cell of the first dataset (grid, extra, swaps), then the next; cross cells last
+    rank = {d: i for i, d in enumerate(config.dataset_order)}
+    cells.sort(key=lambda c: (c.kind == "cross", rank[c.dataset]))
     for cell in cells:
         visit(cell.eval_key)
     for key in tasks:  # tasks no cell reaches (none in a valid plan), kept so nothing is dropped
@@ -696,6 +699,57 @@ def shorter_run(home: str | os.PathLike[str], task: Task) -> Path | None:
                 and (best is None or done > best[0]):
             best = (done, Path(folder))
     return best[1] if best else None
+
+
+def abandoned_run(home: str | os.PathLike[str], task: Task, dataset_name: str) -> Path | None:
+    """A kept run folder of ``task``'s family at a smaller budget whose task never finished, if any.
+
+    Why: a budget raised while a run is under way (the campaign's guidance budget went from 100k to
+    the reference code's 200k with its TD critics at 71.5k) continues that run from its newest
+    checkpoint instead of starting over. That task left the plan unfinished, so no record names its
+    folder (:func:`shorter_run` finds only finished ones); the folder is found by its name instead:
+    its task-key tag must be the key of ``task`` at the folder's own budget (``run.json``), so only
+    the same task at another budget matches. The newest checkpoint wins.
+    """
+    from modhub.hub.training import kept_runs
+    from modhub.training.checkpoint import CHECKPOINTS, latest_checkpoint
+    from modhub.training.run import RUN_FILE
+
+    steps = task.spec.get("steps")
+    if task.kind not in TRAIN_KINDS or not isinstance(steps, int):
+        return None
+    kind, name = task.run_name(dataset_name)
+    stem = name[: -len(task.key[:8])]  # a training task's name ends with its key's tag
+    best: tuple[int, Path] | None = None
+    for folder in kept_runs(home, kind, f"{stem}*"):
+        tag = folder.name[len(f"{kind}-{stem}"):].split("-", 1)[0]
+        try:
+            budget = json.loads((folder / RUN_FILE).read_text(encoding="utf-8"))["run"]["options"]["steps"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if not isinstance(budget, int) or budget >= steps or \
+                Task.make(task.kind, {**task.spec, "steps": budget}, task.deps, task.label).key[:8] != tag:
+            continue
+        last = latest_checkpoint(folder / "checkpoints", CHECKPOINTS)
+        step = CHECKPOINTS.step_of(last.name) if last is not None else None
+        if step is not None and (best is None or step > best[0]):
+            best = (step, folder)
+    return best[1] if best else None
+
+
+def _continuation(hub: Any, task: Task, dataset_name: str) -> tuple[Path | None, Path | None]:
+    """Where ``task`` starts from (a finished shorter run, else an abandoned one) and the abandoned one, if taken."""
+    finished = shorter_run(hub.home, task)
+    if finished is not None:
+        return finished, None
+    abandoned = abandoned_run(hub.home, task, dataset_name)
+    return abandoned, abandoned
+
+
+def _drop_abandoned(folder: Path | None) -> None:
+    """Remove an abandoned run once the task that continued it has finished: its state lives on in that run."""
+    if folder is not None:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _kept_folder(hub: Any, writes: str, name: str) -> str | None:
@@ -757,7 +811,8 @@ def _run_members(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) ->
     of, seeds = s.pop("of"), s.pop("seeds")
     ds = deps["dataset"]
     results: dict[str, dict[str, Any]] = {}
-    keep = {"keep_run": True, "continue_from": shorter_run(hub.home, task)}
+    source, abandoned = _continuation(hub, task, ds["name"])
+    keep = {"keep_run": True, "continue_from": source}
     _, name = task.run_name(ds["name"])
     if of == "guidance":
         versions = hub.train_guidance_members(ds["ref"], algo=s["algo"], steps=s["steps"], seeds=seeds, name=name,
@@ -781,6 +836,7 @@ def _run_members(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) ->
             results[str(seed)] = _diffusion_result(versions, ds, guides[i] if guides else None,
                                                    checks[i] if checks else None)
     refs = [r["ref"] for r in results.values()] + [r["critic"] for r in results.values() if r.get("critic")]
+    _drop_abandoned(abandoned)
     return {"members": results, "refs": refs, "run_folder": _kept_folder(hub, of, name)}
 
 
@@ -790,9 +846,11 @@ def _run_guidance(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -
     s = task.spec
     ds = deps["dataset"]
     _, name = task.run_name(ds["name"])
+    source, abandoned = _continuation(hub, task, ds["name"])
     v = hub.train_guidance(ds["ref"], algo=s["algo"], steps=s["steps"], seed=s["seed"], name=name,
                            batch_size=s["batch_size"], hidden=s["hidden"], conventions=s["conventions"],
-                           keep_run=True, continue_from=shorter_run(hub.home, task))
+                           keep_run=True, continue_from=source)
+    _drop_abandoned(abandoned)
     return {"ref": v.pinned_ref, "dataset": ds["ref"], "metrics": dict(v.manifest.metrics),
             "run_folder": _kept_folder(hub, "guidance", name)}
 
@@ -837,9 +895,11 @@ def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) 
     if guidance is not None:
         alignment = _alignment(hub.check_training_alignment(guidance["ref"], ds["ref"]))
     _, name = task.run_name(ds["name"])
+    source, abandoned = _continuation(hub, task, ds["name"])
     out = hub.train_diffusion(ds["ref"], algo=s["algo"], mode=s["mode"], steps=s["steps"], seed=s["seed"],
                               guidance_ref=guidance["ref"] if guidance else None, force=s["force"], name=name,
-                              keep_run=True, continue_from=shorter_run(hub.home, task), **options)
+                              keep_run=True, continue_from=source, **options)
+    _drop_abandoned(abandoned)
     return {**_diffusion_result(out, ds, guidance, alignment), "run_folder": _kept_folder(hub, "diffusion", name)}
 
 
@@ -1113,13 +1173,17 @@ def run_sweep(config: SweepConfig | Plan, *, home: str | os.PathLike[str] | None
     bad: set[str] = set()
     try:
         while pending or running:
+            blocked = True
+            while blocked:  # to a fixed point: a task is blocked when any task it needs failed or is blocked
+                blocked = False
+                for key in list(pending):
+                    if any(d in bad for d in p.tasks[key].deps.values()):
+                        pending.remove(key)
+                        bad.add(key)
+                        report.blocked.append(p.tasks[key].label)
+                        blocked = True
             for key in list(pending):
                 task = p.tasks[key]
-                if any(d in bad for d in task.deps.values()):
-                    pending.remove(key)
-                    bad.add(key)
-                    report.blocked.append(task.label)
-                    continue
                 if len(running) >= workers or not all(d in results for d in task.deps.values()):
                     continue
                 pending.remove(key)
@@ -1211,6 +1275,7 @@ __all__ = [
     "SweepReport",
     "Task",
     "TrainSpec",
+    "abandoned_run",
     "cell_results",
     "check_cluster_storage",
     "execute_task",
