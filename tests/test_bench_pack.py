@@ -208,6 +208,26 @@ def test_a_run_that_checkpoints_mid_copy_is_copied_again(tmp_path: Path, monkeyp
     assert pk._snapshot_run(run, target, snap["files"]) == snap and calls == []
 
 
+def test_a_run_continued_by_another_is_carried_once_as_that_run(tmp_path: Path) -> None:
+    """A budget raised mid-run: the new run continues the old one's checkpoint, and only the new run is carried."""
+    home, packed = tmp_path / "home", tmp_path / "pack"
+    old, new = home / "runs" / "guidance-x-td-m-aaaaaaaa-1", home / "runs" / "guidance-x-td-m-bbbbbbbb-2"
+    old.mkdir(parents=True)
+    (old / "run.json").write_text('{"run": {"options": {"steps": 100}}}')
+    _fake_step(old, 78, b"seventy-eight")
+    with Hub(home=home) as hub:
+        assert [r.split(" at ")[0] for r in pk.pack(hub, packed).runs] == [old.name]
+    new.mkdir()
+    (new / "run.json").write_text('{"run": {"options": {"steps": 200}}}')
+    _fake_step(new, 78, b"seventy-eight")
+    (new / "continued.json").write_text(json.dumps({"run": old.name, "steps": 78, "checkpoint": "step-000000078"}))
+    with Hub(home=home) as hub:
+        rep = pk.pack(hub, packed)
+    assert [r.split(" at ")[0] for r in rep.runs] == [new.name]
+    assert list(json.loads((packed / pk.PACK_INDEX).read_text())["runs"]) == [new.name]
+    assert not (packed / "runs" / old.name).exists() and (packed / "runs" / new.name / "continued.json").is_file()
+
+
 def test_unpack_says_which_datasets_are_remade_and_which_imported(tmp_path: Path) -> None:
     """Adroit's data exist here only as imports: the report says to import them, not that the sweep remakes them."""
     packed = tmp_path / "pack"

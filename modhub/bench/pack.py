@@ -181,7 +181,7 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
     change), a run under way replaces its previous step, records are rewritten only when they changed,
     so a pack kept in git grows by what finished or moved since the last pack. Nothing the pack holds
     is dropped because this hub lacks it (a new machine that forgot to unpack first must not erase
-    the campaign); a carried run goes only when its task has finished.
+    the campaign); a carried run goes only when its task has finished, or when another run continued it.
     """
     say = log or (lambda _m: None)
     home = Path(hub.home)
@@ -262,7 +262,14 @@ def pack(hub: Any, dest: str | os.PathLike[str], *, log: Callable[[str], None] |
             report.skipped.append(f"run {run.name}: no complete checkpoint yet, nothing to carry")
             continue
         runs[run.name] = snap
-    for gone in sorted(set(old.get("runs", {})) - set(runs)):  # their tasks finished since the last pack
+    # a run that another run continued (its budget raised while it was under way, `sweep.abandoned_run`) lives
+    # on in that run's checkpoints: carried once, as the run that continued it (under way or finished)
+    for run in sorted((home / "runs").glob("*/continued.json")):
+        source = (_read_json(run) or {}).get("run")
+        if isinstance(source, str) and source in runs and (run.parent.name in runs or run.parent.name in done):
+            del runs[source]
+            say(f"run {source}: continued by {run.parent.name}, not carried")
+    for gone in sorted(set(old.get("runs", {})) - set(runs)):  # finished, or continued, since the last pack
         shutil.rmtree(out / RUNS / gone, ignore_errors=True)
     report.runs = [f"{k} at {r['step']}" for k, r in sorted(runs.items())]
 
