@@ -143,6 +143,11 @@ def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
     md, findings = pp.table_progress([run])
     assert f"| hopper-medium dql joint s0 | 4 / 4 | {run.curve[1]:.1f} at 4 |" in md
     assert findings[0].startswith("1 training tasks under way")
+    # a continued run holds only the checkpoint it started from until its loop writes metrics.json: still listed
+    (run.folder / "checkpoints" / "metrics.json").unlink()
+    (bare,) = runs_under_way(p, _isolated_home)
+    assert (bare.label, bare.steps, bare.planned, bare.curve, bare.steps_per_s) == (
+        "hopper-medium dql joint s0", 4, 4, None, None)
 
 
 def test_mid_shaped_micro_end_to_end(tmp_path: Path) -> None:

@@ -1241,6 +1241,7 @@ def runs_under_way(plan_: Plan, home: str | os.PathLike[str]) -> list[RunProgres
     """
     from modhub.bench.budget import metrics_curve
     from modhub.hub.training import kept_runs
+    from modhub.training.checkpoint import CHECKPOINTS, latest_checkpoint
 
     out: list[RunProgress] = []
     for task in plan_.tasks.values():
@@ -1253,7 +1254,12 @@ def runs_under_way(plan_: Plan, home: str | os.PathLike[str]) -> list[RunProgres
             try:
                 saved = json.loads((folder / "checkpoints" / "metrics.json").read_text(encoding="utf-8"))
             except (OSError, ValueError):
-                continue  # not checkpointed yet
+                # a continued run holds the checkpoint it started from before its loop writes metrics.json
+                last_ckpt = latest_checkpoint(folder / "checkpoints", CHECKPOINTS)
+                step = CHECKPOINTS.step_of(last_ckpt.name) if last_ckpt is not None else None
+                if step is not None:
+                    out.append(RunProgress(task.label, folder, step, int(task.spec["steps"]), None, None))
+                continue  # else not checkpointed yet
             _, points = metrics_curve(folder.name, saved)
             last = points[-1] if points else None
             rate = (saved.get("summary") or {}).get("steps_per_s")
