@@ -597,7 +597,9 @@ def retrain_command(v: ArtifactVersion, dataset: str, guidance: Sequence[Artifac
 
     Built from what the manifest records: algo, mode, steps, seed, batch, width, T, warm-up, conventions,
     precision, backup, learning curve. The full recipe is in the manifest; this is the command that gives it,
-    at the artifact's ``code_version``.
+    at the artifact's ``code_version``. A member of a stacked run (``details.members``) is retrained as its
+    single-seed run: the same recipe, seed and guidance, whose every step matches the member's within float
+    reduction order (``tests/test_training_members.py``), so the same model up to that, not bit for bit.
     """
     m = v.manifest
     t = m.training
