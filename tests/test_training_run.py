@@ -292,6 +292,26 @@ def test_default_precision_leaves_run_identities_unchanged() -> None:
     assert bf16["options"] == {"steps": 5, "precision": "bf16"}
 
 
+def test_guidance_per_member_seed_in_a_request() -> None:
+    """``REF,REF`` with ``--seeds``: one guidance ref per seed, in seed order; a single ref keeps its identity."""
+    from modhub.training.request import TrainRequest
+
+    one = TrainRequest.of(algo="dql", mode="gfdt", steps=5, guidance="guidance/td:v1", dataset="d")
+    assert one.guidance == "guidance/td:v1" and one.identity()["guidance"] == "guidance/td:v1"
+    per = TrainRequest.of(algo="dql", mode="gfdt", steps=5, seeds="0,1", guidance="td:v1, td:v2", dataset="d")
+    assert per.guidance == ("td:v1", "td:v2") and per.identity()["guidance"] == ["td:v1", "td:v2"]
+    assert TrainRequest.of(algo="dql", mode="gfdt", steps=5, seeds=[0, 1], guidance=["a", "b"]).guidance == ("a", "b")
+    for kw, message in (
+            ({"guidance": "a,b"}, "invalid training request: 2 guidance refs name one per member seed; give the "
+                                  "members' seeds (--seeds S,S,...) or a single --guidance REF"),
+            ({"guidance": "a,b", "seeds": "0,1,2"}, "invalid training request: 2 guidance refs for 3 seeds (0,1,2): "
+                                                    "give one per seed, in seed order"),
+            ({"guidance": "a,,b", "seeds": "0,1,2"}, "invalid training request: an empty guidance ref in 'a,,b'")):
+        with pytest.raises(ConfigError) as err:
+            TrainRequest.of(algo="dql", mode="gfdt", steps=5, **kw)
+        assert str(err.value) == message
+
+
 def _same_weights(got: Sequence[TrainedArtifact], want: Sequence[TrainedArtifact]) -> None:
     """Artifact for artifact, the same tensors bit for bit (a continuation against the run made in one go)."""
     for a, b in zip(got, want, strict=True):

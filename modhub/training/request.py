@@ -146,13 +146,6 @@ class TrainRequest(FrozenConfig):
                 raise ValueError(f"an empty guidance ref in {','.join(self.guidance)!r}")
         return self
 
-    @property
-    def guidance_refs(self) -> tuple[str, ...]:
-        """The guidance refs the request names: none, one (every member's), or one per member seed."""
-        if self.guidance is None:
-            return ()
-        return self.guidance if isinstance(self.guidance, tuple) else (self.guidance,)
-
     @classmethod
     def of(cls, **fields: Any) -> TrainRequest:
         """A request from flat keywords (``algo=``, ``mode=``, ``steps=``, ``hidden=``, ...): the Python API's entry.
