@@ -117,6 +117,12 @@ def latest_checkpoint(directory: str | os.PathLike[str], layout: CheckpointLayou
     return found[-1] if found else None
 
 
+def latest_step(directory: str | os.PathLike[str], layout: CheckpointLayout) -> int | None:
+    """The step of the newest complete checkpoint in ``directory``, or ``None`` when there is none yet."""
+    last = latest_checkpoint(directory, layout)
+    return layout.step_of(last.name) if last is not None else None
+
+
 @functools.cache
 def code_version() -> str:
     """Package version plus git commit (and ``+dirty``) when run from a checkout.

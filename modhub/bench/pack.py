@@ -46,8 +46,9 @@ from pathlib import Path
 from typing import Any
 
 from modhub.bench.sweep import refs_of
-from modhub.config import code_version, file_sha256
+from modhub.config import code_version, file_sha256, latest_checkpoint
 from modhub.errors import ArtifactCorrupt, ConfigError, ModhubError
+from modhub.training.checkpoint import CHECKPOINTS as CHECKPOINT_LAYOUT
 from modhub.training.checkpoint import write_json_atomic
 
 PACK_FORMAT = "modhub-sweep-pack"
@@ -110,9 +111,8 @@ def _rebase(value: Any, old: str, new: str) -> Any:
 
 
 def _newest_step(run: Path) -> Path | None:
-    """The run's newest complete checkpoint (a ``step-*`` folder with an index is complete by construction)."""
-    steps = sorted(p for p in (run / CHECKPOINTS).glob("step-*") if (p / "index.json").is_file())
-    return steps[-1] if steps else None
+    """The run's newest complete checkpoint (a ``step-*`` folder with its index is complete by construction)."""
+    return latest_checkpoint(run / CHECKPOINTS, CHECKPOINT_LAYOUT)
 
 
 def _run_files(run: Path) -> list[Path]:

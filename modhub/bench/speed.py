@@ -635,8 +635,8 @@ def measure_members_case(algo: str, mode: str | None, cfg: SpeedConfig,
             "threads": cfg.threads, "precision": "fp32", "compiled": False, "steps_per_repeat": steps[size],
             "stacked_steps_per_s": med, "gflop_per_step": flops / 1e9, "achieved_gflops": flops * med / 1e9,
             "member_of": "bench.speed.members"}
-        if "critic" in getattr(algorithm, "frozen", ()):
-            params["member_guidance"] = cfg.member_guidance if size > 1 else "own"
+        if size > 1 and "critic" in getattr(algorithm, "frozen", ()):
+            params["member_guidance"] = cfg.member_guidance
         if single is not None:
             params["ratio_vs_single"] = size * med / single
         out.append(Record("members", "member_steps_per_s", size * med, "member-steps/s", algo=algo, mode=mode,
@@ -1146,7 +1146,7 @@ def tables(report: SpeedReport) -> list[tuple[str, list[str], list[list[str]]]]:
         for r in mem_recs:
             p = r.params
             share = p.get("share_of_limit")
-            guided = f" ({p['member_guidance']} guidance)" if p.get("member_guidance") and p["members"] > 1 else ""
+            guided = f" ({p['member_guidance']} guidance)" if p.get("member_guidance") else ""
             rows.append([r.algo or "", (r.mode or "") + guided, str(p["members"]), _fmt(r.value), spread(r),
                          _fmt(p["stacked_steps_per_s"]), _fmt(p.get("ratio_vs_single")), _fmt(p["gflop_per_step"]),
                          _fmt(p["achieved_gflops"]), f"{100 * share:.0f}%" if share is not None else ""])

@@ -711,8 +711,9 @@ def abandoned_run(home: str | os.PathLike[str], task: Task, dataset_name: str) -
     its task-key tag must be the key of ``task`` at the folder's own budget (``run.json``), so only
     the same task at another budget matches. The newest checkpoint wins.
     """
+    from modhub.config import latest_step
     from modhub.hub.training import kept_runs
-    from modhub.training.checkpoint import CHECKPOINTS, latest_checkpoint
+    from modhub.training.checkpoint import CHECKPOINTS
     from modhub.training.run import RUN_FILE
 
     steps = task.spec.get("steps")
@@ -730,8 +731,7 @@ def abandoned_run(home: str | os.PathLike[str], task: Task, dataset_name: str) -
         if not isinstance(budget, int) or budget >= steps or \
                 Task.make(task.kind, {**task.spec, "steps": budget}, task.deps, task.label).key[:8] != tag:
             continue
-        last = latest_checkpoint(folder / "checkpoints", CHECKPOINTS)
-        step = CHECKPOINTS.step_of(last.name) if last is not None else None
+        step = latest_step(folder / "checkpoints", CHECKPOINTS)
         if step is not None and (best is None or step > best[0]):
             best = (step, folder)
     return best[1] if best else None
@@ -1240,8 +1240,9 @@ def runs_under_way(plan_: Plan, home: str | os.PathLike[str]) -> list[RunProgres
     (files only: a report opens no database).
     """
     from modhub.bench.budget import metrics_curve
+    from modhub.config import latest_step
     from modhub.hub.training import kept_runs
-    from modhub.training.checkpoint import CHECKPOINTS, latest_checkpoint
+    from modhub.training.checkpoint import CHECKPOINTS
 
     out: list[RunProgress] = []
     for task in plan_.tasks.values():
@@ -1255,8 +1256,7 @@ def runs_under_way(plan_: Plan, home: str | os.PathLike[str]) -> list[RunProgres
                 saved = json.loads((folder / "checkpoints" / "metrics.json").read_text(encoding="utf-8"))
             except (OSError, ValueError):
                 # a continued run holds the checkpoint it started from before its loop writes metrics.json
-                last_ckpt = latest_checkpoint(folder / "checkpoints", CHECKPOINTS)
-                step = CHECKPOINTS.step_of(last_ckpt.name) if last_ckpt is not None else None
+                step = latest_step(folder / "checkpoints", CHECKPOINTS)
                 if step is not None:
                     out.append(RunProgress(task.label, folder, step, int(task.spec["steps"]), None, None))
                 continue  # else not checkpointed yet
