@@ -41,7 +41,7 @@ test-slow-ci: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -x
 
-# ruff (with pydocstyle's D rules) everywhere; mypy strict on the packages pyproject's [tool.mypy] lists.
+# ruff (with pydocstyle's D rules) everywhere; mypy strict on the whole package (pyproject's [tool.mypy]).
 lint: $(STAMP)
 	$(VENV)/bin/ruff check modhub tests examples bench
 	$(PY) -m mypy

@@ -107,3 +107,22 @@ def test_the_check_sees_each_kind_of_drift() -> None:
                      "_Drifted.pull requires 'mode'"):
         assert expected in found, expected
     assert "_Drifted.pull(" not in found  # ``ref`` and ``out`` match the protocol
+
+
+def test_a_hub_on_another_store_asks_for_its_result_store(tmp_path: Path) -> None:
+    """``Hub(store=RemoteStore(...))`` without ``results=``: a clear error, not ``AttributeError: ... 'db'`` later.
+
+    The default result store reads a local registry's database, which a server's client has not
+    (``remote_hub`` passes ``RemoteResults``).
+    """
+    from modhub import Hub
+    from modhub.errors import ConfigError
+    from modhub.settings import get_settings
+
+    store = RemoteStore("http://127.0.0.1:9", None, get_settings(home=tmp_path))
+    hub = Hub(home=tmp_path, store=store)
+    with pytest.raises(ConfigError, match="results="):
+        _ = hub.results
+    local = Hub(home=tmp_path / "local")
+    assert local.results.registry is local.registry
+    local.close()

@@ -87,7 +87,7 @@ class DiffusionActor:
     def step(self, loss: Tensor) -> None:
         """Backward and one optimiser (and scheduler) step on the actor's loss (members: ``(S,)``, summed)."""
         self.optimizer.zero_grad(set_to_none=True)
-        loss.sum().backward()
+        loss.sum().backward()  # type: ignore[no-untyped-call]  # torch leaves Tensor.backward unannotated
         self.optimizer.step()
         if self.scheduler is not None:
             self.scheduler.step()

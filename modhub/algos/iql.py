@@ -26,7 +26,7 @@ Deviations:
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from pydantic import Field
@@ -165,12 +165,12 @@ class IQL(Parts):
         rew, not_done = flat(batch["rew"], "rew", batch_shape), flat(batch["not_done"], "not_done", batch_shape)
 
         with torch.no_grad():
-            q_target = self.critic_target.module.q_min(obs, act)
+            q_target = cast(TwinQ, self.critic_target.module).q_min(obs, act)  # the EMA's deep copy of the critic
         v = self.value(obs)
         value_loss = expectile_loss(q_target - v, cfg.expectile).mean(dim=-1)
         opt_v = self.optimizers["value"]
         opt_v.zero_grad(set_to_none=True)
-        value_loss.sum().backward()
+        value_loss.sum().backward()  # type: ignore[no-untyped-call]  # torch leaves Tensor.backward unannotated
         opt_v.step()
 
         with torch.no_grad():

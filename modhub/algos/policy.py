@@ -36,16 +36,10 @@ from modhub.config import FrozenConfig
 from modhub.diffusion.samplers import SamplerConfig
 from modhub.diffusion.schedules import NoiseSchedule
 from modhub.errors import ConfigError
+from modhub.guidance.configs import GradientShiftConfig, NoGuidanceConfig, SelectionConfig
 from modhub.guidance.critic import CriticLike, as_critic
 from modhub.guidance.fast import Backend, PreparedPolicy
-from modhub.guidance.inference import (
-    AnyInferenceConfig,
-    GradientShiftConfig,
-    NoGuidanceConfig,
-    SamplerChoice,
-    SelectionConfig,
-    build_inference,
-)
+from modhub.guidance.inference import AnyInferenceConfig, SamplerChoice, build_inference
 
 
 class InferenceConfig(FrozenConfig):

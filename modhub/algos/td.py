@@ -35,7 +35,7 @@ switch to CD's LayerNorm critic, swapped target rule every 5 steps and AdamW wd 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from pydantic import Field
@@ -90,13 +90,13 @@ class CriticTrainer:
         batch_shape = tuple(next_obs.shape[:-1])  # (B,), or (S, B) for members
         n = batch_shape[-1]
         rew, not_done = flat(batch["rew"], "rew", batch_shape), flat(batch["not_done"], "not_done", batch_shape)
-        target = self.target.module
+        target = cast(TwinQ, self.target.module)  # the EMA's deep copy of the TwinQ critic
         with torch.no_grad():
             if cfg.max_q_backup:
                 k = cfg.backup_samples
                 rep = next_obs.repeat_interleave(k, dim=-2)
                 q = target(rep, _checked(next_actions(rep), rep, target.act_dim))
-                q_next = q.unflatten(-1, (n, k)).amax(dim=-1).amin(dim=0)
+                q_next: Tensor = q.unflatten(-1, (n, k)).amax(dim=-1).amin(dim=0)
             else:
                 q_next = target.q_min(next_obs, _checked(next_actions(next_obs), next_obs, target.act_dim))
             return rew + cfg.discount * not_done * q_next

@@ -158,7 +158,7 @@ def relabel_rewards(next_observations: np.ndarray, maze: str) -> np.ndarray:
     a diverse or play dataset, whose episodes chase goals of their own, still rewards the one goal
     that is scored.
     """
-    dist = np.linalg.norm(next_observations[:, :2] - eval_goal_xy(maze), axis=1)
+    dist: np.ndarray = np.linalg.norm(next_observations[:, :2] - eval_goal_xy(maze), axis=1)
     return (dist <= V5_GOAL_RADIUS).astype(np.float32)
 
 
@@ -385,6 +385,7 @@ def plot_trajectories(ds: OfflineDataset, out_png: str | Path, *, max_episodes: 
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.patches import Rectangle
     except ImportError as exc:
         from modhub.errors import MissingDependency
 
@@ -397,8 +398,8 @@ def plot_trajectories(ds: OfflineDataset, out_png: str | Path, *, max_episodes: 
     for (i, j), wall in np.ndenumerate(grid):
         if wall:
             x, y = cell_to_xy(maze, (i, j))
-            ax.add_patch(plt.Rectangle((x - MAZE_SCALE / 2, y - MAZE_SCALE / 2), MAZE_SCALE, MAZE_SCALE,
-                                       color="0.35"))
+            ax.add_patch(Rectangle((x - MAZE_SCALE / 2, y - MAZE_SCALE / 2), MAZE_SCALE, MAZE_SCALE,
+                                   color="0.35"))
     starts, ends = episode_bounds(ds)
     goals = ds.metadata.get("episode_goals") or []
     own = ds.metadata.get("episode_reached")  # the goal each episode was driven to (rewards: the evaluation goal's)

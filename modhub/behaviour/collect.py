@@ -145,13 +145,15 @@ def load_recipe(family: str, assets_dir: Path | None = None) -> dict[str, Any]:
         raise NotFound(f"no behaviour policies are shipped for {family!r} yet ({path} is missing); train them with "
                        "`python -m modhub.behaviour.trainer suite` and ship with `python -m modhub.behaviour.collect "
                        f"ship {family}`")
-    recipe = json.loads(path.read_text())
+    recipe: dict[str, Any] = json.loads(path.read_text())
     if recipe.get("format") != RECIPE_FORMAT:
         raise ArtifactCorrupt(f"{path}: unknown recipe format {recipe.get('format')!r}")
     return recipe
 
 
-def behaviour_actor(family: str, level: str, assets_dir: Path | None = None) -> tuple[TanhGaussianActor, dict]:
+def behaviour_actor(
+    family: str, level: str, assets_dir: Path | None = None
+) -> tuple[TanhGaussianActor, dict[str, Any]]:
     """The shipped actor for ``level`` ("medium" or "expert"), checked against its recipe's sha256."""
     recipe = load_recipe(family, assets_dir)
     entry = recipe.get("policies", {}).get(level)
@@ -577,7 +579,7 @@ def ship(family: str, run_dir: str | Path, *, levels: Sequence[str] = ("medium",
     bench.mkdir(parents=True, exist_ok=True)
     runs = {run_dir.name: run_dir} | {Path(r).name: Path(r) for r in extra_runs}
     plot_curve(runs, bench / f"{cfg.env_id}.png", title=f"SAC on {cfg.env_id}: evaluation return",
-               band=tuple(recipe["selection"]["medium_band_sampled"]),  # type: ignore[arg-type]
+               band=tuple(recipe["selection"]["medium_band_sampled"]),
                expert_min=recipe["selection"]["expert_min_sampled"])
     for name, rd in runs.items():
         shutil.copyfile(rd / "curve.csv", bench / f"{name}.csv")
@@ -651,7 +653,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         ds = make_dataset(args.name, args.size, args.seed, progress=True)
         with open(args.out, "wb") as f:
-            np.savez(f, **ds.arrays())
+            # mypy matches the ** dict against savez's allow_pickle: bool too; its keys are the array names
+            np.savez(f, **ds.arrays())  # type: ignore[arg-type]
         print(json.dumps(ds.metadata["return_stats"], indent=1))
     return 0
 

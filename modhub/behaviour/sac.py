@@ -86,6 +86,10 @@ class SACConfig(FrozenConfig):
 class TanhGaussianActor(nn.Module):
     """π(a|s) = tanh(N(μ(s), σ(s))) rescaled to the action bounds."""
 
+    # registered as (non-persistent) buffers in __init__
+    action_scale: torch.Tensor
+    action_bias: torch.Tensor
+
     def __init__(self, config: SACActorConfig) -> None:
         super().__init__()
         self.config = config
@@ -254,7 +258,7 @@ class SAC:
         q1, q2 = self.critic(obs, act)
         critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
         self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        critic_loss.backward()  # type: ignore[no-untyped-call]  # torch leaves Tensor.backward unannotated
         self.critic_opt.step()
 
         self.critic.requires_grad_(False)
@@ -275,7 +279,7 @@ class SAC:
         if self.alpha_opt is not None:
             alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
             self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
+            alpha_loss.backward()  # type: ignore[no-untyped-call]  # torch leaves Tensor.backward unannotated
             self.alpha_opt.step()
         stats["alpha"] = self.alpha
 

@@ -78,7 +78,7 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
@@ -96,6 +96,11 @@ Section = Literal["limit", "sampling", "train", "profile", "members", "latency",
 SECTIONS: tuple[str, ...] = ("limit", "sampling", "train", "profile", "members", "latency", "eval")
 #: The single steps whose operators ``profile`` lists (issue 12, section 2).
 PROFILE_CASES: tuple[tuple[str, str], ...] = (("dql", "joint"), ("dql", "gfdt"))
+
+# What the timed lambdas are. Each binds its loop variables as default arguments, and mypy cannot infer
+# a lambda with defaults against a Callable it is passed to (only on its own), hence the casts to these.
+_Call = Callable[[], object]
+_Act = Callable[[Tensor], Tensor]
 
 
 def _registered() -> list[Recipe]:
@@ -761,11 +766,11 @@ def _latency_policies(cfg: SpeedConfig) -> list[tuple[str, str, Callable[[Tensor
         place(rec, cfg.device)
         inf = rec.config.inference
         rule = f"{inf.candidates} candidates, {inf.selection}"
-        out.append((algo, rule, lambda s, r=rec: r.act(s, gen)))
+        out.append((algo, rule, cast(_Act, lambda s, r=rec: r.act(s, gen))))
         extra = EXTRA_LATENCY_RULES.get(algo, ())
         if "bc" in extra:
             bc = rec.policy(inference=inf.without_critic())
-            out.append((algo, "bc: 1 sample", lambda s, p=bc: p.act(s, gen)))
+            out.append((algo, "bc: 1 sample", cast(_Act, lambda s, p=bc: p.act(s, gen))))
         if "compose" in extra:
             settings = ComposeSettings(mode="gradient")
             parts = DiffusionParts(denoiser=rec.actor.ema.module, schedule=rec.actor.schedule,
@@ -854,7 +859,7 @@ def measure_latency_targets(cfg: SpeedConfig) -> list[Record]:
             gen = torch.Generator().manual_seed(7)
             identical = all(torch.equal(w, pol.act(st, gen)) for w in want)
             run_gen = torch.Generator().manual_seed(0)
-            t = time_calls(lambda p=pol, x=st, g=run_gen: p.act(x, g), cfg)
+            t = time_calls(cast(_Call, lambda p=pol, x=st, g=run_gen: p.act(x, g)), cfg)
             resolved = pol.prepared.backend_for(st.shape[0] * pol.prepared.n)
             rec = t.ms_record("latency", "target_ms", params={"figure": key, "what": label, "backend": backend,
                                                               "resolved": resolved, "target_ms": target,
@@ -862,7 +867,7 @@ def measure_latency_targets(cfg: SpeedConfig) -> list[Record]:
                                                               "identical": identical, "device": cfg.device})
             rec.params["met"] = rec.value <= target
             if not cfg.device.startswith("cuda"):  # CPU self time is what a CPU target is made of
-                rec.params["top_ops"] = top_ops(lambda p=pol, x=st, g=run_gen: p.act(x, g))
+                rec.params["top_ops"] = top_ops(cast(_Call, lambda p=pol, x=st, g=run_gen: p.act(x, g)))
             records.append(rec)
     return records
 
@@ -876,7 +881,7 @@ def measure_latency(cfg: SpeedConfig) -> list[Record]:
         for b in cfg.latency_batches:
             states = torch.randn(b, cfg.obs_dim, generator=gen).to(cfg.device)
             with torch.no_grad():
-                t = time_calls(lambda a=act, s=states: a(s), cfg)
+                t = time_calls(cast(_Call, lambda a=act, s=states: a(s)), cfg)
             records.append(t.ms_record("latency", "act_ms", algo=algo, params={"batch": b, "rule": rule}))
     if SELECTION_RECIPE in cfg.algos:
         from modhub.algos.policy import InferenceConfig
@@ -888,7 +893,7 @@ def measure_latency(cfg: SpeedConfig) -> list[Record]:
             pol = idql.policy(inference=InferenceConfig(candidates=n, selection="argmax", q_network="target",
                                                         actor_network="ema"))
             with torch.no_grad():
-                t = time_calls(lambda p=pol: p.act(state, gen), cfg)
+                t = time_calls(cast(_Call, lambda p=pol: p.act(state, gen)), cfg)
             records.append(t.ms_record("latency", "select_ms", algo=SELECTION_RECIPE,
                                        params={"batch": 1, "candidates": n, "rule": "argmax min Q"}))
     if all(a in cfg.algos for a in TARGET_RECIPES):
@@ -1031,16 +1036,16 @@ def issue_targets(records: Sequence[Record]) -> list[list[str]]:
         goal, gflop = STEP_TARGETS[key], r.params["gflop_per_step"]
         bound = limit / gflop if limit else None
         prof, other = profile.get(key), top.get(key)
-        why = []
+        reasons = []
         if bound is not None and bound < goal:
-            why.append(f"the goal is above the arithmetic bound: its {_fmt(gflop)} GFLOP at the measured "
-                       f"{_fmt(limit)} GFLOP/s alone take {_fmt(1e3 / bound)} ms")
+            reasons.append(f"the goal is above the arithmetic bound: its {_fmt(gflop)} GFLOP at the measured "
+                           f"{_fmt(limit)} GFLOP/s alone take {_fmt(1e3 / bound)} ms")
         if prof is not None:
-            why.append(f"matmuls are {100 * prof.value:.0f}% of the profiled step"
-                       + (f", the largest other op {other.params['op']} {100 * other.params['share_of_step']:.0f}%"
-                          if other is not None else ""))
+            reasons.append(f"matmuls are {100 * prof.value:.0f}% of the profiled step"
+                           + (f", the largest other op {other.params['op']} {100 * other.params['share_of_step']:.0f}%"
+                              if other is not None else ""))
         row(f"{key[0]} {key[1]} steps/s", _fmt(r.value), f"≥ {_fmt(goal)}", r.value >= goal,
-            f"{_fmt(bound)} steps/s" if bound else "", "; ".join(why))
+            f"{_fmt(bound)} steps/s" if bound else "", "; ".join(reasons))
         share = r.params.get("share_of_limit")
         if share is not None:
             row(f"{key[0]} {key[1]} share of the matmul rate", f"{100 * share:.0f}%",

@@ -79,7 +79,7 @@ from typing import Annotated, Any, Literal, get_args
 
 from pydantic import AfterValidator, Field, ValidationError, model_validator
 
-from modhub.algos.recipes import Mode, get_recipe, recipes
+from modhub.algos.recipes import Mode, Writes, get_recipe, recipes
 from modhub.compose.settings import native_settings
 from modhub.config import FrozenConfig, canonical_digest, code_version
 from modhub.errors import ConfigError, MissingDependency, ModhubError
@@ -175,7 +175,7 @@ class CellRef(FrozenConfig):
 
     @model_validator(mode="after")
     def _known(self) -> CellRef:
-        kind = "guidance" if self.mode is None else "diffusion"
+        kind: Writes = "guidance" if self.mode is None else "diffusion"
         try:
             get_recipe(self.algo, kind)
         except ConfigError as exc:
@@ -342,9 +342,9 @@ class SweepConfig(FrozenConfig):
             raise ValueError(f"two swaps share a name: {names}")
         for s in self.swaps:
             for side in (s.guidance, s.diffusion):
-                if side.mode is not None and side.mode not in self.algos.get(side.algo, []):  # type: ignore[call-overload]
+                if side.mode is not None and side.mode not in self.algos.get(side.algo, []):
                     raise ValueError(f"swap {s.name} takes the cell {side.algo}/{side.mode}, which the grid does not "
-                                     f"train (algos.{side.algo} = {self.algos.get(side.algo)})")  # type: ignore[call-overload]
+                                     f"train (algos.{side.algo} = {self.algos.get(side.algo)})")
             if s.guidance.mode is not None and s.guidance.mode not in ("joint", "unfreeze"):
                 raise ValueError(f"swap {s.name}: cell {s.guidance.algo}/{s.guidance.mode} trains no critic of its "
                                  "own (joint and unfreeze do); name a pretrained guidance with {algo = \"td\"}")
@@ -522,9 +522,10 @@ def plan(config: SweepConfig) -> Plan:
     cells: list[Cell] = []
     for env in config.envs:
         levels = [lv for lv in config.datasets if config.kept(env, lv)]
-        ds_keys = {lvl: add(Task.make("dataset", {"name": _dataset_name(env, lvl), "size": config.dataset_size,
-                                                  "seed": config.dataset_seed}, {}, _dataset_name(env, lvl)))
-                   for lvl in [*levels, *(config.cross.guidance_datasets if config.cross else [])]}
+        ds_keys: dict[str, str] = {
+            lvl: add(Task.make("dataset", {"name": _dataset_name(env, lvl), "size": config.dataset_size,
+                                           "seed": config.dataset_seed}, {}, _dataset_name(env, lvl)))
+            for lvl in [*levels, *(config.cross.guidance_datasets if config.cross else [])]}
 
         def grouped(of: str, spec: Mapping[str, Any], deps: dict[str, str], label: str) -> dict[str, str]:
             """``deps`` plus the members task that trains every seed of ``spec`` at once (when the sweep groups)."""

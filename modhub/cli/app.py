@@ -30,7 +30,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 # Plain (non-rich) help with a fixed width: `--help` looks the same on every terminal, so
 # cli/REFERENCE.md is generated deterministically from it.
-CONTEXT = {"max_content_width": 100, "terminal_width": 100, "help_option_names": ["-h", "--help"]}
+CONTEXT: dict[str, Any] = {"max_content_width": 100, "terminal_width": 100, "help_option_names": ["-h", "--help"]}
 
 app = typer.Typer(
     name="modhub",

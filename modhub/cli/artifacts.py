@@ -16,15 +16,17 @@ def _lineage_specs(**by_relation: list[str] | None) -> list[tuple[str, str]]:
     return [(rel, ref) for rel, refs in by_relation.items() for ref in (refs or [])]
 
 
-def _lin(flag: str, help_text: str) -> Any:
-    return Annotated[list[str] | None, typer.Option(flag, metavar="REF", help=help_text)]
-
-
-TrainedOn = _lin("--trained-on", "Lineage: the dataset REF it was trained on (repeatable).")
-GuidedBy = _lin("--guided-by", "Lineage: the guidance REF that steered its training (repeatable).")
-InitFrom = _lin("--init-from", "Lineage: the REF it was initialised from.")
-ComposedOf = _lin("--composed-of", "Lineage: a component REF of this composition (repeatable).")
-NormalizedWith = _lin("--normalized-with", "Lineage: the normstats REF it was normalised with.")
+# the lineage options, spelt out: mypy takes an alias only when it is written as a type
+TrainedOn = Annotated[list[str] | None, typer.Option(
+    "--trained-on", metavar="REF", help="Lineage: the dataset REF it was trained on (repeatable).")]
+GuidedBy = Annotated[list[str] | None, typer.Option(
+    "--guided-by", metavar="REF", help="Lineage: the guidance REF that steered its training (repeatable).")]
+InitFrom = Annotated[list[str] | None, typer.Option(
+    "--init-from", metavar="REF", help="Lineage: the REF it was initialised from.")]
+ComposedOf = Annotated[list[str] | None, typer.Option(
+    "--composed-of", metavar="REF", help="Lineage: a component REF of this composition (repeatable).")]
+NormalizedWith = Annotated[list[str] | None, typer.Option(
+    "--normalized-with", metavar="REF", help="Lineage: the normstats REF it was normalised with.")]
 Kind = Annotated[str, typer.Argument(metavar="KIND", help="dataset, guidance, diffusion, policy or normstats.")]
 Name = Annotated[str, typer.Argument(metavar="NAME", help="Artifact name (lowercase letters, digits, '.', '_', '-').")]
 

@@ -8,9 +8,10 @@ drifts from the code; ``make reference`` regenerates it.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 import typer
+from typer.core import TyperGroup
 
 from modhub.cli.app import CONTEXT, Home, command
 
@@ -30,9 +31,10 @@ def render(root_command: Any) -> str:
     def walk(ctx: typer.Context, path: str) -> None:
         parts.append(f"\n## `{path}`\n\n```text\n{ctx.get_help().rstrip()}\n```\n")
         cmd = ctx.command
-        if hasattr(cmd, "list_commands"):
-            for name in cmd.list_commands(ctx):
-                sub = cmd.get_command(ctx, name)
+        if hasattr(cmd, "list_commands"):  # a group of commands (typer's TyperGroup)
+            group = cast(TyperGroup, cmd)
+            for name in group.list_commands(ctx):
+                sub = group.get_command(ctx, name)
                 if sub is None or getattr(sub, "hidden", False):
                     continue
                 walk(typer.Context(sub, info_name=name, parent=ctx), f"{path} {name}")

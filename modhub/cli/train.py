@@ -24,7 +24,7 @@ import types
 from collections.abc import Sequence
 from enum import Enum, StrEnum
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union, get_args, get_origin
+from typing import Annotated, Any, Literal, Union, cast, get_args, get_origin
 
 import annotated_types
 import typer
@@ -78,8 +78,9 @@ _ENUMS: dict[tuple[str, ...], type[Enum]] = {}
 def _choices(values: tuple[str, ...]) -> type[Enum]:
     """One typer choice type per set of literal values (typer shows the values: ``[fp32|bf16]``)."""
     if values not in _ENUMS:
-        _ENUMS[values] = StrEnum("Choice_" + "_".join(v.replace("-", "_") for v in values),  # type: ignore[misc]
-                                 {v.replace("-", "_"): v for v in values})
+        # the functional API makes a class; mypy reads a call with a computed name as making a member
+        _ENUMS[values] = cast(type[Enum], StrEnum("Choice_" + "_".join(v.replace("-", "_") for v in values),
+                                                  {v.replace("-", "_"): v for v in values}))
     return _ENUMS[values]
 
 
@@ -96,7 +97,9 @@ def _option(model: type[BaseModel], name: str, *, help: str | None = None, requi
     ``required``: the command needs the field though the model does not (``--mode`` of ``train-diffusion``).
     """
     info = model.model_fields[name]
-    meta = dict((info.json_schema_extra or {}).get("cli") or {})  # type: ignore[union-attr]
+    # modhub.algos.recipes.cli's dict (never pydantic's callable form of json_schema_extra)
+    extra = cast(dict[str, Any], info.json_schema_extra or {})
+    meta = dict(extra.get("cli") or {})
     if not meta:
         raise ConfigError(f"{model.__name__}.{name} declares no command-line option; this is a modhub bug")
     base, optional = _strip_none(info.annotation)
@@ -230,10 +233,11 @@ def list_recipes(as_json: Json = False, home: Home = None) -> None:
     from modhub.algos.recipes import recipes
 
     del home  # every command takes --home; this one needs no hub
-    rows = [{"name": r.name, "writes": r.writes, "summary": r.summary,
-             "modes": {m: sorted(c) if c is not None else None for m, c in r.modes.items()},
-             "critic": r.critic, "guidance": r.guidance}
-            for r in recipes().values()]
+    rows: list[dict[str, Any]] = [
+        {"name": r.name, "writes": r.writes, "summary": r.summary,
+         "modes": {m: sorted(c) if c is not None else None for m, c in r.modes.items()},
+         "critic": r.critic, "guidance": r.guidance}
+        for r in recipes().values()]
     if as_json:
         emit_json({"recipes": rows})
         return

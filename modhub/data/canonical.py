@@ -46,5 +46,6 @@ def hash_arrays(tag: str, header: Mapping[str, Any], arrays: Iterable[tuple[str,
         arr = little_endian(np.asarray(array))
         frame = canonical_json({"name": name, "dtype": arr.dtype.str, "shape": list(arr.shape)})
         h.update(frame.encode("ascii") + b"\n")
-        h.update(memoryview(arr).cast("B"))
+        # numpy's stub gives ndarray __buffer__ only on Python >= 3.12; it exports the buffer protocol on 3.11 too
+        h.update(memoryview(arr).cast("B"))  # type: ignore[arg-type]
     return h.hexdigest()

@@ -22,7 +22,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -166,7 +166,7 @@ class OfflineDataset:
     @cached_property
     def episode_lengths(self) -> np.ndarray:
         """Transitions per complete episode (int64, read-only)."""
-        lengths = (self.episode_ends - self.episode_starts + 1).astype(np.int64)
+        lengths: np.ndarray = (self.episode_ends - self.episode_starts + 1).astype(np.int64)
         lengths.setflags(write=False)
         return lengths
 
@@ -309,7 +309,7 @@ class OfflineDataset:
 def _to_numpy(value: Any) -> np.ndarray:
     """Numpy view of a numpy array or a CPU torch tensor (safetensors may hand back either)."""
     if hasattr(value, "detach") and hasattr(value, "numpy"):
-        return value.detach().cpu().numpy()
+        return cast(np.ndarray, value.detach().cpu().numpy())
     return np.asarray(value)
 
 

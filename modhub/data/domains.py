@@ -25,7 +25,7 @@ mirror-symmetric (the ant model is), which ``tests/test_domains.py`` checks in M
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 
@@ -206,7 +206,7 @@ def mirror_ant_action(a: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     if a.shape[-1] != 8:
         raise ShapeMismatch(f"an ant action has 8 entries, got {a.shape[-1]}")
-    return a[..., _ACT_PERM] * _ACT_SIGN
+    return cast(np.ndarray, a[..., _ACT_PERM] * _ACT_SIGN)
 
 
 def _d4rl_offset(maze: str) -> np.ndarray:

@@ -40,7 +40,7 @@ import re
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import h5py
 import numpy as np
@@ -159,7 +159,7 @@ def _episode_sums(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
         return np.zeros(0)
     csum = np.concatenate([[0.0], np.cumsum(rewards, dtype=np.float64)])
     starts = np.concatenate([[0], ends[:-1] + 1])
-    return csum[ends + 1] - csum[starts]
+    return cast(np.ndarray, csum[ends + 1] - csum[starts])
 
 
 def _from_flat(flat: Mapping[str, np.ndarray], *, source: dict[str, Any], env_id: str, mode: str,

@@ -143,12 +143,14 @@ class NormStats:
     def normalize_obs(self, obs: ArrayT) -> ArrayT:
         """``(obs - mean) / std`` on a numpy array or torch tensor of shape (..., obs_dim)."""
         mean, std = self._like(obs, self.obs_mean, "obs"), self._like(obs, self.obs_std, "obs")
-        return (obs - mean) / std
+        out: ArrayT = (obs - mean) / std  # numpy types arithmetic on dtype-Any arrays as Any
+        return out
 
     def denormalize_obs(self, obs: ArrayT) -> ArrayT:
         """Inverse of :meth:`normalize_obs`."""
         mean, std = self._like(obs, self.obs_mean, "obs"), self._like(obs, self.obs_std, "obs")
-        return obs * std + mean
+        out: ArrayT = obs * std + mean  # as above
+        return out
 
     def normalize_reward(self, reward: ArrayT) -> ArrayT:
         return reward * self.reward_scale + self.reward_shift
@@ -167,7 +169,7 @@ class NormStats:
     def denormalize_reward(self, reward: ArrayT) -> ArrayT:
         return (reward - self.reward_shift) / self.reward_scale
 
-    def _like(self, x: Any, stat: np.ndarray, what: str) -> Any:
+    def _like(self, x: ArrayT, stat: np.ndarray, what: str) -> ArrayT:
         if x.shape[-1:] != stat.shape:
             raise ShapeMismatch(f"normstats: {what} has last dimension {tuple(x.shape)[-1:]}, "
                                 f"stats expect {stat.shape}")

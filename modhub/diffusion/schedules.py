@@ -103,6 +103,19 @@ class NoiseSchedule:
     posterior_log_variance: Tensor
     coef_x0: Tensor
     coef_xt: Tensor
+    # the Python-float copies (``tolist`` of the float64 tables) the setattr loop above makes
+    betas_f: list[float]
+    alphas_f: list[float]
+    alpha_bars_f: list[float]
+    alpha_bars_prev_f: list[float]
+    sqrt_alpha_bars_f: list[float]
+    sqrt_one_minus_alpha_bars_f: list[float]
+    sqrt_recip_alpha_bars_f: list[float]
+    sqrt_recipm1_alpha_bars_f: list[float]
+    posterior_variance_f: list[float]
+    posterior_log_variance_f: list[float]
+    coef_x0_f: list[float]
+    coef_xt_f: list[float]
 
     @property
     def steps(self) -> int:

@@ -64,7 +64,10 @@ def _ant_goal_env_class() -> type:
     class AntGoalEnv(gym.Env):
         """Ant-v5 rewarded for walking to a target that moves on each time it is reached."""
 
-        metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array", "depth_array"], "render_fps": 20}
+        # a class attribute (gymnasium reads it from the class), which gymnasium's Env declares without ClassVar
+        metadata: ClassVar[dict[str, Any]] = {  # type: ignore[misc]
+            "render_modes": ["human", "rgb_array", "depth_array"], "render_fps": 20,
+        }
 
         def __init__(self, *, min_distance: float = 1.0, max_distance: float = 6.0, goal_radius: float = 0.5,
                      goal_bonus: float = 10.0, progress_scale: float = DEFAULT_PROGRESS_SCALE,
@@ -93,7 +96,9 @@ def _ant_goal_env_class() -> type:
         def _obs(self, ant_obs: np.ndarray) -> np.ndarray:
             return np.concatenate([ant_obs[2:], self.target - ant_obs[:2]])
 
-        def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        def reset(
+            self, *, seed: int | None = None, options: dict[str, Any] | None = None
+        ) -> tuple[np.ndarray, dict[str, Any]]:
             super().reset(seed=seed)
             # one seed drives both streams: the ant's reset noise and the targets
             ant_obs, info = self.ant.reset(seed=None if seed is None else int(self.np_random.integers(2**31)))
@@ -101,9 +106,10 @@ def _ant_goal_env_class() -> type:
             self.goals_reached = 0
             return self._obs(ant_obs), info | {"goals_reached": 0, "success": False}
 
-        def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
             before = float(np.linalg.norm(self.target - self.ant.data.qpos[:2]))
-            ant_obs, _, terminated, truncated, info = self.ant.step(action)
+            # gymnasium's AntEnv is unannotated
+            ant_obs, _, terminated, truncated, info = self.ant.step(action)  # type: ignore[no-untyped-call]
             after = float(np.linalg.norm(self.target - ant_obs[:2]))
             progress = self.progress_scale * (before - after) / self.ant.dt
             reward = progress + info["reward_survive"] + info["reward_ctrl"] + info["reward_contact"]
@@ -117,10 +123,10 @@ def _ant_goal_env_class() -> type:
             return self._obs(ant_obs), float(reward), bool(terminated), bool(truncated), info
 
         def render(self) -> Any:
-            return self.ant.render()
+            return self.ant.render()  # type: ignore[no-untyped-call]  # gymnasium's AntEnv is unannotated
 
         def close(self) -> None:
-            self.ant.close()
+            self.ant.close()  # type: ignore[no-untyped-call]  # gymnasium's AntEnv is unannotated
 
         # MuJoCo handles for EnvSpec.from_env / video helpers
         @property

@@ -30,7 +30,7 @@ and the goal itself once the ant is in the goal cell.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -75,7 +75,8 @@ def _frame_wrapper(env: Any) -> Any:
 
         @property
         def goal(self) -> np.ndarray:
-            return np.asarray(self.env.unwrapped.goal, dtype=np.float64).copy()
+            # the unwrapped env is gymnasium-robotics' (untyped) AntMazeEnv, which sets goal on reset
+            return np.asarray(self.env.unwrapped.goal, dtype=np.float64).copy()  # type: ignore[attr-defined]
 
     return D4RLFrame(env)
 
@@ -135,7 +136,7 @@ class MazePlanner:
 
     def _check(self, cell: tuple[int, int]) -> int:
         i, j = cell
-        rows, cols = self.grid.shape
+        rows, cols = cast(tuple[int, int], self.grid.shape)  # a 2-D grid
         if not (0 <= i < rows and 0 <= j < cols) or self.grid[i, j] != 0:
             raise ConfigError(f"cell {cell} is not a free cell of the {self.maze} maze")
         return i * cols + j
@@ -216,7 +217,7 @@ class WaypointController:
         return self._xy
 
     def _inside(self, cell: tuple[int, int]) -> bool:
-        rows, cols = self.planner.grid.shape
+        rows, cols = cast(tuple[int, int], self.planner.grid.shape)  # a 2-D grid
         return 0 <= cell[0] < rows and 0 <= cell[1] < cols
 
 

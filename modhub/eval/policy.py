@@ -15,7 +15,7 @@ does) produces the same episodes whatever the number of vector environments.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
 
@@ -57,7 +57,7 @@ class TorchPolicy:
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)).to(self.device)
             out = self.module(x)
-        return out.detach().to("cpu", torch.float32).numpy()
+        return cast(np.ndarray, out.detach().to("cpu", torch.float32).numpy())  # out: the module's tensor
 
 
 #: Second SeedSequence word for action noise: gymnasium seeds the environment's reset noise with

@@ -15,7 +15,7 @@ training costs nothing and frozen weights stay frozen.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Protocol, runtime_checkable
+from typing import Protocol, cast, runtime_checkable
 
 import numpy as np
 import torch
@@ -53,6 +53,18 @@ class CriticLike(Protocol):
         ...
 
 
+class MinQ(Protocol):
+    """What :func:`q_on_sketch` needs: ``min`` Q alone.
+
+    So a bare twin Q (a joint recipe's) and a whole :class:`CriticLike` guidance are measured by the one
+    estimator.
+    """
+
+    def q_min(self, state: Tensor, action: Tensor) -> Tensor:
+        """``min`` over the ensemble, ``(*batch,)``."""
+        ...
+
+
 class Critic(nn.Module):
     """A Q ensemble plus an optional V network, exposed through :class:`CriticLike`."""
 
@@ -72,7 +84,7 @@ class Critic(nn.Module):
         return self._capabilities
 
     def q(self, state: Tensor, action: Tensor) -> Tensor:
-        out = self.q_net(state, action)
+        out: Tensor = self.q_net(state, action)
         if out.dim() < 1 or tuple(out.shape[1:]) != tuple(action.shape[:-1]):
             expected = ", ".join(map(str, action.shape[:-1]))
             raise ShapeMismatch(f"critic's Q network returned {tuple(out.shape)}; expected (n_heads, {expected})")
@@ -86,7 +98,7 @@ class Critic(nn.Module):
             raise IncompatibleComposition(
                 "this critic has no V(s) network: advantage-based guidance needs an IQL-style critic"
             )
-        return self.v_net(state)
+        return cast(Tensor, self.v_net(state))
 
     def forward(self, state: Tensor, action: Tensor) -> Tensor:
         return self.q(state, action)
@@ -141,7 +153,7 @@ def probe_q_grad(critic: CriticLike, state: Tensor, action: Tensor) -> bool:
     return grad is not None and bool(torch.isfinite(grad).all()) and bool(grad.abs().sum() > 0)
 
 
-def q_on_sketch(critic: CriticLike, normstats: NormStats, sketch: DatasetSketch) -> np.ndarray:
+def q_on_sketch(critic: MinQ, normstats: NormStats, sketch: DatasetSketch) -> np.ndarray:
     """``min`` Q on a sketch's raw (s, a) pairs, states mapped into the critic's own frame.
 
     One estimator for both sides of the composer's Q-scale check: training records it on the

@@ -55,13 +55,13 @@ from torch import Tensor, nn
 from modhub.diffusion.samplers import DDPMConfig, draw_chain_noise, model_times, parse_sampler_config, run_chain
 from modhub.diffusion.schedules import NoiseSchedule
 from modhub.errors import ConfigError, ShapeMismatch
+from modhub.guidance.configs import SelectionConfig
 from modhub.guidance.critic import CriticLike
 from modhub.guidance.inference import (
     CandidateSelection,
     InferenceStrategy,
     NoGuidance,
     SamplerChoice,
-    SelectionConfig,
     candidate_values,
     choose_index,
     gather_choice,
@@ -186,6 +186,7 @@ class PreparedPolicy:
         """
         structure: list[Any] = []
         versions: list[int] = []
+        t: Tensor | None  # a parameter, then a buffer
         for sub in self._subs:
             for t in sub._parameters.values():
                 if t is not None:
@@ -222,8 +223,10 @@ class PreparedPolicy:
             with warnings.catch_warnings(), torch.random.fork_rng(devices=devices):
                 # torch >= 2.10 marks TorchScript deprecated; it is still the fastest identical backend here.
                 warnings.filterwarnings("ignore", message=r".*torch\.jit\.trace.*deprecated", category=Warning)
-                warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
-                run = torch.jit.trace(self._chain, (state, x, noise, embs), check_trace=False)
+                # torch.jit re-exports TracerWarning outside its __all__, and leaves trace unannotated
+                warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)  # type: ignore[attr-defined]
+                run = torch.jit.trace(  # type: ignore[no-untyped-call]
+                    self._chain, (state, x, noise, embs), check_trace=False)
         elif self.backend == "compile":
             mode = "reduce-overhead" if state.device.type == "cuda" else None
             compiled = torch.compile(self._chain, dynamic=False, mode=mode)
@@ -231,7 +234,7 @@ class PreparedPolicy:
             def run(*args: Tensor) -> tuple[Tensor, Tensor, Tensor]:
                 # CUDA graphs reuse their output buffers on the next replay: hand out copies.
                 out = compiled(*args)
-                return tuple(o.clone() for o in out) if mode else out  # type: ignore[return-value]
+                return tuple(o.clone() for o in out) if mode else out
         else:
             run = self._chain
         if len(self._runners) >= 16:  # shapes seen once (a last, smaller batch) must not pile up

@@ -37,7 +37,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor
@@ -136,7 +136,7 @@ def normalised_grad(critic: CriticLike, state: Tensor, action: Tensor, how: QRed
         a = action.detach().requires_grad_(True)
         q = reduce_q(critic, state.detach(), a, how)
         (g,) = torch.autograd.grad(q.sum(), a)
-    return g / (g.norm(dim=-1, keepdim=True) + eps)
+    return cast(Tensor, g / (g.norm(dim=-1, keepdim=True) + eps))  # Tensor.norm is unannotated
 
 
 class ShiftHook:

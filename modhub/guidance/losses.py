@@ -42,7 +42,8 @@ from modhub.diffusion.samplers import DDPMConfig, SamplerConfig, run_sampler
 from modhub.diffusion.schedules import NoiseSchedule
 from modhub.diffusion.types import Denoiser
 from modhub.errors import ConfigError
-from modhub.guidance.critic import Q_GRAD, CriticLike
+from modhub.guidance.capabilities import Q_GRAD
+from modhub.guidance.critic import CriticLike
 from modhub.rng import MemberGenerators, Source
 
 Denominator = Literal["same", "other"]

@@ -37,12 +37,20 @@ from modhub.eval.envs import EnvSpec, env_spec
 from modhub.eval.video import VideoResult
 from modhub.hub import plots
 from modhub.hub.plots import ScorePoint
-from modhub.registry import ArtifactVersion, CompatQuestion, EvalQuestion, ResultStore, StoredCompat, StoredEval
+from modhub.registry import (
+    ArtifactVersion,
+    CompatQuestion,
+    EvalQuestion,
+    Registry,
+    ResultStore,
+    Store,
+    StoredCompat,
+    StoredEval,
+)
 
 if TYPE_CHECKING:
     from modhub.compose.policy import ComposedPolicy
     from modhub.data.normstats import NormStats
-    from modhub.registry import Registry
 
 #: ``details`` key of a ``policy`` artifact's manifest holding its composition record.
 COMPOSITION_KEY = "composition"
@@ -203,7 +211,7 @@ def _match(pattern: str | None, v: ArtifactVersion) -> bool:
 class ComposeHubMixin:
     """Compatibility reports, compositions and evaluations on a :class:`modhub.Hub`."""
 
-    registry: Registry
+    registry: Store
 
     # ------------------------------------------------------------------ plumbing
 
@@ -211,6 +219,11 @@ class ComposeHubMixin:
     def results(self) -> ResultStore:
         store = self.__dict__.get("_results")
         if store is None:
+            # the default result store keeps its reports in a local registry's database; any other store
+            # (a hub server's client) comes with its own, else the first stored report fails obscurely
+            if not isinstance(self.registry, Registry):
+                raise ConfigError(f"a hub on a {type(self.registry).__name__} has no result store: pass results= "
+                                  "with store= (modhub.server.client.remote_hub passes RemoteResults)")
             store = self.__dict__["_results"] = ResultStore(self.registry)
         return store
 
@@ -346,7 +359,7 @@ class ComposeHubMixin:
         ``<diffusion>-with-<guidance>``.
         """
         if settings is None:
-            settings = ComposeSettings(mode=mode, lam=lam, candidates=candidates)  # type: ignore[arg-type]
+            settings = ComposeSettings(mode=mode, lam=lam, candidates=candidates)
         d = self._version(diffusion_ref, ("diffusion",), "the diffusion model")
         gs = [self._version(r, ("guidance",), "a guidance") for r in (guidance_ref, guidance2) if r is not None]
         recs, verdict, forced = self._check_parts(d, gs, settings, force)

@@ -261,7 +261,7 @@ class DataHubMixin(_Base):
 
         target = name if name is not None else default_import_name(path)
         validate_name(target)
-        dataset = load_dataset_file(path, env_id=env_id)
+        dataset = load_dataset_file(Path(path), env_id=env_id)  # every loader starts with Path(path)
         return self.add_dataset(dataset, target, alias=alias, behaviour=False)
 
     def make_dataset(self, name: str, size: int | None = None, seed: int = 0, *, progress: bool = False,
@@ -305,7 +305,8 @@ class DataHubMixin(_Base):
         older recipe, a policy re-shipped since, or data from elsewhere under that name) the answer
         is None and the caller makes the data again.
         """
-        from modhub.behaviour.collect import ASSETS_DIR, file_sha256
+        from modhub.behaviour.collect import ASSETS_DIR
+        from modhub.config import file_sha256
 
         try:
             version = self.resolve(dataset_ref(made_dataset_name(name, size, seed)))

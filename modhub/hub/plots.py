@@ -134,6 +134,7 @@ def curve_figure(m: Manifest, title: str) -> Figure | None:
     plt = _pyplot()
     cols = 2 if len(panels) > 1 else 1
     rows = (len(panels) + cols - 1) // cols
+    fig: Figure  # plt is untyped here (imported lazily)
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 2.6 * rows), squeeze=False)
     for ax, panel in zip(axes.flat, panels, strict=False):
         for label, (xs, ys) in panel.series.items():
@@ -177,6 +178,7 @@ def scores_figure(points: Sequence[ScorePoint], title: str = "evaluation scores"
     ordered = sorted(points, key=lambda p: (p.group, p.label))
     groups = sorted({p.group for p in ordered})
     colours = plt.get_cmap("tab10")
+    fig: Figure  # plt is untyped here (imported lazily)
     fig, ax = plt.subplots(figsize=(8, 0.9 + 0.32 * max(len(ordered), 1)))
     for i, p in enumerate(ordered):
         c = colours(groups.index(p.group) % 10)
@@ -201,6 +203,7 @@ def matrix_figure(guidance: Sequence[str], diffusion: Sequence[str], verdicts: M
 
     grid = [[to_rgb(VERDICT_COLOURS.get(verdicts.get(g, {}).get(d, ""), MISSING_COLOUR)) for d in diffusion]
             for g in guidance]
+    fig: Figure  # plt is untyped here (imported lazily)
     fig, ax = plt.subplots(figsize=(1.6 + 0.9 * max(len(diffusion), 1), 1.2 + 0.45 * max(len(guidance), 1)))
     if guidance and diffusion:
         ax.imshow(grid, aspect="auto")

@@ -30,7 +30,7 @@ _CLASSES: dict[str, type[Network]] = {
     "twin_q": TwinQ,
     "v_network": VNetwork,
 }
-_ADAPTER: TypeAdapter[Any] = TypeAdapter(NetworkConfig)
+_ADAPTER: TypeAdapter[NetworkConfigBase] = TypeAdapter(NetworkConfig)
 
 NETWORK_NAMES: tuple[str, ...] = tuple(sorted(_CLASSES))
 __all__ = [

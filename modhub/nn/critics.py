@@ -27,7 +27,7 @@ default initialisation (IDQL's JAX critics use xavier-uniform).
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from pydantic import Field
@@ -147,4 +147,4 @@ class VNetwork(Network):
 
     def forward(self, state: Tensor) -> Tensor:
         check_features(state, self.obs_dim, "state", self.config.name)
-        return self.net(state).squeeze(-1)
+        return cast(Tensor, self.net(state)).squeeze(-1)

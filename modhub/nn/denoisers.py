@@ -25,7 +25,7 @@ order of each original is kept, so foreign weights map layer by layer.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from pydantic import Field
@@ -103,7 +103,7 @@ class _Denoiser(Network):
             t = torch.as_tensor(t)
         batch = tuple(x.shape[:-1])
         check_time(t, batch, name)
-        emb = self.time_encoder(t)
+        emb: Tensor = self.time_encoder(t)
         if t.dim() == 0:
             # One embedding for the whole batch: the time MLP ran once, not once per sample.
             emb = emb.expand(*batch, emb.shape[-1])
@@ -116,7 +116,7 @@ class _Denoiser(Network):
         ``modhub.guidance.fast`` keeps these T vectors and calls :meth:`denoise_embedded` with
         them, the same arithmetic as ``forward`` without re-running the time MLP every step.
         """
-        return self.time_encoder(t)
+        return cast(Tensor, self.time_encoder(t))
 
     def denoise_embedded(self, x: Tensor, emb: Tensor, state: Tensor) -> Tensor:
         """``ε̂`` from a time embedding already computed (one vector, or one per sample); ``forward``'s trunk."""
@@ -140,7 +140,7 @@ class DQLDenoiser(_Denoiser):
 
     def denoise_embedded(self, x: Tensor, emb: Tensor, state: Tensor) -> Tensor:
         emb = emb.expand(*x.shape[:-1], emb.shape[-1])
-        return self.net(torch.cat([x, emb, state], dim=-1))
+        return cast(Tensor, self.net(torch.cat([x, emb, state], dim=-1)))
 
 
 class ResidualBlock(nn.Module):
@@ -157,7 +157,7 @@ class ResidualBlock(nn.Module):
         self.mlp = mlp(dim, dim, [dim * mult], act)
 
     def forward(self, x: Tensor) -> Tensor:
-        return x + self.mlp(self.pre(x))
+        return x + cast(Tensor, self.mlp(self.pre(x)))
 
 
 class IDQLDenoiser(_Denoiser):
@@ -186,4 +186,4 @@ class IDQLDenoiser(_Denoiser):
     def denoise_embedded(self, x: Tensor, emb: Tensor, state: Tensor) -> Tensor:
         emb = emb.expand(*x.shape[:-1], emb.shape[-1])
         h = self.affine_in(torch.cat([x, state, emb], dim=-1))
-        return self.affine_out(self.blocks(h))
+        return cast(Tensor, self.affine_out(self.blocks(h)))

@@ -76,8 +76,9 @@ def lerp_parameters(target: nn.Module, source: nn.Module, weight: float) -> None
     The one implementation of parameter averaging: :class:`EMA` and :func:`polyak_update` use it.
     ``torch._foreach_lerp_`` is the fused kernel ``torch.optim.Adam`` itself uses for its moments.
     """
-    t_params = list(target.parameters())
-    s_params = list(source.parameters())
+    # typed as the foreach kernels take them (a list of Parameter is not a list[Tensor] to mypy: list is invariant)
+    t_params: list[torch.Tensor] = list(target.parameters())
+    s_params: list[torch.Tensor] = list(source.parameters())
     if len(t_params) != len(s_params) or any(a.shape != b.shape for a, b in zip(t_params, s_params, strict=True)):
         raise ShapeMismatch(
             f"cannot average {type(source).__name__} into {type(target).__name__}: parameter shapes differ "

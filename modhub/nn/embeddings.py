@@ -20,7 +20,7 @@ The step ``t`` is whatever the schedule feeds the network (``modhub.diffusion`` 
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, cast
 
 import torch
 from pydantic import Field, model_validator
@@ -69,6 +69,10 @@ class TimeEncoderConfig(FrozenConfig):
 class TimeFeatures(nn.Module):
     """The parameter-free (sinusoidal, positional) or learnable (fourier) feature map of t."""
 
+    # one of the two, by kind: the learnable fourier kernel, or the registered frequency buffer
+    kernel: nn.Parameter
+    freqs: Tensor
+
     def __init__(self, config: TimeEncoderConfig) -> None:
         super().__init__()
         self.kind = config.kind
@@ -105,4 +109,4 @@ class TimeEncoder(nn.Module):
         self.out_dim = config.out_dim
 
     def forward(self, t: Tensor) -> Tensor:
-        return self.mlp(self.features(t))
+        return cast(Tensor, self.mlp(self.features(t)))

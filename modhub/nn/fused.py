@@ -302,12 +302,14 @@ def _(x: torch.Tensor) -> torch.Tensor:
 def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish through the fused kernels where they apply (see the module docstring), else ATen's."""
     if _fusable(x) and _KERNELS.ready():
-        if torch.jit.is_tracing():
+        # torch.jit re-exports is_tracing outside its __all__, and leaves it unannotated
+        if torch.jit.is_tracing():  # type: ignore[attr-defined,no-untyped-call]
             if x.requires_grad and torch.is_grad_enabled():
                 return nn.functional.mish(x)  # the op has no backward: record ATen's
             return torch.ops.modhub.mish(x)  # type: ignore[no-any-return]
         if x.requires_grad and torch.is_grad_enabled():
-            return _FusedMishFunction.apply(x)  # type: ignore[no-any-return]
+            # torch leaves Function.apply unannotated
+            return _FusedMishFunction.apply(x)  # type: ignore[no-untyped-call,no-any-return]
         assert _KERNELS.forward is not None
         return _KERNELS.forward(x)  # no graph to record: skip autograd's per-call cost
     return nn.functional.mish(x)

@@ -125,6 +125,10 @@ class MemberTimeFeatures(nn.Module):
     member time MLP runs once per member and the denoiser broadcasts it over the batch.
     """
 
+    # as in TimeFeatures: the fourier kernels ``(S, dim/2)``, or the shared frequency buffer
+    kernel: nn.Parameter
+    freqs: Tensor
+
     def __init__(self, template: TimeFeatures, kernels: Tensor | None, size: int) -> None:
         super().__init__()
         self.kind = template.kind

@@ -25,9 +25,9 @@ import json
 import os
 import stat
 import urllib.parse
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from modhub.artifacts import Artifact, ArtifactHeader, Manifest, write_artifact_stream
 from modhub.errors import ArtifactCorrupt, ConfigError, ManifestError, NotFound, ServerError
@@ -55,6 +55,8 @@ from modhub.registry.refs import validate_alias, validate_kind, validate_name
 from modhub.server import API_PREFIX
 from modhub.server.wire import encode_item, error_from
 from modhub.settings import Settings, get_settings
+
+_T = TypeVar("_T")
 
 URL_ENV = "MODHUB_URL"
 TOKEN_ENV = "MODHUB_TOKEN"
@@ -232,7 +234,7 @@ class RemoteStore:
         conn, resp = self.http.open("GET", "/blob", params={"ref": v.pinned_ref},
                                     headers={"accept": "application/octet-stream"})
         try:
-            self.cache.put_stream(resp, expected_sha256=v.sha256)  # type: ignore[arg-type]
+            self.cache.put_stream(resp, expected_sha256=v.sha256)
         except ArtifactCorrupt as exc:
             raise ArtifactCorrupt(f"the hub server at {self.url} sent bytes for {v.ref} that fail the hash check "
                                   f"({exc}); the blob on the server is damaged or was tampered with, nothing was "
@@ -249,7 +251,7 @@ class RemoteStore:
         path = self.cache.path_for(v.sha256)
         return path if path.is_file() else self._download(v)
 
-    def _checked(self, v: ArtifactVersion, read: Any) -> Any:
+    def _checked(self, v: ArtifactVersion, read: Callable[[Path, str], _T]) -> _T:
         """``read(path, source)`` on the cached file; a cached copy that fails is fetched once more."""
         path = self.cached(v)
         source = f"cached blob of {v.ref} from {self.url} ({path})"

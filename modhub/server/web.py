@@ -214,6 +214,9 @@ def lineage_svg(nodes: dict[str, ArtifactVersion | None], edges: Sequence[Lineag
         if edge.parent_ref not in pos or edge.child_ref not in pos:
             continue
         (px, py), (cx, cy) = pos[edge.parent_ref], pos[edge.child_ref]
+        y1: float  # box rows are whole pixels; a box's middle is a half
+        y2: float
+        ly: float
         if abs(cx - px) > box_w + col_gap:  # jumps over a column: arc above the boxes, not behind them
             x1, y1, x2, y2 = px + box_w * 0.75, py, cx + box_w * 0.25, cy
             lift = min(py, cy) - 26
@@ -350,7 +353,8 @@ def evals_page(server: Server, request: Request) -> HTMLResponse:
     records = server.hub.eval_ls()
     if not records:
         return page("evaluations", "<p class=muted>no stored evaluations yet (`modhub eval` stores them)</p>")
-    points = {(p.label, p.mean): p.group for p in server.hub.score_points(records)}
+    points: dict[tuple[str, float | None], str] = {(p.label, p.mean): p.group
+                                                   for p in server.hub.score_points(records)}
     rows = []
     for r in records:
         score = r.normalized_score

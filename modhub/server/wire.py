@@ -66,7 +66,7 @@ def encode_lineage(specs: Sequence[LineageSpec]) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     for spec in specs:
         relation, target = spec[0], spec[1]
-        attrs = dict(spec[2]) if len(spec) == 3 else {}  # type: ignore[misc]
+        attrs = dict(spec[2]) if len(spec) == 3 else {}
         entry: dict[str, Any] = {"relation": relation, "attrs": attrs}
         if isinstance(target, Earlier):
             entry["earlier"] = target.index

@@ -58,7 +58,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import torch
 from pydantic import Field, field_validator
@@ -170,7 +170,7 @@ class TrainResult:
                                "summary": self.summary}
         if self.members is not None:
             out["members"] = [m.to_json() for m in self.members]
-        return _json_safe(out)
+        return cast(dict[str, Any], _json_safe(out))
 
 
 # --------------------------------------------------------------------------- helpers
@@ -250,7 +250,7 @@ class _Window:
         rec["time/step_ms"] = 1e3 * self.step_s / n
         rec["time/sample_ms"] = 1e3 * self.sample_s / n
         rec["mem/peak_rss_mb"] = peak_rss_mb()
-        if torch.cuda.is_available() and torch.cuda.is_initialized():
+        if torch.cuda.is_available() and torch.cuda.is_initialized():  # type: ignore[no-untyped-call]  # unannotated in torch
             rec["mem/cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
         self.__init__()  # type: ignore[misc]
         return rec
@@ -306,10 +306,11 @@ class _Clipper:
 
     def _clip_members(self, name: str, params: list[nn.Parameter], limit: float) -> None:
         """``clip_grad_norm_`` per member: the same coefficient rule, ``limit/(norm + 1e-6)`` capped at 1."""
-        grads = [p.grad for p in params]
+        # the hook passes only parameters that have a gradient
+        grads = [cast(Tensor, p.grad) for p in params]
         assert self.members is not None
         per_tensor = torch.stack([torch.linalg.vector_norm(g.reshape(self.members, -1), dim=1)
-                                  for g in grads])  # type: ignore[union-attr]
+                                  for g in grads])
         norms = torch.linalg.vector_norm(per_tensor, dim=0)
         coef = (limit / (norms + 1e-6)).clamp(max=1.0)
         finite = torch.isfinite(norms)
@@ -323,7 +324,7 @@ class _Clipper:
                 keep[m] = False
             coef = torch.where(keep, coef, torch.zeros_like(coef))
         for g in grads:
-            g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))  # type: ignore[union-attr]
+            g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
         self.norms[f"grad_norm/{name}"] = norms
 
     def remove(self) -> None:
@@ -554,8 +555,8 @@ def train(
                 with precision_context(config.precision):
                     raw = algorithm.update(batch, step)
             except _NonFiniteGrad as exc:
-                bad = {"step": step, "metric": f"grad_norm/{exc.name}", "value": exc.norm}
-                write_metrics(done, _json_safe(bad))
+                record = {"step": step, "metric": f"grad_norm/{exc.name}", "value": exc.norm}
+                write_metrics(done, _json_safe(record))
                 raise TrainingDiverged(
                     f"training diverged at step {step}: gradient norm of optimiser {exc.name!r} is {exc.norm} "
                     f"(stopped before its step); {_last_good(ckpt_dir)}") from None

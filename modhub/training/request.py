@@ -170,7 +170,7 @@ class TrainRequest(FrozenConfig):
                      + str(e["msg"]).removeprefix("Value error, ") for e in exc.errors()]
             raise ConfigError("invalid training request: " + "; ".join(lines)) from None
 
-    def pinned(self, refs: Mapping[str, str | None]) -> TrainRequest:
+    def pinned(self, refs: Mapping[str, str | tuple[str, ...] | None]) -> TrainRequest:
         """The request with ``dataset``/``guidance``/``policy`` replaced by the given (pinned) refs."""
         return self.model_copy(update=dict(refs))
 

@@ -62,6 +62,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 import shutil
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -119,7 +120,8 @@ _CALL_KEYS = ("out_dir", "guidance", "policy", "alignment", "progress", "resume"
 class AlignmentReport(Protocol):
     """What ``train_diffusion`` needs from a compatibility report (``modhub.compose.checks.CompatReport``)."""
 
-    verdict: Any
+    @property
+    def verdict(self) -> Any: ...  # read-only: a CompatReport is frozen
 
     def summary(self) -> str: ...
 
@@ -166,7 +168,7 @@ class TrainingData:
     sketch: DatasetSketch
     action_low: tuple[float, ...]
     action_high: tuple[float, ...]
-    env_id: str | None
+    env_id: str
     obs_dim: int
     act_dim: int
     digest: str
@@ -306,7 +308,7 @@ CONTINUED_FILE = "continued.json"
 
 def _budget_free(run: Mapping[str, Any]) -> dict[str, Any]:
     """``run`` without its step budget: what must match for a longer run to continue a shorter one."""
-    out = json.loads(json.dumps(run, default=str))
+    out: dict[str, Any] = json.loads(json.dumps(run, default=str))
     out.get("options", {}).pop("steps", None)
     return out
 
@@ -555,8 +557,8 @@ def _policy_next_actions(policy: Artifact, critic_stats: NormStats, act_dim: int
 def run_request(request: TrainRequest, dataset: OfflineDataset | Artifact | TrainingData, *, out_dir: str | Path,
                 guidance: Artifact | Sequence[Artifact] | None = None, policy: Artifact | None = None,
                 alignment: AlignmentReport | Sequence[AlignmentReport | None] | None = None,
-                progress: bool | None = False,
-                resume: bool = True, continue_from: str | Path | None = None) -> list[list[TrainedArtifact]]:
+                progress: bool | None = False, resume: bool = True,
+                continue_from: str | os.PathLike[str] | None = None) -> list[list[TrainedArtifact]]:
     """Train what ``request`` asks for on ``dataset``; per member (one list for one seed), its artifacts.
 
     ``continue_from``: a kept run folder of this same request at another budget, whose newest checkpoint is
