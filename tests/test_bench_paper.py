@@ -141,7 +141,7 @@ def test_micro_preset_end_to_end(_isolated_home: Path, tmp_path: Path) -> None:
     assert run.folder.name.startswith(f"diffusion-hopper-medium-n1000-dql-joint-s0-{joint.key[:8]}-")  # the made name
     assert run.curve is not None and run.curve[0] == 4
     md, findings = pp.table_progress([run])
-    assert f"| hopper-medium dql joint s0 | 4 / 4 | {run.curve[1]:.1f} at 4 |" in md
+    assert f"| hopper-medium dql joint s0 | 4 / 4 | {run.curve[1]:.1f} at 4 | {run.steps_per_s:.2f} | 0.0 |" in md
     assert findings[0].startswith("1 training tasks under way")
     # a continued run holds only the checkpoint it started from until its loop writes metrics.json: still listed
     (run.folder / "checkpoints" / "metrics.json").unlink()
@@ -318,3 +318,14 @@ def test_cli_lists_the_antmaze_preset() -> None:
 
     res = CliRunner().invoke(app, ["bench", "paper", "--help"])
     assert res.exit_code == 0 and "<small|mid|antmaze|adroit|full>" in res.output
+
+
+def test_progress_says_how_many_hours_each_task_has_left_at_its_own_rate(tmp_path: Path) -> None:
+    """70,000 steps left at 3.5 steps/s is 5.6 h; a run with no rate yet (continued, no metrics) has none."""
+    from modhub.bench.sweep import RunProgress
+
+    under_way = RunProgress("hopper-medium dql joint s0,1,2", tmp_path / "run-a", 30_000, 100_000, (30_000, 74.9), 3.5)
+    fresh = RunProgress("hopper-medium td s0,1,2", tmp_path / "run-b", 100_000, 200_000, None, None)
+    md, _ = pp.table_progress([under_way, fresh])
+    assert "| hopper-medium dql joint s0,1,2 | 30,000 / 100,000 | 74.9 at 30,000 | 3.50 | 5.6 | run-a |" in md
+    assert "| hopper-medium td s0,1,2 | 100,000 / 200,000 | - | - | - | run-b |" in md

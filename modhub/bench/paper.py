@@ -528,12 +528,24 @@ def table_flat(res: Results, steps: int) -> tuple[str, list[str]]:
     return _md(header, rows), findings
 
 
+def _hours_left(run: RunProgress) -> str:
+    """The training steps still to run at the run's own last rate, in hours (its evaluations not counted).
+
+    Why: a campaign is planned in sessions of a few hours; this says which tasks end within one.
+    """
+    if run.steps_per_s is None or run.steps_per_s <= 0:
+        return "-"
+    return f"{max(run.planned - run.steps, 0) / run.steps_per_s / 3600:.1f}"
+
+
 def table_progress(runs: Sequence[RunProgress]) -> tuple[str, list[str]]:
     """The training tasks started but not finished (:func:`modhub.bench.sweep.runs_under_way`)."""
-    header = ["task", "steps (last checkpoint)", "last curve point", "steps/s (its process)", "run folder"]
+    header = ["task", "steps (last checkpoint)", "last curve point", "steps/s (its process)", "hours left at that rate",
+              "run folder"]
     rows = [[r.label, f"{r.steps:,} / {r.planned:,}",
              f"{r.curve[1]:.1f} at {r.curve[0]:,}" if r.curve else "-",
-             f"{r.steps_per_s:.2f}" if r.steps_per_s is not None else "-", r.folder.name] for r in runs]
+             f"{r.steps_per_s:.2f}" if r.steps_per_s is not None else "-", _hours_left(r), r.folder.name]
+            for r in runs]
     findings = [f"{len(runs)} training tasks under way (started, not finished); each resumes from its last "
                 "checkpoint when the sweep is rerun." if runs else "No training task is under way.",
                 "Curve points are 10-episode measurements on the evaluation environment (a members run: the mean "
