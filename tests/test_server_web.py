@@ -101,6 +101,18 @@ def test_pages_need_a_login_and_show_the_hub(site: tuple[str, str, Hub]) -> None
     assert "alias history" in body and "<td>best</td>" in body
     status, body = get(url, "/v?ref=" + urllib.parse.quote("diffusion/hopper-dql-gfdt"), token)
     assert "BC and Q losses" in body and "training speed" in body and "evaluation score" in body  # panels
+    # the model card: recipe and mode, the curve's last evaluation, and the stored evaluations it is part of
+    assert "<tr><th>recipe</th><td>dql gfdt</td></tr>" in body
+    assert "<tr><th>last curve point</th><td>6.0 D4RL-normalised at step 300</td></tr>" in body
+    evals = body.split("<table id=version-evals>", 1)[1].split("</table>", 1)[0]
+    assert evals.count("<tr><td>") == 1 and "<td>policy/hopper-dql-gfdt-with-hopper-iql:v1</td>" in evals
+    status, body = get(url, "/v?ref=" + urllib.parse.quote("guidance/hopper-iql"), token)
+    evals = body.split("<table id=version-evals>", 1)[1].split("</table>", 1)[0]
+    assert evals.count("<tr><td>") == 2 and "guidance/hopper-iql:v1 + diffusion/hopper-dql-joint:v1" in evals
+    status, body = get(url, "/v?ref=" + urllib.parse.quote("guidance/far-iql"), token)
+    assert "<h2>evaluations</h2><p class=muted>none stored" in body
+    status, body = get(url, "/v?ref=" + urllib.parse.quote("dataset/hopper-random"), token)
+    assert "<tr><th>transitions</th><td>300" in body and "version-evals" not in body
     status, body = get(url, "/lineage?ref=" + urllib.parse.quote("diffusion/hopper-dql-gfdt"), token)
     assert 'class="edge frozen" data-parent="guidance/hopper-iql:v1" data-child="diffusion/hopper-dql-gfdt:v1"' \
         in body

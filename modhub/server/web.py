@@ -16,7 +16,7 @@ from __future__ import annotations
 import html
 import json
 import urllib.parse
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from starlette.concurrency import run_in_threadpool
@@ -24,7 +24,7 @@ from starlette.requests import Request
 from starlette.responses import HTMLResponse, RedirectResponse, Response
 from starlette.routing import Route
 
-from modhub.artifacts.manifest import KINDS
+from modhub.artifacts.manifest import KINDS, Manifest
 from modhub.errors import AuthRequired, ModhubError, PermissionDenied
 from modhub.hub import plots
 from modhub.registry import ArtifactVersion, LineageEntry
@@ -145,6 +145,11 @@ def version_page(server: Server, request: Request) -> HTMLResponse:
     if v.status == "ready":
         body += (f'<p><a id=download href="{API_PREFIX}/blob?{q(ref=v.pinned_ref)}">download '
                  f'{e(v.name)}-v{v.version}.safetensors</a> · <a href="/lineage?{q(ref=v.ref)}">lineage graph</a></p>')
+    card = card_rows(m)
+    if card:
+        body += ("<h2>how it was made</h2><table id=card>"
+                 + "".join(f"<tr><th>{e(k)}</th><td>{e(val)}</td></tr>" for k, val in card) + "</table>")
+    body += _version_evals(server, v)
     if m.metrics:
         body += "<h2>metrics</h2><table>" + "".join(f"<tr><th>{e(k)}</th><td>{val:.6g}</td></tr>"
                                                      for k, val in sorted(m.metrics.items())) + "</table>"
@@ -167,6 +172,73 @@ def version_page(server: Server, request: Request) -> HTMLResponse:
     text = json.dumps(m.model_dump(mode="json"), indent=1, sort_keys=True)
     body += f"<h2>manifest</h2><pre id=manifest>{e(text)}</pre>"
     return page(v.ref, body)
+
+
+def card_rows(m: Manifest) -> list[tuple[str, str]]:
+    """A trained artifact's model card: what made it and how well it scored while training.
+
+    Why: the manifest holds all of it (recipe, mode, data digest, seed, budget, code version, the
+    curve's last evaluation), but as one long JSON document; a team member choosing a checkpoint
+    asks these questions first, as a Hugging Face model card or an MLflow run page answers them.
+    Only what the manifest records is shown: a row whose fact is missing is left out.
+    """
+    rows: list[tuple[str, str]] = []
+    t = m.training or {}
+    recipe = " ".join(str(x) for x in (m.algo, t.get("mode")) if x)
+    if recipe:
+        rows.append(("recipe", recipe))
+    if m.env_id:
+        rows.append(("environment", f"{m.env_id} (obs {m.obs_dim}, act {m.act_dim})"))
+    if m.dataset_digest:
+        rows.append(("dataset digest", m.dataset_digest[:12]))
+    members = m.details.get("members")
+    if m.seed is not None:
+        seed = str(m.seed)
+        if isinstance(members, Mapping) and members.get("stacked"):
+            seed += f" (one member of a stacked run of seeds {', '.join(map(str, members.get('seeds', [])))})"
+        rows.append(("seed", seed))
+    loop = t.get("loop")
+    if isinstance(loop, Mapping) and isinstance(loop.get("steps"), int):
+        rows.append(("training steps", f"{loop['steps']:,}"))
+    evals = m.details.get("evals")
+    points = evals.get("points") if isinstance(evals, Mapping) else None
+    if isinstance(evals, Mapping) and points and isinstance(points[-1], Mapping) \
+            and points[-1].get("eval/score") is not None:
+        last, episodes = points[-1], evals.get("episodes")
+        rows.append(("last curve point", f"{last['eval/score']:.1f} D4RL-normalised at step {last['step']:,}"
+                                         + (f" ({episodes} episodes)" if episodes else "")))
+    summary = m.details.get("dataset", {}).get("summary") if m.kind == "dataset" else None
+    if isinstance(summary, Mapping) and isinstance(summary.get("size"), int):
+        own, episodes = summary.get("normalized_mean"), summary.get("episodes")
+        rows.append(("transitions", f"{summary['size']:,}" + (f" in {episodes:,} episodes" if episodes else "")
+                     + (f"; the data's own score: {own:.1f} D4RL-normalised" if own is not None else "")))
+    if m.code_version:
+        rows.append(("code version", m.code_version))
+    return rows
+
+
+def _version_evals(server: Server, v: ArtifactVersion) -> str:
+    """The stored evaluations this version takes part in (as the diffusion model, a guidance, or the policy)."""
+    try:
+        if v.kind == "diffusion":
+            records = server.hub.eval_ls(diffusion=v.pinned_ref)
+        elif v.kind == "guidance":
+            records = server.hub.eval_ls(guidance=v.pinned_ref)
+        elif v.kind == "policy":
+            records = server.hub.eval_ls(v.pinned_ref)
+        else:
+            return ""
+    except ModhubError as exc:  # a policy whose parts are gone: say so, the page still renders
+        return f"<h2>evaluations</h2><p class=muted>{e(str(exc))}</p>"
+    if not records:
+        return "<h2>evaluations</h2><p class=muted>none stored (`modhub eval` stores them)</p>"
+    rows = "".join(
+        f"<tr><td>{e(r.policy_ref or r.parts)}</td><td>{e(r.env_id)}</td>"
+        f"<td>{f'{r.normalized_score:.1f}' if r.normalized_score is not None else '-'}</td>"
+        f"<td>{f'[{r.normalized_ci95[0]:.1f}, {r.normalized_ci95[1]:.1f}]' if r.normalized_ci95 else '-'}</td>"
+        f"<td>{r.episodes}</td></tr>" for r in records)
+    return ("<h2>evaluations</h2><table id=version-evals><tr><th>composition</th><th>env</th>"
+            f"<th>D4RL-normalised</th><th>95 % interval</th><th>episodes</th></tr>{rows}</table>")
 
 
 def _vn(n: int | None) -> str:
