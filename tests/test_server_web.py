@@ -198,3 +198,27 @@ def test_every_page_in_headless_chromium(site: tuple[str, str, Hub], tmp_path: P
         driver.quit()  # type: ignore[attr-defined]
     for name in ("artifacts", "lineage", "lineage-hub", "matrix", "evals", "version"):
         assert (shots / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_model_card_reads_a_foreign_manifest_without_failing() -> None:
+    """``details`` is free-form: malformed entries leave their rows out, the page still renders."""
+    from modhub.server.web import card_rows
+
+    data = hopper_random(50)
+    _, m = diffusion_source(data)
+    good = Manifest.model_validate({**m.model_dump(mode="json"), "training": {"mode": "joint", "loop": {"steps": 1000}},
+                                    "details": {**m.details, "evals": {"episodes": 10, "points": [
+                                        {"step": 1000, "eval/score": 41.25}]},
+                                                "members": {"run": "a1", "seed": 0, "stacked": True,
+                                                            "seeds": [0, 1, 2]}}})
+    rows = dict(card_rows(good))
+    assert rows["recipe"] == "dql joint" and rows["training steps"] == "1,000"
+    assert rows["seed"] == f"{m.seed} (one member of a stacked run of seeds 0, 1, 2)"
+    assert rows["last curve point"] == "41.2 D4RL-normalised at step 1,000 (10 episodes)"
+    late = {"points": [{"step": "late", "eval/score": 1.0}]}
+    bad = Manifest.model_validate({**m.model_dump(mode="json"), "training": {"loop": "fast"},
+                                   "details": {**m.details, "evals": late}})
+    rows = dict(card_rows(bad))
+    assert "training steps" not in rows and "last curve point" not in rows and rows["seed"] == str(m.seed)
+    ds = Manifest.model_validate({**dataset_to_artifact(data)[1].model_dump(mode="json"), "details": {"dataset": "x"}})
+    assert "transitions" not in dict(card_rows(ds))

@@ -191,30 +191,43 @@ def card_rows(m: Manifest) -> list[tuple[str, str]]:
         rows.append(("environment", f"{m.env_id} (obs {m.obs_dim}, act {m.act_dim})"))
     if m.dataset_digest:
         rows.append(("dataset digest", m.dataset_digest[:12]))
-    members = m.details.get("members")
+    members = _mapping(m.details.get("members"))
     if m.seed is not None:
-        seed = str(m.seed)
-        if isinstance(members, Mapping) and members.get("stacked"):
-            seed += f" (one member of a stacked run of seeds {', '.join(map(str, members.get('seeds', [])))})"
-        rows.append(("seed", seed))
-    loop = t.get("loop")
-    if isinstance(loop, Mapping) and isinstance(loop.get("steps"), int):
-        rows.append(("training steps", f"{loop['steps']:,}"))
-    evals = m.details.get("evals")
-    points = evals.get("points") if isinstance(evals, Mapping) else None
-    if isinstance(evals, Mapping) and points and isinstance(points[-1], Mapping) \
-            and points[-1].get("eval/score") is not None:
-        last, episodes = points[-1], evals.get("episodes")
-        rows.append(("last curve point", f"{last['eval/score']:.1f} D4RL-normalised at step {last['step']:,}"
-                                         + (f" ({episodes} episodes)" if episodes else "")))
-    summary = m.details.get("dataset", {}).get("summary") if m.kind == "dataset" else None
-    if isinstance(summary, Mapping) and isinstance(summary.get("size"), int):
-        own, episodes = summary.get("normalized_mean"), summary.get("episodes")
-        rows.append(("transitions", f"{summary['size']:,}" + (f" in {episodes:,} episodes" if episodes else "")
-                     + (f"; the data's own score: {own:.1f} D4RL-normalised" if own is not None else "")))
+        seeds = members.get("seeds")
+        of = f" (one member of a stacked run of seeds {', '.join(map(str, seeds))})" \
+            if members.get("stacked") and isinstance(seeds, list) else ""
+        rows.append(("seed", f"{m.seed}{of}"))
+    steps = _mapping(t.get("loop")).get("steps")
+    if _is_int(steps):
+        rows.append(("training steps", f"{steps:,}"))
+    evals = _mapping(m.details.get("evals"))
+    points = evals.get("points")
+    last = _mapping(points[-1]) if isinstance(points, list) and points else {}
+    score, step, episodes = last.get("eval/score"), last.get("step"), evals.get("episodes")
+    if _is_real(score) and _is_int(step):
+        rows.append(("last curve point", f"{score:.1f} D4RL-normalised at step {step:,}"
+                     + (f" ({episodes} episodes)" if _is_int(episodes) else "")))
+    summary = _mapping(_mapping(m.details.get("dataset")).get("summary")) if m.kind == "dataset" else {}
+    size, episodes, own = summary.get("size"), summary.get("episodes"), summary.get("normalized_mean")
+    if _is_int(size):
+        rows.append(("transitions", f"{size:,}" + (f" in {episodes:,} episodes" if _is_int(episodes) else "")
+                     + (f"; the data's own score: {own:.1f} D4RL-normalised" if _is_real(own) else "")))
     if m.code_version:
         rows.append(("code version", m.code_version))
     return rows
+
+
+def _mapping(x: object) -> Mapping[str, Any]:
+    """``x`` if it is a mapping, else an empty one: ``details`` is free-form, a foreign manifest's may differ."""
+    return x if isinstance(x, Mapping) else {}
+
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_real(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
 
 
 def _version_evals(server: Server, v: ArtifactVersion) -> str:
