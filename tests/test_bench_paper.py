@@ -166,7 +166,10 @@ def test_mid_shaped_micro_end_to_end(tmp_path: Path) -> None:
     rep = pp.run_paper(preset, out=tmp_path / "out", home=tmp_path / "h", skip_table6=True)
     assert not rep.missing, rep.missing
     t3 = (rep.out / "table3-dql.md").read_text(encoding="utf-8")
-    assert "| Baseline (joint) | GFDT | BC | Unfreeze | GFDT (IQL guidance) | GFDT − baseline (paired) |" in t3
+    assert "| Baseline (joint) | GFDT | GAI | BC | Unfreeze | GFDT (IQL guidance) | GFDT − baseline (paired) |" in t3
+    # GAI is scored on the BC cell's models (no run of its own): as many seeds as BC, in every dataset's row
+    for line in (x for x in t3.splitlines() if x.startswith("| hopper-medium")):
+        assert line.split(" | ")[3].endswith("(n=2)") and line.split(" | ")[4].endswith("(n=2)"), line
     t7 = (rep.out / "table7-plug-and-play.md").read_text(encoding="utf-8")
     swaps = [line for line in t7.splitlines() if line.startswith("| hopper-medium")]
     assert len(swaps) == 2 and swaps[0].count("(n=2)") == 4 and swaps[1].count("(n=2)") == 1  # IDQL: medium only
@@ -228,8 +231,8 @@ def test_mid_preset_plan() -> None:
     names = [t.spec["name"] for t in p.tasks.values() if t.kind == "dataset"]
     assert names == order  # no walker2d-medium-expert; hopper-medium first
     grid = {(c.dataset, c.algo, c.mode) for c in p.cells if c.kind == "grid" and c.seed == 0}
-    per_dataset = {("dql", "joint"), ("dql", "gfdt"), ("dql", "gfdt-iql"), ("dql", "bc"), ("dql", "unfreeze"),
-                   ("edp", "joint"), ("edp", "gfdt")}
+    per_dataset = {("dql", "joint"), ("dql", "gfdt"), ("dql", "gfdt-iql"), ("dql", "bc"), ("dql", "gai"),
+                   ("dql", "unfreeze"), ("edp", "joint"), ("edp", "gfdt")}
     assert grid == {(d, *am) for d in order for am in per_dataset} | {("hopper-medium", "idql", "joint")}
     swaps = {(c.dataset, c.swap) for c in p.cells if c.kind == "swap"}
     assert swaps == {("hopper-medium", "dgid"), ("hopper-medium", "igdd")}
@@ -288,7 +291,9 @@ def test_antmaze_preset_plan() -> None:
     assert names == ["antmaze-umaze", "antmaze-umaze-diverse"]
     grid = {(c.dataset, c.algo, c.mode) for c in p.cells if c.kind == "grid" and c.seed == 0}
     assert grid == {(d, a, m) for d in names for a, m in (("dql", "joint"), ("dql", "gfdt"), ("dql", "bc"),
-                                                          ("edp", "joint"), ("edp", "gfdt"))}
+                                                          ("dql", "gai"), ("edp", "joint"), ("edp", "gfdt"))}
+    gai = [c for c in p.cells if c.mode == "gai"]  # scored with the BC cell's models: no training task of its own
+    assert len(gai) == 6 and all(c.reuses == "bc" and p.tasks[c.diffusion_key].spec["mode"] == "bc" for c in gai)
     cross = {(c.dataset, c.guidance_dataset) for c in p.cells if c.kind == "cross" and c.seed == 0}
     assert cross == {("antmaze-umaze", "antmaze-umaze-diverse"), ("antmaze-umaze-diverse", "antmaze-umaze")}
     # the learning check runs first: umaze's DQL joint, its TD guidance, GFDT and BC before anything of umaze-diverse

@@ -137,6 +137,53 @@ def test_members_group_the_seeds_of_a_cell_into_one_task() -> None:
     assert set(plain.tasks) == set(sw.plan(sw.parse_config({**base, "members": False})).tasks)
 
 
+def test_gai_is_scored_with_the_bc_run_of_its_seed_not_trained_again() -> None:
+    with_gai = sw.plan(sw.parse_config(_config(seeds=[0, 1], algos={"dql": ["bc", "gai"], "idql": ["gai"]},
+                                               members=True)))
+    cells = {(c.algo, c.mode, c.seed): c for c in with_gai.cells}
+    guidance = {(t.spec["algo"], t.spec["seed"]): k for k, t in with_gai.tasks.items() if t.kind == "guidance"}
+    for seed in (0, 1):
+        gai, bc = cells["dql", "gai", seed], cells["dql", "bc", seed]
+        assert gai.diffusion_key == bc.diffusion_key and (gai.reuses, bc.reuses) == ("bc", None)
+        ev = with_gai.tasks[gai.eval_key]
+        assert ev.spec["rule"] == "gai" and ev.spec["guidance_output"] == "ref"
+        assert ev.deps == {"diffusion": bc.diffusion_key, "guidance": guidance["td", seed]}
+        assert "rule" not in with_gai.tasks[bc.eval_key].spec
+        # IDQL's gai artifact is not its bc one (it records the guidance's reward frame): it still trains
+        idql = with_gai.tasks[cells["idql", "gai", seed].diffusion_key]
+        assert idql.spec["mode"] == "gai" and cells["idql", "gai", seed].reuses is None
+    assert sorted(t.spec["mode"] for t in with_gai.tasks.values() if t.kind == "diffusion") == [
+        "bc", "bc", "gai", "gai"]
+    # adding the gai cells adds their evaluations and the guidance they use; every other task keeps its key
+    without = sw.plan(sw.parse_config(_config(seeds=[0, 1], algos={"dql": ["bc"], "idql": ["gai"]}, members=True)))
+    assert set(without.tasks) < set(with_gai.tasks)
+    assert sorted(with_gai.tasks[k].kind for k in set(with_gai.tasks) - set(without.tasks)) == [
+        "eval", "eval", "guidance", "guidance", "members"]
+
+
+def test_a_gai_cell_composes_the_bc_model_with_its_guidance(_isolated_home: Path) -> None:
+    _gym()
+    p = sw.plan(sw.parse_config(_config(algos={"dql": ["bc", "gai"]})))
+    rep = sw.run_sweep(p, home=_isolated_home)
+    assert rep.ok, rep.failed
+    assert rep.ran == {"dataset": 1, "guidance": 1, "diffusion": 1, "eval": 2}  # one bc run serves both cells
+    (g_key,) = [k for k, t in p.tasks.items() if t.kind == "guidance"]
+    g_ref = sw.read_record(_isolated_home, g_key)["result"]["ref"]  # type: ignore[index]
+    got = {c.mode: (ev, diff) for c, ev, diff in sw.cell_results(p, _isolated_home)}
+    (bc_ev, bc_diff), (gai_ev, gai_diff) = got["bc"], got["gai"]
+    assert gai_ev["diffusion"] == bc_diff["ref"] and bc_ev["guidance"] is None
+    assert gai_ev["guidance"] == g_ref.split("@")[0]  # the record names the version; its sha256 pins the blob
+    # DQL's own rule (a softmax draw over 50 candidates by min Q), as a gai run of DQL would record it
+    assert {k: gai_ev["settings"][k] for k in ("mode", "candidates", "selection", "temperature")} == {
+        "mode": "select", "candidates": 50, "selection": "softmax", "temperature": 1.0}
+    assert gai_ev["alignment"]["verdict"] in ("PASS", "WARN")
+    assert [pt["step"] for pt in bc_diff["evals"]] == [2, 4] and bc_diff["metrics"]
+    assert gai_diff["evals"] == [] and gai_diff["metrics"] == {}  # the bc run's curve is not GAI's
+    with Hub(home=_isolated_home) as hub, pytest.raises(ConfigError, match=(
+            r"GAI reuses a bc model of a recipe whose gai run is its bc run \(dql, edp\); this is a td guidance$")):
+        sw.gai_settings(hub, g_ref)
+
+
 def test_guidance_only_datasets_guide_every_grid_dataset() -> None:
     p = sw.plan(sw.parse_config(_config(datasets=["medium", "medium-replay"], algos={"dql": ["gfdt"]},
                                         cross={"guidance_datasets": ["expert", "random"]})))

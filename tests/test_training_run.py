@@ -372,3 +372,25 @@ def test_a_budget_dependent_recipe_is_not_continued(data: Artifact, work: Path) 
     train_diffusion(data, steps=4, out_dir=work / "cd-4", **opts)
     with pytest.raises(ConfigError, match=r"decay_steps: 4 -> 7"):
         train_diffusion(data, steps=7, out_dir=work / "cd-7", continue_from=work / "cd-4", **opts)
+
+
+@pytest.mark.parametrize("algo", ["dql", "edp"])
+def test_gai_trains_what_bc_trains(algo: str, data: Artifact, iql: Artifact, work: Path) -> None:
+    """A gai run is its bc run, weight for weight: why a sweep scores GAI with the bc model.
+
+    The bc config's gai_rule gives back the rule the gai run records.
+    """
+    from modhub.algos.recipes import get_recipe
+
+    opts: dict[str, Any] = {**TINY, "steps": 6, "seed": 2, "diffusion_steps": 3}
+    (bc,) = train_diffusion(data, algo=algo, mode="bc", out_dir=work / f"{algo}-bc-vs-gai", **opts)
+    (gai,) = train_diffusion(data, algo=algo, mode="gai", guidance=iql, force=True, out_dir=work / f"{algo}-gai-vs-bc",
+                             **opts)
+    _same_weights([bc], [gai])
+    recipe = get_recipe(algo, "diffusion")
+    assert recipe.cls.gai_is_bc is True and get_recipe("idql", "diffusion").cls.gai_is_bc is False
+    bc_config = recipe.config.model_validate(bc.manifest.training["recipe"])
+    gai_config = recipe.config.model_validate(gai.manifest.training["recipe"])
+    assert bc_config.inference.candidates == 1 and bc_config.inference.selection == "none"
+    assert bc_config.gai_rule() == gai_config.inference  # type: ignore[attr-defined]
+    assert gai_config.inference.candidates == 50 and gai_config.inference.selection == "softmax"

@@ -139,6 +139,21 @@ class GuidedConfig(DiffusionRecipeConfig):
         """The :mod:`modhub.guidance.losses` config of this recipe's Q-loss (each recipe says which)."""
         raise NotImplementedError
 
+    def gai_rule(self) -> InferenceConfig:
+        """The inference rule a ``gai`` run of this recipe records, on the same task, domain and conventions.
+
+        Why: GAI trains what ``bc`` trains (:attr:`GuidedDiffusion.gai_is_bc`), so a ``bc`` model composed
+        with a guidance under this rule *is* GAI. A ``bc`` config records its rule without the critic
+        (:meth:`InferenceConfig.without_critic`); this gives back what that took away (candidates, selection,
+        the gradient shift) from the recipe's own ``create`` in mode ``gai``, and keeps the rest of this
+        config's rule (actor network, sampler, temperature) as recorded.
+        """
+        create = type(self).create  # type: ignore[attr-defined]  # every concrete recipe config has one
+        twin = create(self.obs_dim, self.act_dim, mode="gai", conventions=self.conventions, task=self.task,
+                      domain=self.domain).inference
+        return self.inference.model_copy(update={"candidates": twin.candidates, "selection": twin.selection,
+                                                 "grad_shift": twin.grad_shift})
+
 
 G = TypeVar("G", bound=GuidedConfig)
 
@@ -186,6 +201,9 @@ class DiffusionRecipe(Parts):
     config: DiffusionRecipeConfig
     recipe_name: ClassVar[str]
     config_class: ClassVar[type[FrozenConfig]]
+    #: whether a ``gai`` run trains exactly what a ``bc`` run of the same seed trains (then GAI needs no run of
+    #: its own). False unless a recipe shows it: IDQL's gai artifact records the guidance's reward frame, not bc's
+    gai_is_bc: ClassVar[bool] = False
 
     # ---------------------------------------------------------------- the registry's three ways in
     @classmethod
@@ -310,6 +328,11 @@ class GuidedDiffusion(DiffusionRecipe):
     """
 
     config: GuidedConfig
+    #: η is 0 outside joint/gfdt/unfreeze (:meth:`GuidedConfig.eta_at`) and gai's critic is held frozen with no
+    #: trainer, so a gai run's step is bc's, draw for draw: the same seed gives the same weights
+    #: (``tests/test_training_run.py::test_gai_trains_what_bc_trains``). A sweep scores GAI as the bc model
+    #: composed with the guidance under :meth:`GuidedConfig.gai_rule` instead of training the same model twice.
+    gai_is_bc: ClassVar[bool] = True
 
     @classmethod
     def create_config(cls, spec: RecipeSpec, facts: RunFacts) -> GuidedConfig:

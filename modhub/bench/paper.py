@@ -22,7 +22,7 @@ Presets: ``mid`` (issue 16 part 2: Hopper and Walker2d, medium and medium-replay
 hopper-medium-expert, D4RL-size datasets, width 256, the published settings of issue 16 part 1
 (per-task clipping, constant lr, EDP raw rewards, IDQL batch 512 and return-range rewards, each
 recipe's own batch), 3 seeds; cells DQL joint / GFDT (stage-1 TD guidance and IQL guidance) / BC /
-Unfreeze, EDP joint / GFDT, and IDQL joint with the DGID/IGDD swaps on hopper-medium only; curves
+GAI / Unfreeze, EDP joint / GFDT, and IDQL joint with the DGID/IGDD swaps on hopper-medium only; curves
 every 10k steps over 10 episodes, final score over 20; the sweep runs hopper-medium's cells first,
 then hopper-medium-replay, walker2d-medium, walker2d-medium-replay, hopper-medium-expert, and the
 cross-dataset cells last. Its ``steps`` = 100k is the budget probe's measurement: the DQL joint seed
@@ -39,6 +39,12 @@ widths, 1M steps; for big machines);
 mode), 0.05, 0.1 and 1, the published 1M steps; D4RL's Adroit data cannot be made here, so its
 dataset tasks take the files a user imported, :meth:`modhub.hub.Hub.imported_dataset`);
 ``micro`` (hidden, for tests: tiny everything, numbers meaningless).
+
+GAI (BC training, guidance only at inference) has no training run of its own for DQL and EDP: their gai
+run trains their bc model weight for weight (:attr:`modhub.algos.base.GuidedDiffusion.gai_is_bc`), so a
+GAI cell is an evaluation of the same seed's BC model composed with that seed's guidance under the
+recipe's own selection rule (the sweep's ``gai`` cells). It costs a table column its evaluations only,
+and its learning curve is not drawn: the BC run's curve is BC's.
 
 The small preset shortens the policies' EMA window with its budget. The published schedules hold
 the EMA copy (which is what acts) at its initial weights for 1000 steps and then average over
@@ -153,7 +159,7 @@ PRESETS: dict[str, PaperPreset] = {
     "mid": PaperPreset(name="mid", envs=("hopper", "walker2d"), datasets=("medium", "medium-replay", "medium-expert"),
                        dataset_size=None, seeds=(0, 1, 2), guidance_steps=200_000, steps=100_000, hidden=256,
                        eval_every=10_000, curve_episodes=10, final_episodes=20, published_batch=True,
-                       modes={"dql": ("joint", "gfdt", "bc", "unfreeze"), "edp": ("joint", "gfdt"),
+                       modes={"dql": ("joint", "gfdt", "bc", "gai", "unfreeze"), "edp": ("joint", "gfdt"),
                               "idql": ("joint",)},
                        extra_guided=({"algo": "dql", "mode": "gfdt", "guidance": "iql"},),
                        dataset_order=("hopper-medium", "hopper-medium-replay", "walker2d-medium",
@@ -175,7 +181,7 @@ PRESETS: dict[str, PaperPreset] = {
     "antmaze": PaperPreset(name="antmaze", envs=("antmaze",), datasets=("umaze", "umaze-diverse"),
                            dataset_size=None, seeds=(0, 1, 2), guidance_steps=100_000, steps=100_000, hidden=256,
                            eval_every=10_000, curve_episodes=10, final_episodes=50, published_batch=True,
-                           modes={"dql": ("joint", "gfdt", "bc"), "edp": ("joint", "gfdt")}, swaps=False,
+                           modes={"dql": ("joint", "gfdt", "bc", "gai"), "edp": ("joint", "gfdt")}, swaps=False,
                            # umaze's cells first (the learning check: DQL joint, its TD guidance, GFDT, BC),
                            # then umaze-diverse's; the same tasks and keys as without an order
                            dataset_order=("antmaze-umaze", "antmaze-umaze-diverse"),

@@ -22,6 +22,11 @@ artifacts: with PostgreSQL every worker must share ``MODHUB_HOME`` anyway. A swe
 another machine with its state (records, finished tasks' artifacts, runs under way) through
 ``modhub bench pack`` / ``unpack`` (:mod:`modhub.bench.pack`).
 
+A ``gai`` cell of DQL or EDP trains nothing: their gai run is their bc run weight for weight
+(:attr:`modhub.algos.base.GuidedDiffusion.gai_is_bc`), so the cell is an eval task of the same seed's bc
+model composed with the seed's guidance under the recipe's gai rule (:func:`gai_settings`); its
+:class:`Cell` says which cell's run it ``reuses``, and that run's curve is not reported as its own.
+
 Backends: ``local`` (default) runs ``--workers N`` processes (spawned, one torch thread each), or
 in-process when N = 1; ``ray`` submits the same task function as Ray tasks (one CPU each) and
 only lets Ray schedule them. On a cluster (``--address``) the registry must be PostgreSQL and
@@ -114,6 +119,11 @@ def _recipe_of(kind: Literal["guidance", "diffusion"]) -> Any:
 DiffAlgo = Annotated[str, _recipe_of("diffusion")]
 #: a registered guidance recipe's name (td, iql, ...)
 GuidanceAlgo = Annotated[str, _recipe_of("guidance")]
+
+
+def gai_is_bc(algo: str) -> bool:
+    """Whether ``algo``'s gai run would train its bc model (then a sweep's GAI cell reuses that model)."""
+    return bool(getattr(get_recipe(algo, "diffusion").cls, "gai_is_bc", False))
 
 
 def needs_guidance(algo: str, mode: str) -> bool:
@@ -478,6 +488,9 @@ class Cell:
     diffusion_key: str
     guidance_dataset: str | None = None
     swap: str | None = None
+    #: the mode whose trained model this cell scores, when it trains none of its own (GAI on a recipe whose
+    #: gai run is its bc run): the diffusion task is that mode's, so its curve and speed are not this cell's
+    reuses: str | None = None
 
 
 @dataclass
@@ -572,13 +585,24 @@ def plan(config: SweepConfig) -> Plan:
             return add(Task.make("diffusion", spec, deps, label))
 
         def eval_key(diff: str, label: str, guidance: tuple[str, str] | None = None,
-                     settings: Mapping[str, Any] | None = None) -> str:
+                     settings: Mapping[str, Any] | None = None, rule: Literal["gai"] | None = None) -> str:
             spec: dict[str, Any] = {**e_spec.model_dump(mode="json"), "settings": dict(settings or {}) or None}
+            if rule is not None:  # only when set: every other eval task keeps the key it had
+                spec["rule"] = rule
             deps = {"diffusion": diff}
             if guidance is not None:
                 deps["guidance"] = guidance[0]
                 spec["guidance_output"] = guidance[1]
             return add(Task.make("eval", spec, deps, label))
+
+        def gai_cell(level: str, algo: str, seed: int, mode_label: str, recipe: str | None = None,
+                     _env: str = env) -> Cell:
+            """GAI without a run of its own: this seed's bc model, its guidance, the recipe's gai rule."""
+            d = diffusion_key(level, algo, "bc", seed)
+            g = guidance_key(level, recipe or config.guidance.algo[algo], seed)
+            name = _dataset_name(_env, level)
+            e = eval_key(d, f"{name} {algo} {mode_label} s{seed}", (g, "ref"), rule="gai")
+            return Cell("grid", _env, name, seed, algo, mode_label, e, d, reuses="bc")
 
         for level in levels:
             name = _dataset_name(env, level)
@@ -587,11 +611,17 @@ def plan(config: SweepConfig) -> Plan:
                     for mode in modes:
                         if not config.on(name, algo, f"{algo}/{mode}"):
                             continue
+                        if mode == "gai" and gai_is_bc(algo):
+                            cells.append(gai_cell(level, algo, seed, mode))
+                            continue
                         d = diffusion_key(level, algo, mode, seed)
                         e = eval_key(d, f"{name} {algo} {mode} s{seed}")
                         cells.append(Cell("grid", env, name, seed, algo, mode, e, d))
                 for x in config.extra_guided:
                     if not config.on(name, x.algo, f"{x.algo}/{x.label}"):
+                        continue
+                    if x.mode == "gai" and gai_is_bc(x.algo):
+                        cells.append(gai_cell(level, x.algo, seed, x.label, recipe=x.guidance))
                         continue
                     d = diffusion_key(level, x.algo, x.mode, seed, recipe=x.guidance)
                     e = eval_key(d, f"{name} {x.algo} {x.label} s{seed}")
@@ -904,6 +934,20 @@ def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) 
     return {**_diffusion_result(out, ds, guidance, alignment), "run_folder": _kept_folder(hub, "diffusion", name)}
 
 
+def gai_settings(hub: Any, bc_ref: str) -> dict[str, Any]:
+    """GAI's inference settings for a bc model: its recipe's gai rule (:meth:`GuidedConfig.gai_rule`)."""
+    from modhub.algos.base import GuidedConfig
+
+    m = hub.resolve(bc_ref).manifest
+    if m.kind != "diffusion" or m.training.get("mode") != "bc" or not m.algo or not gai_is_bc(m.algo):
+        what = " ".join(str(x) for x in (m.algo, m.training.get("mode"), m.kind) if x)
+        raise ConfigError(f"{bc_ref}: GAI reuses a bc model of a recipe whose gai run is its bc run (dql, edp); "
+                          f"this is a {what}")
+    config = get_recipe(m.algo, "diffusion").config.model_validate(m.training["recipe"])
+    assert isinstance(config, GuidedConfig)  # gai_is_bc holds only for the guided recipes
+    return native_settings(config.gai_rule().guidance())
+
+
 def _run_eval(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     from modhub.compose.policy import ComposeSettings
 
@@ -917,12 +961,15 @@ def _run_eval(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> di
         g_ref = deps["guidance"][s["guidance_output"]]
         if not g_ref:
             raise ConfigError(f"{task.label}: the guidance task produced no {s['guidance_output']!r}")
+        if s.get("rule") == "gai":
+            settings = ComposeSettings.model_validate(gai_settings(hub, diff["ref"]))
     elif diff.get("critic") and diff.get("guidance"):
         # unfreeze: the model is guided_by both the pretrained guidance and the critic it kept training;
         # its own rule uses the critic as trained, so name that one explicitly
         g_ref = diff["critic"]
     if g_ref is not None:
-        settings = ComposeSettings.model_validate(s["settings"] or native_settings(diff.get("inference")))
+        if settings is None:
+            settings = ComposeSettings.model_validate(s["settings"] or native_settings(diff.get("inference")))
         target = (g_ref, diff["ref"])
         alignment = _alignment(hub.compat(g_ref, diff["ref"], settings=settings))
     rec = hub.evaluate(target, episodes=s["episodes"], seed=s["seed"], num_envs=s["num_envs"], settings=settings,
@@ -1218,7 +1265,10 @@ def cell_results(plan_: Plan, home: str | os.PathLike[str]) -> Iterator[tuple[Ce
     for cell in plan_.cells:
         ev = read_record(home, cell.eval_key)
         diff = read_record(home, cell.diffusion_key)
-        yield cell, ev["result"] if ev else None, diff["result"] if diff else None
+        result = diff["result"] if diff else None
+        if result is not None and cell.reuses:  # another cell's run: its curve and speed are not this cell's
+            result = {**result, "evals": [], "metrics": {}}
+        yield cell, ev["result"] if ev else None, result
 
 
 @dataclass(frozen=True)
