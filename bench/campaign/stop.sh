@@ -2,7 +2,7 @@
 # Stop one campaign job so that every run under way keeps its newest step, and nothing new starts:
 #   bash bench/campaign/stop.sh mid|antmaze
 # Then re-pin (git -C $CAMPAIGN/<name>-src checkout --detach COMMIT, and bench/campaign/pins) and restart with
-# resume.sh. Why not a plain Ctrl-C: a worker stopped by SIGINT checkpoints and returns, and the sweep would
+# resume.sh. A re-pin that keeps the runs under way must train what the old pin did: same_training.py checks it. Why not a plain Ctrl-C: a worker stopped by SIGINT checkpoints and returns, and the sweep would
 # start the next task in its place (with the old code). So the sweep itself is frozen first (SIGSTOP), then its
 # workers get SIGINT (each run saves a checkpoint after its current step, modhub.training.loop), and once they
 # are idle the job's whole process group is killed; the frozen sweep records nothing for the stopped tasks.
