@@ -408,17 +408,20 @@ def table_modes(res: Results, algo: str) -> tuple[str, list[str]]:
     rows: list[list[str]] = []
     per_mode: dict[str, list[dict[int, float]]] = {m: [] for m, _ in columns}
     wins = comparable = 0
+    gai_vs_gfdt: list[tuple[str, SeedStat]] = []
     for ds in res.datasets():
         s = {m: res.scores(res.grid(ds, algo, m)) for m, _ in columns}
         for m in per_mode:
             if s[m]:
                 per_mode[m].append(s[m])
         gfdt, joint = s.get("gfdt", {}), s.get("joint", {})
-        both = sorted(set(gfdt) & set(joint))
-        diff = SeedStat.of(gfdt[k] - joint[k] for k in both)
+        diff = _paired(gfdt, joint)
         if diff is not None:
             comparable += 1
             wins += int(diff.mean > 1e-9)  # a tie (identical scores) is not a win
+        gai = _paired(s.get("gai", {}), gfdt)
+        if gai is not None:
+            gai_vs_gfdt.append((ds, gai))
         rows.append([ds, *(_fmt(SeedStat.of(s[m].values())) for m, _ in columns), _fmt(diff)])
     avg = {m: _avg_over_datasets(v) for m, v in per_mode.items()}
     rows.append(["**average**", *(_fmt(avg[m]) for m, _ in columns), ""])
@@ -430,7 +433,17 @@ def table_modes(res: Results, algo: str) -> tuple[str, list[str]]:
         overlap = abs(g.mean - j.mean) <= g.half + j.half
         findings.append(f"Average: GFDT {g.mean:.1f} vs baseline {j.mean:.1f}; the intervals "
                         f"{'overlap: the difference is not resolved by these seeds' if overlap else 'do not overlap'}.")
+    if gai_vs_gfdt:  # the paper's ablation: guidance only at inference against guidance in training
+        below = sum(int(d.mean < -1e-9) for _, d in gai_vs_gfdt)
+        findings.append(f"GAI's mean is below GFDT's on {below} of {len(gai_vs_gfdt)} datasets (paper, "
+                        f"{algo.upper()}: below on 12/12 MuJoCo datasets); GAI − GFDT paired over seeds: "
+                        + "; ".join(f"{ds} {d.fmt()}" for ds, d in gai_vs_gfdt) + ".")
     return _md(header, rows), findings
+
+
+def _paired(a: Mapping[int, float], b: Mapping[int, float]) -> SeedStat | None:
+    """a − b over the seeds both have (None when they share none)."""
+    return SeedStat.of(a[k] - b[k] for k in sorted(set(a) & set(b)))
 
 
 def table_eta(res: Results, sweep: EtaSweep) -> tuple[str, list[str]]:
