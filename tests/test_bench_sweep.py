@@ -179,9 +179,8 @@ def test_a_gai_cell_composes_the_bc_model_with_its_guidance(_isolated_home: Path
     assert gai_ev["alignment"]["verdict"] in ("PASS", "WARN")
     assert [pt["step"] for pt in bc_diff["evals"]] == [2, 4] and bc_diff["metrics"]
     assert gai_diff["evals"] == [] and gai_diff["metrics"] == {}  # the bc run's curve is not GAI's
-    with Hub(home=_isolated_home) as hub, pytest.raises(ConfigError, match=(
-            r"GAI reuses a bc model of a recipe whose gai run is its bc run \(dql, edp\); this is a td guidance$")):
-        sw.gai_settings(hub, g_ref)
+    with Hub(home=_isolated_home) as hub:  # the bc model's native rule is GAI's: `compose --mode native` agrees
+        assert hub.native_settings(bc_diff["ref"]).model_dump(mode="json") == gai_ev["settings"]
 
 
 def test_guidance_only_datasets_guide_every_grid_dataset() -> None:

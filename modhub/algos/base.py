@@ -82,6 +82,21 @@ class DiffusionRecipeConfig(FrozenConfig):
         """η, for the recipes whose actor loss the critic enters; None for those it never enters (IDQL)."""
         return None
 
+    def gai_rule(self) -> InferenceConfig:
+        """The inference rule a ``gai`` run of this recipe records, on the same task, domain and conventions.
+
+        Why: GAI is BC training with guidance at inference only, so a ``bc`` model composed with a guidance
+        under this rule is GAI (for DQL and EDP exactly their gai run: :attr:`DiffusionRecipe.gai_is_bc`). A
+        ``bc`` config records its rule without the critic (:meth:`InferenceConfig.without_critic`); this gives
+        back what that took away (candidates, selection, the gradient shift) from the recipe's own ``create``
+        in mode ``gai``, and keeps the rest of this config's rule (actor network, sampler, temperature).
+        """
+        create = type(self).create  # type: ignore[attr-defined]  # every concrete recipe config has one
+        twin = create(self.obs_dim, self.act_dim, mode="gai", conventions=self.conventions,
+                      task=getattr(self, "task", None), domain=self.domain).inference
+        return self.inference.model_copy(update={"candidates": twin.candidates, "selection": twin.selection,
+                                                 "grad_shift": twin.grad_shift})
+
     def with_guidance(self, critic: TwinQConfig, value: VNetworkConfig | None,
                       frame: DataConventions | None) -> Any:
         """The config with a given guidance recorded: its critic's architecture, and the frame the run trains in."""
@@ -138,21 +153,6 @@ class GuidedConfig(DiffusionRecipeConfig):
     def q_loss(self) -> QLossConfig:
         """The :mod:`modhub.guidance.losses` config of this recipe's Q-loss (each recipe says which)."""
         raise NotImplementedError
-
-    def gai_rule(self) -> InferenceConfig:
-        """The inference rule a ``gai`` run of this recipe records, on the same task, domain and conventions.
-
-        Why: GAI trains what ``bc`` trains (:attr:`GuidedDiffusion.gai_is_bc`), so a ``bc`` model composed
-        with a guidance under this rule *is* GAI. A ``bc`` config records its rule without the critic
-        (:meth:`InferenceConfig.without_critic`); this gives back what that took away (candidates, selection,
-        the gradient shift) from the recipe's own ``create`` in mode ``gai``, and keeps the rest of this
-        config's rule (actor network, sampler, temperature) as recorded.
-        """
-        create = type(self).create  # type: ignore[attr-defined]  # every concrete recipe config has one
-        twin = create(self.obs_dim, self.act_dim, mode="gai", conventions=self.conventions, task=self.task,
-                      domain=self.domain).inference
-        return self.inference.model_copy(update={"candidates": twin.candidates, "selection": twin.selection,
-                                                 "grad_shift": twin.grad_shift})
 
 
 G = TypeVar("G", bound=GuidedConfig)
@@ -331,7 +331,7 @@ class GuidedDiffusion(DiffusionRecipe):
     #: η is 0 outside joint/gfdt/unfreeze (:meth:`GuidedConfig.eta_at`) and gai's critic is held frozen with no
     #: trainer, so a gai run's step is bc's, draw for draw: the same seed gives the same weights
     #: (``tests/test_training_run.py::test_gai_trains_what_bc_trains``). A sweep scores GAI as the bc model
-    #: composed with the guidance under :meth:`GuidedConfig.gai_rule` instead of training the same model twice.
+    #: composed with the guidance under :meth:`DiffusionRecipeConfig.gai_rule` instead of training it twice.
     gai_is_bc: ClassVar[bool] = True
 
     @classmethod

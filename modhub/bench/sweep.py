@@ -24,7 +24,7 @@ another machine with its state (records, finished tasks' artifacts, runs under w
 
 A ``gai`` cell of DQL or EDP trains nothing: their gai run is their bc run weight for weight
 (:attr:`modhub.algos.base.GuidedDiffusion.gai_is_bc`), so the cell is an eval task of the same seed's bc
-model composed with the seed's guidance under the recipe's gai rule (:func:`gai_settings`); its
+model composed with the seed's guidance under the recipe's gai rule (:meth:`Hub.native_settings`); its
 :class:`Cell` says which cell's run it ``reuses``, and that run's curve is not reported as its own.
 
 Backends: ``local`` (default) runs ``--workers N`` processes (spawned, one torch thread each), or
@@ -934,20 +934,6 @@ def _run_diffusion(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) 
     return {**_diffusion_result(out, ds, guidance, alignment), "run_folder": _kept_folder(hub, "diffusion", name)}
 
 
-def gai_settings(hub: Any, bc_ref: str) -> dict[str, Any]:
-    """GAI's inference settings for a bc model: its recipe's gai rule (:meth:`GuidedConfig.gai_rule`)."""
-    from modhub.algos.base import GuidedConfig
-
-    m = hub.resolve(bc_ref).manifest
-    if m.kind != "diffusion" or m.training.get("mode") != "bc" or not m.algo or not gai_is_bc(m.algo):
-        what = " ".join(str(x) for x in (m.algo, m.training.get("mode"), m.kind) if x)
-        raise ConfigError(f"{bc_ref}: GAI reuses a bc model of a recipe whose gai run is its bc run (dql, edp); "
-                          f"this is a {what}")
-    config = get_recipe(m.algo, "diffusion").config.model_validate(m.training["recipe"])
-    assert isinstance(config, GuidedConfig)  # gai_is_bc holds only for the guided recipes
-    return native_settings(config.gai_rule().guidance())
-
-
 def _run_eval(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     from modhub.compose.policy import ComposeSettings
 
@@ -961,8 +947,8 @@ def _run_eval(hub: Any, task: Task, deps: Mapping[str, Mapping[str, Any]]) -> di
         g_ref = deps["guidance"][s["guidance_output"]]
         if not g_ref:
             raise ConfigError(f"{task.label}: the guidance task produced no {s['guidance_output']!r}")
-        if s.get("rule") == "gai":
-            settings = ComposeSettings.model_validate(gai_settings(hub, diff["ref"]))
+        if s.get("rule") == "gai":  # a bc model's own rule, composed with a guidance, is its recipe's gai rule
+            settings = hub.native_settings(diff["ref"])
     elif diff.get("critic") and diff.get("guidance"):
         # unfreeze: the model is guided_by both the pretrained guidance and the critic it kept training;
         # its own rule uses the critic as trained, so name that one explicitly

@@ -29,7 +29,8 @@ DiffusionOpt = Annotated[str, typer.Option("--diffusion", "-d", metavar="REF", h
 ModeOpt = Annotated[Mode, typer.Option("--mode", help="gradient: shift every denoising step by λ∇Q/‖∇Q‖; "
                                        "select: one of N candidates by Q (see --selection); both; native: the "
                                        "diffusion model's own rule (its candidates, selection and temperature; "
-                                       "--lambda, --candidates, --selection and --temperature are not used).")]
+                                       "for a bc model, its recipe's guided rule: GAI; --lambda, --candidates, "
+                                       "--selection and --temperature are not used).")]
 LamOpt = Annotated[float, typer.Option("--lambda", min=0.0, help="λ: the most one denoising step moves an action.")]
 CandOpt = Annotated[int, typer.Option("--candidates", min=1, help="Candidates per state for selection.")]
 SelectionOpt = Annotated[Literal["argmax", "softmax"] | None, typer.Option(

@@ -244,9 +244,25 @@ class ComposeHubMixin:
         with the composer's gradient default. The demo and ``--mode native`` read it here; the sweep's
         cross cells read the same rule from their task records through
         :func:`modhub.compose.settings.native_settings`.
+
+        A ``bc`` model's own rule draws one sample and asks no critic. Composed with a guidance it is the
+        paper's GAI (BC training, guidance at inference only), so its rule is the one its recipe's ``gai``
+        run records (:meth:`modhub.algos.base.DiffusionRecipeConfig.gai_rule`: DQL's softmax draw over 50
+        candidates, IDQL's argmax over 64), read off the recipe config the model records.
         """
         d = self._version(diffusion_ref, ("diffusion",), "the diffusion model")
-        return ComposeSettings.model_validate(native_settings(d.manifest.diffusion_details(d.ref).inference))
+        m = d.manifest
+        if m.training.get("mode") == "bc":
+            from modhub.algos.base import DiffusionRecipeConfig
+            from modhub.algos.recipes import get_recipe
+
+            if not m.algo or not isinstance(m.training.get("recipe"), dict):
+                raise ManifestError(f"{d.ref}: a bc model whose manifest records no recipe config: its recipe's "
+                                    "guided rule (GAI) cannot be read; give the rule (--mode select ...)")
+            config = get_recipe(m.algo, "diffusion").config.model_validate(m.training["recipe"])
+            assert isinstance(config, DiffusionRecipeConfig)  # every diffusion recipe's config is one
+            return ComposeSettings.model_validate(native_settings(config.gai_rule().guidance()))
+        return ComposeSettings.model_validate(native_settings(m.diffusion_details(d.ref).inference))
 
     # ------------------------------------------------------------------ compatibility
 
