@@ -309,14 +309,41 @@ def test_the_swap_row_shows_the_record_of_the_very_same_rollout(tiny_zoo: TinyZo
     assert rows[1]["recorded"]["eval_key"] == iqlb.score.eval_key
 
 
+
+def test_a_bc_entry_is_shown_alone_and_as_gai(tiny_zoo: TinyZoo, tmp_path: Path) -> None:
+    """A zoo with a DQL BC model: the demo rolls it out alone, then with a frozen guidance at inference only."""
+    home = tmp_path / "src"
+    shutil.copytree(tiny_zoo.source, home)
+    r = tiny_zoo.refs
+    with Hub(home=home) as h:
+        h.evaluate(r["bc"], episodes=2, seed=0, num_envs=2)
+        h.build_zoo([f"tiny-iql={r['iql']}", "tiny-joint=diffusion:dql:joint", "tiny-bc=diffusion:dql:bc"],
+                    tmp_path / "zoo", dataset=DATASET)
+    code, out, err = _run("quickstart", "--home", str(tmp_path / "qs"), "--zoo", str(tmp_path / "zoo"), "--episodes",
+                          "1", "--no-short-run", "--json")
+    assert code == 0, err
+    zoo = json.loads(out)["zoo"]
+    assert [s["policy"] for s in zoo["scores"]] == ["DQL joint", "IQL + DQL-joint diffusion", "DQL BC",
+                                                    "DQL BC + IQL guidance (GAI)"]
+    bc_row, gai_row = zoo["scores"][2], zoo["scores"][3]
+    assert bc_row["recorded"]["episodes"] == 2 and gai_row["recorded"] is None  # the BC entry's own record
+    with Hub(home=tmp_path / "qs") as h:
+        record = h.composition_of(h.resolve(zoo["refs"]["gai"]))
+        assert record["diffusion"]["name"] == f"{DATASET}-dql-bc" and [g["name"] for g in record["guidance"]] == [
+            f"{DATASET}-iql"]
+        # DQL's own rule, which a gai run of DQL records: a softmax draw over 50 candidates by min Q
+        assert {k: record["settings"][k] for k in ("mode", "candidates", "selection")} == {
+            "mode": "select", "candidates": 50, "selection": "softmax"}
+
+
 def test_build_script_entries_resolve_on_a_campaign_like_hub(tiny_zoo: TinyZoo, tmp_path: Path) -> None:
     """bench/zoo/build.sh's entries (issue 16's list) build from a hub holding every cell they name."""
     script = (ROOT / "bench" / "zoo" / "build.sh").read_text()
     entries = [f"{DATASET}-{n}={sel.replace('$D', DATASET)}" for n, sel in re.findall(r'^ +entry (\S+) "([^"]+)"',
                                                                                         script, re.M)]
     names = [e.split("=", 1)[0] for e in entries]
-    assert names == [f"{DATASET}-{n}" for n in ("iql", "td", "dql-gfdt", "dql-gfdt-iql", "dql-joint", "edp-gfdt",
-                                                 "idql")]
+    assert names == [f"{DATASET}-{n}" for n in ("iql", "td", "dql-gfdt", "dql-gfdt-iql", "dql-joint", "dql-bc",
+                                                 "edp-gfdt", "idql")]
     home = tmp_path / "campaign"
     shutil.copytree(tiny_zoo.source, home)
     with Hub(home=home) as h:
@@ -326,8 +353,8 @@ def test_build_script_entries_resolve_on_a_campaign_like_hub(tiny_zoo: TinyZoo, 
                                          name=f"{DATASET}-dql-gfdt-td", **TINY)
         (edp, *_) = h.train_diffusion(d, algo="edp", mode="gfdt", guidance_ref=td.ref, steps=5, seed=0, **TINY)
         (idql, *_) = h.train_diffusion(d, algo="idql", mode="joint", steps=5, seed=0, **TINY)
-        for v in (dql_td, edp, idql):
-            h.evaluate(v.ref, episodes=1, seed=0, num_envs=1)
+        for ref in (dql_td.ref, edp.ref, idql.ref, tiny_zoo.refs["bc"]):
+            h.evaluate(ref, episodes=1, seed=0, num_envs=1)
         built = h.build_zoo(entries, tmp_path / "zoo", dataset=DATASET, match="hopper-medium-*")
     by = {e.name: e for e in built.index.entries}
     assert by[f"{DATASET}-td"].part.sha256 == td.sha256
@@ -335,6 +362,7 @@ def test_build_script_entries_resolve_on_a_campaign_like_hub(tiny_zoo: TinyZoo, 
     assert by[f"{DATASET}-dql-gfdt"].part.sha256 == dql_td.sha256
     assert by[f"{DATASET}-dql-gfdt-iql"].part.source_ref == tiny_zoo.refs["gfdt"]
     assert by[f"{DATASET}-edp-gfdt"].guidance == ("td",) and by[f"{DATASET}-idql"].algo == "idql"
+    assert by[f"{DATASET}-dql-bc"].part.source_ref == tiny_zoo.refs["bc"] and by[f"{DATASET}-dql-bc"].mode == "bc"
     assert "--algo td" in by[f"{DATASET}-td"].command
     assert [p.kind for p in by[f"{DATASET}-idql"].needs] == ["guidance", "diffusion"]  # with its IQL critic
     # a partial zoo, as the campaign finishes cells: the script itself, with ONLY; the demo then swaps TD in
@@ -373,8 +401,10 @@ def test_the_shipped_zoo_is_whole_and_beats_its_data(tmp_path: Path) -> None:
         checked_bundle(index, None, b.file)  # sha256 against the index
     for e in index.entries:
         ds = index.datasets[e.dataset]
-        assert ds.normalized_score is not None and e.score.normalized_mean > ds.normalized_score + 20, e.name
-        assert e.score.episodes >= 20 and e.dataset_digest == ds.dataset_digest
+        assert ds.normalized_score is not None and e.score.episodes >= 20 and e.dataset_digest == ds.dataset_digest
+        if e.mode == "bc":  # there to be lifted by a guidance at inference (the demo's GAI row): BC's own score
+            continue
+        assert e.score.normalized_mean > ds.normalized_score + 20, e.name
     with Hub(home=tmp_path / "hub") as h:
         pulled = pull_entry(h, "hopper-medium-dql-joint")
         assert pulled.dataset_status == "missing" and pulled.version.kind == "diffusion"

@@ -16,7 +16,7 @@ SEED=${SEED:-0}
 OUT=${OUT:-modhub/assets/zoo}
 # ONLY: the entries to build, by their name after the dataset (default: all of them). A partial zoo ships what the
 # campaign has finished so far, e.g. ONLY="td dql-gfdt dql-joint": the demo then swaps the TD guidance in.
-ONLY=${ONLY:-iql td dql-gfdt dql-gfdt-iql dql-joint edp-gfdt idql}
+ONLY=${ONLY:-iql td dql-gfdt dql-gfdt-iql dql-joint dql-bc edp-gfdt idql}
 ARGS=()
 entry() {  # NAME SELECTOR: add the entry $D-NAME unless ONLY leaves it out
   case " $ONLY " in *" $1 "*) ARGS+=(--entry "$D-$1=$2") ;; esac
@@ -27,6 +27,7 @@ for D in $DATASETS; do
   entry dql-gfdt "diffusion:dql:gfdt:td@$D"
   entry dql-gfdt-iql "diffusion:dql:gfdt:iql@$D"
   entry dql-joint "diffusion:dql:joint@$D"
+  entry dql-bc "diffusion:dql:bc@$D"  # the demo shows it alone and as GAI (with the TD entry at inference only)
   entry edp-gfdt "diffusion:edp:gfdt:td@$D"
   if [ "$D" = hopper-medium ]; then  # the campaign trains IDQL on hopper-medium only (PRESETS["mid"].only_on)
     entry idql "diffusion:idql:joint@$D"

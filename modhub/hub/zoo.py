@@ -849,8 +849,10 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
                  make_data: bool = False, say: Callable[[str], None] = lambda _msg: None) -> ZooDemo | None:
     """Pull the zoo's DQL parts, compose the swap, evaluate; None without a zoo.
 
-    Rows: each DQL GFDT model with its frozen guidance, the DQL joint model with its own critic, and the swap
-    (a pretrained guidance steering the joint model's diffusion part by the joint model's own selection rule), each
+    Rows: each DQL GFDT model with its frozen guidance, the DQL joint model with its own critic, the swap
+    (a pretrained guidance steering the joint model's diffusion part by the joint model's own selection rule),
+    and, when the zoo has a DQL BC model, that model alone and with a frozen guidance at inference only (GAI,
+    the TD entry first: the guidance is reused by a model that never trained with it), each
     rolled out for ``episodes`` episodes now and shown beside the data's own score and the score the zoo records, when
     that score is the same rollout (parts and rule: its composition key; a guidance is scored by what it guided).
     The swapped guidance is the IQL entry (another recipe than the joint critic: the paper's cross-algorithm
@@ -872,6 +874,10 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
     ds = index.datasets[joint.dataset]
     gfdts = _pick(index, ds.name, "diffusion", "dql", "gfdt")
     guide = next(iter(_pick(index, ds.name, "guidance", "iql") or _pick(index, ds.name, "guidance", "td")), None)
+    bcs = _pick(index, ds.name, "diffusion", "dql", "bc")
+    # GAI's guidance: the stage-1 TD critic first (the one GFDT trains on), else the IQL entry
+    gai_guide = next(iter(_pick(index, ds.name, "guidance", "td") or _pick(index, ds.name, "guidance", "iql")),
+                     None) if bcs else None
     say(f"   dataset {ds.name}: {ds.size} transitions (the zoo ships no data; `{ds.command}` remakes it)")
     have, status = zoo_dataset(hub, ds, make=make_data)
     demo = ZooDemo(zoo=str(index_path(zoo).parent), dataset=ds, dataset_ref=have.ref if have else None,
@@ -893,7 +899,8 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
     if note is not None:
         demo.notes.append(note)
         say(f"   note: {note}")
-    for e in [*gfdts, joint, *([guide] if guide else [])]:
+    pulls = {e.name: e for e in [*gfdts, joint, *([guide] if guide else []), *bcs, *([gai_guide] if gai_guide else [])]}
+    for e in pulls.values():
         pulled = pull_entry(hub, e.name, zoo=zoo)
         demo.refs[e.name] = pulled.version.ref
         say(f"   pulled {e.name}: {pulled.version.ref}")
@@ -917,6 +924,21 @@ def run_zoo_demo(hub: Hub, *, zoo: str | os.PathLike[str] | None = None, episode
             recipe = (guide.algo or "?").upper()
             plans.append((f"{recipe} + DQL-joint diffusion", "swapped guidance, the joint model's rule", swapped.ref,
                           guide.score))
+    for b in bcs:  # GAI: a plain BC diffusion, then the same model steered at inference only by a frozen guidance
+        plans.append(("DQL BC", "no guidance (one sample per state)", demo.refs[b.name], b.score))
+        if gai_guide is None:
+            continue
+        settings = hub.native_settings(demo.refs[b.name])  # a bc model's own rule with a guidance: its recipe's
+        try:
+            gai = hub.compose(demo.refs[gai_guide.name], demo.refs[b.name], settings=settings)
+        except IncompatibleComposition as exc:
+            demo.notes.append(f"GAI was refused: {exc}")
+            say(f"   GAI was refused: {exc}")
+            continue
+        demo.refs["gai"] = gai.ref
+        say(f"   composed {gai.ref} ({settings.mode}, DQL's rule: guidance at inference only)")
+        plans.append((f"DQL BC + {(gai_guide.algo or '?').upper()} guidance (GAI)",
+                      "frozen guidance at inference only, DQL's rule", gai.ref, gai_guide.score))
     say(f"   evaluate in {ds.env_id}, {episodes} episodes each from fixed seeds")
     for label, how, ref, recorded in plans:
         rec = hub.evaluate(ref, episodes=episodes, seed=seed, num_envs=episodes)
