@@ -183,6 +183,25 @@ def test_a_gai_cell_composes_the_bc_model_with_its_guidance(_isolated_home: Path
         assert hub.native_settings(bc_diff["ref"]).model_dump(mode="json") == gai_ev["settings"]
 
 
+
+def test_a_finished_cell_is_scored_before_the_next_training_starts() -> None:
+    """Ready evaluations (and seeds read off a finished members run) go first, whatever the plan's order."""
+    p = sw.plan(sw.parse_config(_config(seeds=[0, 1], algos={"dql": ["joint", "gfdt"]}, members=True)))
+    kinds = {k: (t.kind, t.spec.get("mode"), t.spec.get("seed")) for k, t in p.tasks.items()}
+    first = [k for k in p.tasks if kinds[k][0] in ("dataset", "members", "guidance")
+             and not (kinds[k][0] == "members" and p.tasks[k].spec.get("mode") == "gfdt")]
+    first += [k for k in p.tasks if kinds[k][:2] == ("diffusion", "joint")]
+    pending = [k for k in p.tasks if k not in first]
+    order = sw.ready_order(p, pending, set(first))
+    # the joint cell's two evaluations, then the GFDT members run: in plan order that run comes before seed 1's eval
+    assert [kinds[k] for k in order] == [("eval", None, 0), ("eval", None, 0), ("members", "gfdt", None)]
+    assert [p.tasks[k].deps["diffusion"] for k in order[:2]] == [
+        k for k in p.tasks if kinds[k][:2] == ("diffusion", "joint")]
+    plan_order = [k for k in p.tasks if k in order]
+    assert plan_order.index(order[2]) < plan_order.index(order[1])  # the plan alone would train first
+    assert sw.ready_order(p, pending, set()) == []  # nothing is ready before its dependencies are done
+
+
 def test_guidance_only_datasets_guide_every_grid_dataset() -> None:
     p = sw.plan(sw.parse_config(_config(datasets=["medium", "medium-replay"], algos={"dql": ["gfdt"]},
                                         cross={"guidance_datasets": ["expert", "random"]})))
@@ -274,8 +293,13 @@ def test_members_sweep_trains_every_seed_in_one_task(_isolated_home: Path) -> No
     _gym()
     cfg = _config(seeds=[0, 1], algos={"dql": ["joint", "gfdt"]}, members=True)
     p = sw.plan(sw.parse_config(cfg))
-    rep = sw.run_sweep(p, home=_isolated_home)
+    said: list[str] = []
+    rep = sw.run_sweep(p, home=_isolated_home, log=said.append)
     assert rep.ok, rep.failed
+    starts = [line for line in said if line.startswith("start ")]
+    # the joint cell is scored (both seeds) before the GFDT members run trains: sw.ready_order
+    gfdt = starts.index("start members: hopper-medium dql gfdt s0,1")
+    assert gfdt > max(starts.index(f"start eval: hopper-medium dql joint s{s}") for s in (0, 1))
     # three stacked runs: the joint cell, the TD guidance, the GFDT cell (each member on its own seed's guidance)
     assert rep.ran == {"dataset": 1, "guidance": 2, "diffusion": 4, "eval": 4, "members": 3}
     guidance = {t.spec["seed"]: sw.read_record(_isolated_home, k)["result"]["ref"]  # type: ignore[index]

@@ -76,7 +76,7 @@ import tomllib
 import traceback
 import uuid
 import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Container, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -1164,6 +1164,22 @@ class SweepReport:
         return out
 
 
+def quick(task: Task) -> bool:
+    """A task that takes seconds or minutes: an evaluation, or a seed's result read off its finished members run."""
+    return task.kind == "eval" or "members" in task.deps
+
+
+def ready_order(p: Plan, pending: Sequence[str], done: Container[str]) -> list[str]:
+    """The pending tasks whose dependencies are all done, quick ones first, each group in plan order.
+
+    Why: the plan's order runs a dataset's cells seed by seed, so seed 1's evaluation of a finished cell would
+    wait behind every training task of seed 0 (hours each); scored first, a cell's row is in the tables as
+    soon as its training ends, and a worker is never held long by them.
+    """
+    ready = [k for k in pending if all(d in done for d in p.tasks[k].deps.values())]
+    return [k for k in ready if quick(p.tasks[k])] + [k for k in ready if not quick(p.tasks[k])]
+
+
 def run_sweep(config: SweepConfig | Plan, *, home: str | os.PathLike[str] | None = None, db_url: str | None = None,
               workers: int = 1, backend: Backend = "local", address: str | None = None,
               log: Callable[[str], None] | None = None) -> SweepReport:
@@ -1216,10 +1232,10 @@ def run_sweep(config: SweepConfig | Plan, *, home: str | os.PathLike[str] | None
                         bad.add(key)
                         report.blocked.append(p.tasks[key].label)
                         blocked = True
-            for key in list(pending):
+            for key in ready_order(p, pending, results):
+                if len(running) >= workers:
+                    break
                 task = p.tasks[key]
-                if len(running) >= workers or not all(d in results for d in task.deps.values()):
-                    continue
                 pending.remove(key)
                 say(f"start {task.kind}: {task.label}")
                 running[executor.submit(task, {r: results[d] for r, d in task.deps.items()}, home_s, url)] = key
