@@ -98,6 +98,12 @@ def test_gai_probe_pairs_bc_and_guidance_by_seed_under_the_guided_cells_rule(tin
     two = _run(*base, "--guidance", r["iql"], r["other"], "--rule-from", r["joint"], check=False)
     assert two.returncode != 0
     assert f"{r['iql']} and {r['other']} both record seed 0; name one version each" in two.stderr
-    not_select = _run(*base, "--guidance", r["iql"], "--rule-from", r["bc"], check=False)
+    # by default the rule is the BC model's own native one, its recipe's gai rule: DQL's, as the joint model's here
+    assert _run(*base, "--guidance", r["iql"]).stdout.split("\n", 4)[4] == out.split("\n", 4)[4]
+    with Hub(home=home) as hub:  # a model whose rule shifts by the gradient, no candidates: refused
+        (shift, *_) = hub.train_diffusion(r["dataset"], algo="dql", mode="gfdt", guidance_ref=r["iql"], steps=2,
+                                          seed=0, hidden=16, name="shift", overrides={
+                                              "inference": {"candidates": 1, "selection": "none", "grad_shift": 0.05}})
+    not_select = _run(*base, "--guidance", r["iql"], "--rule-from", shift.ref, check=False)
     assert not_select.returncode != 0
-    assert f"{r['bc']}'s rule is not a selection among candidates" in not_select.stderr
+    assert f"{shift.ref}'s rule is not a selection among candidates" in not_select.stderr

@@ -3,8 +3,10 @@ r"""GAI from finished cells: each BC diffusion seed guided at inference only by 
 Why: the paper's GAI mode (BC training, guidance only at inference) needs no training of its own: it is a BC
 diffusion model composed with a pretrained guidance. The mid campaign trains DQL BC and the stage-1 TD guidance
 for three seeds each, so GAI's row can be read off them by rolling the compositions out, without a cell. The
-rule is the guided cells' own (``--rule-from``: a DQL model of the same campaign, e.g. its GFDT cell; DQL's
-softmax draw over 50 candidates by min Q), so GAI differs from GFDT only in how the diffusion was trained.
+rule is the guided cells' own: by default each BC model's native rule, which for a bc model is its recipe's gai
+rule (``Hub.native_settings``; DQL's softmax draw over 50 candidates by min Q), or ``--rule-from`` another
+model's (e.g. the campaign's GFDT cell), so GAI differs from GFDT only in how the diffusion was trained. (The
+sweep's GAI cells are the same compositions since ``dc3c820``.)
 
 Pairs are matched by the seed each artifact's manifest records. Each row is one ``Hub.evaluate`` (20 episodes
 from seed 0, stored and reused on a rerun); the summary is the mean over seeds with its 95 % t-interval, and the
@@ -60,7 +62,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--home", required=True)
     parser.add_argument("--bc", nargs="+", required=True, help="BC diffusion refs (or kind/name:v* for all versions)")
     parser.add_argument("--guidance", nargs="+", required=True, help="guidance refs (or kind/name:v*)")
-    parser.add_argument("--rule-from", required=True, help="a diffusion model whose stored inference rule GAI uses")
+    parser.add_argument("--rule-from", default=None,
+                        help="a diffusion model whose stored inference rule GAI uses (default: each BC model's own "
+                             "native rule, which is its recipe's gai rule: Hub.native_settings)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -73,13 +77,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         seeds = sorted(set(bc) & set(gs))
         if not seeds:
             raise ConfigError(f"no seed is shared: BC seeds {sorted(bc)}, guidance seeds {sorted(gs)}")
-        rule = hub.native_settings(args.rule_from)
-        if rule.mode != "select":
-            raise ConfigError(f"{args.rule_from}'s rule is not a selection among candidates ({rule}); GAI here "
-                              "reads the guided cells' selection rule")
         one = ComposeSettings(mode="select", candidates=1, selection="argmax")
+        rules = []
         for seed in seeds:
             d, g = bc[seed].ref, gs[seed].ref
+            source = args.rule_from or d
+            rule = hub.native_settings(source)
+            if rule.mode != "select":
+                raise ConfigError(f"{source}'s rule is not a selection among candidates ({rule}); GAI here "
+                                  "reads the guided cells' selection rule")
+            rules.append(rule)
             a = hub.evaluate((g, d), episodes=args.episodes, settings=one)
             b = hub.evaluate((g, d), episodes=args.episodes, settings=rule)
             assert a.normalized_score is not None and b.normalized_score is not None  # D4RL-scored environments
@@ -94,8 +101,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "# GAI read off finished cells: BC diffusion guided at inference only",
         "",
         f"Made by `python bench/probes/gai_rollouts.py {made_by}`: each BC seed composed with the same seed's "
-        f"guidance, {args.episodes} episodes from seed 0 per score (D4RL-normalised). Rule: `{args.rule_from}`'s "
-        f"own ({rule.selection} of {rule.candidates} candidates by Q, T={rule.temperature:g}); BC alone: one "
+        f"guidance, {args.episodes} episodes from seed 0 per score (D4RL-normalised). Rule: "
+        + (f"`{args.rule_from}`'s own" if args.rule_from else "each BC model's native rule (its recipe's gai rule)")
+        + f" ({rule.selection} of {rule.candidates} candidates by Q, T={rule.temperature:g}); BC alone: one "
         "candidate per state. Summary: mean over seeds ± 95 % t-interval half-width.",
         "",
         "| seed | BC diffusion | guidance | BC alone | GAI | GAI − BC |",
