@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from modhub.artifacts import Manifest
 from modhub.cli import app
-from modhub.errors import ConfigError, IncompatibleComposition
+from modhub.errors import ConfigError, IncompatibleComposition, ManifestError
 from modhub.hub import Hub
 
 runner = CliRunner()
@@ -84,6 +84,14 @@ def test_mode_native_uses_the_diffusion_models_own_rule(home: str) -> None:
     assert code == 0 and json.loads(out)["verdict"] == "PASS", err
     code, _, err = _run("compose", "-g", "iql", "-d", "iql", "--mode", "native", "--home", home)
     assert code != 0 and "the diffusion model must be a diffusion artifact; 'iql' is guidance/iql:v1" in err
+    # a bc model's native rule is its recipe's gai rule, read off its recorded recipe config; without one, it says so
+    tensors, manifest = diffusion_source(toy(seed=0))
+    with Hub(home=home) as h:
+        h.push("diffusion", "bare-bc", (tensors, manifest.model_copy(update={"training": {"mode": "bc"}})))
+    code, _, err = _run("compose", "-g", "iql", "-d", "bare-bc", "--mode", "native", "--home", home)
+    assert code == ManifestError.exit_code and err == (
+        "error: diffusion/bare-bc:v1: a bc model whose manifest records no recipe config: its recipe's guided rule "
+        "(GAI) cannot be read; give the rule (--mode select ...)\n")
 
 
 def test_compat_show_matrix_and_ls(home: str) -> None:
