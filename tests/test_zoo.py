@@ -168,6 +168,31 @@ def test_pull_imports_the_entry_and_its_lineage_but_no_dataset(tiny_zoo: TinyZoo
         assert h.pull_zoo("tiny-iql", zoo=tiny_zoo.zoo).dataset_status == "in hub"
 
 
+
+def test_a_build_takes_the_data_by_content_digest_when_its_artifact_differs(tiny_zoo: TinyZoo, tmp_path: Path) -> None:
+    """Pulled entries and the same data under another sha256 (remade by other code): the zoo still builds."""
+    with Hub(home=tiny_zoo.source) as src:
+        data = src.load(tiny_zoo.refs["dataset"])
+    details = {**data.manifest.details, "remade_by": "another code version"}  # same content, another sha256
+    with Hub(home=tmp_path / "b") as h:
+        other = h.push("dataset", DATASET, (data.tensors, data.manifest.model_copy(update={"details": details})))
+        assert other.sha256 != data.sha256 and other.manifest.dataset_digest == data.manifest.dataset_digest
+        joint = h.pull_zoo("tiny-joint", zoo=tiny_zoo.zoo).version
+        (edge,) = [e for e in h.show(joint.ref).parents if e.relation == "trained_on"]
+        assert not edge.parent_in_hub  # the lineage names the zoo's own data artifact
+        h.evaluate(joint.ref, episodes=1, seed=0, num_envs=1)
+        built = h.build_zoo([f"tiny-joint={joint.ref}"], tmp_path / "zoo")
+        ds = built.index.datasets[DATASET]
+        assert (ds.sha256, ds.dataset_digest) == (other.sha256, data.manifest.dataset_digest)
+    with Hub(home=tmp_path / "c") as h, pytest.raises(NotFound) as err:  # no data of that content at all
+        joint = h.pull_zoo("tiny-joint", zoo=tiny_zoo.zoo).version
+        h.evaluate(joint.ref, episodes=1, seed=0, num_envs=1)
+        h.build_zoo([f"tiny-joint={joint.ref}"], tmp_path / "zoo-c")
+    assert str(err.value) == (f"{joint.ref}: the dataset it was trained on ({edge.parent_ref}) is not in this hub, "
+                              f"nor any dataset of its content digest {data.manifest.dataset_digest[:12]}, so its "
+                              "remake command cannot be recorded")
+
+
 def test_pull_refuses_unknown_names_and_tampered_bundles(tiny_zoo: TinyZoo, tmp_path: Path) -> None:
     with Hub(home=tmp_path / "h") as h:
         with pytest.raises(NotFound, match=r"no zoo entry named 'nope'; the zoo has tiny-iql, tiny-gfdt, tiny-joint"):

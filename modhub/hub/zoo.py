@@ -534,10 +534,11 @@ def _needs(hub: Hub, v: ArtifactVersion) -> tuple[list[ArtifactVersion], list[Ar
             return
         seen.add(x.sha256 + x.kind + x.name)
         for e in hub.show(x.pinned_ref).parents:
+            if e.parent_ref.startswith("dataset/"):
+                data = _dataset_parent(hub, x, e)
+                datasets.setdefault(data.sha256, data)
+                continue
             if not e.parent_in_hub or e.parent_status != "ready":
-                if e.parent_ref.startswith("dataset/"):
-                    raise NotFound(f"{x.ref}: the dataset it was trained on ({e.parent_ref}) is not in this hub, so "
-                                   "its digest and remake command cannot be recorded")
                 raise NotFound(f"{x.ref}: its {e.relation} parent {e.parent_ref} is not live in this hub; the zoo "
                                "cannot ship an artifact whose lineage is incomplete")
             parent = hub.resolve(f"{e.parent_ref}@sha256:{e.parent_sha256}")
@@ -555,8 +556,26 @@ def _trained_on(hub: Hub, v: ArtifactVersion) -> ArtifactVersion:
     edges = [e for e in hub.show(v.pinned_ref).parents if e.relation == "trained_on"]
     if not edges:
         raise ManifestError(f"{v.ref} records no trained_on dataset: a zoo entry must say which data it learned from")
-    e = edges[0]
-    return hub.resolve(f"{e.parent_ref}@sha256:{e.parent_sha256}")
+    return _dataset_parent(hub, v, edges[0])
+
+
+def _dataset_parent(hub: Hub, child: ArtifactVersion, edge: Any) -> ArtifactVersion:
+    """The dataset ``child`` was trained on: its lineage parent, else this hub's dataset of the same content digest.
+
+    Why the fallback: the zoo ships no data and records them by content digest (what ``data make`` reproduces);
+    the artifact's sha256 also covers metadata such as the code version that made it, so a hub whose data were
+    remade (or one that pulled zoo entries and then made the data) holds the same data under another sha256.
+    """
+    if edge.parent_in_hub and edge.parent_status == "ready":
+        return hub.resolve(f"{edge.parent_ref}@sha256:{edge.parent_sha256}")
+    digest = child.manifest.dataset_digest
+    same = hub.ls("dataset", dataset_digest=digest, latest_only=False) if digest else []
+    same.sort(key=lambda d: (d.ref != edge.parent_ref, d.name, -d.version))  # the lineage's own name first
+    if not same:
+        raise NotFound(f"{child.ref}: the dataset it was trained on ({edge.parent_ref}) is not in this hub, nor any "
+                       f"dataset of its content digest {(digest or '?')[:12]}, so its remake command cannot be "
+                       "recorded")
+    return same[0]
 
 
 def _dataset_record(hub: Hub, v: ArtifactVersion) -> ZooDataset:
