@@ -74,10 +74,12 @@ def test_table_modes_on_hand_made_cells() -> None:
     assert "| A | 51.0 ± 2.5 (n=3) | 61.0 ± 2.5 (n=3) | 41.0 ± 2.5 (n=3) | 31.0 ± 2.5 (n=3) | 56.0 ± 2.5 (n=3) " \
            "| 10.0 ± 0.0 (n=3) |" in md
     assert "on 1 of 1 datasets" in findings[0] and "do not overlap" in findings[1]
-    assert findings[2] == ("GAI's mean is below GFDT's on 1 of 1 datasets (paper, DQL: below on 12/12 MuJoCo "
+    assert findings[2] == ("Guided training against BC-diffusion, paired over seeds (mode − BC): A: joint 20.0 ± 0.0 "
+                           "(n=3), gfdt 30.0 ± 0.0 (n=3).")
+    assert findings[3] == ("GAI's mean is below GFDT's on 1 of 1 datasets (paper, DQL: below on 12/12 MuJoCo "
                            "datasets); GAI − GFDT paired over seeds: A -20.0 ± 0.0 (n=3).")
-    no_gai = [c for c in cells if c[0].mode != "gai"]
-    assert len(pp.table_modes(pp.Results(cells=no_gai), "dql")[1]) == 2  # no GAI cells: no GAI finding
+    no_gai = [c for c in cells if c[0].mode not in ("gai", "bc")]
+    assert len(pp.table_modes(pp.Results(cells=no_gai), "dql")[1]) == 2  # no GAI or BC cells: neither finding
 
 
 def test_budget_check_names_the_cells_still_gaining() -> None:

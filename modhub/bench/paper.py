@@ -409,6 +409,7 @@ def table_modes(res: Results, algo: str) -> tuple[str, list[str]]:
     per_mode: dict[str, list[dict[int, float]]] = {m: [] for m, _ in columns}
     wins = comparable = 0
     gai_vs_gfdt: list[tuple[str, SeedStat]] = []
+    over_bc: list[str] = []  # issue 13's learning check: does guidance beat BC-diffusion on the same data?
     for ds in res.datasets():
         s = {m: res.scores(res.grid(ds, algo, m)) for m, _ in columns}
         for m in per_mode:
@@ -422,6 +423,9 @@ def table_modes(res: Results, algo: str) -> tuple[str, list[str]]:
         gai = _paired(s.get("gai", {}), gfdt)
         if gai is not None:
             gai_vs_gfdt.append((ds, gai))
+        lifts = [f"{m} {d.fmt()}" for m in ("joint", "gfdt") if (d := _paired(s.get(m, {}), s.get("bc", {})))]
+        if lifts:
+            over_bc.append(f"{ds}: " + ", ".join(lifts))
         rows.append([ds, *(_fmt(SeedStat.of(s[m].values())) for m, _ in columns), _fmt(diff)])
     avg = {m: _avg_over_datasets(v) for m, v in per_mode.items()}
     rows.append(["**average**", *(_fmt(avg[m]) for m, _ in columns), ""])
@@ -433,6 +437,9 @@ def table_modes(res: Results, algo: str) -> tuple[str, list[str]]:
         overlap = abs(g.mean - j.mean) <= g.half + j.half
         findings.append(f"Average: GFDT {g.mean:.1f} vs baseline {j.mean:.1f}; the intervals "
                         f"{'overlap: the difference is not resolved by these seeds' if overlap else 'do not overlap'}.")
+    if over_bc:
+        findings.append("Guided training against BC-diffusion, paired over seeds (mode − BC): " + "; ".join(over_bc)
+                        + ".")
     if gai_vs_gfdt:  # the paper's ablation: guidance only at inference against guidance in training
         below = sum(int(d.mean < -1e-9) for _, d in gai_vs_gfdt)
         findings.append(f"GAI's mean is below GFDT's on {below} of {len(gai_vs_gfdt)} datasets (paper, "
