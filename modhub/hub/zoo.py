@@ -570,7 +570,8 @@ def _dataset_parent(hub: Hub, child: ArtifactVersion, edge: Any) -> ArtifactVers
         return hub.resolve(f"{edge.parent_ref}@sha256:{edge.parent_sha256}")
     digest = child.manifest.dataset_digest
     same = hub.ls("dataset", dataset_digest=digest, latest_only=False) if digest else []
-    same.sort(key=lambda d: (d.ref != edge.parent_ref, d.name, -d.version))  # the lineage's own name first
+    own = edge.parent_ref.split("/", 1)[-1].rsplit(":", 1)[0]
+    same.sort(key=lambda d: (d.name != own, d.name, -d.version))  # the lineage's own name first, newest version
     if not same:
         raise NotFound(f"{child.ref}: the dataset it was trained on ({edge.parent_ref}) is not in this hub, nor any "
                        f"dataset of its content digest {(digest or '?')[:12]}, so its remake command cannot be "
